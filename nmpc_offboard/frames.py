@@ -1,0 +1,190 @@
+"""Frame conversions between the paper (ENU world, FLU body) and MAVLink (NED world, FRD body).
+
+This is the only module that converts frames (DESIGN.md §2). It follows MAVROS: positions and
+velocities map as ``ned = (enu.y, enu.x, -enu.z)``; body vectors as ``frd = (flu.x, -flu.y,
+-flu.z)``; attitudes go through rotation matrices, ``R_ned_frd = T · R_enu_flu · B`` with ``T``
+the ENU→NED and ``B`` the FRD→FLU change of basis, never by patching Euler angles. The paper's
+states carry Euler-angle rates (ZYX), telemetry carries body rates: :func:`body_rates_from_euler_rates`
+and its inverse are the kinematic matrix W(φ, θ) both ways.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
+
+# Change of basis ENU -> NED (its own inverse) and FLU <-> FRD (its own inverse).
+ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
+
+TWO_PI = 2.0 * math.pi
+
+
+def enu_to_ned(v_enu: Sequence[float]) -> np.ndarray:
+    """A world vector (position, velocity) from ENU to NED."""
+    v = np.asarray(v_enu, dtype=float)
+    return np.array([v[1], v[0], -v[2]])
+
+
+def ned_to_enu(v_ned: Sequence[float]) -> np.ndarray:
+    """A world vector (position, velocity) from NED to ENU (the same swap as the way there)."""
+    return enu_to_ned(v_ned)
+
+
+def flu_to_frd(v_flu: Sequence[float]) -> np.ndarray:
+    """A body vector (rates, forces, torques) from FLU to FRD."""
+    v = np.asarray(v_flu, dtype=float)
+    return np.array([v[0], -v[1], -v[2]])
+
+
+def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
+    """A body vector from FRD to FLU."""
+    return flu_to_frd(v_frd)
+
+
+def rotation_from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """R (world ← body) for ZYX Euler angles: R = Rz(ψ) · Ry(θ) · Rx(φ)."""
+    return Rotation.from_euler("ZYX", [yaw_rad, pitch_rad, roll_rad]).as_matrix()
+
+
+def euler_zyx_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of R (world ← body), yaw in (−π, π]."""
+    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
+    return float(roll), float(pitch), float(yaw)
+
+
+def quaternion_wxyz_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion [w, x, y, z] of R, with w ≥ 0 (MAVLink's ordering)."""
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return -q if q[0] < 0 else q
+
+
+def rotation_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> np.ndarray:
+    """R of a quaternion [w, x, y, z]; normalises, rejects a zero or non-finite one."""
+    q = np.asarray(q_wxyz, dtype=float)
+    norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f"not a usable quaternion: {list(q_wxyz)!r}")
+    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+
+
+def rotation_enu_flu_to_ned_frd(R_enu_flu: np.ndarray) -> np.ndarray:
+    """An attitude matrix from the paper's frames to MAVLink's."""
+    return ENU_TO_NED @ R_enu_flu @ FLU_TO_FRD
+
+
+def rotation_ned_frd_to_enu_flu(R_ned_frd: np.ndarray) -> np.ndarray:
+    """An attitude matrix from MAVLink's frames to the paper's."""
+    return ENU_TO_NED @ R_ned_frd @ FLU_TO_FRD
+
+
+def euler_rate_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
+    """W(φ, θ) with ω_body = W · [φ̇, θ̇, ψ̇] for ZYX Euler angles (FLU or FRD alike)."""
+    sphi, cphi = math.sin(roll_rad), math.cos(roll_rad)
+    sth, cth = math.sin(pitch_rad), math.cos(pitch_rad)
+    return np.array([
+        [1.0, 0.0, -sth],
+        [0.0, cphi, sphi * cth],
+        [0.0, -sphi, cphi * cth],
+    ])
+
+
+def body_rates_from_euler_rates(roll_rad: float, pitch_rad: float,
+                                euler_rates_rad_s: Sequence[float]) -> np.ndarray:
+    """Body angular velocity [p, q, r] from Euler-angle rates [φ̇, θ̇, ψ̇]."""
+    return euler_rate_matrix(roll_rad, pitch_rad) @ np.asarray(euler_rates_rad_s, dtype=float)
+
+
+def euler_rates_from_body_rates(roll_rad: float, pitch_rad: float,
+                                body_rates_rad_s: Sequence[float]) -> np.ndarray:
+    """Euler-angle rates [φ̇, θ̇, ψ̇] from body rates [p, q, r] (singular at θ = ±π/2)."""
+    sphi, cphi = math.sin(roll_rad), math.cos(roll_rad)
+    tth, cth = math.tan(pitch_rad), math.cos(pitch_rad)
+    if abs(cth) < 1e-6:
+        raise ValueError(f"Euler rates undefined at pitch {pitch_rad!r} rad (gimbal lock)")
+    p, q, r = (float(v) for v in body_rates_rad_s)
+    return np.array([
+        p + sphi * tth * q + cphi * tth * r,
+        cphi * q - sphi * r,
+        (sphi * q + cphi * r) / cth,
+    ])
+
+
+def wrap_to_pi(angle_rad: float) -> float:
+    """An angle in [−π, π)."""
+    return (angle_rad + math.pi) % TWO_PI - math.pi
+
+
+def unwrap_to(angle_rad: float, reference_rad: float) -> float:
+    """The angle equivalent to ``angle_rad`` (mod 2π) nearest to ``reference_rad``.
+
+    Heading is a continuous state (erratum 9): a reported yaw in (−π, π] is unwrapped against
+    the current estimate before it is used.
+    """
+    return reference_rad + wrap_to_pi(angle_rad - reference_rad)
+
+
+@dataclass(frozen=True)
+class NedTelemetry:
+    """A vehicle state as MAVLink carries it (NED world, FRD body, SI units)."""
+
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+    q_wxyz: np.ndarray  # attitude, NED ← FRD
+    body_rates_frd_rad_s: np.ndarray
+
+    @property
+    def euler_ned_rad(self) -> tuple[float, float, float]:
+        """(roll, pitch, yaw) in the NED/FRD convention of the ATTITUDE message."""
+        return euler_zyx_from_rotation(rotation_from_quaternion_wxyz(self.q_wxyz))
+
+
+def state_to_ned(x: Sequence[float]) -> NedTelemetry:
+    """The paper's state (5a) as MAVLink telemetry quantities."""
+    s = np.asarray(x, dtype=float)
+    if s.shape != (NX,):
+        raise ValueError(f"state must have {NX} entries, got shape {s.shape}")
+    R = rotation_enu_flu_to_ned_frd(rotation_from_euler_zyx(s[PHI], s[THETA], s[PSI]))
+    rates_flu = body_rates_from_euler_rates(s[PHI], s[THETA], (s[DPHI], s[DTHETA], s[DPSI]))
+    return NedTelemetry(
+        position_ned_m=enu_to_ned((s[X], s[Y], s[Z])),
+        velocity_ned_m_s=enu_to_ned((s[DX], s[DY], s[DZ])),
+        q_wxyz=quaternion_wxyz_from_rotation(R),
+        body_rates_frd_rad_s=flu_to_frd(rates_flu),
+    )
+
+
+def attitude_from_ned(q_wxyz: Sequence[float], body_rates_frd_rad_s: Sequence[float] | None,
+                      yaw_reference_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """(φ, θ, ψ) in the paper's frames and, if rates are given, their Euler rates (φ̇, θ̇, ψ̇).
+
+    ψ is unwrapped against ``yaw_reference_rad`` (erratum 9).
+    """
+    R = rotation_ned_frd_to_enu_flu(rotation_from_quaternion_wxyz(q_wxyz))
+    roll, pitch, yaw = euler_zyx_from_rotation(R)
+    angles = np.array([roll, pitch, unwrap_to(yaw, yaw_reference_rad)])
+    if body_rates_frd_rad_s is None:
+        return angles, None
+    rates = euler_rates_from_body_rates(roll, pitch, frd_to_flu(body_rates_frd_rad_s))
+    return angles, rates
+
+
+def state_from_ned(t: NedTelemetry, yaw_reference_rad: float = 0.0) -> np.ndarray:
+    """The paper's state (5a) from MAVLink telemetry quantities (inverse of :func:`state_to_ned`)."""
+    angles, rates = attitude_from_ned(t.q_wxyz, t.body_rates_frd_rad_s, yaw_reference_rad)
+    assert rates is not None
+    pos = ned_to_enu(t.position_ned_m)
+    vel = ned_to_enu(t.velocity_ned_m_s)
+    x = np.zeros(NX)
+    x[PHI], x[THETA], x[PSI] = angles
+    x[DPHI], x[DTHETA], x[DPSI] = rates
+    x[X], x[Y], x[Z] = pos
+    x[DX], x[DY], x[DZ] = vel
+    return x
