@@ -1,0 +1,123 @@
+"""The writer thread: the only code that touches the ``mcap.writer.Writer`` of a log.
+
+``mcap``'s writer is not thread-safe and closing a zstd chunk takes milliseconds, so producers
+only append tuples to a deque and this thread drains it, registers schemas and channels on first
+use, writes, and flushes (finishing the open chunk) at least every ``flush_interval_s`` so a
+killed process loses at most that much.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+# Queue item kinds (first tuple element).
+CHANNEL = "channel"      # (CHANNEL, topic, message_encoding, schema_name, schema_bytes | None, metadata)
+MESSAGE = "message"      # (MESSAGE, topic, log_time_ns, publish_time_ns, data)
+METADATA = "metadata"    # (METADATA, name, dict[str, str])
+ATTACHMENT = "attachment"  # (ATTACHMENT, name, media_type, data, log_time_ns, create_time_ns)
+
+_POLL_S = 0.02
+
+
+class LogSink(threading.Thread):
+    """Drains ``queue`` into an MCAP ``Writer`` on ``stream`` until :meth:`stop` is called."""
+
+    def __init__(self, stream: IO[bytes], queue: collections.deque[tuple[Any, ...]], chunk_size: int,
+                 flush_interval_s: float, library: str) -> None:
+        super().__init__(name="flight-log-writer", daemon=True)
+        self._stream = stream
+        self._queue = queue
+        self._flush_interval_s = flush_interval_s
+        self._stop_requested = threading.Event()
+        self._writer = Writer(stream, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=library)
+        self._schema_ids: dict[tuple[str, bytes], int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._unflushed = 0
+        self.written = 0
+        self.dropped = 0
+        self.error: str | None = None
+
+    def stop(self) -> None:
+        """Ask the thread to write what is queued, finish the file and end."""
+        self._stop_requested.set()
+
+    def run(self) -> None:
+        last_flush_s = time.monotonic()
+        while True:
+            stopping = self._stop_requested.is_set()
+            self._drain()
+            now_s = time.monotonic()
+            if self._unflushed and now_s - last_flush_s >= self._flush_interval_s:
+                self._guarded(self._writer.flush)
+                self._unflushed = 0
+                last_flush_s = now_s
+            if stopping and not self._queue:
+                break
+            wait_s = min(_POLL_S, max(0.0, self._flush_interval_s - (now_s - last_flush_s)))
+            self._stop_requested.wait(wait_s)
+        self._guarded(self._writer.finish)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                item = self._queue.popleft()
+            except IndexError:
+                return
+            if self.error is not None:
+                self.dropped += item[0] == MESSAGE
+                continue
+            self._guarded(self._write_item, item)
+
+    def _guarded(self, fn: Any, *args: Any) -> None:
+        """Run ``fn``; a failure (disk full, closed stream) is kept, later messages are dropped."""
+        if self.error is not None:
+            return
+        try:
+            fn(*args)
+        except Exception as exc:  # the thread must never die silently: record and report at close
+            self.error = f"{type(exc).__name__}: {exc}"
+
+    def _write_item(self, item: tuple[Any, ...]) -> None:
+        kind = item[0]
+        if kind == MESSAGE:
+            _, topic, log_time_ns, publish_time_ns, data = item
+            channel_id = self._channel_ids.get(topic)
+            if channel_id is None:  # cannot happen through FlightLogWriter; never fatal
+                self.dropped += 1
+                return
+            seq = self._sequence[channel_id] = (self._sequence[channel_id] + 1) & 0xFFFFFFFF
+            self._writer.add_message(channel_id, log_time=log_time_ns, data=data,
+                                     publish_time=publish_time_ns, sequence=seq)
+            self.written += 1
+            self._unflushed += 1
+        elif kind == CHANNEL:
+            self._register_channel(*item[1:])
+        elif kind == METADATA:
+            self._writer.add_metadata(item[1], item[2])
+        elif kind == ATTACHMENT:
+            _, name, media_type, data, log_time_ns, create_time_ns = item
+            self._writer.add_attachment(create_time=create_time_ns, log_time=log_time_ns, name=name,
+                                        media_type=media_type, data=data)
+
+    def _register_channel(self, topic: str, message_encoding: str, schema_name: str | None,
+                          schema_bytes: bytes | None, metadata: dict[str, str]) -> None:
+        if topic in self._channel_ids:
+            return
+        schema_id = 0
+        if schema_name is not None and schema_bytes is not None:
+            key = (schema_name, schema_bytes)
+            if key not in self._schema_ids:
+                self._schema_ids[key] = self._writer.register_schema(
+                    name=schema_name, encoding="jsonschema", data=schema_bytes)
+            schema_id = self._schema_ids[key]
+        channel_id = self._writer.register_channel(topic=topic, message_encoding=message_encoding,
+                                                   schema_id=schema_id, metadata=metadata)
+        self._channel_ids[topic] = channel_id
+        self._sequence[channel_id] = 0
