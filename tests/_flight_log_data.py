@@ -17,6 +17,7 @@ STEP_NS = 20_000_000  # 50 Hz
 STEPS = 150  # 3 s
 OMEGA_MAX_RAD_S = 400.0
 HOVER_RAD_S = 225.7
+Q_LEVEL = (1.0, 0.0, 0.0, 0.0)  # w, x, y, z
 
 
 def mav(src_system: int, src_component: int) -> mavlink.MAVLink:
@@ -74,10 +75,11 @@ def write_flight(out_dir: Path, with_nan: bool = True) -> tuple[Path, Path, dict
                                                     "omega_rad_s": np.tile(omega, (10, 1))}, t_ns)
             ctl.write_json(topics.NMPC_SOLVER_STATS, {"status": "OK", "solve_ms": 0.5 + 0.1 * (k % 3),
                                                       "iterations": np.int64(1 + k % 2)}, t_ns)
-            ctl.write_pose(topics.ESTIMATOR_POSE, est[[8, 10, 6]], (1.0, 0.0, 0.0, 0.0), topics.FRAME_WORLD, t_ns)
-            ctl.write_poses(topics.NMPC_PREDICTED_PATH, ref[:, :3], (1.0, 0.0, 0.0, 0.0), topics.FRAME_WORLD, t_ns)
-            stub.write_json(topics.SIM_GROUND_TRUTH, {"x": truth, "omega_rad_s": omega, "mode": "OFFBOARD"}, t_ns)
-            stub.write_pose(topics.SIM_POSE, truth[[8, 10, 6]], (1.0, 0.0, 0.0, 0.0), topics.FRAME_WORLD, t_ns)
+            ctl.write_pose(topics.ESTIMATOR_POSE, est[[8, 10, 6]], Q_LEVEL, topics.FRAME_WORLD, t_ns)
+            ctl.write_poses(topics.NMPC_PREDICTED_PATH, ref[:, :3], Q_LEVEL, topics.FRAME_WORLD, t_ns)
+            stub.write_json(topics.SIM_GROUND_TRUTH,
+                            {"x": truth, "omega_rad_s": omega, "mode": "OFFBOARD"}, t_ns)
+            stub.write_pose(topics.SIM_POSE, truth[[8, 10, 6]], Q_LEVEL, topics.FRAME_WORLD, t_ns)
             if k % 50 == 0:
                 ctl.write_log("info", f"step {k}", "nmpc", t_ns)
     return ctl.path, stub.path, sent
