@@ -70,6 +70,31 @@ def encode_json(payload: Mapping[str, Any]) -> bytes:
     return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
 
 
+def _fast_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, enum.Enum):
+        return value.name
+    if isinstance(value, bytes | bytearray | memoryview):
+        return bytes(value).hex()
+    raise TypeError(type(value).__name__)
+
+
+def encode_payload(payload: Mapping[str, Any]) -> bytes:
+    """JSON bytes of any accepted payload, as :func:`encode_json` of :func:`to_json_value` gives.
+
+    The common case (finite numbers, arrays) goes straight through the C encoder, several times
+    faster than converting first; a NaN or an unusual type falls back to the converting path.
+    The bytes are a snapshot: later changes to the caller's arrays do not reach the log.
+    """
+    try:
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_fast_default).encode()
+    except (ValueError, TypeError):
+        return encode_json(to_json_value(payload))
+
+
 def metadata_value(value: Any) -> str:
     """MCAP metadata is str → str: strings stay, everything else becomes its JSON text."""
     if isinstance(value, str):

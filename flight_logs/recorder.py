@@ -43,6 +43,9 @@ class Recorder(Protocol):
     def stats(self) -> dict[str, Any]:
         ...
 
+    def flush(self) -> None:
+        ...
+
     def close(self) -> None:
         ...
 

@@ -20,8 +20,12 @@ CHANNEL = "channel"      # (CHANNEL, topic, message_encoding, schema_name, schem
 MESSAGE = "message"      # (MESSAGE, topic, log_time_ns, publish_time_ns, data)
 METADATA = "metadata"    # (METADATA, name, dict[str, str])
 ATTACHMENT = "attachment"  # (ATTACHMENT, name, media_type, data, log_time_ns, create_time_ns)
+FLUSH = "flush"          # (FLUSH,): finish the open chunk and flush the file now
 
 _POLL_S = 0.02
+# Items written between voluntary GIL releases: the control thread waiting for the GIL then
+# waits for one batch (well under a millisecond), not for the interpreter's 5 ms switch interval.
+_BATCH = 16
 
 
 class LogSink(threading.Thread):
@@ -65,6 +69,7 @@ class LogSink(threading.Thread):
         self._guarded(self._writer.finish)
 
     def _drain(self) -> None:
+        done = 0
         while True:
             try:
                 item = self._queue.popleft()
@@ -74,6 +79,9 @@ class LogSink(threading.Thread):
                 self.dropped += item[0] == MESSAGE
                 continue
             self._guarded(self._write_item, item)
+            done += 1
+            if done % _BATCH == 0:
+                time.sleep(0)  # let the producers run
 
     def _guarded(self, fn: Any, *args: Any) -> None:
         """Run ``fn``; a failure (disk full, closed stream) is kept, later messages are dropped."""
@@ -86,6 +94,7 @@ class LogSink(threading.Thread):
 
     def _write_item(self, item: tuple[Any, ...]) -> None:
         kind = item[0]
+        self._unflushed += 1
         if kind == MESSAGE:
             _, topic, log_time_ns, publish_time_ns, data = item
             channel_id = self._channel_ids.get(topic)
@@ -96,11 +105,12 @@ class LogSink(threading.Thread):
             self._writer.add_message(channel_id, log_time=log_time_ns, data=data,
                                      publish_time=publish_time_ns, sequence=seq)
             self.written += 1
-            self._unflushed += 1
         elif kind == CHANNEL:
             self._register_channel(*item[1:])
         elif kind == METADATA:
             self._writer.add_metadata(item[1], item[2])
+        elif kind == FLUSH:
+            self._writer.flush()
         elif kind == ATTACHMENT:
             _, name, media_type, data, log_time_ns, create_time_ns = item
             self._writer.add_attachment(create_time=create_time_ns, log_time=log_time_ns, name=name,

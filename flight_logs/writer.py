@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import atexit
 import collections
+import math
 import os
 import re
+import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -22,7 +24,14 @@ import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER
 
 from flight_logs import schemas, sink, topics
-from flight_logs.encoding import check_time_ns, encode_json, metadata_value, stamp_from_ns, to_json_value
+from flight_logs.encoding import (
+    check_time_ns,
+    encode_json,
+    encode_payload,
+    metadata_value,
+    stamp_from_ns,
+    to_json_value,
+)
 from flight_logs.errors import LogWriteError, PayloadError, UsageError
 from flight_logs.runinfo import media_type_for, run_metadata
 
@@ -82,7 +91,7 @@ class FlightLogWriter:
             stream.close()
             raise LogWriteError(path, exc.strerror or str(exc)) from None
         self._sink.start()
-        atexit.register(self.close)
+        atexit.register(self._close_at_exit)
 
     @classmethod
     def create(cls, out_dir: str | os.PathLike[str], role: str = topics.ROLE_CONTROLLER,
@@ -134,13 +143,14 @@ class FlightLogWriter:
             if not isinstance(name, str) or not _MSG_NAME.match(name):
                 raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
                                    f"got {name!r}")
-            payload = self._json_payload(decoded, log_time_ns)
+            payload = _with_stamp(decoded, log_time_ns)
+            data_json = encode_payload(payload)
             topic = topics.mavlink_decoded_topic(direction, name)
             if topic not in self._known_topics:
                 schema_name = f"mavlink.{name}"
                 self._declare(topic, schemas.MESSAGE_ENCODING, schema_name,
-                              schemas.derive_schema(payload, schema_name), {})
-            self._put(topic, log_time_ns, publish_ns, encode_json(payload))
+                              schemas.derive_schema(to_json_value(payload), schema_name), {})
+            self._put(topic, log_time_ns, publish_ns, data_json)
         self._account(t0)
 
     def write_json(self, topic: str, payload: Mapping[str, Any], log_time_ns: int,
@@ -151,11 +161,14 @@ class FlightLogWriter:
         (:data:`flight_logs.schemas.TOPIC_SCHEMAS`), else one derived from this first payload.
         """
         t0 = time.perf_counter_ns()
+        if not isinstance(topic, str) or not topic:
+            raise PayloadError(f"topic must be a non-empty string, got {topic!r}")
         log_time_ns = check_time_ns(log_time_ns)
-        body = self._json_payload(payload, log_time_ns)
+        body = _with_stamp(payload, log_time_ns)
+        data = encode_payload(body)
         if topic not in self._known_topics:
-            self._declare_json(topic, body, schema_name, schema)
-        self._put(topic, log_time_ns, time.time_ns(), encode_json(body))
+            self._declare_json(topic, to_json_value(body), schema_name, schema)
+        self._put(topic, log_time_ns, time.time_ns(), data)
         self._account(t0)
 
     def write_pose(self, topic: str, position_m: Sequence[float], q_wxyz: Sequence[float],
@@ -174,13 +187,20 @@ class FlightLogWriter:
         or one quaternion (4,) shared by all poses — e.g. the NMPC's predicted path."""
         t0 = time.perf_counter_ns()
         log_time_ns = check_time_ns(log_time_ns)
-        p = np.asarray(positions, dtype=float).reshape(-1, 3)
-        q = np.asarray(quaternions, dtype=float)
-        q = np.broadcast_to(q, (len(p), 4)) if q.shape == (4,) else q.reshape(-1, 4)
+        try:
+            p = np.asarray(positions, dtype=float).reshape(-1, 3)
+            q = np.asarray(quaternions, dtype=float)
+            q = np.broadcast_to(q, (len(p), 4)) if q.shape == (4,) else q.reshape(-1, 4)
+        except (TypeError, ValueError) as exc:
+            raise PayloadError(f"write_poses: positions must be N×3, quaternions N×4 or 4 ({exc})") from None
         if len(q) != len(p):
             raise PayloadError(f"write_poses: {len(p)} positions but {len(q)} quaternions")
+        if not (np.isfinite(p).all() and np.isfinite(q).all()):
+            raise PayloadError("write_poses: positions and quaternions must be finite")
         body = {"timestamp": stamp_from_ns(log_time_ns), "frame_id": str(frame_id),
-                "poses": [_pose(pi, qi) for pi, qi in zip(p.tolist(), q.tolist(), strict=True)]}
+                "poses": [{"position": {"x": x, "y": y, "z": z},
+                           "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
+                          for (x, y, z), (qw, qx, qy, qz) in zip(p.tolist(), q.tolist(), strict=True)]}
         self._write_foxglove(topic, schemas.POSES_IN_FRAME, body, log_time_ns)
         self._account(t0)
 
@@ -237,7 +257,7 @@ class FlightLogWriter:
             if self._closed:
                 return
             self._closed = True
-        atexit.unregister(self.close)
+        atexit.unregister(self._close_at_exit)
         self._sink.stop()
         self._sink.join(_CLOSE_TIMEOUT_S)
         if self._sink.is_alive():
@@ -249,6 +269,17 @@ class FlightLogWriter:
         if self._sink.error is not None:
             raise LogWriteError(self.path, self._sink.error)
 
+    def flush(self) -> None:
+        """Ask the writer thread to finish the open chunk and flush the file soon (non-blocking)."""
+        self._put_control((sink.FLUSH,))
+
+    def _close_at_exit(self) -> None:
+        """A producer that forgot :meth:`close` still leaves a finished file at interpreter exit."""
+        try:
+            self.close()
+        except LogWriteError as exc:
+            print(f"flight_logs: {exc}", file=sys.stderr)
+
     def __enter__(self) -> FlightLogWriter:
         return self
 
@@ -257,13 +288,6 @@ class FlightLogWriter:
         self.close()
 
     # -- internals ------------------------------------------------------------------------------
-
-    def _json_payload(self, payload: Mapping[str, Any], log_time_ns: int) -> dict[str, Any]:
-        if not isinstance(payload, Mapping):
-            raise PayloadError(f"payload must be a dict, got {type(payload).__name__}")
-        body = to_json_value(payload)
-        body.setdefault("stamp", stamp_from_ns(log_time_ns))
-        return body
 
     def _write_foxglove(self, topic: str, schema_name: str, body: dict[str, Any], log_time_ns: int) -> None:
         if topic not in self._known_topics:
@@ -293,12 +317,13 @@ class FlightLogWriter:
             self._known_topics.add(topic)
 
     def _put(self, topic: str, log_time_ns: int, publish_ns: int, data: bytes) -> None:
-        if self._closed or len(self._queue) >= self._max_queued:
-            self._dropped += 1
-            return
-        self._queue.append((sink.MESSAGE, topic, log_time_ns, publish_ns, data))
-        self._queued += 1
-        self._bytes_queued += len(data)
+        with self._lock:  # uncontended: ~0.1 µs; keeps the bound and counters exact across threads
+            if self._closed or len(self._queue) >= self._max_queued:
+                self._dropped += 1
+                return
+            self._queue.append((sink.MESSAGE, topic, log_time_ns, publish_ns, data))
+            self._queued += 1
+            self._bytes_queued += len(data)
 
     def _put_control(self, item: tuple[Any, ...]) -> None:
         """Metadata and attachments are never dropped (they are rare and small)."""
@@ -310,15 +335,20 @@ class FlightLogWriter:
         self._calls += 1
 
 
+def _with_stamp(payload: Mapping[str, Any], log_time_ns: int) -> Mapping[str, Any]:
+    """The payload with ``stamp`` = its log time unless the producer set one (shallow copy)."""
+    if not isinstance(payload, Mapping):
+        raise PayloadError(f"payload must be a dict, got {type(payload).__name__}")
+    return payload if "stamp" in payload else {**payload, "stamp": stamp_from_ns(log_time_ns)}
+
+
 def _pose(position_m: Sequence[float], q_wxyz: Sequence[float]) -> dict[str, Any]:
-    x, y, z = (_finite(v, "position") for v in position_m)
-    qw, qx, qy, qz = (_finite(v, "quaternion") for v in q_wxyz)
+    try:
+        x, y, z = (float(v) for v in position_m)
+        qw, qx, qy, qz = (float(v) for v in q_wxyz)
+    except (TypeError, ValueError) as exc:
+        raise PayloadError(f"a pose needs 3 position and 4 quaternion (w, x, y, z) numbers ({exc})") from None
+    # Foxglove's pose fields are plain numbers: a NaN pose is refused rather than logged.
+    if not all(math.isfinite(v) for v in (x, y, z, qw, qx, qy, qz)):
+        raise PayloadError(f"position and quaternion must be finite, got {(x, y, z)}, {(qw, qx, qy, qz)}")
     return {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
-
-
-def _finite(value: Any, what: str) -> float:
-    """Foxglove's pose fields are plain numbers: a NaN pose is refused rather than logged."""
-    v = float(value)
-    if not np.isfinite(v):
-        raise PayloadError(f"{what} must be finite, got {value!r}")
-    return v

@@ -123,3 +123,32 @@ def test_recover_refuses_empty_and_non_mcap_files(tmp_path: Path, content: bytes
     with pytest.raises(LogReadError) as info:
         recover(path)
     assert not info.value.recoverable and "try: flight-log recover" not in str(info.value)
+
+
+def test_a_process_that_forgets_close_still_leaves_a_finished_file(tmp_path: Path) -> None:
+    script = ("import sys\nfrom flight_logs import FlightLogWriter\n"
+              "log = FlightLogWriter.create(sys.argv[1])\n"
+              "for i in range(100):\n    log.write_json('/a', {'i': i}, i)\nprint(log.path)\n")
+    result = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True,
+                            text=True, env=child_env(), timeout=60)
+    assert result.returncode == 0, result.stderr
+    with open_log(result.stdout.strip()) as log:
+        assert log.verify() == 100
+
+
+def test_flush_makes_everything_so_far_recoverable_without_close(tmp_path: Path) -> None:
+    log = FlightLogWriter.create(tmp_path, flush_interval_s=3600.0)
+    try:
+        for i in range(300):
+            log.write_json("/a", {"i": i}, i)
+        log.flush()
+        deadline = time.monotonic() + 5.0
+        while log.stats()["written"] < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)  # the flush item follows the messages
+        snapshot = tmp_path / "snapshot.mcap"
+        snapshot.write_bytes(log.path.read_bytes())  # what a SIGKILL right now would leave
+    finally:
+        log.close()
+    report = recover(snapshot, tmp_path / "out.mcap")
+    assert report.messages == 300 and report.metadata == 1
