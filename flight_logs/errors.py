@@ -26,7 +26,7 @@ class LogWriteError(FlightLogError, OSError):
     def __init__(self, path: Path | str, reason: str) -> None:
         self.path = Path(path)
         self.reason = reason
-        super().__init__(f"cannot write flight log {self.path}: {reason}")
+        super().__init__(f"cannot write {self.path}: {reason}")
 
 
 class LogReadError(FlightLogError, ValueError):

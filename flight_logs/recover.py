@@ -146,7 +146,7 @@ def recover(source: str | os.PathLike[str], output: str | os.PathLike[str] | Non
     try:
         stream = open(tmp, "wb")  # noqa: SIM115 - closed below
     except OSError as exc:
-        raise LogWriteError(tmp, exc.strerror or str(exc)) from None
+        raise LogWriteError(out, exc.strerror or str(exc)) from None
     try:
         writer = Writer(stream, compression=CompressionType.ZSTD)
         writer.start(profile="", library="flight_logs recover")

@@ -181,7 +181,7 @@ def test_bad_payloads_raise_payload_error(tmp_path: Path) -> None:
 def test_directory_below_a_file_gives_log_write_error(tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    with pytest.raises(LogWriteError, match="cannot write flight log"):
+    with pytest.raises(LogWriteError, match="cannot write"):
         FlightLogWriter.create(blocker / "sub")
 
 
