@@ -48,7 +48,9 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
         first = proc.stdout.readline().split()
         assert first[0] == "started", first
         path = Path(first[1])
-        deadline = time.monotonic() + 3.0
+        # 2.6 s: between two flushes (they come every 1.0 s from the start), so a real part of
+        # a second is unflushed when the kill lands
+        deadline = time.monotonic() + 2.6
         lines = []
         while time.monotonic() < deadline:
             lines.append(proc.stdout.readline())
@@ -59,7 +61,7 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
         proc.wait(10)
     assert proc.returncode == -signal.SIGKILL
     last_reported_ns = int(rest[-1]) if rest else 0
-    assert last_reported_ns > 2.5e9
+    assert last_reported_ns > 2.3e9
 
     with pytest.raises(LogReadError, match="recover"):
         open_log(path)  # the indexed reader refuses the unfinished file ...
@@ -70,6 +72,7 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
     print(f"SIGKILL after {last_reported_ns / 1e9:.2f} s: recovered {report.messages} messages, "
           f"lost the last {lost_s:.3f} s")
     assert 0 <= lost_s <= MAX_LOSS_S
+    assert report.last_log_time_ns > 1.5e9  # the flushes at 1 s and 2 s are in
 
     with open_log(report.output) as log:
         assert log.verify() == report.messages
