@@ -58,14 +58,14 @@ class LogSink(threading.Thread):
             stopping = self._stop_requested.is_set()
             self._drain()
             now_s = time.monotonic()
-            if self._unflushed and now_s - last_flush_s >= self._flush_interval_s:
-                self._guarded(self._writer.flush)
-                self._unflushed = 0
+            if now_s - last_flush_s >= self._flush_interval_s:
+                if self._unflushed:
+                    self._guarded(self._writer.flush)
+                    self._unflushed = 0
                 last_flush_s = now_s
             if stopping and not self._queue:
                 break
-            wait_s = min(_POLL_S, max(0.0, self._flush_interval_s - (now_s - last_flush_s)))
-            self._stop_requested.wait(wait_s)
+            self._stop_requested.wait(_POLL_S)
         self._guarded(self._writer.finish)
 
     def _drain(self) -> None:

@@ -78,7 +78,6 @@ class FlightLogWriter:
         self._known_topics: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
-        self._close_error: LogWriteError | None = None
         self._queued = 0
         self._dropped = 0
         self._bytes_queued = 0
@@ -110,9 +109,13 @@ class FlightLogWriter:
             raise UsageError(f"chunk_size ({chunk_size}), flush_interval_s ({flush_interval_s}) and "
                              f"max_queued ({max_queued}) must be positive")
         start_time_ns = time.time_ns()
+        run = run_metadata(role, start_time_ns, metadata or {})  # bad metadata fails before the file
+        for name, data in (attachments or {}).items():
+            if not isinstance(data, bytes | bytearray | memoryview):
+                raise PayloadError(f"attachment {name!r}: data must be bytes, got {type(data).__name__}")
         path, stream = _open_new_file(Path(out_dir), role, start_time_ns)
         log = cls(path, stream, chunk_size, flush_interval_s, max_queued)
-        log.add_metadata(topics.RUN_METADATA, run_metadata(role, start_time_ns, metadata or {}))
+        log.add_metadata(topics.RUN_METADATA, run)
         for name, data in (attachments or {}).items():
             log.add_attachment(name, data, media_type_for(name))
         return log

@@ -285,3 +285,23 @@ def test_flight_logs_imports_nothing_of_the_other_packages() -> None:
     for path in root.glob("*.py"):
         text = path.read_text()
         assert not re.search(r"^\s*(from|import)\s+(nmpc_offboard|sitl_stub)", text, re.M), path
+
+
+def test_an_idle_writer_does_not_spin(tmp_path: Path) -> None:
+    import time
+
+    with FlightLogWriter.create(tmp_path) as log:
+        log.write_log("info", "one line, then nothing", "t", 0)
+        time.sleep(0.2)
+        cpu0 = time.process_time()
+        time.sleep(1.5)  # spans a flush deadline with nothing to flush
+        cpu_s = time.process_time() - cpu0
+    assert cpu_s < 0.3
+
+
+def test_bad_metadata_fails_before_a_file_is_created(tmp_path: Path) -> None:
+    with pytest.raises(PayloadError):
+        FlightLogWriter.create(tmp_path / "d", metadata={"bad": object()})
+    with pytest.raises(PayloadError):
+        FlightLogWriter.create(tmp_path / "d", attachments={"a.txt": "not bytes"})
+    assert not (tmp_path / "d").exists()
