@@ -135,6 +135,13 @@ class FlightLogWriter:
         if not isinstance(data, bytes | bytearray | memoryview):
             raise PayloadError(f"data must be bytes, got {type(data).__name__}")
         log_time_ns = check_time_ns(log_time_ns)
+        if decoded is not None:  # validate everything before queueing anything
+            name = msg_name if msg_name is not None else decoded.get("mavpackettype")
+            if not isinstance(name, str) or not _MSG_NAME.match(name):
+                raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
+                                   f"got {name!r}")
+            payload = _with_stamp(decoded, log_time_ns)
+            data_json = encode_payload(payload)
         publish_ns = time.time_ns()
         raw_topic = topics.mavlink_topic(direction)
         if raw_topic not in self._known_topics:
@@ -142,12 +149,6 @@ class FlightLogWriter:
                           {"mavlink_version": "2", "dialect": "common"})
         self._put(raw_topic, log_time_ns, publish_ns, bytes(data))
         if decoded is not None:
-            name = msg_name if msg_name is not None else decoded.get("mavpackettype")
-            if not isinstance(name, str) or not _MSG_NAME.match(name):
-                raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
-                                   f"got {name!r}")
-            payload = _with_stamp(decoded, log_time_ns)
-            data_json = encode_payload(payload)
             topic = topics.mavlink_decoded_topic(direction, name)
             if topic not in self._known_topics:
                 schema_name = f"mavlink.{name}"
