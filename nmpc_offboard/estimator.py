@@ -1,0 +1,657 @@
+"""The state estimator: an EKF over the 12 states (5a), built on filterpy.
+
+The process model is the nominal dynamics (2) (:func:`nmpc_offboard.model.continuous_dynamics`)
+driven by the applied virtual inputs ũ, integrated by RK4 over each interval between
+measurements; its Jacobian comes from CasADi, as one Function of (x, ũ, dt) built once per
+vehicle. Measurements arrive in the paper's frames (ENU world, Euler angles and Euler rates; the
+bridge converts MAVLink with :mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in
+seconds. The Kalman algebra is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`; this
+module adds what a flying filter needs around it: the input history, time ordering, screening of
+bad values, innovation gating, initialisation from the first measurements, divergence recovery and
+a health verdict the control loop respects.
+
+Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no sockets, no clock.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.estimator_config import (
+    Estimate,
+    EstimatorConfig,
+    Health,
+    UpdateResult,
+    UpdateStatus,
+)
+from nmpc_offboard.frames import unwrap_to
+from nmpc_offboard.model import (
+    DPHI,
+    DPSI,
+    DTHETA,
+    DX,
+    DY,
+    DZ,
+    NU_VIRTUAL,
+    NX,
+    PHI,
+    PSI,
+    THETA,
+    X,
+    Y,
+    Z,
+    continuous_dynamics,
+    discrete_step,
+    hover_state,
+    hover_virtual_input,
+)
+from nmpc_offboard.params import VehicleParams
+
+__all__ = [
+    "KINDS",
+    "Estimate",
+    "Estimator",
+    "EstimatorConfig",
+    "Health",
+    "UpdateResult",
+    "UpdateStatus",
+    "process_model_function",
+]
+
+KINDS: tuple[str, ...] = ("attitude", "position", "velocity", "reduced")
+TIME_EPS_S = 1e-9
+
+ANGLE_IDX = (PHI, THETA, PSI)
+RATE_IDX = (DPHI, DTHETA, DPSI)
+POSITION_IDX = (X, Y, Z)
+VELOCITY_IDX = (DX, DY, DZ)
+_GROUP_OF_INDEX = {**dict.fromkeys(ANGLE_IDX, "angles"), **dict.fromkeys(RATE_IDX, "rates"),
+                   **dict.fromkeys(POSITION_IDX, "position"), **dict.fromkeys(VELOCITY_IDX, "velocity")}
+_WRAPPED = (PHI, PSI)  # angles compared modulo 2π (erratum 9 for ψ; roll for completeness)
+# Groups that initialise the filter, and that must stay fresh for it to be healthy.
+_REQUIRED = {"full": ("angles", "position"), "paper20": ("velocity", "rates")}
+# States whose covariance is bounded: under (20), x, y, z and ψ are unobservable (erratum 10).
+_UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
+# Pairs (angle or position, its rate) in the state order (5a), for the process noise blocks.
+_PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
+
+
+@functools.lru_cache(maxsize=16)
+def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:
+    """CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the nominal model (2).
+
+    ``A = ∂x_next/∂x`` is exact (algorithmic differentiation of the integrator), for any dt, so
+    one Function serves the irregular intervals between measurements.
+    """
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU_VIRTUAL)
+    dt = ca.SX.sym("dt")
+    x_next = discrete_step(lambda xx, uu: continuous_dynamics(xx, uu, params), x, u, dt, "rk4",
+                           substeps)
+    return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
+                       ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
+
+
+class _ModelEkf(ExtendedKalmanFilter):
+    """filterpy's EKF whose state prediction integrates the model instead of computing F·x.
+
+    The CasADi Function is evaluated through its buffer interface on preallocated arrays: a
+    plain call converts to and from DM and costs ~35 µs, the evaluation itself ~3 µs.
+    """
+
+    def __init__(self, step_fn: ca.Function) -> None:
+        super().__init__(dim_x=NX, dim_z=3)
+        self.x = np.zeros(NX)
+        self._args = (np.zeros(NX), np.zeros(NU_VIRTUAL), np.zeros(1))
+        self._x_next = np.zeros(NX)
+        self._jac = np.zeros(NX * NX)  # column-major, as CasADi stores dense matrices
+        self._buffer, self._eval = step_fn.buffer()
+        for k, arg in enumerate(self._args):
+            self._buffer.set_arg(k, memoryview(arg))
+        self._buffer.set_res(0, memoryview(self._x_next))
+        self._buffer.set_res(1, memoryview(self._jac))
+
+    def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
+        self._args[2][0] = dt_s
+        self.Q = Q
+        self.predict(u_tilde)  # calls predict_x, then P = F P Fᵀ + Q
+
+    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[override]
+        self._args[0][:] = self.x
+        self._args[1][:] = u
+        self._eval()
+        self.x = self._x_next.copy()
+        self.F = self._jac.reshape(NX, NX, order="F").copy()
+
+
+@dataclass(frozen=True)
+class _Measurement:
+    kind: str
+    t_s: float
+    idx: tuple[int, ...]
+    z: np.ndarray
+    std: np.ndarray
+
+
+class Estimator:
+    """EKF of the quadcopter state (5a) from telemetry in the paper's frames.
+
+    Usage per control period: ``update_*`` as telemetry arrives (any order of kinds, each kind in
+    time order), ``predict_to(t_control)`` for the NMPC's x̂, then ``set_input(ũ)`` with the
+    command sent. Before the first attitude and position measurement (velocity under (20)) the
+    filter is not initialised: ``state`` is NaN and it is unhealthy.
+    """
+
+    def __init__(self, params: VehicleParams | None = None,
+                 config: EstimatorConfig | None = None) -> None:
+        self._params = params if params is not None else VehicleParams()
+        self._config = config if config is not None else EstimatorConfig()
+        self._ekf = _ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
+        self._gates = {dof: float(chi2.ppf(self._config.gate_probability, dof)) for dof in range(1, 7)}
+        self._noise_vars = self._pair_variances()
+        self._q_cache: tuple[float, np.ndarray] = (-1.0, np.zeros((NX, NX)))
+        self._counters = _zero_counters()
+        self._inputs: list[tuple[float, np.ndarray]] = [(-math.inf, hover_virtual_input(self._params))]
+        self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
+        self._restart_clock(count=False)
+
+    # ---- public state ---------------------------------------------------------------------
+    @property
+    def config(self) -> EstimatorConfig:
+        return self._config
+
+    @property
+    def initialised(self) -> bool:
+        return self._initialised
+
+    @property
+    def time_s(self) -> float | None:
+        """The filter's time (vehicle clock, s): that of the last fused measurement."""
+        return self._t_s
+
+    @property
+    def state(self) -> np.ndarray:
+        """x̂ (5a) at :attr:`time_s`; NaN before initialisation."""
+        return self._ekf.x.copy() if self._initialised else np.full(NX, np.nan)
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self._ekf.P.copy() if self._initialised else np.full((NX, NX), np.nan)
+
+    @property
+    def covariance_diagonal(self) -> np.ndarray:
+        return np.diag(self._ekf.P).copy() if self._initialised else np.full(NX, np.nan)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """Per kind and status (``"position.duplicate"``), per rejection reason
+        (``"rejected.jump"``), and events (initialisations, recoveries, clock resets...)."""
+        return dict(self._counters)
+
+    @property
+    def healthy(self) -> bool:
+        return self.health_at(self._now_s).healthy
+
+    @property
+    def health_reason(self) -> str:
+        return self.health_at(self._now_s).reason
+
+    # ---- inputs and resets ------------------------------------------------------------------
+    def set_input(self, u_tilde: Sequence[float], t_s: float | None = None) -> None:
+        """Record the applied virtual input ũ (9), held from ``t_s`` (default: the latest time
+        the estimator knows, i.e. the control instant of the last :meth:`predict_to`).
+
+        Times before the filter time are clamped to it: the past is not re-filtered.
+        """
+        u = np.asarray(u_tilde, dtype=float).ravel()
+        if u.shape != (NU_VIRTUAL,) or not np.all(np.isfinite(u)):
+            raise ParamsError("u_tilde", list(np.ravel(u_tilde)), f"{NU_VIRTUAL} finite numbers")
+        if t_s is not None and not _finite(t_s):
+            raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
+        t_from = t_s if t_s is not None else self._now_s
+        t_from = -math.inf if t_from is None else float(t_from)
+        if self._t_s is not None:
+            t_from = max(t_from, self._t_s)
+        self._inputs = [e for e in self._inputs if e[0] < t_from] + [(t_from, u.copy())]
+        self._prune_inputs()
+
+    def reset(self, x0: Sequence[float] | None = None, P0: np.ndarray | None = None,
+              t_s: float | None = None) -> None:
+        """Restart the filter: from ``x0``/``P0`` (P0 a 12×12 covariance or 12 variances;
+        default ``initial_std``²) at ``t_s`` (default: the next measurement's time), or, with no
+        ``x0``, uninitialised, to be initialised again from the next measurements.
+
+        Counters are kept: they describe the whole run.
+        """
+        self._restart_clock(count=False)
+        if x0 is None:
+            return
+        x = np.asarray(x0, dtype=float).ravel()
+        if x.shape != (NX,) or not np.all(np.isfinite(x)):
+            raise ParamsError("x0", list(np.ravel(x0)), f"{NX} finite numbers (state order (5a))")
+        P = _covariance("P0", P0, np.square(self._config.initial_std))
+        if t_s is not None and not _finite(t_s):
+            raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
+        self._ekf.x, self._ekf.P = x.copy(), P
+        self._t_s = None if t_s is None else float(t_s)
+        self._now_s = self._t_s
+        self._mark_initialised(t_s, self._required())
+
+    # ---- measurements -------------------------------------------------------------------------
+    def update_attitude(self, t_s: float, angles_rad: Sequence[float],
+                        euler_rates_rad_s: Sequence[float] | None = None,
+                        std_rad: float | Sequence[float] | None = None,
+                        rate_std_rad_s: float | Sequence[float] | None = None) -> UpdateResult:
+        """Fuse (φ, θ, ψ) and optionally the Euler rates (φ̇, θ̇, ψ̇) at vehicle time ``t_s``.
+
+        ψ may be wrapped (telemetry gives (−π, π]); it is unwrapped against the estimate
+        (erratum 9). Under (20) only ψ̇ is used.
+        """
+        kind = "attitude"
+        angles = _vector(angles_rad, 3)
+        rates = None if euler_rates_rad_s is None else _vector(euler_rates_rad_s, 3)
+        early = self._screen(kind, t_s, angles, rates)
+        if early is not None:
+            return early
+        cfg = self._config
+        if abs(angles[0]) > math.pi + 1e-6 or abs(angles[1]) > 0.5 * math.pi + 1e-6:
+            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
+                                detail=f"roll/pitch {angles[:2].tolist()} rad out of range")
+        if rates is not None and np.max(np.abs(rates)) > cfg.max_rate_rad_s:
+            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
+                                detail=f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}")
+        a_std = _std("std_rad", std_rad, cfg.attitude_std_rad, 3)
+        r_std = _std("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
+        if cfg.paper20:
+            if rates is None:
+                return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="(20) needs ψ̇")
+            return self._ingest(_Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:]))
+        if rates is None:
+            return self._ingest(_Measurement(kind, t_s, ANGLE_IDX, angles, a_std))
+        return self._ingest(_Measurement(kind, t_s, ANGLE_IDX + RATE_IDX,
+                                         np.concatenate([angles, rates]), np.concatenate([a_std, r_std])))
+
+    def update_position(self, t_s: float, position_enu_m: Sequence[float],
+                        std_m: float | Sequence[float] | None = None) -> UpdateResult:
+        """Fuse the position (x, y, z) ENU. Ignored (and counted) under (20)."""
+        kind = "position"
+        p = _vector(position_enu_m, 3)
+        early = self._screen(kind, t_s, p)
+        if early is not None:
+            return early
+        if np.max(np.abs(p)) > self._config.max_position_m:
+            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
+                                detail=f"position {p.tolist()} m beyond ±{self._config.max_position_m}")
+        std = _std("std_m", std_m, self._config.position_std_m, 3)
+        if self._config.paper20:
+            return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="not in (20)")
+        return self._ingest(_Measurement(kind, t_s, POSITION_IDX, p, std))
+
+    def update_velocity(self, t_s: float, velocity_enu_m_s: Sequence[float],
+                        std_m_s: float | Sequence[float] | None = None) -> UpdateResult:
+        """Fuse the velocity (ẋ, ẏ, ż) ENU."""
+        kind = "velocity"
+        v = _vector(velocity_enu_m_s, 3)
+        early = self._screen(kind, t_s, v)
+        if early is not None:
+            return early
+        if float(np.linalg.norm(v)) > self._config.max_speed_m_s:
+            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
+                                detail=f"speed {float(np.linalg.norm(v)):.1f} m/s implausible")
+        std = _std("std_m_s", std_m_s, self._config.velocity_std_m_s, 3)
+        return self._ingest(_Measurement(kind, t_s, VELOCITY_IDX, v, std))
+
+    def update_reduced(self, t_s: float, y: Sequence[float],
+                       std: float | Sequence[float] | None = None) -> UpdateResult:
+        """Fuse the paper's measurement (20), y = [ẋ, ẏ, ż, ψ̇], in either measurement set."""
+        kind = "reduced"
+        yv = _vector(y, 4)
+        early = self._screen(kind, t_s, yv)
+        if early is not None:
+            return early
+        cfg = self._config
+        if float(np.linalg.norm(yv[:3])) > cfg.max_speed_m_s or abs(yv[3]) > cfg.max_rate_rad_s:
+            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE, detail=f"y = {yv.tolist()}")
+        default = np.array([cfg.velocity_std_m_s] * 3 + [cfg.euler_rate_std_rad_s])
+        s = default if std is None else _std("std", std, 1.0, 4)
+        return self._ingest(_Measurement(kind, t_s, (*VELOCITY_IDX, DPSI), yv, s))
+
+    # ---- prediction for the control step ----------------------------------------------------
+    def predict_to(self, t_s: float, commit: bool = False) -> Estimate:
+        """x̂ at vehicle time ``t_s`` (the control instant), predicted from the last measurement
+        with the recorded inputs, at most ``max_prediction_s`` ahead.
+
+        By default the filter itself is not advanced, so measurements stamped slightly before
+        ``t_s`` that arrive later are still fused; ``commit=True`` advances it.
+        """
+        if not _finite(t_s):
+            raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
+        t_s = float(t_s)
+        self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
+        health = self.health_at(t_s)
+        if not self._initialised:
+            return Estimate(t_s, np.full(NX, np.nan), np.full(NX, np.nan), 0.0, health)
+        self._counters["predictions"] += 1
+        start = t_s if self._t_s is None else self._t_s
+        target = min(max(t_s, start), start + self._config.max_prediction_s)
+        saved = self._snapshot()
+        self._propagate(target)
+        est = Estimate(t_s, self._ekf.x.copy(), np.diag(self._ekf.P).copy(), target - start, health)
+        if not commit:
+            self._restore(saved)
+        return est
+
+    # ---- health -----------------------------------------------------------------------------
+    def health_at(self, t_s: float | None) -> Health:
+        """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not."""
+        if not self._initialised:
+            missing = [g for g in self._required() if g not in self._pending]
+            return Health(False, f"not initialised: waiting for {', '.join(missing) or 'data'}")
+        cfg = self._config
+        for group in self._required():
+            last = self._last_fused.get(group, self._anchor_s)
+            if last is None:
+                return Health(False, "no measurement fused since the reset")
+            if t_s is not None and t_s - last > cfg.max_measurement_age_s:
+                return Health(False, f"no {group} measurement fused for {t_s - last:.2f} s")
+        problem = self._covariance_problem()
+        if problem:
+            return Health(False, problem)
+        for kind, n in self._consecutive.items():
+            if n >= cfg.max_consecutive_rejections:
+                return Health(False, f"diverging: {n} {kind} measurements rejected in a row")
+        if self._mean_nis > cfg.max_mean_nis:
+            return Health(False, f"innovations inconsistent: mean NIS/dof {self._mean_nis:.1f} "
+                                 f"> {cfg.max_mean_nis}")
+        if self._settle_left > 0:
+            return Health(False, f"settling: {self._settle_left} more updates after (re)initialisation")
+        return Health(True)
+
+    def _covariance_problem(self) -> str:
+        P = self._ekf.P
+        if not np.all(np.isfinite(P)):
+            return "covariance not finite"
+        scale = max(1.0, float(np.max(np.abs(P))))
+        if float(np.max(np.abs(P - P.T))) > 1e-9 * scale:
+            return "covariance not symmetric"
+        if float(np.linalg.eigvalsh(P)[0]) < -1e-9 * scale:
+            return "covariance not positive semi-definite"
+        keep = [i for i in range(NX) if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
+        trace = float(np.trace(P[np.ix_(keep, keep)]))
+        if trace > self._config.max_covariance_trace:
+            return f"covariance trace {trace:.3g} > {self._config.max_covariance_trace}"
+        return ""
+
+    # ---- internals: screening and bookkeeping -------------------------------------------------
+    def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
+        """Checks common to every measurement, before anything changes: shape, finiteness, time
+        order (with the clock-restart rule) and duplicates."""
+        if not _finite(t_s):
+            return self._finish(kind, t_s, UpdateStatus.NOT_FINITE, detail=f"t_s = {t_s!r}")
+        t_s = float(t_s)
+        for v in values:
+            if v is not None and v.size == 0:
+                return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
+        if not all(v is None or bool(np.all(np.isfinite(v))) for v in values):
+            return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
+        if self._t_s is not None and t_s < self._t_s - TIME_EPS_S:
+            self._out_of_order += 1
+            if self._out_of_order < self._config.clock_reset_after:
+                return self._finish(kind, t_s, UpdateStatus.OUT_OF_ORDER,
+                                    detail=f"{self._t_s - t_s:.4f} s older than the filter")
+            self._restart_clock(count=True)  # the vehicle clock went back: a reboot
+        self._out_of_order = 0
+        last = self._last_seen.get(kind)
+        if last is not None and abs(t_s - last) <= TIME_EPS_S:
+            return self._finish(kind, t_s, UpdateStatus.DUPLICATE)
+        self._last_seen[kind] = t_s
+        self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
+        return None
+
+    def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
+                dof: int = 0, detail: str = "") -> UpdateResult:
+        self._counters[f"{kind}.{status.value}"] += 1
+        if status.rejected:
+            self._counters["rejected"] += 1
+            self._counters[f"rejected.{status.value}"] += 1
+        return UpdateResult(kind, float(t_s) if _finite(t_s) else math.nan, status, nis, dof, detail)
+
+    def _ingest(self, m: _Measurement) -> UpdateResult:
+        if self._initialised and self._t_s is not None and m.t_s - self._t_s > self._config.max_gap_s:
+            self._counters["gap_reinitialisations"] += 1
+            self._begin_initialisation(keep_prior=True)
+        if not self._initialised:
+            return self._collect(m)
+        return self._fuse(m)
+
+    def _required(self) -> tuple[str, ...]:
+        return _REQUIRED[self._config.measurements]
+
+    # ---- internals: initialisation ------------------------------------------------------------
+    def _restart_clock(self, count: bool) -> None:
+        """Forget everything tied to the vehicle clock (start, reset, or a vehicle reboot)."""
+        if count:
+            self._counters["clock_resets"] += 1
+        self._begin_initialisation(keep_prior=getattr(self, "_initialised", False))
+        self._t_s: float | None = None
+        self._now_s: float | None = None
+        self._last_seen: dict[str, float] = {}
+        self._inputs = [(-math.inf, self._inputs[-1][1])]
+        self._out_of_order = 0
+
+    def _begin_initialisation(self, keep_prior: bool) -> None:
+        if keep_prior and getattr(self, "_initialised", False):
+            self._prior = self._ekf.x.copy()
+        self._initialised = False
+        self._anchor_s: float | None = None
+        self._pending: dict[str, tuple[float, tuple[int, ...], np.ndarray, np.ndarray]] = {}
+        self._last_fused: dict[str, float] = {}
+        self._consecutive: dict[str, int] = dict.fromkeys(KINDS, 0)
+        self._mean_nis = 1.0
+        self._settle_left = self._config.settle_updates
+
+    def _collect(self, m: _Measurement) -> UpdateResult:
+        """Hold a measurement until the required groups are present, then initialise from them
+        (measured states take the measured value and its variance; the rest the prior)."""
+        self._t_s = m.t_s if self._t_s is None else max(self._t_s, m.t_s)
+        for group in {_GROUP_OF_INDEX[i] for i in m.idx}:
+            sel = [j for j, i in enumerate(m.idx) if _GROUP_OF_INDEX[i] == group]
+            self._pending[group] = (m.t_s, tuple(m.idx[j] for j in sel), m.z[sel], m.std[sel])
+        newest = self._t_s
+        self._pending = {g: e for g, e in self._pending.items()
+                         if newest - e[0] <= self._config.init_window_s + TIME_EPS_S}
+        if all(g in self._pending for g in self._required()):
+            self._initialise_from_pending()
+        return self._finish(m.kind, m.t_s, UpdateStatus.COLLECTED)
+
+    def _initialise_from_pending(self) -> None:
+        x = self._prior.copy()
+        var = np.square(np.array(self._config.initial_std))
+        for _t, idx, z, std in self._pending.values():
+            for i, zi, si in zip(idx, z, std, strict=True):
+                x[i] = unwrap_to(zi, x[i]) if i in _WRAPPED else zi
+                var[i] = si * si
+        self._ekf.x, self._ekf.P = x, np.diag(var)
+        self._mark_initialised(self._t_s, tuple(self._pending))
+        self._pending = {}
+
+    def _mark_initialised(self, t_s: float | None, groups: Sequence[str]) -> None:
+        self._initialised = True
+        self._anchor_s = t_s
+        self._counters["initialisations"] += 1
+        self._last_fused = {} if t_s is None else dict.fromkeys(groups, float(t_s))
+        self._prune_inputs()
+
+    # ---- internals: prediction and update -----------------------------------------------------
+    def _propagate(self, t_to: float) -> None:
+        """Advance x̂ and P to ``t_to`` through the input history, steps ≤ ``max_step_s``."""
+        if self._t_s is None:
+            self._t_s = t_to
+            return
+        t = self._t_s
+        while t < t_to - TIME_EPS_S:
+            u, t_change = self._input_at(t)
+            seg_end = min(t_to, t_change)
+            n = max(1, math.ceil((seg_end - t) / self._config.max_step_s - 1e-6))
+            h = (seg_end - t) / n
+            for _ in range(n):
+                self._ekf.predict_over(h, u, self._process_noise(h))
+            t = seg_end
+        self._t_s = max(self._t_s, t_to)
+
+    def _process_noise(self, dt_s: float) -> np.ndarray:
+        """Q: per (angle, rate) and (position, velocity) pair, an acceleration white noise held
+        over the step (filterpy's discrete white-noise model)."""
+        if self._q_cache[0] != dt_s:
+            block = Q_discrete_white_noise(dim=2, dt=dt_s, var=1.0)
+            Q = np.zeros((NX, NX))
+            for (i, j), var in zip(_PAIRS, self._noise_vars, strict=True):
+                Q[np.ix_((i, j), (i, j))] = var * block
+            self._q_cache = (dt_s, Q)
+        return self._q_cache[1]
+
+    def _pair_variances(self) -> tuple[float, ...]:
+        a, lin = self._config.angular_accel_var_rad2_s4, self._config.linear_accel_var_m2_s4
+        return (a, a, a, lin, lin, lin)
+
+    def _input_at(self, t: float) -> tuple[np.ndarray, float]:
+        """The input held at time ``t`` and the time it next changes."""
+        current, change = self._inputs[0][1], math.inf
+        for k, (t_from, u) in enumerate(self._inputs):
+            if t_from <= t + TIME_EPS_S:
+                current = u
+                change = self._inputs[k + 1][0] if k + 1 < len(self._inputs) else math.inf
+        return current, change
+
+    def _prune_inputs(self) -> None:
+        if self._t_s is None:
+            return
+        keep = [k for k, (t_from, _u) in enumerate(self._inputs) if t_from <= self._t_s + TIME_EPS_S]
+        if keep:
+            self._inputs = self._inputs[keep[-1]:]
+
+    def _snapshot(self) -> tuple[np.ndarray, np.ndarray, float | None]:
+        return self._ekf.x.copy(), self._ekf.P.copy(), self._t_s
+
+    def _restore(self, saved: tuple[np.ndarray, np.ndarray, float | None]) -> None:
+        self._ekf.x, self._ekf.P, self._t_s = saved[0].copy(), saved[1].copy(), saved[2]
+
+    def _fuse(self, m: _Measurement) -> UpdateResult:
+        """Predict to the measurement, gate it, update; a gated measurement leaves no trace."""
+        saved = self._snapshot()
+        self._propagate(m.t_s)
+        z, innovation = self._innovation(m)
+        verdict, nis = None, None
+        if m.kind == "position" and float(np.linalg.norm(innovation)) > self._config.position_jump_gate_m:
+            verdict = UpdateStatus.JUMP
+        else:
+            nis = self._kalman_update(m, z)
+            if nis > self._gates[len(m.idx)]:
+                verdict = UpdateStatus.INNOVATION_GATE
+        status = UpdateStatus.FUSED
+        if verdict is not None:
+            self._restore(saved)
+            self._consecutive[m.kind] += 1
+            if self._consecutive[m.kind] <= self._config.max_consecutive_rejections:
+                return self._finish(m.kind, m.t_s, verdict, nis, len(m.idx))
+            status = self._recover(m)
+            nis = None
+        else:
+            self._mean_nis += (nis / len(m.idx) - self._mean_nis) / self._config.nis_window
+        self._consecutive[m.kind] = 0
+        if self._anchor_s is None:
+            self._anchor_s = m.t_s
+        for i in m.idx:
+            self._last_fused[_GROUP_OF_INDEX[i]] = m.t_s
+        self._settle_left = max(0, self._settle_left - 1)
+        self._prune_inputs()
+        return self._finish(m.kind, m.t_s, status, nis, len(m.idx))
+
+    def _innovation(self, m: _Measurement) -> tuple[np.ndarray, np.ndarray]:
+        x = self._ekf.x
+        z = m.z.copy()
+        for j, i in enumerate(m.idx):
+            if i in _WRAPPED:
+                z[j] = unwrap_to(z[j], x[i])  # erratum 9: heading stays continuous
+        return z, z - x[list(m.idx)]
+
+    def _kalman_update(self, m: _Measurement, z: np.ndarray) -> float:
+        H = np.zeros((len(m.idx), NX))
+        H[np.arange(len(m.idx)), list(m.idx)] = 1.0
+        self._ekf.update(z, HJacobian=lambda _x: H, Hx=lambda x: H @ x, R=np.diag(np.square(m.std)))
+        P = self._ekf.P
+        self._ekf.P = 0.5 * (P + P.T)
+        return float(self._ekf.mahalanobis) ** 2
+
+    def _recover(self, m: _Measurement) -> UpdateStatus:
+        """Divergence: forget what the filter believed about the measured states (decorrelate
+        them, variance of the innovation's size), then fuse the measurement."""
+        self._propagate(m.t_s)
+        z, innovation = self._innovation(m)
+        P = self._ekf.P
+        for i, e, s in zip(m.idx, innovation, m.std, strict=True):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = 4.0 * e * e + s * s
+        self._kalman_update(m, z)
+        self._counters["recoveries"] += 1
+        self._mean_nis = 1.0
+        self._settle_left = self._config.settle_updates + 1
+        return UpdateStatus.RECOVERED
+
+
+def _zero_counters() -> dict[str, int]:
+    out = {f"{kind}.{status.value}": 0 for kind in KINDS for status in UpdateStatus}
+    out.update({f"rejected.{s.value}": 0 for s in UpdateStatus if s.rejected})
+    out.update(dict.fromkeys(("rejected", "initialisations", "recoveries", "clock_resets",
+                              "gap_reinitialisations", "predictions"), 0))
+    return out
+
+
+def _finite(value: object) -> bool:
+    try:
+        return math.isfinite(float(value))  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+
+
+def _vector(value: object, n: int) -> np.ndarray:
+    """A float vector of ``n`` entries, or an empty array when the shape is wrong."""
+    try:
+        arr = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        return np.array([])
+    return arr if arr.shape == (n,) else np.array([])
+
+
+def _std(name: str, value: float | Sequence[float] | None, default: float, n: int) -> np.ndarray:
+    if value is None:
+        return np.full(n, default)
+    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)) if np.ndim(value) == 0 else \
+        np.asarray(value, dtype=float).ravel()
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+        raise ParamsError(name, value, f"one or {n} finite standard deviations > 0")
+    return arr.astype(float)
+
+
+def _covariance(name: str, value: np.ndarray | None, default_var: np.ndarray) -> np.ndarray:
+    if value is None:
+        return np.diag(default_var)
+    P = np.asarray(value, dtype=float)
+    if P.shape == (NX,):
+        P = np.diag(P)
+    ok = P.shape == (NX, NX) and bool(np.all(np.isfinite(P))) and np.allclose(P, P.T)
+    if not ok or float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]) < 0.0:
+        raise ParamsError(name, f"array of shape {P.shape}",
+                          f"{NX} variances or a symmetric positive semi-definite {NX}x{NX} matrix")
+    return 0.5 * (P + P.T)
