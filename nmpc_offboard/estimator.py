@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
@@ -70,6 +69,7 @@ __all__ = [
 
 KINDS: tuple[str, ...] = ("attitude", "position", "velocity", "reduced")
 TIME_EPS_S = 1e-9
+MAX_INPUT_HISTORY = 256
 
 ANGLE_IDX = (PHI, THETA, PSI)
 RATE_IDX = (DPHI, DTHETA, DPSI)
@@ -158,7 +158,11 @@ class Estimator:
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = _ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
         self._gates = {dof: float(chi2.ppf(self._config.gate_probability, dof)) for dof in range(1, 7)}
-        self._noise_vars = self._pair_variances()
+        self._q_masks = self._noise_masks()
+        self._bounded = [i for i in range(NX)
+                         if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
+        self._selectors: dict[tuple[int, ...], np.ndarray] = {}
+        self._cov_check: tuple[bytes, str] = (b"", "")
         self._q_cache: tuple[float, np.ndarray] = (-1.0, np.zeros((NX, NX)))
         self._counters = _zero_counters()
         self._inputs: list[tuple[float, np.ndarray]] = [(-math.inf, hover_virtual_input(self._params))]
@@ -224,6 +228,9 @@ class Estimator:
             t_from = max(t_from, self._t_s)
         self._inputs = [e for e in self._inputs if e[0] < t_from] + [(t_from, u.copy())]
         self._prune_inputs()
+        # Without fused measurements nothing is pruned; beyond max_gap_s the filter re-initialises
+        # anyway, so a bounded history (5 s of 50 Hz commands) loses nothing that matters.
+        del self._inputs[:-MAX_INPUT_HISTORY]
 
     def reset(self, x0: Sequence[float] | None = None, P0: np.ndarray | None = None,
               t_s: float | None = None) -> None:
@@ -378,7 +385,14 @@ class Estimator:
         return Health(True)
 
     def _covariance_problem(self) -> str:
-        P = self._ekf.P
+        """What is wrong with P ("" if nothing); cached on P's bytes, as the loop asks every
+        control step and the eigenvalue check dominates the cost."""
+        key = self._ekf.P.tobytes()
+        if self._cov_check[0] != key:
+            self._cov_check = (key, self._check_covariance(self._ekf.P))
+        return self._cov_check[1]
+
+    def _check_covariance(self, P: np.ndarray) -> str:
         if not np.all(np.isfinite(P)):
             return "covariance not finite"
         scale = max(1.0, float(np.max(np.abs(P))))
@@ -386,8 +400,7 @@ class Estimator:
             return "covariance not symmetric"
         if float(np.linalg.eigvalsh(P)[0]) < -1e-9 * scale:
             return "covariance not positive semi-definite"
-        keep = [i for i in range(NX) if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
-        trace = float(np.trace(P[np.ix_(keep, keep)]))
+        trace = float(np.sum(np.diag(P)[self._bounded]))
         if trace > self._config.max_covariance_trace:
             return f"covariance trace {trace:.3g} > {self._config.max_covariance_trace}"
         return ""
@@ -511,18 +524,24 @@ class Estimator:
 
     def _process_noise(self, dt_s: float) -> np.ndarray:
         """Q: per (angle, rate) and (position, velocity) pair, an acceleration white noise held
-        over the step (filterpy's discrete white-noise model)."""
+        over the step — filterpy's ``Q_discrete_white_noise(2, dt, var)`` block
+        [[dt⁴/4, dt³/2], [dt³/2, dt²]]·var, assembled from precomputed masks because dt changes
+        from one measurement to the next (filterpy's own assembly costs ~100 µs a call)."""
         if self._q_cache[0] != dt_s:
-            block = Q_discrete_white_noise(dim=2, dt=dt_s, var=1.0)
-            Q = np.zeros((NX, NX))
-            for (i, j), var in zip(_PAIRS, self._noise_vars, strict=True):
-                Q[np.ix_((i, j), (i, j))] = var * block
-            self._q_cache = (dt_s, Q)
+            d2 = dt_s * dt_s
+            self._q_cache = (dt_s, (0.25 * d2 * d2) * self._q_masks[0] + (0.5 * d2 * dt_s)
+                             * self._q_masks[1] + d2 * self._q_masks[2])
         return self._q_cache[1]
 
-    def _pair_variances(self) -> tuple[float, ...]:
+    def _noise_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Variances placed where the dt⁴/4, dt³/2 and dt² terms of each pair's block go."""
         a, lin = self._config.angular_accel_var_rad2_s4, self._config.linear_accel_var_m2_s4
-        return (a, a, a, lin, lin, lin)
+        masks = (np.zeros((NX, NX)), np.zeros((NX, NX)), np.zeros((NX, NX)))
+        for (i, j), var in zip(_PAIRS, (a, a, a, lin, lin, lin), strict=True):
+            masks[0][i, i] = var
+            masks[1][i, j] = masks[1][j, i] = var
+            masks[2][j, j] = var
+        return masks
 
     def _input_at(self, t: float) -> tuple[np.ndarray, float]:
         """The input held at time ``t`` and the time it next changes."""
@@ -586,8 +605,9 @@ class Estimator:
         return z, z - x[list(m.idx)]
 
     def _kalman_update(self, m: _Measurement, z: np.ndarray) -> float:
-        H = np.zeros((len(m.idx), NX))
-        H[np.arange(len(m.idx)), list(m.idx)] = 1.0
+        H = self._selectors.get(m.idx)
+        if H is None:  # the measurement models are selections of states: H is constant
+            H = self._selectors[m.idx] = np.eye(NX)[list(m.idx)]
         self._ekf.update(z, HJacobian=lambda _x: H, Hx=lambda x: H @ x, R=np.diag(np.square(m.std)))
         P = self._ekf.P
         self._ekf.P = 0.5 * (P + P.T)

@@ -13,6 +13,7 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
+from filterpy.common import Q_discrete_white_noise
 
 from nmpc_offboard import model as mdl
 from nmpc_offboard.errors import ParamsError
@@ -362,6 +363,18 @@ def test_casadi_jacobian_matches_finite_differences():
         step = lambda xx: mdl.discrete_step(f, xx, u, dt)  # noqa: B023, E731
         fd = np.column_stack([(step(x + h * e) - step(x - h * e)) / (2 * h) for e in np.eye(mdl.NX)])
         np.testing.assert_allclose(A, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_process_noise_is_filterpys_discrete_white_noise_per_axis_pair():
+    cfg = EstimatorConfig(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)
+    est = Estimator(P, cfg)
+    pairs = [(mdl.PHI, mdl.DPHI, 0.05), (mdl.THETA, mdl.DTHETA, 0.05), (mdl.PSI, mdl.DPSI, 0.05),
+             (mdl.Z, mdl.DZ, 0.7), (mdl.X, mdl.DX, 0.7), (mdl.Y, mdl.DY, 0.7)]
+    for dt in (0.004, 0.02, 0.13):
+        expected = np.zeros((mdl.NX, mdl.NX))
+        for i, j, var in pairs:
+            expected[np.ix_((i, j), (i, j))] = Q_discrete_white_noise(dim=2, dt=dt, var=var)
+        np.testing.assert_allclose(est._process_noise(dt), expected, rtol=1e-12, atol=0.0)
 
 
 # ---- configuration and programming errors -------------------------------------------------------
