@@ -217,9 +217,7 @@ class Estimator:
 
         Times before the filter time are clamped to it: the past is not re-filtered.
         """
-        u = np.asarray(u_tilde, dtype=float).ravel()
-        if u.shape != (NU_VIRTUAL,) or not np.all(np.isfinite(u)):
-            raise ParamsError("u_tilde", list(np.ravel(u_tilde)), f"{NU_VIRTUAL} finite numbers")
+        u = _finite_vector("u_tilde", u_tilde, NU_VIRTUAL)
         if t_s is not None and not _finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
         t_from = t_s if t_s is not None else self._now_s
@@ -240,15 +238,14 @@ class Estimator:
 
         Counters are kept: they describe the whole run.
         """
-        self._restart_clock(count=False)
         if x0 is None:
+            self._restart_clock(count=False)
             return
-        x = np.asarray(x0, dtype=float).ravel()
-        if x.shape != (NX,) or not np.all(np.isfinite(x)):
-            raise ParamsError("x0", list(np.ravel(x0)), f"{NX} finite numbers (state order (5a))")
+        x = _finite_vector("x0", x0, NX)
         P = _covariance("P0", P0, np.square(self._config.initial_std))
         if t_s is not None and not _finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
+        self._restart_clock(count=False)  # only once everything is valid
         self._ekf.x, self._ekf.P = x.copy(), P
         self._t_s = None if t_s is None else float(t_s)
         self._now_s = self._t_s
@@ -654,12 +651,19 @@ def _vector(value: object, n: int) -> np.ndarray:
     return arr if arr.shape == (n,) else np.array([])
 
 
+def _finite_vector(name: str, value: object, n: int) -> np.ndarray:
+    """A caller's vector (a programming interface, not telemetry): wrong values raise."""
+    arr = _vector(value, n)
+    if arr.size == 0 or not np.all(np.isfinite(arr)):
+        raise ParamsError(name, value, f"{n} finite numbers")
+    return arr.copy()
+
+
 def _std(name: str, value: float | Sequence[float] | None, default: float, n: int) -> np.ndarray:
     if value is None:
         return np.full(n, default)
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)) if np.ndim(value) == 0 else \
-        np.asarray(value, dtype=float).ravel()
-    if arr.shape != (n,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
+    arr = _vector(np.full(n, value) if np.ndim(value) == 0 else value, n)
+    if arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
         raise ParamsError(name, value, f"one or {n} finite standard deviations > 0")
     return arr.astype(float)
 
@@ -667,7 +671,10 @@ def _std(name: str, value: float | Sequence[float] | None, default: float, n: in
 def _covariance(name: str, value: np.ndarray | None, default_var: np.ndarray) -> np.ndarray:
     if value is None:
         return np.diag(default_var)
-    P = np.asarray(value, dtype=float)
+    try:
+        P = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParamsError(name, value, f"{NX} variances or a {NX}x{NX} covariance") from None
     if P.shape == (NX,):
         P = np.diag(P)
     ok = P.shape == (NX, NX) and bool(np.all(np.isfinite(P))) and np.allclose(P, P.T)

@@ -399,5 +399,22 @@ def test_programming_errors_raise_clear_errors():
         est.reset(np.zeros(mdl.NX), -np.eye(mdl.NX))
     with pytest.raises(ParamsError, match="t_s"):
         est.predict_to(math.nan)
+    with pytest.raises(ParamsError, match="u_tilde"):
+        est.set_input("hover")
     with pytest.raises(ParamsError, match="std_m"):
         est.update_position(0.0, [0.0, 0.0, 0.0], std_m=-1.0)
+    with pytest.raises(ParamsError, match="std_m_s"):
+        est.update_velocity(0.0, [0.0, 0.0, 0.0], std_m_s="small")
+
+
+def test_a_failed_reset_leaves_the_filter_as_it_was():
+    est, _x, t = _converged_flight(1.0)
+    before = (est.state, est.covariance, est.time_s)
+    with pytest.raises(ParamsError, match="x0"):
+        est.reset([0.0] * 11)
+    with pytest.raises(ParamsError, match="P0"):
+        est.reset(np.zeros(mdl.NX), "diagonal")
+    assert est.initialised
+    _assert_unchanged(est, before)
+    est.reset()
+    assert not est.initialised and "not initialised" in est.health_reason
