@@ -15,6 +15,7 @@ import numpy as np
 
 from nmpc_offboard import model as mdl
 from nmpc_offboard.estimator import Estimator, process_model_function
+from nmpc_offboard.estimator_process import ProcessNoise
 from nmpc_offboard.frames import wrap_to_pi
 from nmpc_offboard.params import VehicleParams
 
@@ -78,7 +79,7 @@ def breakdown(n: int) -> dict[str, float]:
     ekf = est._ekf  # the filterpy object, timed directly
     fn = process_model_function(params)
     u = mdl.hover_virtual_input(params)
-    Q = est._process_noise(DT_S)
+    Q = ProcessNoise(0.05, 1.0)(DT_S)
     H = np.zeros((3, mdl.NX))
     H[[0, 1, 2], [mdl.X, mdl.Y, mdl.Z]] = 1.0
     R = np.eye(3) * 4e-4

@@ -15,14 +15,11 @@ Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no socket
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from nmpc_offboard.errors import ParamsError
@@ -32,6 +29,13 @@ from nmpc_offboard.estimator_config import (
     Health,
     UpdateResult,
     UpdateStatus,
+)
+from nmpc_offboard.estimator_process import (
+    TIME_EPS_S,
+    InputHistory,
+    ModelEkf,
+    ProcessNoise,
+    process_model_function,
 )
 from nmpc_offboard.frames import unwrap_to
 from nmpc_offboard.model import (
@@ -49,8 +53,6 @@ from nmpc_offboard.model import (
     X,
     Y,
     Z,
-    continuous_dynamics,
-    discrete_step,
     hover_state,
     hover_virtual_input,
 )
@@ -68,8 +70,6 @@ __all__ = [
 ]
 
 KINDS: tuple[str, ...] = ("attitude", "position", "velocity", "reduced")
-TIME_EPS_S = 1e-9
-MAX_INPUT_HISTORY = 256
 
 ANGLE_IDX = (PHI, THETA, PSI)
 RATE_IDX = (DPHI, DTHETA, DPSI)
@@ -82,56 +82,6 @@ _WRAPPED = (PHI, PSI)  # angles compared modulo 2π (erratum 9 for ψ; roll for 
 _REQUIRED = {"full": ("angles", "position"), "paper20": ("velocity", "rates")}
 # States whose covariance is bounded: under (20), x, y, z and ψ are unobservable (erratum 10).
 _UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
-# Pairs (angle or position, its rate) in the state order (5a), for the process noise blocks.
-_PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
-
-
-@functools.lru_cache(maxsize=16)
-def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:
-    """CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the nominal model (2).
-
-    ``A = ∂x_next/∂x`` is exact (algorithmic differentiation of the integrator), for any dt, so
-    one Function serves the irregular intervals between measurements.
-    """
-    x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", NU_VIRTUAL)
-    dt = ca.SX.sym("dt")
-    x_next = discrete_step(lambda xx, uu: continuous_dynamics(xx, uu, params), x, u, dt, "rk4",
-                           substeps)
-    return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
-                       ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
-
-
-class _ModelEkf(ExtendedKalmanFilter):
-    """filterpy's EKF whose state prediction integrates the model instead of computing F·x.
-
-    The CasADi Function is evaluated through its buffer interface on preallocated arrays: a
-    plain call converts to and from DM and costs ~35 µs, the evaluation itself ~3 µs.
-    """
-
-    def __init__(self, step_fn: ca.Function) -> None:
-        super().__init__(dim_x=NX, dim_z=3)
-        self.x = np.zeros(NX)
-        self._args = (np.zeros(NX), np.zeros(NU_VIRTUAL), np.zeros(1))
-        self._x_next = np.zeros(NX)
-        self._jac = np.zeros(NX * NX)  # column-major, as CasADi stores dense matrices
-        self._buffer, self._eval = step_fn.buffer()
-        for k, arg in enumerate(self._args):
-            self._buffer.set_arg(k, memoryview(arg))
-        self._buffer.set_res(0, memoryview(self._x_next))
-        self._buffer.set_res(1, memoryview(self._jac))
-
-    def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
-        self._args[2][0] = dt_s
-        self.Q = Q
-        self.predict(u_tilde)  # calls predict_x, then P = F P Fᵀ + Q
-
-    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[override]
-        self._args[0][:] = self.x
-        self._args[1][:] = u
-        self._eval()
-        self.x = self._x_next.copy()
-        self.F = self._jac.reshape(NX, NX, order="F").copy()
 
 
 @dataclass(frozen=True)
@@ -156,16 +106,16 @@ class Estimator:
                  config: EstimatorConfig | None = None) -> None:
         self._params = params if params is not None else VehicleParams()
         self._config = config if config is not None else EstimatorConfig()
-        self._ekf = _ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
+        self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
         self._gates = {dof: float(chi2.ppf(self._config.gate_probability, dof)) for dof in range(1, 7)}
-        self._q_masks = self._noise_masks()
+        self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
+                                           self._config.linear_accel_var_m2_s4)
         self._bounded = [i for i in range(NX)
                          if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
         self._selectors: dict[tuple[int, ...], np.ndarray] = {}
         self._cov_check: tuple[bytes, str] = (b"", "")
-        self._q_cache: tuple[float, np.ndarray] = (-1.0, np.zeros((NX, NX)))
         self._counters = _zero_counters()
-        self._inputs: list[tuple[float, np.ndarray]] = [(-math.inf, hover_virtual_input(self._params))]
+        self._inputs = InputHistory(hover_virtual_input(self._params))
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
         self._restart_clock(count=False)
 
@@ -224,11 +174,8 @@ class Estimator:
         t_from = -math.inf if t_from is None else float(t_from)
         if self._t_s is not None:
             t_from = max(t_from, self._t_s)
-        self._inputs = [e for e in self._inputs if e[0] < t_from] + [(t_from, u.copy())]
+        self._inputs.set(u, t_from)
         self._prune_inputs()
-        # Without fused measurements nothing is pruned; beyond max_gap_s the filter re-initialises
-        # anyway, so a bounded history (5 s of 50 Hz commands) loses nothing that matters.
-        del self._inputs[:-MAX_INPUT_HISTORY]
 
     def reset(self, x0: Sequence[float] | None = None, P0: np.ndarray | None = None,
               t_s: float | None = None) -> None:
@@ -456,7 +403,7 @@ class Estimator:
         self._t_s: float | None = None
         self._now_s: float | None = None
         self._last_seen: dict[str, float] = {}
-        self._inputs = [(-math.inf, self._inputs[-1][1])]
+        self._inputs.restart()
         self._out_of_order = 0
 
     def _begin_initialisation(self, keep_prior: bool) -> None:
@@ -510,7 +457,7 @@ class Estimator:
             return
         t = self._t_s
         while t < t_to - TIME_EPS_S:
-            u, t_change = self._input_at(t)
+            u, t_change = self._inputs.at(t)
             seg_end = min(t_to, t_change)
             n = max(1, math.ceil((seg_end - t) / self._config.max_step_s - 1e-6))
             h = (seg_end - t) / n
@@ -519,42 +466,9 @@ class Estimator:
             t = seg_end
         self._t_s = max(self._t_s, t_to)
 
-    def _process_noise(self, dt_s: float) -> np.ndarray:
-        """Q: per (angle, rate) and (position, velocity) pair, an acceleration white noise held
-        over the step — filterpy's ``Q_discrete_white_noise(2, dt, var)`` block
-        [[dt⁴/4, dt³/2], [dt³/2, dt²]]·var, assembled from precomputed masks because dt changes
-        from one measurement to the next (filterpy's own assembly costs ~100 µs a call)."""
-        if self._q_cache[0] != dt_s:
-            d2 = dt_s * dt_s
-            self._q_cache = (dt_s, (0.25 * d2 * d2) * self._q_masks[0] + (0.5 * d2 * dt_s)
-                             * self._q_masks[1] + d2 * self._q_masks[2])
-        return self._q_cache[1]
-
-    def _noise_masks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Variances placed where the dt⁴/4, dt³/2 and dt² terms of each pair's block go."""
-        a, lin = self._config.angular_accel_var_rad2_s4, self._config.linear_accel_var_m2_s4
-        masks = (np.zeros((NX, NX)), np.zeros((NX, NX)), np.zeros((NX, NX)))
-        for (i, j), var in zip(_PAIRS, (a, a, a, lin, lin, lin), strict=True):
-            masks[0][i, i] = var
-            masks[1][i, j] = masks[1][j, i] = var
-            masks[2][j, j] = var
-        return masks
-
-    def _input_at(self, t: float) -> tuple[np.ndarray, float]:
-        """The input held at time ``t`` and the time it next changes."""
-        current, change = self._inputs[0][1], math.inf
-        for k, (t_from, u) in enumerate(self._inputs):
-            if t_from <= t + TIME_EPS_S:
-                current = u
-                change = self._inputs[k + 1][0] if k + 1 < len(self._inputs) else math.inf
-        return current, change
-
     def _prune_inputs(self) -> None:
-        if self._t_s is None:
-            return
-        keep = [k for k, (t_from, _u) in enumerate(self._inputs) if t_from <= self._t_s + TIME_EPS_S]
-        if keep:
-            self._inputs = self._inputs[keep[-1]:]
+        if self._t_s is not None:
+            self._inputs.prune(self._t_s)
 
     def _snapshot(self) -> tuple[np.ndarray, np.ndarray, float | None]:
         return self._ekf.x.copy(), self._ekf.P.copy(), self._t_s

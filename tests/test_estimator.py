@@ -18,6 +18,7 @@ from filterpy.common import Q_discrete_white_noise
 from nmpc_offboard import model as mdl
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.estimator import Estimator, EstimatorConfig, UpdateStatus, process_model_function
+from nmpc_offboard.estimator_process import InputHistory, ProcessNoise
 from nmpc_offboard.frames import wrap_to_pi
 from nmpc_offboard.params import VehicleParams
 
@@ -70,16 +71,19 @@ def _simulate(duration_s: float, seed: int, yaw_rate_rad_s: float = 0.5,
 
 
 def _measure(est: Estimator, t_s: float, x: np.ndarray, rng: np.random.Generator,
-             kinds: tuple[str, ...] = ("attitude", "position", "velocity")) -> None:
+             kinds: tuple[str, ...] = ("attitude", "position", "velocity"), strict: bool = True) -> None:
+    """Noisy measurements of ``x``; with ``strict``, attitude and velocity must be accepted."""
+    results = []
     if "attitude" in kinds:
         angles = x[ANG] + rng.normal(0.0, NOISE["angle"], 3)
         angles[2] = wrap_to_pi(angles[2])  # telemetry reports (−π, π]
         rates = x[RATES] + rng.normal(0.0, NOISE["rate"], 3)
-        assert est.update_attitude(t_s, angles, rates).accepted
+        results.append(est.update_attitude(t_s, angles, rates))
     if "position" in kinds:
         est.update_position(t_s, x[POS] + rng.normal(0.0, NOISE["pos"], 3))
     if "velocity" in kinds:
-        assert est.update_velocity(t_s, x[VEL] + rng.normal(0.0, NOISE["vel"], 3)).accepted
+        results.append(est.update_velocity(t_s, x[VEL] + rng.normal(0.0, NOISE["vel"], 3)))
+    assert not strict or all(r.accepted for r in results), results
 
 
 def _fly(est: Estimator, ts: np.ndarray, xs: np.ndarray, us: np.ndarray, seed: int,
@@ -311,6 +315,25 @@ def test_health_goes_false_on_divergence_and_the_filter_recovers():
     np.testing.assert_allclose(est.state[POS], xs[-1, POS] + shift, atol=0.05)
 
 
+def test_health_flags_inconsistent_innovations_and_clears_when_they_are_consistent_again():
+    ts, xs, us = _simulate(6.0, seed=47)
+    est = Estimator(P, EstimatorConfig(max_mean_nis=2.0))
+    rng = np.random.default_rng(48)
+    sigma = np.zeros(mdl.NX)
+    sigma[ANG], sigma[RATES], sigma[POS], sigma[VEL] = (NOISE["angle"], NOISE["rate"], NOISE["pos"],
+                                                        NOISE["vel"])
+    reasons = []
+    for k, t in enumerate(ts):
+        noisy = 2.0 <= t < 4.0  # telemetry noise 1.8 times the configured σ (3.25 times R)
+        _measure(est, t, xs[k] + (rng.normal(0.0, 1.5 * sigma) if noisy else 0.0), rng, strict=False)
+        reasons.append(est.health_reason)
+        est.set_input(us[k], t)
+    at = {t: reasons[k] for k, t in enumerate(np.round(ts, 2))}
+    assert at[1.98] == ""
+    assert "innovations inconsistent" in at[3.98]
+    assert at[5.98] == ""
+
+
 def test_a_vehicle_clock_restart_reinitialises_the_filter():
     est, x, t = _converged_flight(1.0)
     n = est.config.clock_reset_after
@@ -366,15 +389,25 @@ def test_casadi_jacobian_matches_finite_differences():
 
 
 def test_process_noise_is_filterpys_discrete_white_noise_per_axis_pair():
-    cfg = EstimatorConfig(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)
-    est = Estimator(P, cfg)
+    noise = ProcessNoise(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)
     pairs = [(mdl.PHI, mdl.DPHI, 0.05), (mdl.THETA, mdl.DTHETA, 0.05), (mdl.PSI, mdl.DPSI, 0.05),
              (mdl.Z, mdl.DZ, 0.7), (mdl.X, mdl.DX, 0.7), (mdl.Y, mdl.DY, 0.7)]
     for dt in (0.004, 0.02, 0.13):
         expected = np.zeros((mdl.NX, mdl.NX))
         for i, j, var in pairs:
             expected[np.ix_((i, j), (i, j))] = Q_discrete_white_noise(dim=2, dt=dt, var=var)
-        np.testing.assert_allclose(est._process_noise(dt), expected, rtol=1e-12, atol=0.0)
+        np.testing.assert_allclose(noise(dt), expected, rtol=1e-12, atol=0.0)
+
+
+def test_input_history_is_bounded_without_measurements():
+    h = InputHistory(np.zeros(5))
+    for k in range(1000):
+        h.set(np.full(5, float(k)), 0.02 * k)
+    assert len(h) <= 256
+    u, change = h.at(0.02 * 999 + 0.001)
+    assert u[0] == 999.0 and change == math.inf
+    u, change = h.at(0.02 * 900 + 0.001)
+    assert u[0] == 900.0 and change == pytest.approx(0.02 * 901)
 
 
 # ---- configuration and programming errors -------------------------------------------------------

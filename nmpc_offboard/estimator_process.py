@@ -1,0 +1,148 @@
+"""The estimator's process model: the nominal dynamics (2), its noise, and the applied inputs.
+
+:func:`process_model_function` is the one CasADi Function of RK4 over (x, ũ, dt) with its exact
+Jacobian; :class:`ModelEkf` plugs it into filterpy's EKF (filterpy does the Kalman algebra);
+:class:`ProcessNoise` is Q for any dt; :class:`InputHistory` remembers which virtual input was
+applied when, so a prediction across a command change uses each input over its own interval.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import casadi as ca
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+
+from nmpc_offboard.model import (
+    DPHI,
+    DPSI,
+    DTHETA,
+    DX,
+    DY,
+    DZ,
+    NU_VIRTUAL,
+    NX,
+    PHI,
+    PSI,
+    THETA,
+    X,
+    Y,
+    Z,
+    continuous_dynamics,
+    discrete_step,
+)
+from nmpc_offboard.params import VehicleParams
+
+TIME_EPS_S = 1e-9
+MAX_INPUT_HISTORY = 256  # 5 s of 50 Hz commands, well beyond max_gap_s
+# Pairs (angle or position, its rate) in the state order (5a), for the process noise blocks.
+_PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
+
+
+@functools.lru_cache(maxsize=16)
+def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:
+    """CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the nominal model (2).
+
+    ``A = ∂x_next/∂x`` is exact (algorithmic differentiation of the integrator), for any dt, so
+    one Function serves the irregular intervals between measurements.
+    """
+    x = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", NU_VIRTUAL)
+    dt = ca.SX.sym("dt")
+    x_next = discrete_step(lambda xx, uu: continuous_dynamics(xx, uu, params), x, u, dt, "rk4",
+                           substeps)
+    return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
+                       ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
+
+
+class ModelEkf(ExtendedKalmanFilter):
+    """filterpy's EKF whose state prediction integrates the model instead of computing F·x.
+
+    The CasADi Function is evaluated through its buffer interface on preallocated arrays: a
+    plain call converts to and from DM and costs ~35 µs, the evaluation itself ~3 µs.
+    """
+
+    def __init__(self, step_fn: ca.Function) -> None:
+        super().__init__(dim_x=NX, dim_z=3)  # dim_z is unused: every update passes its own R
+        self.x = np.zeros(NX)
+        self._args = (np.zeros(NX), np.zeros(NU_VIRTUAL), np.zeros(1))
+        self._x_next = np.zeros(NX)
+        self._jac = np.zeros(NX * NX)  # column-major, as CasADi stores dense matrices
+        self._buffer, self._eval = step_fn.buffer()
+        for k, arg in enumerate(self._args):
+            self._buffer.set_arg(k, memoryview(arg))
+        self._buffer.set_res(0, memoryview(self._x_next))
+        self._buffer.set_res(1, memoryview(self._jac))
+
+    def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
+        """One prediction step of ``dt_s`` with ``u_tilde`` held: x ← F(x, ũ, dt), P ← A P Aᵀ + Q."""
+        self._args[2][0] = dt_s
+        self.Q = Q
+        self.predict(u_tilde)  # filterpy: predict_x, then P = F P Fᵀ + Q
+
+    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[override]
+        self._args[0][:] = self.x
+        self._args[1][:] = u
+        self._eval()
+        self.x = self._x_next.copy()
+        self.F = self._jac.reshape(NX, NX, order="F").copy()
+
+
+class ProcessNoise:
+    """Q for a step of dt: per (angle, rate) and (position, velocity) pair, an acceleration white
+    noise held over the step — filterpy's ``Q_discrete_white_noise(2, dt, var)`` block
+    [[dt⁴/4, dt³/2], [dt³/2, dt²]]·var. Assembled from precomputed masks because dt changes from
+    one measurement to the next (filterpy's own assembly costs ~100 µs a call)."""
+
+    def __init__(self, angular_accel_var_rad2_s4: float, linear_accel_var_m2_s4: float) -> None:
+        a, lin = angular_accel_var_rad2_s4, linear_accel_var_m2_s4
+        self._masks = (np.zeros((NX, NX)), np.zeros((NX, NX)), np.zeros((NX, NX)))
+        for (i, j), var in zip(_PAIRS, (a, a, a, lin, lin, lin), strict=True):
+            self._masks[0][i, i] = var
+            self._masks[1][i, j] = self._masks[1][j, i] = var
+            self._masks[2][j, j] = var
+        self._last: tuple[float, np.ndarray] = (-1.0, np.zeros((NX, NX)))
+
+    def __call__(self, dt_s: float) -> np.ndarray:
+        if self._last[0] != dt_s:
+            d2 = dt_s * dt_s
+            Q = (0.25 * d2 * d2) * self._masks[0] + (0.5 * d2 * dt_s) * self._masks[1] \
+                + d2 * self._masks[2]
+            self._last = (dt_s, Q)
+        return self._last[1]
+
+
+class InputHistory:
+    """The virtual inputs ũ applied, each held from its start time (vehicle clock) on."""
+
+    def __init__(self, u_initial: np.ndarray) -> None:
+        self._entries: list[tuple[float, np.ndarray]] = [(-math.inf, np.array(u_initial, float))]
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def set(self, u: np.ndarray, t_from: float) -> None:
+        """Apply ``u`` from ``t_from``; a later schedule is superseded."""
+        self._entries = [e for e in self._entries if e[0] < t_from] + [(t_from, u.copy())]
+        del self._entries[:-MAX_INPUT_HISTORY]
+
+    def at(self, t: float) -> tuple[np.ndarray, float]:
+        """The input held at ``t`` and the time it next changes (inf if none is scheduled)."""
+        current, change = self._entries[0][1], math.inf
+        for k, (t_from, u) in enumerate(self._entries):
+            if t_from <= t + TIME_EPS_S:
+                current = u
+                change = self._entries[k + 1][0] if k + 1 < len(self._entries) else math.inf
+        return current, change
+
+    def prune(self, t_s: float) -> None:
+        """Forget inputs superseded before ``t_s`` (the filter never predicts from before it)."""
+        keep = [k for k, (t_from, _u) in enumerate(self._entries) if t_from <= t_s + TIME_EPS_S]
+        if keep:
+            self._entries = self._entries[keep[-1]:]
+
+    def restart(self) -> None:
+        """The clock restarted: keep only the last input, held from the beginning of time."""
+        self._entries = [(-math.inf, self._entries[-1][1])]
