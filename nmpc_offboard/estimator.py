@@ -98,8 +98,11 @@ class Estimator:
 
     Usage per control period: ``update_*`` as telemetry arrives (any order of kinds, each kind in
     time order), ``predict_to(t_control)`` for the NMPC's x̂, then ``set_input(ũ)`` with the
-    command sent. Before the first attitude and position measurement (velocity under (20)) the
-    filter is not initialised: ``state`` is NaN and it is unhealthy.
+    command sent. Until an attitude and a position measurement (a velocity and ψ̇ under (20))
+    have arrived within ``init_window_s`` the filter is not initialised: ``state`` is NaN and it
+    is unhealthy. The ``healthy`` property judges at the latest time the estimator was told
+    about; the loop should use the health of :meth:`predict_to` (or :meth:`health_at`), which
+    also sees telemetry that stopped.
     """
 
     def __init__(self, params: VehicleParams | None = None,

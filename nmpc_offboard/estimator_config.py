@@ -59,8 +59,11 @@ class EstimatorConfig:
     ----------
     measurements : ``"full"`` fuses attitude, Euler rates, position and velocity (what an
         autopilot streams; erratum 10's default). ``"paper20"`` fuses only y = [ẋ, ẏ, ż, ψ̇] of
-        (20): position and heading are then unobservable, their covariance grows without bound,
-        and the health check leaves them out of its trace bound.
+        (20) (position updates are counted as ignored, attitude updates give ψ̇ only): position
+        is then unobservable and its covariance grows without bound; heading is observable only
+        through the direction of the thrust while tilted (not at hover). The health check leaves
+        x, y, z and ψ out of its trace bound, so the filter stays healthy while they drift; the
+        initial position and heading come from ``initial_state`` (or :meth:`Estimator.reset`).
     angular_accel_var_rad2_s4 : variance of the angular-acceleration process noise ω of (19a-c)
         (erratum 7), held over each prediction step; the noisy scenario of §5 has 0.05.
     linear_accel_var_m2_s4 : variance of the translational acceleration noise that stands for the
