@@ -14,6 +14,8 @@ import casadi as ca
 import numpy as np
 import pytest
 from filterpy.common import Q_discrete_white_noise
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nmpc_offboard import model as mdl
 from nmpc_offboard.errors import ParamsError
@@ -237,6 +239,26 @@ def test_a_position_jump_and_an_outlier_are_gated():
     _assert_unchanged(est, before)
     assert est.healthy, est.health_reason  # one outlier is not divergence
     assert est.counters["rejected.jump"] == 1 and est.counters["rejected.innovation_gate"] == 1
+
+
+_JUNK = st.one_of(
+    st.none(), st.text(max_size=3), st.floats(allow_nan=True, allow_infinity=True),
+    st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2)),
+             max_size=5),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(kind=st.sampled_from(["attitude", "position", "velocity", "reduced"]), t=_JUNK, value=_JUNK)
+def test_junk_telemetry_never_raises_and_never_corrupts_the_state(kind, t, value):
+    est = Estimator(P)
+    est.update_attitude(0.0, [0.0, 0.0, 0.5], [0.0, 0.0, 0.0])
+    est.update_position(0.0, [0.0, 0.0, 1.0])
+    call = {"attitude": est.update_attitude, "position": est.update_position,
+            "velocity": est.update_velocity, "reduced": est.update_reduced}[kind]
+    result = call(t, value)
+    assert isinstance(result.status, UpdateStatus)
+    assert np.all(np.isfinite(est.state)) and np.all(np.isfinite(est.covariance))
 
 
 # ---- heading continuity (erratum 9) ------------------------------------------------------------
