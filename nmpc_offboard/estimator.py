@@ -53,6 +53,7 @@ from nmpc_offboard.model import (
     X,
     Y,
     Z,
+    continuous_dynamics,
     hover_state,
     hover_virtual_input,
 )
@@ -91,6 +92,7 @@ class _Measurement:
     idx: tuple[int, ...]
     z: np.ndarray
     std: np.ndarray
+    detail: str = ""
 
 
 class Estimator:
@@ -364,7 +366,7 @@ class Estimator:
                 return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
         if not all(v is None or bool(np.all(np.isfinite(v))) for v in values):
             return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
-        if self._t_s is not None and t_s < self._t_s - TIME_EPS_S:
+        if self._t_s is not None and t_s < self._t_s - TIME_EPS_S and not self._late_ok(kind, t_s):
             self._out_of_order += 1
             if self._out_of_order < self._config.clock_reset_after:
                 return self._finish(kind, t_s, UpdateStatus.OUT_OF_ORDER,
@@ -377,6 +379,29 @@ class Estimator:
         self._last_seen[kind] = t_s
         self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
         return None
+
+    def _late_ok(self, kind: str, t_s: float) -> bool:
+        """A slightly late measurement may be carried forward (``late_tolerance_s``), if its own
+        kind is still in time order."""
+        last = self._last_seen.get(kind)
+        return (self._t_s is not None and self._t_s - t_s <= self._config.late_tolerance_s
+                and (last is None or t_s > last + TIME_EPS_S))
+
+    def _carry_forward(self, m: _Measurement) -> _Measurement:
+        """A late measurement as it would read at the filter time: z + lag·ẋ (the model's
+        derivative), with the variance of that shift added (the derivative's own variance for
+        angles and positions, the acceleration noise for rates and velocities)."""
+        lag = self._t_s - m.t_s
+        x, P = self._ekf.x, self._ekf.P
+        xdot = continuous_dynamics(x, self._inputs.at(self._t_s)[0], self._params)
+        cfg = self._config
+        var = np.array([P[i + 1, i + 1] if i % 2 == 0 else
+                        (cfg.angular_accel_var_rad2_s4 if i < Z else cfg.linear_accel_var_m2_s4)
+                        for i in m.idx])
+        idx = list(m.idx)
+        self._counters["late_carried_forward"] += 1
+        return _Measurement(m.kind, self._t_s, m.idx, m.z + lag * xdot[idx],
+                            np.sqrt(np.square(m.std) + lag * lag * var), f"late by {lag:.4f} s")
 
     def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
                 dof: int = 0, detail: str = "") -> UpdateResult:
@@ -392,6 +417,8 @@ class Estimator:
             self._begin_initialisation(keep_prior=True)
         if not self._initialised:
             return self._collect(m)
+        if m.t_s < self._t_s - TIME_EPS_S:
+            m = self._carry_forward(m)
         return self._fuse(m)
 
     def _required(self) -> tuple[str, ...]:
@@ -496,7 +523,7 @@ class Estimator:
             self._restore(saved)
             self._consecutive[m.kind] += 1
             if self._consecutive[m.kind] <= self._config.max_consecutive_rejections:
-                return self._finish(m.kind, m.t_s, verdict, nis, len(m.idx))
+                return self._finish(m.kind, m.t_s, verdict, nis, len(m.idx), m.detail)
             status = self._recover(m)
             nis = None
         else:
@@ -508,7 +535,7 @@ class Estimator:
             self._last_fused[_GROUP_OF_INDEX[i]] = m.t_s
         self._settle_left = max(0, self._settle_left - 1)
         self._prune_inputs()
-        return self._finish(m.kind, m.t_s, status, nis, len(m.idx))
+        return self._finish(m.kind, m.t_s, status, nis, len(m.idx), m.detail)
 
     def _innovation(self, m: _Measurement) -> tuple[np.ndarray, np.ndarray]:
         x = self._ekf.x
@@ -548,7 +575,7 @@ def _zero_counters() -> dict[str, int]:
     out = {f"{kind}.{status.value}": 0 for kind in KINDS for status in UpdateStatus}
     out.update({f"rejected.{s.value}": 0 for s in UpdateStatus if s.rejected})
     out.update(dict.fromkeys(("rejected", "initialisations", "recoveries", "clock_resets",
-                              "gap_reinitialisations", "predictions"), 0))
+                              "gap_reinitialisations", "late_carried_forward", "predictions"), 0))
     return out
 
 

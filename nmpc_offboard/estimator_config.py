@@ -41,6 +41,7 @@ _FLOAT_FIELDS: tuple[tuple[str, float, bool], ...] = (
     ("max_mean_nis", 0.0, True),
     ("max_covariance_trace", 0.0, True),
     ("init_window_s", 0.0, False),
+    ("late_tolerance_s", 0.0, False),
 )
 _INT_FIELDS: tuple[tuple[str, int], ...] = (
     ("max_consecutive_rejections", 1),
@@ -90,6 +91,11 @@ class EstimatorConfig:
     clock_reset_after : this many out-of-order measurements in a row mean the vehicle clock
         restarted (a reboot): the filter re-initialises.
     init_window_s : measurements collected for initialisation must lie within this span.
+    late_tolerance_s : a measurement at most this much older than the filter time (but newer
+        than the last one of its kind) is not rejected as out of order: it is carried forward to
+        the filter time with the model's derivative, its variance grown by that of the shift.
+        0 (the default) rejects every measurement older than the filter. Useful when a vehicle
+        stamps its message kinds from different samples (attitude and position interleaved).
     initial_state : prior state for states no initialising measurement gives (None: hover at
         the origin, heading 0).
     initial_std : prior σ of each state (5a order), used with ``initial_state``.
@@ -119,6 +125,7 @@ class EstimatorConfig:
     max_covariance_trace: float = 100.0
     clock_reset_after: int = 25
     init_window_s: float = 0.1
+    late_tolerance_s: float = 0.0
     initial_state: tuple[float, ...] | None = None
     initial_std: tuple[float, ...] = DEFAULT_INITIAL_STD
     rk4_substeps: int = 1

@@ -261,6 +261,30 @@ def test_junk_telemetry_never_raises_and_never_corrupts_the_state(kind, t, value
     assert np.all(np.isfinite(est.state)) and np.all(np.isfinite(est.covariance))
 
 
+@pytest.mark.parametrize("tolerance_s", [0.0, 0.025])
+def test_late_positions_are_rejected_or_carried_forward_as_configured(tolerance_s):
+    """Positions arrive one sample late, after the next attitude and velocity."""
+    ts, xs, us = _simulate(3.0, seed=61)
+    est = Estimator(P, EstimatorConfig(late_tolerance_s=tolerance_s))
+    rng = np.random.default_rng(62)
+    errors = []
+    for k in range(len(ts)):
+        _measure(est, ts[k], xs[k], rng, kinds=("attitude", "velocity"), strict=k > 0)
+        if k > 0:
+            r = est.update_position(ts[k - 1], xs[k - 1, POS] + rng.normal(0.0, NOISE["pos"], 3))
+            if k > 1:
+                assert r.status is (UpdateStatus.FUSED if tolerance_s else UpdateStatus.OUT_OF_ORDER)
+        errors.append(np.abs(est.state[POS] - xs[k, POS]).max())
+        est.set_input(us[k], ts[k])
+    c = est.counters
+    if tolerance_s:
+        assert c["late_carried_forward"] == len(ts) - 2 and c["rejected"] == 0
+        assert max(errors[50:]) < 0.05 and est.healthy
+    else:
+        assert c["rejected.out_of_order"] == len(ts) - 1 and c["clock_resets"] == 0
+        assert not est.healthy and "position" in est.health_reason
+
+
 # ---- heading continuity (erratum 9) ------------------------------------------------------------
 def test_yaw_estimate_stays_continuous_through_several_turns():
     ts, xs, us = _simulate(8.0, seed=31, yaw_rate_rad_s=4.0)
