@@ -81,7 +81,8 @@ _GROUP_OF_INDEX = {**dict.fromkeys(ANGLE_IDX, "angles"), **dict.fromkeys(RATE_ID
 _WRAPPED = (PHI, PSI)  # angles compared modulo 2π (erratum 9 for ψ; roll for completeness)
 # Groups that initialise the filter, and that must stay fresh for it to be healthy.
 _REQUIRED = {"full": ("angles", "position"), "paper20": ("velocity", "rates")}
-# States whose covariance is bounded: under (20), x, y, z and ψ are unobservable (erratum 10).
+# States left out of the covariance bound under (20) (erratum 10): x, y, z are unobservable, ψ
+# is observable only through the direction of the thrust while tilted.
 _UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
 
 
@@ -452,6 +453,8 @@ class Estimator:
         (measured states take the measured value and its variance; the rest the prior)."""
         self._t_s = m.t_s if self._t_s is None else max(self._t_s, m.t_s)
         for group in {_GROUP_OF_INDEX[i] for i in m.idx}:
+            if group in self._pending and self._pending[group][0] > m.t_s:
+                continue  # a late measurement does not replace a newer one
             sel = [j for j, i in enumerate(m.idx) if _GROUP_OF_INDEX[i] == group]
             self._pending[group] = (m.t_s, tuple(m.idx[j] for j in sel), m.z[sel], m.std[sel])
         newest = self._t_s
