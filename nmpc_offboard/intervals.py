@@ -306,8 +306,12 @@ def check_demand(u14: Sequence[float] | np.ndarray, params: VehicleParams,
     demand = np.asarray(u14, dtype=float)[:4]
     wl = params.omega_min if omega_lo is None else np.asarray(omega_lo, dtype=float)
     wh = params.omega_max if omega_hi is None else np.asarray(omega_hi, dtype=float)
-    point = np.concatenate([demand, [-np.inf]])
-    upper = np.concatenate([demand, [np.inf]])
+    # A point box holds the rounded demand, whose exact preimage may lie a rounding error
+    # outside the rotor box; widen it by 1e-12 of each component's full scale.
+    b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
+    slack = 1e-12 * np.array([b, b, b, d]) * max(float(np.sum(wh**2)), 1.0)
+    point = np.concatenate([demand - slack, [-np.inf]])
+    upper = np.concatenate([demand + slack, [np.inf]])
     finite = bool(np.all(np.isfinite(demand)))
     res = contractor_for(params).contract_step(wl, wh, point, upper) if finite else None
     alloc = allocate(demand, params, wl, wh)
@@ -354,14 +358,15 @@ def _x_range(xl: float, xh: float, yl: float, yh: float, sl: float, sh: float, d
 
 
 def _polygon(xl: float, xh: float, yl: float, yh: float, sl: float, sh: float, dl: float,
-             dh: float) -> tuple[tuple[float, float], ...]:
-    """Exact ranges of x, y, x+y, y−x over the polygon of :func:`_x_range`."""
+             dh: float, eps: float) -> tuple[tuple[float, float], ...]:
+    """Exact ranges of x, y, x+y, y−x over the polygon of :func:`_x_range`, each widened by
+    ``eps`` so that floating-point rounding can neither lose a solution nor fake an empty set."""
     x = _x_range(xl, xh, yl, yh, sl, sh, dl, dh)
     y = _x_range(yl, yh, xl, xh, sl, sh, -dh, -dl)
     # (s, d) coordinates: x = (s−d)/2, y = (s+d)/2.
     s = _x_range(sl, sh, dl, dh, 2 * yl, 2 * yh, -2 * xh, -2 * xl)
     d = _x_range(dl, dh, sl, sh, 2 * yl, 2 * yh, 2 * xl, 2 * xh)
-    return x, y, s, d
+    return tuple((r[0] - eps, r[1] + eps) for r in (x, y, s, d))
 
 
 def _sharpen(params: VehicleParams, lo: np.ndarray, hi: np.ndarray
@@ -373,29 +378,27 @@ def _sharpen(params: VehicleParams, lo: np.ndarray, hi: np.ndarray
     tl, rl, pl, yl = lo[4:8] / scale
     th, rh, ph, yh = hi[4:8] / scale
     inf = np.inf
-    # Pair (s1, s3): sum A, difference P = s3 − s1; pair (s4, s2): sum B, difference R = s2 − s4.
-    a_rng = _polygon(sl[0], sh[0], sl[2], sh[2], -inf, inf, pl, ph)[2]
-    b_rng = _polygon(sl[3], sh[3], sl[1], sh[1], -inf, inf, rl, rh)[2]
-    # Coupling: T = A + B, Y = B − A.
-    a_c, b_c, t_c, y_c = _polygon(a_rng[0], a_rng[1], b_rng[0], b_rng[1], tl, th, yl, yh)
-    s1, s3, _, p_c = _polygon(sl[0], sh[0], sl[2], sh[2], a_c[0], a_c[1], pl, ph)
-    s4, s2, _, r_c = _polygon(sl[3], sh[3], sl[1], sh[1], b_c[0], b_c[1], rl, rh)
-    ranges_s = [s1, s2, s3, s4]
-    ranges_u = [t_c, r_c, p_c, y_c]
-    if any(r[0] > r[1] for r in ranges_s + ranges_u + [a_c, b_c]):
-        return None
     eps = _ROUND_REL * max(float(np.max(sh)), 1.0)
+    # Pair (s1, s3): sum A, difference P = s3 − s1; pair (s4, s2): sum B, difference R = s2 − s4.
+    a_rng = _polygon(sl[0], sh[0], sl[2], sh[2], -inf, inf, pl, ph, eps)[2]
+    b_rng = _polygon(sl[3], sh[3], sl[1], sh[1], -inf, inf, rl, rh, eps)[2]
+    # Coupling: T = A + B, Y = B − A.
+    a_c, b_c, t_c, y_c = _polygon(a_rng[0], a_rng[1], b_rng[0], b_rng[1], tl, th, yl, yh, eps)
+    s1, s3, _, p_c = _polygon(sl[0], sh[0], sl[2], sh[2], a_c[0], a_c[1], pl, ph, eps)
+    s4, s2, _, r_c = _polygon(sl[3], sh[3], sl[1], sh[1], b_c[0], b_c[1], rl, rh, eps)
+    ranges = [(float(np.sqrt(max(a, 0.0))), float(np.sqrt(max(c, 0.0)))) for a, c in
+              (s1, s2, s3, s4)]
+    ranges += [(a * k, c * k) for (a, c), k in zip((t_c, r_c, p_c, y_c), scale, strict=True)]
+    if any(a > c for a, c in [s1, s2, s3, s4, t_c, r_c, p_c, y_c, a_c, b_c]):
+        return None
     new_lo, new_hi = lo.copy(), hi.copy()
-    for i, (a, c) in enumerate(ranges_s):
-        new_lo[i] = max(lo[i], float(np.sqrt(max(a - eps, 0.0))))
-        new_hi[i] = min(hi[i], float(np.sqrt(c + eps)))
-    for j, (a, c) in enumerate(ranges_u):
-        new_lo[4 + j] = max(lo[4 + j], (a - eps) * scale[j])
-        new_hi[4 + j] = min(hi[4 + j], (c + eps) * scale[j])
+    for i, (a, c) in enumerate(ranges):
+        if max(lo[i], a) <= min(hi[i], c):  # otherwise rounding: keep codac's (sound) bounds
+            new_lo[i], new_hi[i] = max(lo[i], a), min(hi[i], c)
     # Ω_r: the image of the (sharper) rotor hull, intersected with what codac found.
     wl, wh = new_lo[:4], new_hi[:4]
-    new_lo[8] = max(lo[8], -wh[0] + wl[1] - wh[2] + wl[3])
-    new_hi[8] = min(hi[8], -wl[0] + wh[1] - wl[2] + wh[3])
-    if np.any(new_lo > new_hi):
-        return None
+    r_lo = max(lo[8], -wh[0] + wl[1] - wh[2] + wl[3])
+    r_hi = min(hi[8], -wl[0] + wh[1] - wl[2] + wh[3])
+    if r_lo <= r_hi:
+        new_lo[8], new_hi[8] = r_lo, r_hi
     return new_lo, new_hi
