@@ -93,7 +93,7 @@ def _bounds_squared(params: VehicleParams, omega_min_rad_s: Sequence[float] | np
     if not (np.all(np.isfinite(wlo)) and np.all(np.isfinite(whi)) and np.all(wlo >= 0.0)
             and np.all(wlo <= whi)):
         raise ValueError(f"invalid rotor bounds: min {wlo.tolist()}, max {whi.tolist()}")
-    return [float(v) ** 2 for v in wlo], [float(v) ** 2 for v in whi], wlo, whi
+    return [float(v) * float(v) for v in wlo], [float(v) * float(v) for v in whi], wlo, whi
 
 
 def allocate(

@@ -133,7 +133,6 @@ class VirtualInputContractor:
     def __init__(self, params: VehicleParams):
         self.params = params
         b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
-        mi = mixer_inverse(params)
         v = cd.VectorVar(_NDOM)
         w = [v[i] for i in range(NUM_ROTORS)]
         u = [v[NUM_ROTORS + j] for j in range(NU_VIRTUAL)]
@@ -145,12 +144,11 @@ class VirtualInputContractor:
             d * (-s[0] + s[1] - s[2] + s[3]) - u[3],  # (3) U4
             -w[0] + w[1] - w[2] + w[3] - u[4],  # (3) Ω_r
         ]
-        for i in range(NUM_ROTORS):  # redundant rows Ω_i² = (M⁻¹U)_i
-            expr = s[i]
-            for j in range(4):
-                if mi[i, j] != 0.0:
-                    expr = expr - float(mi[i, j]) * u[j]
-            rows.append(expr)
+        # Redundant rows Ω_i² = (M⁻¹U)_i, written with divisions by the exact doubles 4b, 2b,
+        # 4d so that codac's outward rounding encloses the real M⁻¹ (a rounded M⁻¹ matrix
+        # would contradict the rows above by 1e-16 and empty degenerate boxes).
+        t, r, p, y = u[0] / (4.0 * b), u[1] / (2.0 * b), u[2] / (2.0 * b), u[3] / (4.0 * d)
+        rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
         self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
         self._ctc = cd.CtcFixpoint(cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9)))
 
@@ -163,6 +161,14 @@ class VirtualInputContractor:
         wl, wh = [float(x) for x in omega_lo], [float(x) for x in omega_hi]
         if any(lo > hi for lo, hi in zip(wl + ul, wh + uh, strict=True)):
             return None
+        if u_lo is not None or u_hi is not None:
+            # A ũ box computed in floating point (a point box above all) may exclude its own
+            # exact preimage by a rounding error: widen it by 1e-12 of each full scale.
+            b, d = self.params.thrust_coeff_n_s2, self.params.drag_coeff_nm_s2
+            full = max(sum(w * w for w in wh), 1.0)
+            slack = [_ROUND_REL * k for k in (b * full, b * full, b * full, d * full, sum(wh))]
+            ul = [x - e for x, e in zip(ul, slack, strict=True)]
+            uh = [x + e for x, e in zip(uh, slack, strict=True)]
         box = cd.IntervalVector([[a, c] for a, c in zip(wl + ul, wh + uh, strict=True)])
         self._ctc.contract(box)
         if box.is_empty():
@@ -306,12 +312,8 @@ def check_demand(u14: Sequence[float] | np.ndarray, params: VehicleParams,
     demand = np.asarray(u14, dtype=float)[:4]
     wl = params.omega_min if omega_lo is None else np.asarray(omega_lo, dtype=float)
     wh = params.omega_max if omega_hi is None else np.asarray(omega_hi, dtype=float)
-    # A point box holds the rounded demand, whose exact preimage may lie a rounding error
-    # outside the rotor box; widen it by 1e-12 of each component's full scale.
-    b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
-    slack = 1e-12 * np.array([b, b, b, d]) * max(float(np.sum(wh**2)), 1.0)
-    point = np.concatenate([demand - slack, [-np.inf]])
-    upper = np.concatenate([demand + slack, [np.inf]])
+    point = np.concatenate([demand, [-np.inf]])
+    upper = np.concatenate([demand, [np.inf]])
     finite = bool(np.all(np.isfinite(demand)))
     res = contractor_for(params).contract_step(wl, wh, point, upper) if finite else None
     alloc = allocate(demand, params, wl, wh)

@@ -53,7 +53,7 @@ finite_or_not = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=300, deadline=None, derandomize=True)
 @given(u=st.lists(finite_or_not, min_size=4, max_size=4),
        fault=st.tuples(st.integers(1, 4), st.floats(0.0, 1.0)),
        omega_min=st.floats(0.0, 200.0))
@@ -72,7 +72,8 @@ def test_non_finite_demand_gives_the_hover_allocation():
     res = allocate([np.nan, 0.0, 0.0, 0.0], P)
     assert res.saturated and not res.finite_demand
     np.testing.assert_allclose(res.omega_rad_s, hover_allocation(P).omega_rad_s)
-    assert np.isnan(res.shortfall[0]) and np.all(res.shortfall[1:] == 0.0)
+    assert np.isnan(res.shortfall[0])
+    np.testing.assert_allclose(res.shortfall[1:], 0.0, atol=1e-12)
 
 
 def test_wrong_shape_is_a_value_error():

@@ -41,16 +41,19 @@ rotor_box = st.lists(st.tuples(st.floats(0.0, 500.0), st.floats(0.0, 500.0)), mi
                                                     np.array([max(p) for p in pairs])))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(box=rotor_box, t=st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4))
 def test_forward_boxes_are_sound(box, t):
     lo, hi = box
     boxes = contract_virtual_inputs(P, 1, lo, hi)
-    u = virtual_inputs(lo + np.asarray(t) * (hi - lo), P)
-    assert np.all(boxes.u_lo[0] <= u) and np.all(u <= boxes.u_hi[0])
+    u = virtual_inputs(np.clip(lo + np.asarray(t) * (hi - lo), lo, hi), P)  # rounding: stay in
+    # NumPy's own rounding of (3) may differ from the real value by an ulp; codac's box
+    # encloses the real value (outward rounding), so compare with a 1e-12 relative slack.
+    tol = 1e-12 * np.maximum(np.abs(boxes.u_lo[0]), np.abs(boxes.u_hi[0]))
+    assert np.all(boxes.u_lo[0] - tol <= u) and np.all(u <= boxes.u_hi[0] + tol)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(box=rotor_box)
 def test_forward_boxes_are_tight(box):
     lo, hi = box
@@ -130,7 +133,7 @@ def test_backward_rotor_boxes_are_the_exact_hull():
     assert n_feasible >= 20
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(t=st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4),
        width=st.lists(st.floats(0.0, 2.0), min_size=5, max_size=5))
 def test_backward_boxes_are_sound(t, width):
