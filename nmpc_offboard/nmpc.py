@@ -1,0 +1,220 @@
+"""The NMPC controller: Problem 1 re-solved every step, with its lower level and fallbacks.
+
+:class:`Nmpc` implements :class:`~nmpc_offboard.control.Controller`. The problem is described
+once (:func:`~nmpc_offboard.ocp.build_problem`) and the backend built once; each step only
+changes run-time values: the estimate x̂ (16e), the reference window, the previously applied ũ
+(slew term (14b) and the held Ω_r, erratum 2), the per-step rotor limits (a fault declared
+online) and the per-step state bounds (e.g. interval-tightened ones).
+
+Lower level (§4.3, erratum 3): the optimiser's variables are W = Ω² inside the rotor box, so
+Ω = √W is exact and always feasible; no separate allocation is needed.
+
+Failures never leave the vehicle without a command: a failed or non-finite solve applies the
+next input of the last good plan (:attr:`SolveStatus.FALLBACK_SHIFTED`), and once that plan is
+used up (or there is none) a hover command (:attr:`SolveStatus.FALLBACK_HOVER`); both are
+counted in :attr:`Nmpc.fallback_count`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nmpc_offboard.control import ControlResult, SolveStatus
+from nmpc_offboard.model import NX, PSI, hover_virtual_input, virtual_inputs
+from nmpc_offboard.ocp import (
+    NREF,
+    NmpcConfig,
+    OcpDescription,
+    build_problem,
+    default_state_bounds,
+    rotor_square_bounds,
+)
+from nmpc_offboard.ocp_backends import BackendSolution, make_backend
+from nmpc_offboard.params import VehicleParams
+
+__all__ = ["Nmpc", "NmpcConfig", "OcpDescription", "build_problem", "unwrap_reference"]
+
+TWO_PI = 2.0 * math.pi
+# A MAX_ITER iterate is used only if it satisfies the dynamics this well.
+_MAX_ITER_RESIDUAL = 1e-6
+
+
+@dataclass
+class _Plan:
+    """The last accepted solution and how many steps ago it was computed."""
+
+    states: np.ndarray  # (H+1, 12)
+    w: np.ndarray  # (H, 4)
+    age: int = 0
+
+
+def unwrap_reference(reference: np.ndarray, heading_rad: float) -> np.ndarray:
+    """Shift the ψ column by a multiple of 2π so that its first row is nearest ``heading_rad``.
+
+    The cost takes the ψ error as is (erratum 9): a reference of +179° seen from a heading of
+    −179° must become −181°, not a 358° error. The shape of the window is kept.
+    """
+    ref = np.array(reference, dtype=float, copy=True)
+    ref[:, 3] += TWO_PI * np.round((heading_rad - ref[0, 3]) / TWO_PI)
+    return ref
+
+
+class Nmpc:
+    """Nonlinear MPC of the paper (Problem 1) with the exact virtual-input set."""
+
+    name = "nmpc"
+
+    def __init__(self, config: NmpcConfig | None = None, params: VehicleParams | None = None):
+        self.config = NmpcConfig() if config is None else config
+        self.params = VehicleParams() if params is None else params
+        self._build()
+        self._x_lo, self._x_hi = default_state_bounds(self.config)
+        self.fallback_count = 0
+        self.reset()
+
+    # ---- configuration at run time ------------------------------------------------------------
+    def _build(self) -> None:
+        self.description: OcpDescription = build_problem(self.config, self.params)
+        self._backend = make_backend(self.description)
+        self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
+
+    def reset(self) -> None:
+        """Forget the plan, the multipliers and the applied input (a new flight)."""
+        self._plan: _Plan | None = None
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self._last_u = hover_virtual_input(self.params)
+        self.fallback_count = 0
+
+    def set_params(self, params: VehicleParams) -> None:
+        """Adopt new vehicle parameters; rotor limits only change bounds, anything else rebuilds."""
+        if params == self.params:
+            return
+        rotor_only = params.replace(omega_min_rad_s=self.params.omega_min_rad_s,
+                                    omega_max_rad_s=self.params.omega_max_rad_s) == self.params
+        self.params = params
+        if rotor_only:
+            self._w_lo, self._w_hi = rotor_square_bounds(params, self.config.horizon)
+        else:
+            self._build()
+
+    def set_rotor_limits(self, omega_min_rad_s: np.ndarray, omega_max_rad_s: np.ndarray) -> None:
+        """Per-step rotor-speed limits, shape (4,) for all steps or (H_p, 4) step by step."""
+        h = self.config.horizon
+        lo = np.broadcast_to(np.asarray(omega_min_rad_s, dtype=float), (h, 4))
+        hi = np.broadcast_to(np.asarray(omega_max_rad_s, dtype=float), (h, 4))
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo >= 0.0)
+                and np.all(lo <= hi)):
+            raise ValueError("rotor limits must be finite with 0 <= omega_min <= omega_max")
+        self._w_lo, self._w_hi = np.square(lo), np.square(hi)
+
+    def set_state_bounds(self, lo: np.ndarray | None, hi: np.ndarray | None) -> None:
+        """Per-step bounds on the predicted states X_1..X_H, each (H_p, 12); None restores (7)."""
+        if lo is None or hi is None:
+            self._x_lo, self._x_hi = default_state_bounds(self.config)
+            return
+        shape = (self.config.horizon, NX)
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        if lo.shape != shape or hi.shape != shape:
+            raise ValueError(f"state bounds must have shape {shape}, got {lo.shape}, {hi.shape}")
+        self._x_lo, self._x_hi = lo.copy(), hi.copy()
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The untightened constraints (7) the true state should respect, each (12,)."""
+        lo, hi = default_state_bounds(self.config)
+        return lo[0], hi[0]
+
+    # ---- the control step ---------------------------------------------------------------------
+    def step(self, t_s: float, x_hat: np.ndarray, reference: np.ndarray,
+             params: VehicleParams | None = None) -> ControlResult:
+        """Solve Problem 1 at the estimate ``x_hat`` and return the first input (receding horizon)."""
+        if params is not None:
+            self.set_params(params)
+        h = self.config.horizon
+        x_hat = np.asarray(x_hat, dtype=float).reshape(-1)
+        reference = np.asarray(reference, dtype=float)
+        if x_hat.shape != (NX,) or not np.all(np.isfinite(x_hat)):
+            return self._fallback("non-finite or malformed state estimate", 0.0)
+        if reference.shape != (h + 1, NREF) or not np.all(np.isfinite(reference)):
+            return self._fallback(f"reference must be finite with shape {(h + 1, NREF)}", 0.0)
+        ref = unwrap_reference(reference, float(x_hat[PSI]))
+        desc = self.description
+        p = desc.pack_parameters(x_hat, ref, self._last_u)
+        lbz, ubz = desc.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
+        z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
+        sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
+        wall_ms = sol.wall_ms
+        if not self._acceptable(sol):
+            return self._fallback(f"solver: {sol.status}", wall_ms, sol.iterations)
+        states, w = desc.unpack(sol.z)
+        w = np.clip(w, self._w_lo, self._w_hi)  # interior-point iterates may touch bounds by ~1e-8
+        self._plan = _Plan(states=states, w=w)
+        self._lam_x, self._lam_g = sol.lam_x, sol.lam_g
+        status = SolveStatus.OK if sol.success else SolveStatus.MAX_ITER
+        return self._command(w[0], status, wall_ms, sol.iterations, states,
+                             {"solver_status": sol.status, "cost": sol.cost,
+                              "max_residual": sol.max_residual})
+
+    def _acceptable(self, sol: BackendSolution) -> bool:
+        if not (np.all(np.isfinite(sol.z)) and math.isfinite(sol.cost)):
+            return False
+        if sol.success:
+            return True
+        return sol.hit_limit and sol.max_residual <= _MAX_ITER_RESIDUAL
+
+    def _initial_guess(self, x_hat: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Shifted last plan (primal and dual) or, without one, hover at the estimate."""
+        desc = self.description
+        h = self.config.horizon
+        if self._plan is None:
+            states = np.tile(x_hat, (h + 1, 1))
+            w = np.clip(np.full((h, 4), self.params.hover_omega_rad_s**2), self._w_lo, self._w_hi)
+            return desc.pack(states, w), None, None
+        shift = self._plan.age + 1
+        states = _shift_rows(self._plan.states, shift)
+        states[0] = x_hat
+        w = np.clip(_shift_rows(self._plan.w, shift), self._w_lo, self._w_hi)
+        z0 = desc.pack(states, w)
+        if self._lam_x is None or self._lam_g is None or self._plan.age > 0:
+            return z0, None, None
+        lam_states, lam_w = desc.unpack(self._lam_x)
+        lam_x0 = desc.pack(_shift_rows(lam_states, 1), _shift_rows(lam_w, 1))
+        lam_g0 = _shift_rows(self._lam_g[desc.g_index], 1).reshape(-1)
+        return z0, lam_x0, lam_g0
+
+    def _fallback(self, reason: str, wall_ms: float, iterations: int = 0) -> ControlResult:
+        """Next input of the last good plan, else hover; the multipliers are dropped."""
+        self.fallback_count += 1
+        self._lam_x = self._lam_g = None
+        h = self.config.horizon
+        plan = self._plan
+        if plan is not None and plan.age + 1 < h:
+            plan.age += 1
+            w = np.clip(plan.w[plan.age], self._w_lo[0], self._w_hi[0])
+            if np.all(np.isfinite(w)):
+                return self._command(w, SolveStatus.FALLBACK_SHIFTED, wall_ms, iterations,
+                                     None, {"fallback_reason": reason})
+        self._plan = None
+        w = np.clip(np.full(4, self.params.hover_omega_rad_s**2), self._w_lo[0], self._w_hi[0])
+        return self._command(w, SolveStatus.FALLBACK_HOVER, wall_ms, iterations, None,
+                             {"fallback_reason": reason})
+
+    def _command(self, w0: np.ndarray, status: SolveStatus, wall_ms: float, iterations: int,
+                 states: np.ndarray | None, info: dict) -> ControlResult:
+        """Lower level (§4.3): Ω = √W, then ũ by (3); remember ũ for the next slew term."""
+        omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
+        u_tilde = virtual_inputs(omega, self.params)
+        self._last_u = u_tilde
+        info = dict(info, fallback_count=self.fallback_count)
+        return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
+                             iterations=iterations, predicted_states=states, info=info)
+
+
+def _shift_rows(a: np.ndarray, shift: int) -> np.ndarray:
+    """Drop the first ``shift`` rows and repeat the last one to keep the shape."""
+    shift = min(shift, a.shape[0] - 1)
+    return np.concatenate([a[shift:], np.repeat(a[-1:], shift, axis=0)], axis=0)
