@@ -75,6 +75,15 @@ class Nmpc:
         self.fallback_count = 0
         self.reset()
 
+    @property
+    def horizon(self) -> int:
+        """H_p: the reference window has horizon + 1 rows."""
+        return self.config.horizon
+
+    @property
+    def ts_s(self) -> float:
+        return self.config.ts_s
+
     # ---- configuration at run time ------------------------------------------------------------
     def _build(self) -> None:
         self.description: OcpDescription = build_problem(self.config, self.params)
