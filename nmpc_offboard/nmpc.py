@@ -70,6 +70,7 @@ class Nmpc:
     def __init__(self, config: NmpcConfig | None = None, params: VehicleParams | None = None):
         self.config = NmpcConfig() if config is None else config
         self.params = VehicleParams() if params is None else params
+        self._initial_params = self.params
         self._build()
         self._x_lo, self._x_hi = default_state_bounds(self.config)
         self.fallback_count = 0
@@ -91,7 +92,10 @@ class Nmpc:
         self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
 
     def reset(self) -> None:
-        """Forget the plan, the multipliers and the applied input (a new flight)."""
+        """Forget the plan, the multipliers, the applied input and any declared fault
+        (a new flight: the parameters given at construction apply again)."""
+        if self.params != self._initial_params:
+            self.set_params(self._initial_params)
         self._plan: _Plan | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
