@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -26,6 +27,7 @@ PROG = "nmpc-offboard"
 # name -> module (inside this package) implementing register()/run().
 SUBCOMMANDS: dict[str, str] = {
     "bounds": "bounds",
+    "simulate": "simulate",
 }
 DEFAULT_SUBCOMMAND = "fly"
 
@@ -53,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineArgumentParser)
     for module in SUBCOMMANDS.values():
-        importlib.import_module(f"{__name__}.{module}").register(sub)
+        # A subcommand whose module is not on this branch yet is left out, not fatal.
+        if importlib.util.find_spec(f"{__name__}.{module}") is not None:
+            importlib.import_module(f"{__name__}.{module}").register(sub)
     return parser
 
 
