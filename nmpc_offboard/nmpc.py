@@ -183,7 +183,7 @@ class Nmpc:
         """Shifted last plan (primal and dual) or, without one, hover at the estimate."""
         desc = self.description
         h = self.config.horizon
-        if self._plan is None:
+        if self._plan is None or not self.config.warm_start:
             states = np.tile(x_hat, (h + 1, 1))
             w = np.clip(np.full((h, 4), self.params.hover_omega_rad_s**2), self._w_lo, self._w_hi)
             return desc.pack(states, w), None, None

@@ -77,6 +77,8 @@ class NmpcConfig:
     max_iter : solver iteration cap per step.
     tol : solver convergence tolerance.
     max_cpu_s : per-solve CPU-time cap handed to the solver (s); None for no cap.
+    warm_start : start each solve from the shifted previous primal and dual solution (default);
+        False starts every solve from hover at the estimate (the paper-style cold start).
     """
 
     ts_s: float = 0.1
@@ -95,6 +97,7 @@ class NmpcConfig:
     max_iter: int = 100
     tol: float = 1e-6
     max_cpu_s: float | None = None
+    warm_start: bool = True
 
     def __post_init__(self) -> None:
         _check_positive("ts_s", self.ts_s)
@@ -121,6 +124,8 @@ class NmpcConfig:
         _check_positive("tol", self.tol)
         if self.max_cpu_s is not None:
             _check_positive("max_cpu_s", self.max_cpu_s)
+        if not isinstance(self.warm_start, bool):
+            raise ParamsError("warm_start", self.warm_start, "True or False")
 
     @property
     def tilt_bound_rad(self) -> float:
