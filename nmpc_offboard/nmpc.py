@@ -155,7 +155,7 @@ class Nmpc:
             return self._fallback(f"reference must be finite with shape {(h + 1, NREF)}", 0.0)
         ref = unwrap_reference(reference, float(x_hat[PSI]))
         desc = self.description
-        p = desc.pack_parameters(x_hat, ref, self._last_u)
+        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights())
         lbz, ubz = desc.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
         z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
         sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
@@ -169,7 +169,21 @@ class Nmpc:
         status = SolveStatus.OK if sol.success else SolveStatus.MAX_ITER
         return self._command(w[0], status, wall_ms, sol.iterations, states,
                              {"solver_status": sol.status, "cost": sol.cost,
-                              "max_residual": sol.max_residual})
+                              "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed})
+
+    @property
+    def yaw_relaxed(self) -> bool:
+        """True when the rotor limits admit no torque-free hover (e.g. a rotor below the hover
+        speed): the heading cannot be held, so λ_ψ is set to 0 rather than trading altitude
+        for heading (DESIGN.md §5: relax the yaw reference, do not fail)."""
+        w_hover = self.params.hover_omega_rad_s**2
+        return bool(np.any(self._w_hi[0] < w_hover) or np.any(self._w_lo[0] > w_hover))
+
+    def _weights(self) -> np.ndarray:
+        weights = self.description.default_weights()
+        if self.yaw_relaxed:
+            weights[3] = 0.0
+        return weights
 
     def _acceptable(self, sol: BackendSolution) -> bool:
         if not (np.all(np.isfinite(sol.z)) and math.isfinite(sol.cost)):

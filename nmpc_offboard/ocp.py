@@ -52,6 +52,7 @@ from nmpc_offboard.params import VehicleParams
 NW = 4  # squared rotor speeds per stage
 NREF = 4  # reference columns [x, y, z, ψ]
 NU_PREV = 5  # previous applied ũ = [U1..U4, Ω_r]
+NWEIGHTS = 5  # λ_x, λ_y, λ_z, λ_ψ, λ_Δu
 BACKENDS: tuple[str, ...] = ("ipopt",)
 DU_SCALINGS: tuple[str, ...] = ("range", "none")
 ANGLE_BOUND_RAD = math.pi / 2  # (1a)-(1b)
@@ -203,16 +204,28 @@ class OcpDescription:
     def n_g(self) -> int:
         return int(self.g.numel())
 
-    def pack_parameters(self, x0: np.ndarray, reference: np.ndarray, u_prev: np.ndarray
-                        ) -> np.ndarray:
-        """p = [x̂ (12), reference (H+1)×4 row-major, previous applied ũ (5)]."""
+    def default_weights(self) -> np.ndarray:
+        """[λ_x, λ_y, λ_z, λ_ψ, λ_Δu] of the configuration."""
+        c = self.config
+        return np.array([c.lambda_x, c.lambda_y, c.lambda_z, c.lambda_psi, c.lambda_du])
+
+    def pack_parameters(self, x0: np.ndarray, reference: np.ndarray, u_prev: np.ndarray,
+                        weights: np.ndarray | None = None) -> np.ndarray:
+        """p = [x̂ (12), reference (H+1)×4 row-major, previous applied ũ (5), weights (5)].
+
+        The weights are run-time values so that a controller can relax one (e.g. λ_ψ when a
+        degraded rotor cannot hold the heading) without rebuilding; default: the config's.
+        """
         h = self.horizon
         x0 = np.asarray(x0, dtype=float).reshape(NX)
         ref = np.asarray(reference, dtype=float)
         if ref.shape != (h + 1, NREF):
             raise ValueError(f"reference must have shape {(h + 1, NREF)}, got {ref.shape}")
         u_prev = np.asarray(u_prev, dtype=float).reshape(NU_PREV)
-        return np.concatenate([x0, ref.reshape(-1), u_prev])
+        w = self.default_weights() if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (NWEIGHTS,) or not np.all(np.isfinite(w)) or np.any(w < 0.0):
+            raise ValueError(f"weights must be {NWEIGHTS} finite values >= 0, got {w}")
+        return np.concatenate([x0, ref.reshape(-1), u_prev, w])
 
     def bounds(self, w_lo: np.ndarray, w_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -255,9 +268,11 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
     p_x0 = ca.SX.sym("x0", NX)
     p_ref = ca.SX.sym("ref", (h + 1) * NREF)
     p_uprev = ca.SX.sym("u_prev", NU_PREV)
+    p_weights = ca.SX.sym("weights", NWEIGHTS)
     omega_r = p_uprev[4]  # erratum 2: Ω_r held at its last applied value
 
-    weights = (config.lambda_x, config.lambda_y, config.lambda_z, config.lambda_psi)
+    weights = [p_weights[j] for j in range(4)]
+    lambda_du = p_weights[4]
     tracked = (X, Y, Z, PSI)
     cost = ca.SX(0)
     residuals = [xs[0] - p_x0]  # (16e)
@@ -266,7 +281,7 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
         u14 = ca.mtimes(mixer, ws[i])
         residuals.append(xs[i + 1] - F(xs[i], ca.vertcat(u14, omega_r)))  # (16b)
         du = (u14 - u_before) * inv_scale  # (14b)
-        cost += config.lambda_du * ca.sumsqr(du)  # (14a), squared
+        cost += lambda_du * ca.sumsqr(du)  # (14a), squared
         u_before = u14
         ref_row = p_ref[(i + 1) * NREF:(i + 2) * NREF]
         for lam, idx, col in zip(weights, tracked, range(NREF), strict=True):
@@ -284,7 +299,7 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
         config=config,
         params=params,
         z=ca.vertcat(*z_parts),
-        p=ca.vertcat(p_x0, p_ref, p_uprev),
+        p=ca.vertcat(p_x0, p_ref, p_uprev, p_weights),
         cost=cost,
         g=ca.vertcat(*residuals),
         x_index=x_index,

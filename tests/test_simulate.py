@@ -155,3 +155,17 @@ def test_plots_write_the_four_figures(nmpc, tmp_path):
                                       "figure4_trajectory.png", "figure5_disturbance.png"]
     for p in paths:
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
+
+
+def test_rotor_below_hover_speed_relaxes_yaw_and_keeps_position(nmpc):
+    # Rotor 3 at 40 % (160 rad/s < 226 rad/s hover): no torque-free hover exists, so the heading
+    # cannot be held; the NMPC gives up ψ (λ_ψ = 0) instead of trading altitude for it.
+    r = run_closed_loop(nmpc, hover_reference((0.0, 0.0, 1.0), duration_s=3.0), "deterministic",
+                        faults=[(0.5, 3, 0.4)])
+    s = r.summary()
+    assert s["fallbacks"] == 0 and s["rotor_bound_violations"] == 0
+    assert s["rmse_pos"] < 0.01
+    assert abs(r.x[-1, PSI]) > 1.0  # the vehicle spins, as it must
+    assert nmpc.yaw_relaxed
+    nmpc.reset()
+    assert not nmpc.yaw_relaxed
