@@ -122,7 +122,9 @@ class SimulationResult:
 
     x holds the true state the controller saw at step k (after any impulse); omega the rotor
     speeds applied (clipped to what the motors can do); omega_min/omega_max the true limits.
-    fine_t/fine_x are the plant's sub-step samples (for bound checks and plots).
+    fine_t/fine_x are the plant's sub-step samples (for bound checks and plots). solve_ms is
+    the wall time of each ``controller.step`` call measured by the loop (solver plus Python
+    overhead); reported_ms is what the controller itself reported (e.g. IPOPT's wall time).
     """
 
     scenario: str
@@ -143,10 +145,11 @@ class SimulationResult:
     fine_x: np.ndarray
     state_lo: np.ndarray
     state_hi: np.ndarray
+    reported_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     impulses: tuple[tuple[int, float], ...] = ()
     faults: tuple[TimedFault, ...] = ()
     diverged: bool = False
-    extra: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -204,6 +207,9 @@ class SimulationResult:
                 "p99": _num(np.percentile(ms, 99)) if ms.size else None,
                 "max": _num(np.max(ms)) if ms.size else None,
             },
+            "controller_reported_ms_median": _num(np.median(self.reported_ms))
+            if self.reported_ms.size else None,
+            "iterations_mean": _num(np.mean(self.iterations)) if self.iterations.size else None,
             "min_z_m": _num(np.min(self.fine_x[:, Z])) if self.fine_x.size else None,
             "max_tilt_rad": _num(np.max(np.abs(self.fine_x[:, [PHI, THETA]])))
             if self.fine_x.size else None,
@@ -291,8 +297,8 @@ def run_closed_loop(
         u = virtual_inputs(applied, plant)
         noise = sigma * rng.standard_normal(3) if sigma > 0.0 else np.zeros(3)
         x_next, traj = step_plant(x, u, ka, noise)
-        rec.add(k, t, x, window[0], applied, commanded, plant, u, wall_ms, res.status.value,
-                np.asarray(traj).T)
+        rec.add(k, t, x, window[0], applied, commanded, plant, u, (wall_ms, res.solve_ms,
+                res.iterations), res.status.value, np.asarray(traj).T)
         x = np.asarray(x_next).reshape(NX)
         if progress is not None:
             progress(k + 1, steps)
@@ -318,14 +324,17 @@ class _Recorder:
         self.hi = np.zeros((steps, 4))
         self.u = np.zeros((steps, 5))
         self.ms = np.zeros(steps)
+        self.reported = np.zeros(steps)
+        self.iterations = np.zeros(steps, dtype=int)
         self.status: list[str] = []
         self.fine = np.zeros((steps * substeps, NX))
 
     def add(self, k: int, t: float, x: np.ndarray, ref: np.ndarray, omega: np.ndarray,
-            cmd: np.ndarray, plant: VehicleParams, u: np.ndarray, ms: float, status: str,
-            traj: np.ndarray) -> None:
+            cmd: np.ndarray, plant: VehicleParams, u: np.ndarray,
+            timing: tuple[float, float, int], status: str, traj: np.ndarray) -> None:
         self.t[k], self.x[k], self.ref[k], self.omega[k], self.cmd[k] = t, x, ref, omega, cmd
-        self.lo[k], self.hi[k], self.u[k], self.ms[k] = plant.omega_min, plant.omega_max, u, ms
+        self.lo[k], self.hi[k], self.u[k] = plant.omega_min, plant.omega_max, u
+        self.ms[k], self.reported[k], self.iterations[k] = timing
         self.status.append(status)
         self.fine[k * self.substeps:(k + 1) * self.substeps] = traj
         self.n = k + 1
@@ -340,6 +349,7 @@ class _Recorder:
             x=self.x[:n], reference=self.ref[:n], omega=self.omega[:n],
             omega_commanded=self.cmd[:n], omega_min=self.lo[:n], omega_max=self.hi[:n],
             u_tilde=self.u[:n], solve_ms=self.ms[:n], status=self.status[:n],
+            reported_ms=self.reported[:n], iterations=self.iterations[:n],
             fine_t=(np.arange(fine_n) + 1) * (ts_s / substeps), fine_x=self.fine[:fine_n],
             state_lo=lo, state_hi=hi, impulses=scen.impulses, faults=faults, diverged=diverged,
         )
