@@ -145,25 +145,36 @@ def circle_reference(radius_m: float = 1.0, period_s: float = 8.0, altitude_m: f
     return Reference("circle", laps * period_s, sampler)
 
 
+def _ramped_time(t: np.ndarray, ramp_s: float) -> np.ndarray:
+    """τ(t) with τ' rising linearly 0 → 1 over ``ramp_s``: a path started at rest."""
+    if ramp_s <= 0.0:
+        return t
+    return np.where(t < ramp_s, 0.5 * t**2 / ramp_s, t - 0.5 * ramp_s)
+
+
 def figure_eight_reference(size_m: float = 1.0, period_s: float = 10.0, altitude_m: float = 1.0,
-                           laps: float = 2.0, heading_sweep_rad: float = 0.0,
+                           laps: float = 2.0, heading_sweep_rad: float = 0.0, ramp_s: float = 0.0,
                            name: str = "figure8") -> Reference:
-    """A lemniscate x = a sin ωt, y = (a/2) sin 2ωt; optional heading ψ = A sin ωt."""
+    """A lemniscate x = a sin ωτ, y = (a/2) sin 2ωτ; optional heading ψ = A sin ωτ.
+
+    With ``ramp_s`` > 0 the path speeds up from rest over that time (τ(t) of
+    :func:`_ramped_time`), so the vehicle is not asked to jump to full speed at t = 0.
+    """
     omega = 2.0 * math.pi / period_s
 
     def sampler(t: np.ndarray) -> np.ndarray:
-        return np.column_stack([size_m * np.sin(omega * t), 0.5 * size_m * np.sin(2.0 * omega * t),
-                                np.full(t.size, altitude_m),
-                                heading_sweep_rad * np.sin(omega * t)])
+        phase = omega * _ramped_time(t, ramp_s)
+        return np.column_stack([size_m * np.sin(phase), 0.5 * size_m * np.sin(2.0 * phase),
+                                np.full(t.size, altitude_m), heading_sweep_rad * np.sin(phase)])
 
-    return Reference(name, laps * period_s, sampler)
+    return Reference(name, laps * period_s + 0.5 * max(ramp_s, 0.0), sampler)
 
 
 def fast_figure_eight_reference() -> Reference:
-    """The aggressive comparison mission: 2 m figure-eight in 6 s (≈ 2 m/s, ≈ 4 m/s²)
-    with a ±π/2 heading sweep, two laps."""
+    """The aggressive comparison mission: 2 m figure-eight in 6 s (≈ 2.5 m/s, up to ≈ 5 m/s²)
+    with a ±π/2 heading sweep, two laps after a 2 s run-up from rest."""
     return figure_eight_reference(size_m=2.0, period_s=6.0, laps=2.0,
-                                  heading_sweep_rad=math.pi / 2, name="figure8-fast")
+                                  heading_sweep_rad=math.pi / 2, ramp_s=2.0, name="figure8-fast")
 
 
 _FACTORIES: dict[str, Callable[[], Reference]] = {

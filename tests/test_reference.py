@@ -126,3 +126,9 @@ def test_table_reference_validates_shapes():
     with pytest.raises(ValueError):
         Reference.from_table("bad", np.array([0.0, 1.0]), np.zeros((3, 4)))
     assert math.isfinite(Reference.from_table("one", np.array([0.0]), np.ones((1, 4))).duration_s)
+
+
+def test_ramped_figure_eight_starts_at_rest():
+    ref = reference_from_name("figure8-fast")
+    early = ref.sample([0.0, 0.01])
+    assert np.linalg.norm(early[1, :2] - early[0, :2]) / 0.01 < 0.05  # ≈ 0 m/s at t = 0
