@@ -83,3 +83,12 @@ def test_baseline_controllers_run_or_fail_cleanly(capsys):
         assert rc == 2 and "baselines" in out.err and out.err.count("\n") == 1
     else:
         assert rc == 0 and json.loads(out.out)["controller"] == "pid"
+
+
+def test_long_runs_show_progress_on_stderr_but_not_with_json(capsys):
+    assert main(["simulate", "--trajectory", "hover", "--duration", "10"]) == 0
+    out = capsys.readouterr()
+    assert "simulate: 100% (100/100 steps)" in out.err and "simulate:" not in out.out
+    assert main(["simulate", "--trajectory", "hover", "--duration", "10", "--json"]) == 0
+    out = capsys.readouterr()
+    assert out.err == "" and json.loads(out.out)["steps"] == 100
