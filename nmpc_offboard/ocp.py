@@ -204,6 +204,17 @@ class OcpDescription:
     def n_g(self) -> int:
         return int(self.g.numel())
 
+    @property
+    def p_slices(self) -> dict[str, slice]:
+        """Where each run-time value sits in p (the layout of :meth:`pack_parameters`)."""
+        sizes = (("x0", NX), ("reference", (self.horizon + 1) * NREF), ("u_prev", NU_PREV),
+                 ("weights", NWEIGHTS))
+        out, start = {}, 0
+        for name, size in sizes:
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
     def default_weights(self) -> np.ndarray:
         """[λ_x, λ_y, λ_z, λ_ψ, λ_Δu] of the configuration."""
         c = self.config

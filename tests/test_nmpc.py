@@ -206,3 +206,16 @@ def test_malformed_reference_is_a_fallback(nmpc):
     nmpc.reset()
     res = nmpc.step(0.0, hover_state((0, 0, 1)), np.zeros((3, 4)))
     assert res.status is SolveStatus.FALLBACK_HOVER
+
+
+def test_parameter_layout_matches_the_packing():
+    desc = build_problem(NmpcConfig(horizon=2), P)
+    x0, ref, u_prev = np.arange(12.0), np.arange(12.0).reshape(3, 4) + 100, np.arange(5.0) + 200
+    p = desc.pack_parameters(x0, ref, u_prev)
+    sl = desc.p_slices
+    assert p.size == desc.p.numel() == sl["weights"].stop
+    assert np.array_equal(p[sl["x0"]], x0) and np.array_equal(p[sl["u_prev"]], u_prev)
+    assert np.array_equal(p[sl["reference"]].reshape(3, 4), ref)
+    assert np.array_equal(p[sl["weights"]], [10.0, 10.0, 10.0, 10.0, 0.1])
+    with pytest.raises(ValueError):
+        desc.pack_parameters(x0, np.zeros((2, 4)), u_prev)
