@@ -23,8 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmpc_offboard.control import ControlResult, SolveStatus
-from nmpc_offboard.model import NX, PSI, hover_virtual_input, virtual_inputs
+from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input, virtual_inputs
 from nmpc_offboard.ocp import (
+    NBIAS,
     NREF,
     NmpcConfig,
     OcpDescription,
@@ -100,6 +101,9 @@ class Nmpc:
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self._last_u = hover_virtual_input(self.params)
+        self._bias = np.zeros(NBIAS)  # offset-free option: translational acceleration bias
+        self._previous: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, x̂, ũ applied)
+        self._step_input: tuple[float, np.ndarray] | None = None
         self.fallback_count = 0
 
     def set_params(self, params: VehicleParams) -> None:
@@ -153,9 +157,12 @@ class Nmpc:
             return self._fallback("non-finite or malformed state estimate", 0.0)
         if reference.shape != (h + 1, NREF) or not np.all(np.isfinite(reference)):
             return self._fallback(f"reference must be finite with shape {(h + 1, NREF)}", 0.0)
+        self._step_input = (float(t_s), x_hat.copy())
+        if self.config.offset_free:
+            self._update_bias(float(t_s), x_hat)
         ref = unwrap_reference(reference, float(x_hat[PSI]))
         desc = self.description
-        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights())
+        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights(), self._bias)
         lbz, ubz = desc.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
         z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
         sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
@@ -170,6 +177,28 @@ class Nmpc:
         return self._command(w[0], status, wall_ms, sol.iterations, states,
                              {"solver_status": sol.status, "cost": sol.cost,
                               "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed})
+
+    @property
+    def bias_m_s2(self) -> np.ndarray:
+        """The estimated translational acceleration bias [a_x, a_y, a_z] (offset-free option)."""
+        return self._bias.copy()
+
+    def _update_bias(self, t_s: float, x_hat: np.ndarray) -> None:
+        """Filter the one-step prediction error of the velocities into an acceleration bias.
+
+        Skipped when the steps are not one Ts apart, and when the error exceeds the limit on any
+        axis (a jump of the state, e.g. an impulse, is not a persistent disturbance).
+        """
+        if self._previous is None:
+            return
+        t_prev, x_prev, u_prev = self._previous
+        ts = self.config.ts_s
+        if abs((t_s - t_prev) - ts) > 0.01 * ts:
+            return
+        x_pred = np.asarray(self.description.discrete_model(x_prev, u_prev)).reshape(-1)
+        accel = (x_hat[[DX, DY, DZ]] - x_pred[[DX, DY, DZ]]) / ts
+        if np.all(np.abs(accel) <= self.config.bias_limit_m_s2):
+            self._bias += self.config.bias_filter * (accel - self._bias)
 
     @property
     def yaw_relaxed(self) -> bool:
@@ -236,6 +265,10 @@ class Nmpc:
         omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
         u_tilde = virtual_inputs(omega, self.params)
         self._last_u = u_tilde
+        if self._step_input is not None:
+            self._previous = (*self._step_input, u_tilde)
+        if self.config.offset_free:
+            info["bias_m_s2"] = self._bias.tolist()
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
                              iterations=iterations, predicted_states=states, info=info)

@@ -38,6 +38,9 @@ import numpy as np
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import (
     DISCRETISATIONS,
+    DX,
+    DY,
+    DZ,
     NX,
     PHI,
     PSI,
@@ -53,6 +56,7 @@ NW = 4  # squared rotor speeds per stage
 NREF = 4  # reference columns [x, y, z, ψ]
 NU_PREV = 5  # previous applied ũ = [U1..U4, Ω_r]
 NWEIGHTS = 5  # λ_x, λ_y, λ_z, λ_ψ, λ_Δu
+NBIAS = 3  # translational acceleration bias [a_x, a_y, a_z] (m/s²) of the offset-free option
 BACKENDS: tuple[str, ...] = ("ipopt",)
 DU_SCALINGS: tuple[str, ...] = ("range", "none")
 ANGLE_BOUND_RAD = math.pi / 2  # (1a)-(1b)
@@ -80,6 +84,12 @@ class NmpcConfig:
     max_cpu_s : per-solve CPU-time cap handed to the solver (s); None for no cap.
     warm_start : start each solve from the shifted previous primal and dual solution (default);
         False starts every solve from hover at the estimate (the paper-style cold start).
+    offset_free : estimate a constant translational acceleration bias from the one-step
+        prediction error and add it to the prediction (not in the paper; off by default). It
+        removes the lag and offsets that unmodelled drag or wind cause.
+    bias_filter : first-order filter gain (0, 1] of the bias estimate per step.
+    bias_limit_m_s2 : largest bias magnitude per axis; a one-step error beyond it is taken as a
+        jump of the state (an impulse), not as a persistent disturbance, and ignored.
     """
 
     ts_s: float = 0.1
@@ -99,6 +109,9 @@ class NmpcConfig:
     tol: float = 1e-6
     max_cpu_s: float | None = None
     warm_start: bool = True
+    offset_free: bool = False
+    bias_filter: float = 0.3
+    bias_limit_m_s2: float = 3.0
 
     def __post_init__(self) -> None:
         _check_positive("ts_s", self.ts_s)
@@ -125,8 +138,12 @@ class NmpcConfig:
         _check_positive("tol", self.tol)
         if self.max_cpu_s is not None:
             _check_positive("max_cpu_s", self.max_cpu_s)
-        if not isinstance(self.warm_start, bool):
-            raise ParamsError("warm_start", self.warm_start, "True or False")
+        for name in ("warm_start", "offset_free"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParamsError(name, getattr(self, name), "True or False")
+        if not _finite(self.bias_filter) or not 0.0 < self.bias_filter <= 1.0:
+            raise ParamsError("bias_filter", self.bias_filter, "a number in (0, 1]")
+        _check_positive("bias_limit_m_s2", self.bias_limit_m_s2)
 
     @property
     def tilt_bound_rad(self) -> float:
@@ -208,7 +225,7 @@ class OcpDescription:
     def p_slices(self) -> dict[str, slice]:
         """Where each run-time value sits in p (the layout of :meth:`pack_parameters`)."""
         sizes = (("x0", NX), ("reference", (self.horizon + 1) * NREF), ("u_prev", NU_PREV),
-                 ("weights", NWEIGHTS))
+                 ("weights", NWEIGHTS), ("bias", NBIAS))
         out, start = {}, 0
         for name, size in sizes:
             out[name] = slice(start, start + size)
@@ -221,8 +238,9 @@ class OcpDescription:
         return np.array([c.lambda_x, c.lambda_y, c.lambda_z, c.lambda_psi, c.lambda_du])
 
     def pack_parameters(self, x0: np.ndarray, reference: np.ndarray, u_prev: np.ndarray,
-                        weights: np.ndarray | None = None) -> np.ndarray:
-        """p = [x̂ (12), reference (H+1)×4 row-major, previous applied ũ (5), weights (5)].
+                        weights: np.ndarray | None = None, bias_m_s2: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """p = [x̂ (12), reference (H+1)×4, previous applied ũ (5), weights (5), bias (3)].
 
         The weights are run-time values so that a controller can relax one (e.g. λ_ψ when a
         degraded rotor cannot hold the heading) without rebuilding; default: the config's.
@@ -236,7 +254,10 @@ class OcpDescription:
         w = self.default_weights() if weights is None else np.asarray(weights, dtype=float)
         if w.shape != (NWEIGHTS,) or not np.all(np.isfinite(w)) or np.any(w < 0.0):
             raise ValueError(f"weights must be {NWEIGHTS} finite values >= 0, got {w}")
-        return np.concatenate([x0, ref.reshape(-1), u_prev, w])
+        bias = np.zeros(NBIAS) if bias_m_s2 is None else np.asarray(bias_m_s2, dtype=float)
+        if bias.shape != (NBIAS,) or not np.all(np.isfinite(bias)):
+            raise ValueError(f"bias must be {NBIAS} finite values, got {bias}")
+        return np.concatenate([x0, ref.reshape(-1), u_prev, w, bias])
 
     def bounds(self, w_lo: np.ndarray, w_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -280,6 +301,7 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
     p_ref = ca.SX.sym("ref", (h + 1) * NREF)
     p_uprev = ca.SX.sym("u_prev", NU_PREV)
     p_weights = ca.SX.sym("weights", NWEIGHTS)
+    p_bias = ca.SX.sym("bias", NBIAS)
     omega_r = p_uprev[4]  # erratum 2: Ω_r held at its last applied value
 
     weights = [p_weights[j] for j in range(4)]
@@ -288,9 +310,15 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
     cost = ca.SX(0)
     residuals = [xs[0] - p_x0]  # (16e)
     u_before = p_uprev[0:4]
+    # A constant acceleration bias a over one step shifts position by a·Ts²/2, velocity by a·Ts.
+    ts = config.ts_s
+    offset = ca.SX.zeros(NX)
+    for axis, (pos, vel) in enumerate(((X, DX), (Y, DY), (Z, DZ))):
+        offset[pos] = 0.5 * ts**2 * p_bias[axis]
+        offset[vel] = ts * p_bias[axis]
     for i in range(h):
         u14 = ca.mtimes(mixer, ws[i])
-        residuals.append(xs[i + 1] - F(xs[i], ca.vertcat(u14, omega_r)))  # (16b)
+        residuals.append(xs[i + 1] - F(xs[i], ca.vertcat(u14, omega_r)) - offset)  # (16b)
         du = (u14 - u_before) * inv_scale  # (14b)
         cost += lambda_du * ca.sumsqr(du)  # (14a), squared
         u_before = u14
@@ -310,7 +338,7 @@ def build_problem(config: NmpcConfig, params: VehicleParams) -> OcpDescription:
         config=config,
         params=params,
         z=ca.vertcat(*z_parts),
-        p=ca.vertcat(p_x0, p_ref, p_uprev, p_weights),
+        p=ca.vertcat(p_x0, p_ref, p_uprev, p_weights, p_bias),
         cost=cost,
         g=ca.vertcat(*residuals),
         x_index=x_index,

@@ -64,12 +64,14 @@ class Scenario:
     friction_per_s : K_a = (K_a^x, K_a^y, K_a^z), 1/s.
     noise_variance : variance of each ω_i of (19a-c), (rad/s²)².
     impulses : (k, Δż m/s) velocity kicks applied before the controller's step k.
+    wind_enu_m_s : steady air velocity; with friction it is a constant force (not in §5).
     """
 
     name: str
     friction_per_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     noise_variance: float = 0.0
     impulses: tuple[tuple[int, float], ...] = ()
+    wind_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if len(self.friction_per_s) != 3 or not all(
@@ -77,6 +79,8 @@ class Scenario:
             raise ParamsError("friction_per_s", self.friction_per_s, "three finite numbers >= 0")
         if not (math.isfinite(self.noise_variance) and self.noise_variance >= 0.0):
             raise ParamsError("noise_variance", self.noise_variance, "a finite number >= 0")
+        if len(self.wind_enu_m_s) != 3 or not all(math.isfinite(v) for v in self.wind_enu_m_s):
+            raise ParamsError("wind_enu_m_s", self.wind_enu_m_s, "three finite numbers (m/s)")
         for k, dv in self.impulses:
             if not (isinstance(k, int) and k >= 0 and math.isfinite(dv)):
                 raise ParamsError("impulses", self.impulses, "pairs (step k >= 0, finite Δż)")
@@ -100,20 +104,21 @@ SCENARIOS: tuple[str, ...] = ("deterministic", "resistant", "noisy", "disturbanc
 
 @functools.lru_cache(maxsize=8)
 def plant_function(params: VehicleParams, ts_s: float, substeps: int) -> ca.Function:
-    """``P(x, ũ, ka, ω) -> (x_next, trajectory 12×substeps)``: (19) over one control step."""
+    """``P(x, ũ, ka, ω, wind) -> (x_next, trajectory 12×substeps)``: (19) over one control
+    step, inputs and disturbances held."""
     f = uncertain_dynamics_function(params)
     x0 = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", 5)
     ka = ca.SX.sym("ka", 3)
     w = ca.SX.sym("w", 3)
-    zero = ca.DM.zeros(3)
+    wind = ca.SX.sym("wind", 3)
     h = ts_s / substeps
     x = x0
     samples = []
     for _ in range(substeps):
-        x = rk4_step(lambda xx, uu: f(xx, uu, ka, w, zero), x, u, h)
+        x = rk4_step(lambda xx, uu: f(xx, uu, ka, w, wind), x, u, h)
         samples.append(x)
-    return ca.Function("plant", [x0, u, ka, w], [x, ca.horzcat(*samples)])
+    return ca.Function("plant", [x0, u, ka, w, wind], [x, ca.horzcat(*samples)])
 
 
 @dataclass
@@ -268,6 +273,7 @@ def run_closed_loop(
     rng = np.random.default_rng(seed)
     sigma = math.sqrt(scen.noise_variance)
     ka = np.asarray(scen.friction_per_s, dtype=float)
+    wind = np.asarray(scen.wind_enu_m_s, dtype=float)
     impulses = dict(scen.impulses)
 
     if initial_state is None:
@@ -296,7 +302,7 @@ def run_closed_loop(
         applied = np.clip(np.nan_to_num(commanded, nan=0.0), plant.omega_min, plant.omega_max)
         u = virtual_inputs(applied, plant)
         noise = sigma * rng.standard_normal(3) if sigma > 0.0 else np.zeros(3)
-        x_next, traj = step_plant(x, u, ka, noise)
+        x_next, traj = step_plant(x, u, ka, noise, wind)
         rec.add(k, t, x, window[0], applied, commanded, plant, u, (wall_ms, res.solve_ms,
                 res.iterations), res.status.value, np.asarray(traj).T)
         x = np.asarray(x_next).reshape(NX)

@@ -38,6 +38,7 @@ def nmpc():
     ("horizon", 0), ("horizon", 2.5), ("ts_s", -0.1), ("ts_s", math.nan),
     ("discretisation", "rk45"), ("lambda_x", -1.0), ("du_scaling", "max"),
     ("max_tilt_rad", 2.0), ("max_tilt_rad", 0.0), ("z_floor_m", math.inf), ("backend", "acados"),
+    ("warm_start", 1), ("offset_free", "yes"), ("bias_filter", 0.0), ("bias_limit_m_s2", -1.0),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ParamsError, match=field):
@@ -213,9 +214,10 @@ def test_parameter_layout_matches_the_packing():
     x0, ref, u_prev = np.arange(12.0), np.arange(12.0).reshape(3, 4) + 100, np.arange(5.0) + 200
     p = desc.pack_parameters(x0, ref, u_prev)
     sl = desc.p_slices
-    assert p.size == desc.p.numel() == sl["weights"].stop
+    assert p.size == desc.p.numel() == sl["bias"].stop
     assert np.array_equal(p[sl["x0"]], x0) and np.array_equal(p[sl["u_prev"]], u_prev)
     assert np.array_equal(p[sl["reference"]].reshape(3, 4), ref)
     assert np.array_equal(p[sl["weights"]], [10.0, 10.0, 10.0, 10.0, 0.1])
+    assert np.array_equal(p[sl["bias"]], np.zeros(3))
     with pytest.raises(ValueError):
         desc.pack_parameters(x0, np.zeros((2, 4)), u_prev)

@@ -169,3 +169,25 @@ def test_rotor_below_hover_speed_relaxes_yaw_and_keeps_position(nmpc):
     assert nmpc.yaw_relaxed
     nmpc.reset()
     assert not nmpc.yaw_relaxed
+
+
+def test_offset_free_option_removes_the_steady_wind_offset():
+    windy = Scenario("windy", friction_per_s=(0.5, 0.5, 0.5), wind_enu_m_s=(3.0, -2.0, 0.0))
+    ref = hover_reference((0.0, 0.0, 1.0), duration_s=5.0)
+    plain = run_closed_loop(Nmpc(NmpcConfig(), P), ref, windy)
+    offset_free = Nmpc(NmpcConfig(offset_free=True), P)
+    fixed = run_closed_loop(offset_free, ref, windy)
+    assert np.hypot(*plain.x[-1, [X, Y]]) > 0.03  # the paper's NMPC is pushed off by the wind
+    assert np.hypot(*fixed.x[-1, [X, Y]]) < 1e-3
+    # Force per mass = K_a · wind, estimated as the bias.
+    assert offset_free.bias_m_s2 == pytest.approx([1.5, -1.0, 0.0], abs=0.02)
+
+
+def test_offset_free_ignores_impulses(nmpc):
+    scen = Scenario("kick", impulses=((10, 0.5),))
+    ref = hover_reference((0.0, 0.0, 1.0), duration_s=2.0)
+    c = Nmpc(NmpcConfig(offset_free=True), P)
+    r = run_closed_loop(c, ref, scen)
+    plain = run_closed_loop(nmpc, ref, scen)
+    assert np.max(np.abs(c.bias_m_s2)) < 1e-6  # the kick was not mistaken for a force
+    assert r.x[:, Z] == pytest.approx(plain.x[:, Z], abs=1e-6)

@@ -51,6 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="NMPC floor constraint z >= M on the predicted states")
     p.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
                    help="NMPC limit on |roll| and |pitch| in rad (default ±π/2 of (1a)-(1b))")
+    p.add_argument("--offset-free", action="store_true", default=None,
+                   help="NMPC estimates a constant acceleration bias (drag, wind) online")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +100,7 @@ def _check_numbers(args: argparse.Namespace) -> None:
     if args.z_floor is not None and not math.isfinite(args.z_floor):
         raise UsageError(f"--z-floor {args.z_floor}: expected a finite height in m")
     nmpc_only = {"--discretisation": args.discretisation, "--z-floor": args.z_floor,
-                 "--max-tilt": args.max_tilt}
+                 "--max-tilt": args.max_tilt, "--offset-free": args.offset_free}
     for option, value in nmpc_only.items():
         if value is not None and args.controller != "nmpc":
             raise UsageError(f"{option} applies to --controller nmpc only")
@@ -110,7 +112,8 @@ def _make_controller(args: argparse.Namespace, params):  # -> Controller
 
         config = NmpcConfig(ts_s=args.ts, horizon=args.horizon,
                             discretisation=args.discretisation or "rk4",
-                            z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt)
+                            z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt,
+                            offset_free=bool(args.offset_free))
         return Nmpc(config, params)
     try:
         baselines = importlib.import_module("nmpc_offboard.baselines")
