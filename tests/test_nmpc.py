@@ -221,3 +221,19 @@ def test_parameter_layout_matches_the_packing():
     assert np.array_equal(p[sl["bias"]], np.zeros(3))
     with pytest.raises(ValueError):
         desc.pack_parameters(x0, np.zeros((2, 4)), u_prev)
+
+
+def test_acceleration_bias_enters_each_prediction_step_as_a_constant_force():
+    cfg = NmpcConfig(horizon=2)
+    desc = build_problem(cfg, P)
+    states = np.tile(hover_state((0, 0, 1)), (3, 1))
+    w = np.full((2, 4), P.hover_omega_rad_s**2)
+    g = ca.Function("g", [desc.z, desc.p], [desc.g])
+    u_prev = np.concatenate([P.mixer @ w[0], [0.0]])
+    bias = np.array([1.0, -2.0, 0.5])
+    p = desc.pack_parameters(states[0], np.zeros((3, 4)), u_prev, bias_m_s2=bias)
+    r = np.asarray(g(desc.pack(states, w), p)).ravel()[desc.g_index]
+    ts = cfg.ts_s
+    for i in (1, 2):  # hover is an equilibrium, so the residual is minus the bias offset
+        assert r[i][[9, 11, 7]] == pytest.approx(-ts * bias)
+        assert r[i][[8, 10, 6]] == pytest.approx(-0.5 * ts**2 * bias)
