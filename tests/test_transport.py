@@ -1,0 +1,63 @@
+"""UDP links on loopback: the vehicle and ground-station roles, timeouts, errors."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from nmpc_offboard.errors import LinkError
+from nmpc_offboard.transport import UdpLink, open_link, parse_address
+from tests.conftest import free_udp_port
+
+
+def test_listen_learns_the_peer_and_replies_reach_the_sender():
+    port = free_udp_port()
+    with UdpLink.listen(("127.0.0.1", port)) as gcs, UdpLink.connect(("127.0.0.1", port)) as veh:
+        assert gcs.send(b"x") is False  # no peer yet
+        assert veh.send(b"hello")
+        assert gcs.recv(1.0) == b"hello"
+        assert gcs.peer == veh.local_address
+        assert gcs.send(b"reply")
+        assert veh.recv(1.0) == b"reply"
+
+
+def test_recv_times_out_without_blocking_longer():
+    with UdpLink() as link:
+        t0 = time.monotonic()
+        assert link.recv(0.05) is None
+        assert time.monotonic() - t0 < 0.5
+        assert link.recv(0.0) is None
+
+
+def test_send_to_a_closed_port_is_counted_not_raised():
+    with UdpLink.connect(("127.0.0.1", free_udp_port())) as link:
+        for _ in range(3):
+            link.send(b"x")
+        assert link.recv(0.05) is None  # ICMP unreachable is swallowed
+
+
+def test_whole_datagrams_are_kept():
+    port = free_udp_port()
+    with UdpLink.listen(("127.0.0.1", port)) as a, UdpLink.connect(("127.0.0.1", port)) as b:
+        b.send(b"1" * 300)
+        b.send(b"2" * 10)
+        assert a.recv(1.0) == b"1" * 300
+        assert a.recv(1.0) == b"2" * 10
+
+
+def test_bad_addresses_and_specs_raise_link_error():
+    for text in ("nohost", "host:", ":1", "h:99999", "h:x"):
+        with pytest.raises(LinkError):
+            parse_address(text)
+    with pytest.raises(LinkError):
+        open_link("tcp:1.2.3.4:5")
+    with pytest.raises(LinkError):
+        UdpLink(bind=("256.0.0.1", 0))  # not an address
+
+
+def test_open_link_roles():
+    port = free_udp_port()
+    with open_link(f"udpin:127.0.0.1:{port}") as gcs, open_link(f"udpout:127.0.0.1:{port}") as veh:
+        veh.send(b"a")
+        assert gcs.recv(1.0) == b"a"
