@@ -1,0 +1,165 @@
+"""Handlers of incoming MAVLink, by message family: commands, setpoints, time sync, modes.
+
+Each handler takes the vehicle and one decoded message and returns the replies (pymavlink
+message objects). Messages addressed to another system or component are ignored (no reply);
+target 0 is broadcast and accepted (DESIGN.md §6).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+from nmpc_offboard.codec import DecodedMessage, mavlink2, parse_setpoint, px4_mode_parts
+from sitl_stub.autopilot import FORCE_DISARM_MAGIC, Mode, Result
+from sitl_stub.telemetry import NAMES_BY_ID, STREAMED
+
+if TYPE_CHECKING:
+    from sitl_stub.vehicle import Vehicle
+
+MAV_RESULTS = {
+    Result.ACCEPTED: mavlink2.MAV_RESULT_ACCEPTED,
+    Result.TEMPORARILY_REJECTED: mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
+    Result.DENIED: mavlink2.MAV_RESULT_DENIED,
+    Result.UNSUPPORTED: mavlink2.MAV_RESULT_UNSUPPORTED,
+}
+
+Params = list[float]
+CommandHandler = Callable[["Vehicle", Params], tuple[Result, list[Any]]]
+
+
+def addressed_to(v: Vehicle, target_system: int, target_component: int | None) -> bool:
+    sys_ok = target_system in (0, v.system_id)
+    comp_ok = target_component is None or target_component in (0, v.component_id)
+    return sys_ok and comp_ok
+
+
+# ---- COMMAND_LONG / COMMAND_INT ----------------------------------------------------------------
+def handle_command(v: Vehicle, m: DecodedMessage) -> list[Any]:
+    msg = m.msg
+    if not addressed_to(v, int(msg.target_system), int(msg.target_component)):
+        v.counters["ignored_other_target"] += 1
+        return []
+    if m.name == "COMMAND_INT":
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z]
+    else:
+        params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+    command = int(msg.command)
+    handler = COMMANDS.get(command)
+    if handler is None:
+        result, extra = Result.UNSUPPORTED, []
+    else:
+        result, extra = handler(v, [float(p) for p in params])
+    v.counters["commands"] += 1
+    if result is not Result.ACCEPTED:
+        v.counters["commands_refused"] += 1
+    ack = mavlink2.MAVLink_command_ack_message(command, MAV_RESULTS[result], 0, 0, m.sysid, m.compid)
+    return [ack, *extra]
+
+
+def _arm_disarm(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    force = p[1] == FORCE_DISARM_MAGIC
+    ap, landed = v.autopilot, v.physics.on_ground
+    if p[0] == 1.0:
+        result = ap.arm(v.t_us, v.physics.x, landed, force)
+    elif p[0] == 0.0:
+        result = ap.disarm(landed, force)
+    else:
+        result = Result.DENIED
+    return result, [v.heartbeat()]
+
+
+def _set_mode(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    if not math.isfinite(p[0]) or not int(p[0]) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return Result.UNSUPPORTED, []
+    if not (math.isfinite(p[1]) and math.isfinite(p[2])):
+        return Result.DENIED, []
+    mode = Mode.from_px4(int(p[1]), int(p[2]))
+    if mode is None:
+        return Result.UNSUPPORTED, []
+    return v.autopilot.set_mode(mode, v.t_us, v.physics.x), [v.heartbeat()]
+
+
+def _land(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    return v.autopilot.set_mode(Mode.LAND, v.t_us, v.physics.x), [v.heartbeat()]
+
+
+def _set_message_interval(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    name = NAMES_BY_ID.get(int(p[0])) if math.isfinite(p[0]) else None
+    if name not in STREAMED or not math.isfinite(p[1]):
+        return Result.UNSUPPORTED, []
+    v.telemetry.schedule.set_interval(name, int(p[1]), v.t_us)
+    return Result.ACCEPTED, []
+
+
+def _get_message_interval(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    name = NAMES_BY_ID.get(int(p[0])) if math.isfinite(p[0]) else None
+    if name not in STREAMED:
+        return Result.UNSUPPORTED, []
+    interval = v.telemetry.schedule.interval_us[name]
+    return Result.ACCEPTED, [mavlink2.MAVLink_message_interval_message(int(p[0]),
+                                                                       -1 if interval is None else interval)]
+
+
+def _request_message(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    name = NAMES_BY_ID.get(int(p[0])) if math.isfinite(p[0]) else None
+    if name is None:
+        return Result.UNSUPPORTED, []
+    return Result.ACCEPTED, [v.telemetry.build(name, v.snapshot())]
+
+
+def _request_capabilities(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    return Result.ACCEPTED, [v.telemetry.build("AUTOPILOT_VERSION", v.snapshot())]
+
+
+COMMANDS: dict[int, CommandHandler] = {
+    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: _arm_disarm,
+    mavlink2.MAV_CMD_DO_SET_MODE: _set_mode,
+    mavlink2.MAV_CMD_NAV_LAND: _land,
+    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: _set_message_interval,
+    mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: _get_message_interval,
+    mavlink2.MAV_CMD_REQUEST_MESSAGE: _request_message,
+    mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _request_capabilities,
+}
+
+
+# ---- setpoints ---------------------------------------------------------------------------------
+def handle_setpoint(v: Vehicle, m: DecodedMessage) -> bool:
+    """Offer a setpoint to the autopilot; True when it counts as a lockstep tick.
+
+    Every setpoint addressed to us is a tick, valid or not (a lockstep client always gets its
+    step back); only valid ones feed the offboard stream.
+    """
+    msg = m.msg
+    if hasattr(msg, "target_system") and not addressed_to(v, int(msg.target_system),
+                                                          int(msg.target_component)):
+        v.counters["ignored_other_target"] += 1
+        return False
+    sp = parse_setpoint(msg, v.scales)
+    if sp is None:
+        v.autopilot.counters.rejected += 1
+    else:
+        v.autopilot.offer_setpoint(sp, v.t_us)
+    return True
+
+
+# ---- time and legacy mode ------------------------------------------------------------------------
+def handle_timesync(v: Vehicle, m: DecodedMessage) -> list[Any]:
+    """Answer a TIMESYNC request (tc1 = 0) with our boot time in ns (PX4 convention)."""
+    if int(m.msg.tc1) != 0:
+        return []
+    return [mavlink2.MAVLink_timesync_message(v.t_us * 1000, int(m.msg.ts1))]
+
+
+def handle_set_mode(v: Vehicle, m: DecodedMessage) -> list[Any]:
+    """Legacy SET_MODE: as MAV_CMD_DO_SET_MODE, answered with a COMMAND_ACK of DO_SET_MODE."""
+    msg = m.msg
+    if not addressed_to(v, int(msg.target_system), None):
+        v.counters["ignored_other_target"] += 1
+        return []
+    main, sub = px4_mode_parts(int(msg.custom_mode))
+    result, extra = _set_mode(v, [float(msg.base_mode), float(main), float(sub), 0, 0, 0, 0])
+    ack = mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_DO_SET_MODE, MAV_RESULTS[result], 0, 0,
+                                               m.sysid, m.compid)
+    return [ack, *extra]

@@ -1,0 +1,177 @@
+"""The simulated world: (19) integrated with RK4 at ≥ 500 Hz, plus ground, wind, faults, noise.
+
+Pure numerics: time comes in as integer microseconds, randomness from the generators handed in.
+Per step, in order: scheduled impulses and motor faults take effect; the commanded rotor speeds
+go through the optional first-order motor lag and the (possibly faulted) per-rotor limits; the
+process noise ω of (19a-c) is resampled every ``noise_period_s`` (zero-order hold); the gust
+evolves as a Gauss–Markov process; then one RK4 step of ``model.continuous_dynamics`` with
+everything held over the step.
+
+Ground contact (a simplification of landing gear): the ground is z = 0. A vehicle on the ground
+whose vertical thrust cannot lift its weight rests there (velocities, rates, roll and pitch zero,
+heading kept). A vehicle that reaches z < 0 is put back on the ground; its vertical speed at
+that moment is kept as :attr:`Physics.touchdown_speed_m_s`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nmpc_offboard.model import (
+    DPHI,
+    DPSI,
+    DTHETA,
+    DX,
+    DY,
+    DZ,
+    PHI,
+    THETA,
+    Z,
+    continuous_dynamics,
+    hover_state,
+    rk4_step,
+    virtual_inputs,
+)
+from nmpc_offboard.params import VehicleParams
+from sitl_stub.config import PhysicsConfig
+
+US_PER_S = 1_000_000
+GROUND_EPS_M = 1e-9
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """The uncertainty acting right now: process noise ω (rad/s²) and air velocity (ENU m/s)."""
+
+    omega_rad_s2: np.ndarray
+    wind_enu_m_s: np.ndarray
+
+    def as_list(self) -> list[float]:
+        return [*map(float, self.omega_rad_s2), *map(float, self.wind_enu_m_s)]
+
+
+class Physics:
+    """State (5a) of the true vehicle and its integrator."""
+
+    def __init__(self, config: PhysicsConfig, rng: np.random.Generator):
+        self.config = config
+        self.nominal_params = config.params
+        self.params: VehicleParams = config.params  # true, possibly faulted
+        self._rng = rng
+        self.t_us = 0
+        self.x = hover_state(config.initial_position_enu_m, config.initial_yaw_rad)
+        self.omega_rad_s = np.zeros(4)
+        self.omega_cmd_rad_s = np.zeros(4)
+        self._friction = np.asarray(config.friction, dtype=float)
+        self._noise_std = math.sqrt(config.noise_variance)
+        self._noise = np.zeros(3)
+        self._next_noise_us = 0
+        self._gust = np.zeros(3)
+        self._wind = np.asarray(config.wind_enu_m_s, dtype=float)
+        self._pending_impulses = sorted(config.impulses, key=lambda e: e.time_s)
+        self._pending_faults = sorted(config.motor_faults, key=lambda e: e.time_s)
+        self.on_ground = self.x[Z] <= GROUND_EPS_M
+        self.touchdown_speed_m_s: float | None = None
+        self.events: list[str] = []  # human-readable notes (impulses, faults) for STATUSTEXT
+
+    @property
+    def dt_us(self) -> int:
+        return self.config.physics_dt_us
+
+    @property
+    def t_s(self) -> float:
+        return self.t_us / US_PER_S
+
+    @property
+    def disturbance(self) -> Disturbance:
+        return Disturbance(self._noise.copy(), self._wind + self._gust)
+
+    def command(self, omega_rad_s: np.ndarray) -> None:
+        """Hold these rotor speeds (rad/s) until the next command (clipped to the limits)."""
+        w = np.asarray(omega_rad_s, dtype=float)
+        if w.shape != (4,) or not np.all(np.isfinite(w)):
+            return
+        self.omega_cmd_rad_s = np.clip(w, self.params.omega_min, self.params.omega_max)
+
+    def step(self) -> None:
+        """Advance one physics step of ``dt_us``."""
+        dt_s = self.dt_us / US_PER_S
+        self._apply_scheduled()
+        self._update_rotors(dt_s)
+        self._update_noise()
+        self._update_gust(dt_s)
+        u = virtual_inputs(self.omega_rad_s, self.params)
+        if self._resting(u):
+            self._rest()
+        else:
+            wind = self._wind + self._gust
+
+            def f(x: np.ndarray, uu: np.ndarray) -> np.ndarray:
+                return continuous_dynamics(x, uu, self.params, self._friction, self._noise, wind)
+
+            self.x = rk4_step(f, self.x, u, dt_s)
+            self.on_ground = False
+            if self.x[Z] < 0.0:
+                self.touchdown_speed_m_s = float(-self.x[DZ])
+                self._rest()
+        self.t_us += self.dt_us
+
+    def acceleration_enu_m_s2(self) -> np.ndarray:
+        """The true linear acceleration now (zero while resting on the ground)."""
+        if self.on_ground:
+            return np.zeros(3)
+        u = virtual_inputs(self.omega_rad_s, self.params)
+        xdot = continuous_dynamics(self.x, u, self.params, self._friction, self._noise,
+                                   self._wind + self._gust)
+        return np.array([xdot[DX], xdot[DY], xdot[DZ]])
+
+    # ---- internals -------------------------------------------------------------------------
+    def _apply_scheduled(self) -> None:
+        while self._pending_impulses and self._pending_impulses[0].time_s * US_PER_S <= self.t_us:
+            imp = self._pending_impulses.pop(0)
+            self.x[imp.index] += imp.magnitude  # on the ground, _resting() decides if it lifts
+            self.events.append(f"disturbance {imp.state} {imp.magnitude:+g} at t={self.t_s:.2f}s")
+        while self._pending_faults and self._pending_faults[0].time_s * US_PER_S <= self.t_us:
+            fault = self._pending_faults.pop(0)
+            self.params = self.params.with_fault(fault.rotor, fault.fraction)
+            self.omega_cmd_rad_s = np.clip(self.omega_cmd_rad_s, self.params.omega_min,
+                                           self.params.omega_max)
+            self.events.append(f"motor {fault.rotor} fault: {fault.fraction:.0%} of max speed")
+
+    def _update_rotors(self, dt_s: float) -> None:
+        tau = self.config.motor_time_constant_s
+        cmd = np.clip(self.omega_cmd_rad_s, self.params.omega_min, self.params.omega_max)
+        if tau <= 0.0:
+            self.omega_rad_s = cmd
+        else:
+            self.omega_rad_s = self.omega_rad_s + (cmd - self.omega_rad_s) * (1.0 - math.exp(-dt_s / tau))
+        self.omega_rad_s = np.clip(self.omega_rad_s, self.params.omega_min, self.params.omega_max)
+
+    def _update_noise(self) -> None:
+        if self._noise_std <= 0.0 or self.t_us < self._next_noise_us:
+            return
+        self._noise = self._rng.normal(0.0, self._noise_std, size=3)
+        self._next_noise_us = self.t_us + round(self.config.noise_period_s * US_PER_S)
+
+    def _update_gust(self, dt_s: float) -> None:
+        sigma = self.config.gust_sigma_m_s
+        if sigma <= 0.0:
+            return
+        a = math.exp(-dt_s / self.config.gust_time_constant_s)
+        self._gust = a * self._gust + sigma * math.sqrt(1.0 - a * a) * self._rng.normal(size=3)
+
+    def _resting(self, u: np.ndarray) -> bool:
+        """On the ground and unable to lift off (the ground carries the rest of the weight)."""
+        if self.x[Z] > GROUND_EPS_M or self.x[DZ] > 0.0:
+            return False
+        p = self.params
+        lift = math.cos(self.x[PHI]) * math.cos(self.x[THETA]) * u[0] / p.mass_kg
+        return lift <= p.gravity_m_s2
+
+    def _rest(self) -> None:
+        for i in (PHI, DPHI, THETA, DTHETA, DPSI, Z, DZ, DX, DY):
+            self.x[i] = 0.0
+        self.on_ground = True

@@ -1,0 +1,81 @@
+"""The stub's side of flight recording: a recorder interface and the ground-truth payload.
+
+The MCAP writer lives in ``flight_logs`` (imported lazily, only when ``--log`` is given); this
+module only shapes what the stub hands it. Topic ``/sim/ground_truth``::
+
+    {"stamp": {"sec", "nsec"}, "x": [12 floats, state order (5a), ENU/FLU],
+     "omega_rad_s": [4], "mode": str, "armed": bool, "landed": bool,
+     "disturbance": [ω1, ω2, ω3 (rad/s²), wind_x, wind_y, wind_z (ENU m/s)]}
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from nmpc_offboard.errors import ConfigFileError
+
+GROUND_TRUTH_TOPIC = "/sim/ground_truth"
+
+
+class Recorder(Protocol):
+    def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
+                      decoded: dict | None, msg_name: str | None) -> None: ...
+
+    def write_json(self, topic: str, payload: dict, log_time_ns: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class NullRecorder:
+    """Records nothing (the default without ``--log``)."""
+
+    enabled = False
+
+    def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
+                      decoded: dict | None, msg_name: str | None) -> None:
+        return None
+
+    def write_json(self, topic: str, payload: dict, log_time_ns: int) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
+def open_recorder(out_dir: str | Path, metadata: dict[str, Any],
+                  attachments: dict[str, bytes]) -> Recorder:
+    """A ``flight_logs.FlightLogWriter`` for role ``stub`` in ``out_dir``."""
+    try:
+        from flight_logs import FlightLogWriter
+    except ImportError as exc:
+        raise ConfigFileError(str(out_dir), f"--log needs the flight_logs package ({exc})") from None
+    try:
+        return FlightLogWriter.create(out_dir, role="stub", metadata=metadata, attachments=attachments)
+    except OSError as exc:
+        raise ConfigFileError(str(out_dir), f"cannot create the flight log ({exc})") from None
+
+
+def stamp(t_ns: int) -> dict[str, int]:
+    return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
+
+
+def ground_truth_payload(t_ns: int, x: np.ndarray, omega_rad_s: np.ndarray, mode: str,
+                         armed: bool, landed: bool, disturbance: list[float]) -> dict[str, Any]:
+    return {
+        "stamp": stamp(t_ns),
+        "x": [_finite(v) for v in x],
+        "omega_rad_s": [_finite(v) for v in omega_rad_s],
+        "mode": mode,
+        "armed": bool(armed),
+        "landed": bool(landed),
+        "disturbance": [_finite(v) for v in disturbance],
+    }
+
+
+def _finite(v: float) -> float | None:
+    f = float(v)
+    return f if math.isfinite(f) else None

@@ -1,0 +1,254 @@
+"""Telemetry: which message is due when, and how each is built from the true vehicle state.
+
+Streams run on the sim clock on a grid (a 50 Hz stream is sampled at t = 0, 20, 40 ms, ...), so
+lockstep runs are reproducible. Sensor messages (ATTITUDE, ATTITUDE_QUATERNION,
+LOCAL_POSITION_NED, ODOMETRY, HIGHRES_IMU) carry the configured noise — one noisy sample per
+instant, shared by all messages of that instant — and are released ``latency_s`` after their
+sample time (their timestamps stay the sample time). Everything goes out in NED/FRD through
+:mod:`nmpc_offboard.frames`.
+
+Wire conventions worth knowing on the receiving side:
+
+* ODOMETRY: frame_id LOCAL_NED, child_frame_id BODY_FRD; per the MAVLink spec its velocity is in
+  the child frame (body FRD); ``nmpc_offboard.codec.odometry_to_ned`` rotates it back.
+* HIGHRES_IMU: specific force in FRD (≈ [0, 0, −9.81] at rest), gyro = body rates FRD.
+* ACTUATOR_OUTPUT_STATUS: ``actuator[0..3]`` are the rotor speeds Ω1..Ω4 in rad/s (not PWM).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from nmpc_offboard.codec import mavlink2, px4_custom_mode
+from nmpc_offboard.frames import (
+    NedTelemetry,
+    flu_to_frd,
+    rotation_from_euler_zyx,
+    rotation_from_quaternion_wxyz,
+    state_to_ned,
+)
+from nmpc_offboard.model import PHI, PSI, THETA, Z
+from sitl_stub.autopilot import Mode
+from sitl_stub.config import SensorConfig
+
+US_PER_S = 1_000_000
+SENSOR_MESSAGES = ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "HIGHRES_IMU")
+ONE_HZ = ("HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME")
+FAST = (*SENSOR_MESSAGES, "ACTUATOR_OUTPUT_STATUS")
+STREAMED = (*ONE_HZ, *FAST)
+MESSAGE_IDS = {name: getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in
+               (*STREAMED, "AUTOPILOT_VERSION", "HOME_POSITION")}
+NAMES_BY_ID = {v: k for k, v in MESSAGE_IDS.items()}
+
+HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488_000  # PX4 SITL's default home
+MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
+_SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | mavlink2.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 0xFF  # 1.14.0 release
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """What telemetry needs of the vehicle at one instant."""
+
+    t_us: int
+    x: np.ndarray  # true state (5a)
+    omega_rad_s: np.ndarray
+    accel_enu_m_s2: np.ndarray
+    armed: bool
+    mode: Mode
+    failsafe: bool
+    landed: bool
+    errors_comm: int = 0
+    gravity_m_s2: float = 9.81
+
+
+class StreamSchedule:
+    """Per-message intervals on the sim clock; ``due(t)`` says what to send at time t."""
+
+    def __init__(self, rate_hz: float):
+        fast_us = max(1, round(US_PER_S / rate_hz))
+        self.default_us = {name: US_PER_S for name in ONE_HZ} | {name: fast_us for name in FAST}
+        self.interval_us: dict[str, int | None] = dict(self.default_us)
+        self._next_us: dict[str, int] = dict.fromkeys(STREAMED, 0)
+
+    def set_interval(self, name: str, interval_us: int, t_us: int) -> None:
+        """interval > 0: that period; 0: back to the default; < 0: stop the stream."""
+        if interval_us < 0:
+            self.interval_us[name] = None
+            return
+        value = self.default_us[name] if interval_us == 0 else max(1000, int(interval_us))
+        self.interval_us[name] = value
+        self._next_us[name] = (t_us // value + 1) * value
+
+    def due(self, t_us: int) -> list[str]:
+        out = []
+        for name, interval in self.interval_us.items():
+            if interval is None or self._next_us[name] > t_us:
+                continue
+            out.append(name)
+            self._next_us[name] = (t_us // interval + 1) * interval
+        return out
+
+
+class Telemetry:
+    """Builds and times the outgoing telemetry of one vehicle."""
+
+    def __init__(self, config: SensorConfig, rng: np.random.Generator, unix_epoch_s: float):
+        self.config = config
+        self.schedule = StreamSchedule(config.telemetry_rate_hz)
+        self._rng = rng
+        self._epoch_us = int(unix_epoch_s * US_PER_S)
+        self._delayed: deque[tuple[int, Any]] = deque()
+        self._sample: tuple[int, NedTelemetry, np.ndarray] | None = None
+
+    def collect(self, t_us: int, snapshot: Callable[[], Snapshot]) -> list[Any]:
+        """Messages to send now: the streams due at ``t_us`` and released delayed ones.
+
+        ``snapshot()`` is called only when something is due (it costs a model evaluation).
+        """
+        out = []
+        latency_us = round(self.config.latency_s * US_PER_S)
+        due = self.schedule.due(t_us)
+        snap = snapshot() if due else None
+        for name in due:
+            assert snap is not None
+            msg = self.build(name, snap)
+            if latency_us > 0 and name in SENSOR_MESSAGES:
+                self._delayed.append((t_us + latency_us, msg))
+            else:
+                out.append(msg)
+        while self._delayed and self._delayed[0][0] <= t_us:
+            out.append(self._delayed.popleft()[1])
+        return out
+
+    def build(self, name: str, snap: Snapshot) -> Any:
+        return getattr(self, "_" + name.lower())(snap)
+
+    # ---- measurement with noise ----------------------------------------------------------------
+    def _measure(self, snap: Snapshot) -> tuple[NedTelemetry, np.ndarray]:
+        """(noisy NED telemetry, noisy specific force FRD), one sample per instant."""
+        if self._sample is not None and self._sample[0] == snap.t_us:
+            return self._sample[1], self._sample[2]
+        c, rng = self.config, self._rng
+        x = np.array(snap.x, dtype=float)
+        if c.attitude_noise_rad > 0.0:
+            x[[PHI, THETA, PSI]] += rng.normal(0.0, c.attitude_noise_rad, size=3)
+        t = state_to_ned(x)
+        t = NedTelemetry(
+            position_ned_m=t.position_ned_m + _noise(rng, c.position_noise_m),
+            velocity_ned_m_s=t.velocity_ned_m_s + _noise(rng, c.velocity_noise_m_s),
+            q_wxyz=t.q_wxyz,
+            body_rates_frd_rad_s=t.body_rates_frd_rad_s + _noise(rng, c.rate_noise_rad_s),
+        )
+        R = rotation_from_euler_zyx(snap.x[PHI], snap.x[THETA], snap.x[PSI])  # world ENU ← FLU
+        f_enu = np.asarray(snap.accel_enu_m_s2) + np.array([0.0, 0.0, snap.gravity_m_s2])  # a − g
+        f_frd = flu_to_frd(R.T @ f_enu)
+        self._sample = (snap.t_us, t, f_frd)
+        return t, f_frd
+
+    # ---- builders ------------------------------------------------------------------------------
+    def _heartbeat(self, snap: Snapshot) -> Any:
+        base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if snap.armed:
+            base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+        if snap.mode in (Mode.OFFBOARD, Mode.HOLD, Mode.LAND):
+            base |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
+        if snap.mode in (Mode.HOLD, Mode.LAND):
+            base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
+        if snap.failsafe:
+            status = mavlink2.MAV_STATE_CRITICAL
+        else:
+            status = mavlink2.MAV_STATE_ACTIVE if snap.armed else mavlink2.MAV_STATE_STANDBY
+        return mavlink2.MAVLink_heartbeat_message(
+            mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base,
+            px4_custom_mode(*snap.mode.value), status, 3)
+
+    def _attitude(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        roll, pitch, yaw = t.euler_ned_rad
+        p, q, r = (float(v) for v in t.body_rates_frd_rad_s)
+        return mavlink2.MAVLink_attitude_message(_ms(snap.t_us), roll, pitch, yaw, p, q, r)
+
+    def _attitude_quaternion(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        p, q, r = (float(v) for v in t.body_rates_frd_rad_s)
+        return mavlink2.MAVLink_attitude_quaternion_message(
+            _ms(snap.t_us), *(float(v) for v in t.q_wxyz), p, q, r, [0.0, 0.0, 0.0, 0.0])
+
+    def _local_position_ned(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        return mavlink2.MAVLink_local_position_ned_message(
+            _ms(snap.t_us), *(float(v) for v in t.position_ned_m), *(float(v) for v in t.velocity_ned_m_s))
+
+    def _odometry(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        v_frd = rotation_from_quaternion_wxyz(t.q_wxyz).T @ t.velocity_ned_m_s
+        nan21 = [math.nan] * 21
+        return mavlink2.MAVLink_odometry_message(
+            snap.t_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
+            *(float(v) for v in t.position_ned_m), [float(v) for v in t.q_wxyz],
+            *(float(v) for v in v_frd), *(float(v) for v in t.body_rates_frd_rad_s), nan21, nan21,
+            0, mavlink2.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+
+    def _highres_imu(self, snap: Snapshot) -> Any:
+        t, f_frd = self._measure(snap)
+        R_ned_frd = rotation_from_quaternion_wxyz(t.q_wxyz)
+        mag = R_ned_frd.T @ MAG_NED_GAUSS
+        alt_m = float(snap.x[Z]) + HOME_ALT_MM / 1000.0
+        pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
+        return mavlink2.MAVLink_highres_imu_message(
+            snap.t_us, *(float(v) for v in f_frd), *(float(v) for v in t.body_rates_frd_rad_s),
+            *(float(v) for v in mag), pressure_hpa, 0.0, alt_m, 20.0, 0x1FFF, 0)
+
+    def _sys_status(self, snap: Snapshot) -> Any:
+        return mavlink2.MAVLink_sys_status_message(
+            _SENSORS, _SENSORS, _SENSORS, 200, 16200, -1, 100, 0, min(snap.errors_comm, 65535),
+            0, 0, 0, 0, 0, 0, 0)
+
+    def _extended_sys_state(self, snap: Snapshot) -> Any:
+        if snap.landed:
+            state = mavlink2.MAV_LANDED_STATE_ON_GROUND
+        elif snap.mode is Mode.LAND:
+            state = mavlink2.MAV_LANDED_STATE_LANDING
+        else:
+            state = mavlink2.MAV_LANDED_STATE_IN_AIR
+        return mavlink2.MAVLink_extended_sys_state_message(mavlink2.MAV_VTOL_STATE_UNDEFINED, state)
+
+    def _system_time(self, snap: Snapshot) -> Any:
+        return mavlink2.MAVLink_system_time_message(self._epoch_us + snap.t_us, _ms(snap.t_us))
+
+    def _actuator_output_status(self, snap: Snapshot) -> Any:
+        act = [float(v) for v in snap.omega_rad_s] + [0.0] * 28
+        return mavlink2.MAVLink_actuator_output_status_message(snap.t_us, 0b1111, act)
+
+    def _autopilot_version(self, snap: Snapshot) -> Any:
+        caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET)
+        return mavlink2.MAVLink_autopilot_version_message(
+            caps, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18)
+
+    def _home_position(self, snap: Snapshot) -> Any:
+        return mavlink2.MAVLink_home_position_message(
+            HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM, 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            snap.t_us)
+
+
+def _ms(t_us: int) -> int:
+    return (int(t_us) // 1000) & 0xFFFFFFFF
+
+
+def _noise(rng: np.random.Generator, sigma: float) -> np.ndarray:
+    return rng.normal(0.0, sigma, size=3) if sigma > 0.0 else np.zeros(3)

@@ -1,0 +1,193 @@
+"""One simulated vehicle: physics + autopilot + telemetry + codec, driven by injected time.
+
+Bytes in, bytes out, no sockets and no clock: :meth:`Vehicle.receive` takes one datagram and
+returns the frames to send back; :meth:`Vehicle.advance_to` runs the physics (and the
+autopilot's loops) up to a sim time and returns the telemetry that fell due. The runners in
+:mod:`sitl_stub.clock` connect it to a link and a clock; tests drive it directly.
+
+Lockstep (``config.lockstep_period_s`` set): every setpoint message addressed to us (valid or
+not — see :func:`sitl_stub.commands.handle_setpoint`) is applied and then advances the sim by
+exactly one period; the replies to that datagram are the telemetry of the period followed by a
+SYSTEM_TIME whose ``time_boot_ms`` is the new sim time, the end-of-step marker.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from nmpc_offboard.codec import DecodedMessage, MavlinkCodec, mavlink2
+from nmpc_offboard.setpoints import SetpointScales
+from sitl_stub import commands
+from sitl_stub.autopilot import Autopilot, Mode
+from sitl_stub.config import StubConfig
+from sitl_stub.physics import Physics
+from sitl_stub.recording import GROUND_TRUTH_TOPIC, NullRecorder, Recorder, ground_truth_payload
+from sitl_stub.telemetry import Snapshot, Telemetry
+
+US_PER_S = 1_000_000
+SETPOINT_NAMES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "HIL_ACTUATOR_CONTROLS")
+
+
+class Vehicle:
+    """A PX4-like quadcopter on the wire (sysid/compid from the config)."""
+
+    def __init__(self, config: StubConfig, recorder: Recorder | None = None,
+                 log_clock_ns: Callable[[], int] | None = None,
+                 codec_clock_s: Callable[[], float] | None = None):
+        self.config = config
+        seeds = np.random.SeedSequence(config.seed).spawn(2)
+        physics_rng, sensor_rng = (np.random.default_rng(s) for s in seeds)
+        ap = config.autopilot
+        self.system_id, self.component_id = ap.system_id, ap.component_id
+        codec_kwargs = {} if codec_clock_s is None else {"clock_s": codec_clock_s}
+        self.codec = MavlinkCodec(ap.system_id, ap.component_id, signing_key=config.signing_key,
+                                  **codec_kwargs)
+        self.physics = Physics(config.physics, physics_rng)
+        self.scales = SetpointScales.from_params(config.physics.params)
+        self.autopilot = Autopilot(ap, config.physics.params, self.scales)
+        self.telemetry = Telemetry(config.sensors, sensor_rng, config.unix_epoch_s)
+        self.recorder: Recorder = recorder if recorder is not None else NullRecorder()
+        self._recording = getattr(self.recorder, "enabled", True)
+        self._log_clock_ns = log_clock_ns or (lambda: self.t_us * 1000)
+        self.counters: Counter[str] = Counter()
+        self._lockstep_us = (None if config.lockstep_period_s is None
+                             else round(config.lockstep_period_s * US_PER_S))
+        self._gt_interval_us = max(1, round(US_PER_S / config.sensors.telemetry_rate_hz))
+        self._gt_next_us = 0
+        self._started = False
+
+    # ---- time ----------------------------------------------------------------------------------
+    @property
+    def t_us(self) -> int:
+        return self.physics.t_us
+
+    @property
+    def t_s(self) -> float:
+        return self.physics.t_s
+
+    @property
+    def lockstep(self) -> bool:
+        return self._lockstep_us is not None
+
+    def start(self) -> list[bytes]:
+        """The telemetry of t = 0 (every stream is due); call once before anything else."""
+        if self._started:
+            return []
+        self._started = True
+        return self._emit()
+
+    def advance_to(self, t_us: int) -> list[bytes]:
+        """Run physics and autopilot up to ``t_us`` (whole physics steps); return due telemetry."""
+        out = self.start()
+        ph = self.physics
+        while ph.t_us + ph.dt_us <= t_us:
+            omega = self.autopilot.control(ph.t_us, ph.x, ph.omega_rad_s, ph.on_ground)
+            ph.command(omega)
+            ph.step()
+            out += self._emit()
+        return out
+
+    def advance_by(self, dt_s: float) -> list[bytes]:
+        return self.advance_to(self.t_us + round(dt_s * US_PER_S))
+
+    # ---- incoming ------------------------------------------------------------------------------
+    def receive(self, datagram: bytes) -> list[bytes]:
+        """Handle one datagram; return the frames to send (replies, and in lockstep the step)."""
+        out = self.start()
+        msgs = self.codec.decode(datagram)
+        if self._recording and not msgs:
+            self.recorder.write_mavlink("rx", bytes(datagram), self._log_clock_ns(), None, None)
+        for m in msgs:
+            if self._recording:
+                self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.to_dict(), m.name)
+            out += self._dispatch(m)
+        return out
+
+    def _dispatch(self, m: DecodedMessage) -> list[bytes]:
+        if m.sysid == self.system_id and m.compid == self.component_id:
+            return []  # our own frames echoed back
+        self.counters["rx_" + m.name] += 1
+        if m.name in SETPOINT_NAMES:
+            tick = commands.handle_setpoint(self, m)
+            if tick and self._lockstep_us is not None:
+                return self.step_lockstep()
+            return []
+        if m.name in ("COMMAND_LONG", "COMMAND_INT"):
+            replies = commands.handle_command(self, m)
+        elif m.name == "TIMESYNC":
+            replies = commands.handle_timesync(self, m)
+        elif m.name == "SET_MODE":
+            replies = commands.handle_set_mode(self, m)
+        else:
+            replies = []
+        return [self._send(msg) for msg in replies] + self._events()
+
+    def step_lockstep(self) -> list[bytes]:
+        """One lockstep period: physics, telemetry, then the SYSTEM_TIME end-of-step marker."""
+        assert self._lockstep_us is not None
+        out = self.advance_to(self.t_us + self._lockstep_us)
+        out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
+        return out
+
+    def beacon(self) -> list[bytes]:
+        """A HEARTBEAT now (a lockstep vehicle waiting for setpoints still announces itself)."""
+        return [*self.start(), self._send(self.heartbeat())]
+
+    # ---- outgoing ------------------------------------------------------------------------------
+    def snapshot(self) -> Snapshot:
+        ph, ap = self.physics, self.autopilot
+        return Snapshot(t_us=ph.t_us, x=ph.x.copy(), omega_rad_s=ph.omega_rad_s.copy(),
+                        accel_enu_m_s2=ph.acceleration_enu_m_s2(), armed=ap.armed, mode=ap.mode,
+                        failsafe=ap.failsafe, landed=ph.on_ground,
+                        errors_comm=self.codec.stats.bad_crc + self.codec.stats.rejected_signature,
+                        gravity_m_s2=ph.params.gravity_m_s2)
+
+    def heartbeat(self) -> Any:
+        return self.telemetry.build("HEARTBEAT", self.snapshot())
+
+    def _emit(self) -> list[bytes]:
+        t_us = self.t_us
+        out = [self._send(msg) for msg in self.telemetry.collect(t_us, self.snapshot)]
+        if self._recording and t_us >= self._gt_next_us:
+            self._gt_next_us = (t_us // self._gt_interval_us + 1) * self._gt_interval_us
+            self._write_ground_truth(self.snapshot())
+        return out + self._events()
+
+    def _events(self) -> list[bytes]:
+        notes = [(mavlink2.MAV_SEVERITY_NOTICE, text) for text in self.physics.events]
+        self.physics.events.clear()
+        notes += self.autopilot.pop_events()
+        out = []
+        for severity, text in notes:
+            out.append(self._send(mavlink2.MAVLink_statustext_message(
+                severity, text.encode("ascii", "replace")[:50], 0, 0)))
+        return out
+
+    def _send(self, msg: Any) -> bytes:
+        frame = self.codec.encode(msg)
+        if self._recording:
+            self.recorder.write_mavlink("tx", frame, self._log_clock_ns(), msg.to_dict(), msg.get_type())
+        return frame
+
+    def _write_ground_truth(self, snap: Snapshot) -> None:
+        payload = ground_truth_payload(snap.t_us * 1000, snap.x, snap.omega_rad_s, snap.mode.name,
+                                       snap.armed, snap.landed, self.physics.disturbance.as_list())
+        self.recorder.write_json(GROUND_TRUTH_TOPIC, payload, self._log_clock_ns())
+
+    # ---- convenience for tests and reports ---------------------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self.autopilot.mode
+
+    def stats(self) -> dict[str, int]:
+        """Every counter: codec, setpoints, commands, ignored messages."""
+        out = dict(self.codec.stats.as_dict())
+        c = self.autopilot.counters
+        out.update(setpoints_accepted=c.accepted, setpoints_clamped=c.clamped,
+                   setpoints_rejected=c.rejected)
+        out.update(self.counters)
+        return out
