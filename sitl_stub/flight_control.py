@@ -39,14 +39,14 @@ def allocate(u14: Sequence[float], params: VehicleParams) -> np.ndarray:
     base = inv @ np.array([u[0], 0.0, 0.0, 0.0])
     delta = inv @ np.array([0.0, u[1], u[2], u[3]])
     lo, hi = params.omega_min**2, params.omega_max**2
-    base = np.clip(base, lo, hi)
+    base = np.minimum(np.maximum(base, lo), hi)
     k = 1.0
     for i in range(4):
         if delta[i] > 0.0:
             k = min(k, (hi[i] - base[i]) / delta[i])
         elif delta[i] < 0.0:
             k = min(k, (lo[i] - base[i]) / delta[i])
-    w2 = np.clip(base + max(k, 0.0) * delta, lo, hi)
+    w2 = np.minimum(np.maximum(base + max(k, 0.0) * delta, lo), hi)
     return np.sqrt(w2)
 
 
@@ -87,19 +87,19 @@ def hold_control(x: np.ndarray, target_enu_m: Sequence[float], target_yaw_rad: f
     vel = np.array([x[DX], x[DY], x[DZ]])
     err = np.asarray(target_enu_m, dtype=float) - pos
     acc_xy = POS_KP * err[:2] - POS_KD * vel[:2]
-    norm = float(np.hypot(*acc_xy))
+    norm = math.hypot(acc_xy[0], acc_xy[1])
     if norm > MAX_HORIZONTAL_ACC_M_S2:
         acc_xy *= MAX_HORIZONTAL_ACC_M_S2 / norm
     if climb_rate_m_s is None:
         acc_z = ALT_KP * err[2] - ALT_KD * vel[2]
     else:
         acc_z = VZ_GAIN_PER_S * (climb_rate_m_s - vel[2])
-    acc_z = float(np.clip(acc_z, -MAX_VERTICAL_ACC_M_S2, MAX_VERTICAL_ACC_M_S2))
+    acc_z = _limit(float(acc_z), MAX_VERTICAL_ACC_M_S2)
     psi = x[PSI]
     c, s = math.cos(psi), math.sin(psi)
     # Small-angle inverse of (19e-f): [θ, φ] = A·[ẍ, ÿ]/g with A = [[cψ, sψ], [sψ, −cψ]].
-    theta_des = float(np.clip((c * acc_xy[0] + s * acc_xy[1]) / p.gravity_m_s2, -MAX_TILT_RAD, MAX_TILT_RAD))
-    phi_des = float(np.clip((s * acc_xy[0] - c * acc_xy[1]) / p.gravity_m_s2, -MAX_TILT_RAD, MAX_TILT_RAD))
+    theta_des = _limit((c * acc_xy[0] + s * acc_xy[1]) / p.gravity_m_s2, MAX_TILT_RAD)
+    phi_des = _limit((s * acc_xy[0] - c * acc_xy[1]) / p.gravity_m_s2, MAX_TILT_RAD)
     tilt = max(math.cos(x[PHI]) * math.cos(x[THETA]), 0.5)
     thrust = max(0.0, p.mass_kg * (p.gravity_m_s2 + acc_z) / tilt)  # (19d)
     euler_acc = (
@@ -108,3 +108,7 @@ def hold_control(x: np.ndarray, target_enu_m: Sequence[float], target_yaw_rad: f
         ATT_KP * 0.25 * wrap_to_pi(target_yaw_rad - psi) - ATT_KD * 0.5 * x[DPSI],
     )
     return np.array([thrust, *torques_for_euler_acc(x, euler_acc, 0.0, p)])
+
+
+def _limit(value: float, bound: float) -> float:
+    return min(max(float(value), -bound), bound)

@@ -63,6 +63,7 @@ class Physics:
         self._rng = rng
         self.t_us = 0
         self.x = hover_state(config.initial_position_enu_m, config.initial_yaw_rad)
+        self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
         self.omega_rad_s = np.zeros(4)
         self.omega_cmd_rad_s = np.zeros(4)
         self._friction = np.asarray(config.friction, dtype=float)
@@ -73,7 +74,7 @@ class Physics:
         self._wind = np.asarray(config.wind_enu_m_s, dtype=float)
         self._pending_impulses = sorted(config.impulses, key=lambda e: e.time_s)
         self._pending_faults = sorted(config.motor_faults, key=lambda e: e.time_s)
-        self.on_ground = self.x[Z] <= GROUND_EPS_M
+        self.on_ground = bool(self.x[Z] <= GROUND_EPS_M)
         self.touchdown_speed_m_s: float | None = None
         self.events: list[str] = []  # human-readable notes (impulses, faults) for STATUSTEXT
 
@@ -94,7 +95,7 @@ class Physics:
         w = np.asarray(omega_rad_s, dtype=float)
         if w.shape != (4,) or not np.all(np.isfinite(w)):
             return
-        self.omega_cmd_rad_s = np.clip(w, self.params.omega_min, self.params.omega_max)
+        self.omega_cmd_rad_s = _clip(w, self._omega_lo, self._omega_hi)
 
     def step(self) -> None:
         """Advance one physics step of ``dt_us``."""
@@ -137,18 +138,18 @@ class Physics:
         while self._pending_faults and self._pending_faults[0].time_s * US_PER_S <= self.t_us:
             fault = self._pending_faults.pop(0)
             self.params = self.params.with_fault(fault.rotor, fault.fraction)
-            self.omega_cmd_rad_s = np.clip(self.omega_cmd_rad_s, self.params.omega_min,
-                                           self.params.omega_max)
+            self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
+            self.omega_cmd_rad_s = _clip(self.omega_cmd_rad_s, self._omega_lo, self._omega_hi)
             self.events.append(f"motor {fault.rotor} fault: {fault.fraction:.0%} of max speed")
 
     def _update_rotors(self, dt_s: float) -> None:
         tau = self.config.motor_time_constant_s
-        cmd = np.clip(self.omega_cmd_rad_s, self.params.omega_min, self.params.omega_max)
+        cmd = self.omega_cmd_rad_s
         if tau <= 0.0:
-            self.omega_rad_s = cmd
+            self.omega_rad_s = cmd.copy()
         else:
-            self.omega_rad_s = self.omega_rad_s + (cmd - self.omega_rad_s) * (1.0 - math.exp(-dt_s / tau))
-        self.omega_rad_s = np.clip(self.omega_rad_s, self.params.omega_min, self.params.omega_max)
+            w = self.omega_rad_s + (cmd - self.omega_rad_s) * (1.0 - math.exp(-dt_s / tau))
+            self.omega_rad_s = _clip(w, self._omega_lo, self._omega_hi)
 
     def _update_noise(self) -> None:
         if self._noise_std <= 0.0 or self.t_us < self._next_noise_us:
@@ -175,3 +176,8 @@ class Physics:
         for i in (PHI, DPHI, THETA, DTHETA, DPSI, Z, DZ, DX, DY):
             self.x[i] = 0.0
         self.on_ground = True
+
+
+def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip without its overhead (this runs several times per physics step)."""
+    return np.minimum(np.maximum(v, lo), hi)

@@ -235,8 +235,7 @@ class Telemetry:
 
     def _autopilot_version(self, snap: Snapshot) -> Any:
         caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET)
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
         return mavlink2.MAVLink_autopilot_version_message(
             caps, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1, [0] * 18)
 

@@ -142,7 +142,7 @@ class Vehicle:
         ph, ap = self.physics, self.autopilot
         return Snapshot(t_us=ph.t_us, x=ph.x.copy(), omega_rad_s=ph.omega_rad_s.copy(),
                         accel_enu_m_s2=ph.acceleration_enu_m_s2(), armed=ap.armed, mode=ap.mode,
-                        failsafe=ap.failsafe, landed=ph.on_ground,
+                        failsafe=ap.failsafe, landed=bool(ph.on_ground),
                         errors_comm=self.codec.stats.bad_crc + self.codec.stats.rejected_signature,
                         gravity_m_s2=ph.params.gravity_m_s2)
 
@@ -160,11 +160,13 @@ class Vehicle:
     def _events(self) -> list[bytes]:
         notes = [(mavlink2.MAV_SEVERITY_NOTICE, text) for text in self.physics.events]
         self.physics.events.clear()
-        notes += self.autopilot.pop_events()
+        autopilot_notes = self.autopilot.pop_events()
         out = []
-        for severity, text in notes:
+        for severity, text in notes + autopilot_notes:
             out.append(self._send(mavlink2.MAVLink_statustext_message(
                 severity, text.encode("ascii", "replace")[:50], 0, 0)))
+        if autopilot_notes:  # arming/mode/failsafe changed: announce it now, as PX4 does
+            out.append(self._send(self.heartbeat()))
         return out
 
     def _send(self, msg: Any) -> bytes:
