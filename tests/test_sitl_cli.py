@@ -1,0 +1,169 @@
+"""The sitl-stub process over real UDP on loopback: roles, lockstep client, signing, CLI errors."""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nmpc_offboard.codec import mavlink2, px4_custom_mode, rates_setpoint_msg
+from nmpc_offboard.params import VehicleParams
+from nmpc_offboard.setpoints import RatesThrust, SetpointScales
+from nmpc_offboard.transport import UdpLink
+from sitl_stub.cli import build_parser
+from tests.conftest import REPO_ROOT, child_env, free_udp_port
+from tests.sitl_helpers import UdpClient
+
+pytestmark = pytest.mark.sitl
+P = VehicleParams()
+SCALES = SetpointScales.from_params(P)
+KEY = bytes(range(100, 132))
+
+
+@contextlib.contextmanager
+def stub(*args: str) -> Iterator[subprocess.Popen]:
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", *args], cwd=REPO_ROOT, env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "sitl_stub", *args], cwd=REPO_ROOT, env=child_env(),
+                          capture_output=True, text=True, timeout=30)
+
+
+def test_help_documents_every_option():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    for action in build_parser()._actions:
+        for opt in action.option_strings:
+            assert opt in out.stdout
+        assert action.help, action.option_strings
+
+
+@pytest.mark.parametrize("args", [["--udp", "nohost"], ["--disturb", "1:bogus:1"], ["--wind", "1,2"],
+                                  ["--motor-fault", "1:7:0.5"], ["--speed", "0"], ["--rate", "-1"],
+                                  ["--signing-key", "/nonexistent/key"], ["--params", "/nonexistent.toml"],
+                                  ["--udp", "127.0.0.1:1", "--udp-listen", "127.0.0.1:2"],
+                                  ["--physics-rate", "100"], ["--no-such-option"]])
+def test_bad_arguments_give_one_line_and_exit_2(args):
+    out = run_cli(*args)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sitl-stub: error:"), out.stderr
+
+
+def lockstep_flight(gcs: UdpClient, z_target_m: float, steps: int) -> list[float]:
+    """The lockstep client protocol: one setpoint, then read up to the SYSTEM_TIME marker."""
+    heights = []
+    t_ms = gcs.latest.get("SYSTEM_TIME").time_boot_ms if "SYSTEM_TIME" in gcs.latest else 0
+    for _ in range(steps):
+        lp = gcs.latest["LOCAL_POSITION_NED"]
+        thrust = P.hover_thrust_n * (1.0 + 0.6 * (z_target_m + lp.z) + 0.6 * lp.vz)
+        gcs.send(rates_setpoint_msg(RatesThrust(np.zeros(3), thrust), SCALES))
+        marker = gcs.wait_for("SYSTEM_TIME", 5.0, lambda m, t=t_ms: m.time_boot_ms > t)
+        assert marker.time_boot_ms == t_ms + 100
+        t_ms = marker.time_boot_ms
+        heights.append(-gcs.latest["LOCAL_POSITION_NED"].z)
+    return heights
+
+
+def test_lockstep_process_arms_enters_offboard_and_holds_altitude_then_stops_on_sigterm(tmp_path):
+    port = free_udp_port()
+    ready = tmp_path / "ready"
+    with UdpLink.listen(("127.0.0.1", port)) as link, \
+            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--ready-file", str(ready)) as proc:
+        gcs = UdpClient(link)
+        hb = gcs.wait_for("HEARTBEAT", 20.0)
+        assert hb.type == mavlink2.MAV_TYPE_QUADROTOR
+        assert ready.read_text().strip() == f"{link.peer[0]}:{link.peer[1]}"
+        gcs.wait_for("LOCAL_POSITION_NED", 5.0)
+        gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1]))
+        assert gcs.wait_for("COMMAND_ACK", 5.0).result == mavlink2.MAV_RESULT_ACCEPTED
+        lockstep_flight(gcs, 0.0, 4)
+        gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, [1, 6, 0]))
+        assert gcs.wait_for("COMMAND_ACK", 5.0).result == mavlink2.MAV_RESULT_ACCEPTED
+        heights = lockstep_flight(gcs, 1.0, 50)
+        assert max(abs(h - 1.0) for h in heights[-10:]) < 0.1
+        assert gcs.latest["HEARTBEAT"].custom_mode == px4_custom_mode(6)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0 and "stopped at t = 5.400 s" in err
+
+
+def test_realtime_process_streams_at_rate_and_stops_after_its_duration():
+    port = free_udp_port()
+    with UdpLink.listen(("127.0.0.1", port)) as link, \
+            stub("--udp", f"127.0.0.1:{port}", "--speed", "2", "--duration", "3") as proc:
+        gcs = UdpClient(link)
+        gcs.wait_for("HEARTBEAT", 20.0)
+        stamps = []
+        t_end = time.monotonic() + 0.75
+        while time.monotonic() < t_end:
+            stamps += [m.msg.time_boot_ms for m in gcs.pump(0.05) if m.name == "ATTITUDE"]
+        # 0.75 s of wall time at speed 2 is 1.5 s of sim time: ~75 samples at 50 Hz
+        assert 45 <= len(stamps) <= 90 and stamps == sorted(stamps)
+        assert proc.wait(timeout=15) == 0
+
+
+def test_udp_listen_role_answers_the_first_peer():
+    port = free_udp_port()
+    with stub("--udp-listen", f"127.0.0.1:{port}", "--lockstep") as proc, \
+            UdpLink.connect(("127.0.0.1", port)) as link:
+        assert proc.stdout.readline().startswith("sitl-stub: listening on 127.0.0.1:")
+        gcs = UdpClient(link)
+        gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_REQUEST_MESSAGE,
+                                        [mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION]))
+        assert gcs.wait_for("AUTOPILOT_VERSION", 10.0).capabilities
+
+
+def test_signed_process_ignores_unsigned_commands_and_obeys_signed_ones(tmp_path):
+    keyfile = tmp_path / "key"
+    keyfile.write_text(KEY.hex())
+    port = free_udp_port()
+    with UdpLink.listen(("127.0.0.1", port)) as link, \
+            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--signing-key", str(keyfile)):
+        plain, signed = UdpClient(link), UdpClient(link, signing_key=KEY)
+        signed.wait_for("HEARTBEAT", 20.0)
+        arm = mavlink2.MAVLink_command_long_message(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                    1, 0, 0, 0, 0, 0, 0)
+        plain.send(arm)
+        with pytest.raises(TimeoutError):
+            signed.wait_for("COMMAND_ACK", 0.5)
+        signed.send(arm)
+        assert signed.wait_for("COMMAND_ACK", 5.0).result == mavlink2.MAV_RESULT_ACCEPTED
+        assert signed.codec.stats.rejected_signature == 0  # everything the stub sent was signed
+
+
+def flight_logs_available() -> bool:
+    try:
+        from flight_logs import FlightLogWriter  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_log_option_writes_a_flight_log_or_says_why_not(tmp_path):
+    port = free_udp_port()
+    log_dir = tmp_path / "logs"
+    with UdpLink.listen(("127.0.0.1", port)) as link, \
+            stub("--udp", f"127.0.0.1:{port}", "--log", str(log_dir), "--duration", "0.5") as proc:
+        _, err = proc.communicate(timeout=30)
+        if not flight_logs_available():
+            assert proc.returncode == 2 and "flight_logs" in err and len(err.strip().splitlines()) == 1
+        else:
+            assert proc.returncode == 0, err
+            assert list(Path(log_dir).rglob("*.mcap"))
+        del link
