@@ -204,9 +204,10 @@ def open_link(args: argparse.Namespace) -> UdpLink:
 def run_metadata(args: argparse.Namespace, config: StubConfig) -> tuple[dict[str, Any], dict[str, bytes]]:
     ph = config.physics
     meta = {
-        "role": "stub", "version": __version__, "argv": " ".join(sys.argv[1:]),
-        "scenario": ph.scenario, "seed": str(config.seed), "lockstep": str(config.lockstep_period_s),
-        "friction_per_s": json.dumps(list(ph.friction)), "noise_variance": str(ph.noise_variance),
+        "version": __version__, "argv": " ".join(sys.argv[1:]),
+        "scenario": ph.scenario, "seed": config.seed, "lockstep_period_s": config.lockstep_period_s,
+        "friction_per_s": list(ph.friction), "noise_variance": ph.noise_variance,
+        "omega_max_rad_s": list(ph.params.omega_max_rad_s),
     }
     config_json = {"params": ph.params.to_dict(), "scenario": ph.scenario,
                    "friction_per_s": list(ph.friction), "noise_variance": ph.noise_variance,

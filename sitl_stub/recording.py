@@ -19,6 +19,7 @@ import numpy as np
 from nmpc_offboard.errors import ConfigFileError
 
 GROUND_TRUTH_TOPIC = "/sim/ground_truth"
+SIM_POSE_TOPIC = "/sim/pose"  # foxglove.PoseInFrame of the true pose, ENU world / FLU body
 
 
 class Recorder(Protocol):

@@ -20,12 +20,20 @@ from typing import Any
 import numpy as np
 
 from nmpc_offboard.codec import DecodedMessage, MavlinkCodec, mavlink2
+from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx
+from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.setpoints import SetpointScales
 from sitl_stub import commands
 from sitl_stub.autopilot import Autopilot, Mode
 from sitl_stub.config import StubConfig
 from sitl_stub.physics import Physics
-from sitl_stub.recording import GROUND_TRUTH_TOPIC, NullRecorder, Recorder, ground_truth_payload
+from sitl_stub.recording import (
+    GROUND_TRUTH_TOPIC,
+    SIM_POSE_TOPIC,
+    NullRecorder,
+    Recorder,
+    ground_truth_payload,
+)
 from sitl_stub.telemetry import Snapshot, Telemetry
 
 US_PER_S = 1_000_000
@@ -178,7 +186,14 @@ class Vehicle:
     def _write_ground_truth(self, snap: Snapshot) -> None:
         payload = ground_truth_payload(snap.t_us * 1000, snap.x, snap.omega_rad_s, snap.mode.name,
                                        snap.armed, snap.landed, self.physics.disturbance.as_list())
-        self.recorder.write_json(GROUND_TRUTH_TOPIC, payload, self._log_clock_ns())
+        t_ns = self._log_clock_ns()
+        self.recorder.write_json(GROUND_TRUTH_TOPIC, payload, t_ns)
+        write_pose = getattr(self.recorder, "write_pose", None)
+        if write_pose is not None:  # Foxglove's 3-D panel picks up the true pose
+            x = snap.x
+            q = quaternion_wxyz_from_rotation(rotation_from_euler_zyx(x[PHI], x[THETA], x[PSI]))
+            write_pose(SIM_POSE_TOPIC, [float(x[X]), float(x[Y]), float(x[Z])], [float(v) for v in q],
+                       "world", t_ns)
 
     # ---- convenience for tests and reports ---------------------------------------------------------
     @property

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -83,8 +84,10 @@ def lockstep_flight(gcs: UdpClient, z_target_m: float, steps: int) -> list[float
 def test_lockstep_process_arms_enters_offboard_and_holds_altitude_then_stops_on_sigterm(tmp_path):
     port = free_udp_port()
     ready = tmp_path / "ready"
+    logs = tmp_path / "logs"
+    extra = ["--log", str(logs)] if flight_logs_available() else []
     with UdpLink.listen(("127.0.0.1", port)) as link, \
-            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--ready-file", str(ready)) as proc:
+            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--ready-file", str(ready), *extra) as proc:
         gcs = UdpClient(link)
         hb = gcs.wait_for("HEARTBEAT", 20.0)
         assert hb.type == mavlink2.MAV_TYPE_QUADROTOR
@@ -101,6 +104,14 @@ def test_lockstep_process_arms_enters_offboard_and_holds_altitude_then_stops_on_
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=10)
         assert proc.returncode == 0 and "stopped at t = 5.400 s" in err
+    if extra:  # the log was closed cleanly (indexed summary present) and runs on sim time
+        from mcap.reader import make_reader
+        [path] = list(logs.rglob("*.mcap"))
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None
+            times = [m.log_time for _, ch, m in reader.iter_messages() if ch.topic == "/sim/ground_truth"]
+        assert max(times) == 5_400_000_000
 
 
 def test_realtime_process_streams_at_rate_and_stops_after_its_duration():
@@ -165,5 +176,10 @@ def test_log_option_writes_a_flight_log_or_says_why_not(tmp_path):
             assert proc.returncode == 2 and "flight_logs" in err and len(err.strip().splitlines()) == 1
         else:
             assert proc.returncode == 0, err
-            assert list(Path(log_dir).rglob("*.mcap"))
+            [path] = list(Path(log_dir).rglob("*.mcap"))
+            from mcap.reader import make_reader
+            with open(path, "rb") as f:
+                topics = Counter(ch.topic for _, ch, _ in make_reader(f).iter_messages())
+            assert topics["/sim/ground_truth"] >= 20 and topics["/mavlink/tx"] >= 100
+            assert topics["/mavlink/tx/ODOMETRY"] >= 20
         del link
