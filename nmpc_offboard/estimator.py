@@ -315,6 +315,10 @@ class Estimator:
             missing = [g for g in self._required() if g not in self._pending]
             return Health(False, f"not initialised: waiting for {', '.join(missing) or 'data'}")
         cfg = self._config
+        # Divergence is the more specific diagnosis: rejected measurements also age the group.
+        for kind, n in self._consecutive.items():
+            if n >= cfg.max_consecutive_rejections:
+                return Health(False, f"diverging: {n} {kind} measurements rejected in a row")
         for group in self._required():
             last = self._last_fused.get(group, self._anchor_s)
             if last is None:
@@ -324,9 +328,6 @@ class Estimator:
         problem = self._covariance_problem()
         if problem:
             return Health(False, problem)
-        for kind, n in self._consecutive.items():
-            if n >= cfg.max_consecutive_rejections:
-                return Health(False, f"diverging: {n} {kind} measurements rejected in a row")
         if self._mean_nis > cfg.max_mean_nis:
             return Health(False, f"innovations inconsistent: mean NIS/dof {self._mean_nis:.1f} "
                                  f"> {cfg.max_mean_nis}")
