@@ -30,6 +30,7 @@ from nmpc_offboard.codec import (
     PX4_MAIN_POSCTL,
     PX4_SUB_AUTO_LAND,
     PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_TAKEOFF,
 )
 from nmpc_offboard.model import PSI, X, Y, Z
 from nmpc_offboard.params import VehicleParams
@@ -42,6 +43,8 @@ STREAM_WINDOW_US = 1_000_000
 STREAM_MIN_COUNT = 3
 STREAM_MAX_AGE_US = 500_000
 IDLE_FRACTION_OF_HOVER = 0.3
+DEFAULT_TAKEOFF_ALTITUDE_M = 2.5
+TAKEOFF_DONE_M = 0.1
 FORCE_DISARM_MAGIC = 21196
 
 SEVERITY_CRITICAL = 2
@@ -56,6 +59,7 @@ class Mode(Enum):
     POSCTL = (PX4_MAIN_POSCTL, 0)
     HOLD = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
     LAND = (PX4_MAIN_AUTO, PX4_SUB_AUTO_LAND)
+    TAKEOFF = (PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF)
     OFFBOARD = (PX4_MAIN_OFFBOARD, 0)
 
     @classmethod
@@ -128,12 +132,17 @@ class Autopilot:
         self._note(SEVERITY_INFO, "Disarmed")
         return Result.ACCEPTED
 
-    def set_mode(self, mode: Mode, t_us: int, x: np.ndarray) -> Result:
+    def set_mode(self, mode: Mode, t_us: int, x: np.ndarray,
+                 takeoff_altitude_m: float = DEFAULT_TAKEOFF_ALTITUDE_M) -> Result:
         if mode is Mode.OFFBOARD and not self.stream_alive(t_us):
+            return Result.TEMPORARILY_REJECTED
+        if mode is Mode.TAKEOFF and not self.armed:
             return Result.TEMPORARILY_REJECTED
         if mode is not self.mode:
             self._set_target(x)
             self._note(SEVERITY_INFO, f"Mode {mode.name}")
+        if mode is Mode.TAKEOFF:
+            self._target_enu[2] = max(float(x[Z]), takeoff_altitude_m)
         self.mode = mode
         self.failsafe = False
         return Result.ACCEPTED
@@ -167,6 +176,11 @@ class Autopilot:
         idle = np.full(4, IDLE_FRACTION_OF_HOVER * self.params.hover_omega_rad_s)
         if self.mode is Mode.OFFBOARD:
             return self._offboard_output(x, omega_rad_s, idle)
+        if self.mode is Mode.TAKEOFF:
+            if abs(x[Z] - self._target_enu[2]) < TAKEOFF_DONE_M:
+                self.mode = Mode.HOLD
+                self._note(SEVERITY_INFO, "Takeoff complete")
+            return allocate(hold_control(x, self._target_enu, self._target_yaw, self.params), self.params)
         if landed:
             return idle
         climb = -self.config.land_speed_m_s if self.mode is Mode.LAND else None

@@ -129,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     timing.add_argument("--speed", type=float, metavar="FACTOR", default=1.0,
                         help="real-time mode: sim time runs FACTOR times the wall clock (default 1)")
     timing.add_argument("--duration", type=float, metavar="S", default=None,
-                        help="stop after S seconds of sim time")
+                        help="stop after S seconds of sim time (in lockstep sim time only advances "
+                        "with setpoints)")
     timing.add_argument("--log", metavar="DIR", default=None,
                         help="write an MCAP flight log (every frame, ground truth) into DIR")
     return p
@@ -253,6 +254,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             recorder = open_recorder(args.log, *run_metadata(args, config))
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
+        ph = config.physics
+        if (any(ph.wind_enu_m_s) or ph.gust_sigma_m_s > 0) and not any(ph.friction):
+            print(f"{PROG}: warning: wind acts through the friction K_a, which is zero here; use "
+                  "--scenario resistant or --friction", file=sys.stderr)
         lockstep = config.lockstep_period_s is not None
         clock_ns = None if lockstep else time.time_ns
         vehicle = Vehicle(config, recorder=recorder, log_clock_ns=clock_ns)

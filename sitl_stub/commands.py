@@ -12,8 +12,8 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from nmpc_offboard.codec import DecodedMessage, mavlink2, parse_setpoint, px4_mode_parts
-from sitl_stub.autopilot import FORCE_DISARM_MAGIC, Mode, Result
-from sitl_stub.telemetry import NAMES_BY_ID, STREAMED
+from sitl_stub.autopilot import DEFAULT_TAKEOFF_ALTITUDE_M, FORCE_DISARM_MAGIC, Mode, Result
+from sitl_stub.telemetry import HOME_ALT_MM, NAMES_BY_ID, STREAMED
 
 if TYPE_CHECKING:
     from sitl_stub.vehicle import Vehicle
@@ -85,6 +85,13 @@ def _land(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
     return v.autopilot.set_mode(Mode.LAND, v.t_us, v.physics.x), [v.heartbeat()]
 
 
+def _takeoff(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
+    """MAV_CMD_NAV_TAKEOFF: param7 is the altitude AMSL (PX4); without one, 2.5 m above ground."""
+    rel = p[6] - HOME_ALT_MM / 1000.0 if math.isfinite(p[6]) else math.nan
+    altitude = rel if 0.5 <= rel <= 100.0 else DEFAULT_TAKEOFF_ALTITUDE_M
+    return v.autopilot.set_mode(Mode.TAKEOFF, v.t_us, v.physics.x, altitude), [v.heartbeat()]
+
+
 def _set_message_interval(v: Vehicle, p: Params) -> tuple[Result, list[Any]]:
     name = NAMES_BY_ID.get(int(p[0])) if math.isfinite(p[0]) else None
     if name not in STREAMED or not math.isfinite(p[1]):
@@ -117,6 +124,7 @@ COMMANDS: dict[int, CommandHandler] = {
     mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: _arm_disarm,
     mavlink2.MAV_CMD_DO_SET_MODE: _set_mode,
     mavlink2.MAV_CMD_NAV_LAND: _land,
+    mavlink2.MAV_CMD_NAV_TAKEOFF: _takeoff,
     mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL: _set_message_interval,
     mavlink2.MAV_CMD_GET_MESSAGE_INTERVAL: _get_message_interval,
     mavlink2.MAV_CMD_REQUEST_MESSAGE: _request_message,

@@ -163,9 +163,9 @@ class Telemetry:
         base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_STABILIZE_ENABLED
         if snap.armed:
             base |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
-        if snap.mode in (Mode.OFFBOARD, Mode.HOLD, Mode.LAND):
+        if snap.mode in (Mode.OFFBOARD, Mode.HOLD, Mode.LAND, Mode.TAKEOFF):
             base |= mavlink2.MAV_MODE_FLAG_GUIDED_ENABLED
-        if snap.mode in (Mode.HOLD, Mode.LAND):
+        if snap.mode in (Mode.HOLD, Mode.LAND, Mode.TAKEOFF):
             base |= mavlink2.MAV_MODE_FLAG_AUTO_ENABLED
         if snap.failsafe:
             status = mavlink2.MAV_STATE_CRITICAL
@@ -222,6 +222,8 @@ class Telemetry:
             state = mavlink2.MAV_LANDED_STATE_ON_GROUND
         elif snap.mode is Mode.LAND:
             state = mavlink2.MAV_LANDED_STATE_LANDING
+        elif snap.mode is Mode.TAKEOFF:
+            state = mavlink2.MAV_LANDED_STATE_TAKEOFF
         else:
             state = mavlink2.MAV_LANDED_STATE_IN_AIR
         return mavlink2.MAVLink_extended_sys_state_message(mavlink2.MAV_VTOL_STATE_UNDEFINED, state)

@@ -273,3 +273,44 @@ def test_attitude_target_that_uses_the_attitude_is_rejected():
     msg = mavlink2.MAVLink_set_attitude_target_message(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.5)
     c.send(msg)
     assert c.vehicle.stats()["setpoints_rejected"] == 1
+
+
+def test_takeoff_climbs_to_the_requested_altitude_then_holds():
+    c = client()
+    assert c.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 488.0 + 1.5) == REJECTED  # disarmed
+    assert c.arm() == ACCEPTED
+    assert c.command(mavlink2.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 488.0 + 1.5) == ACCEPTED
+    assert c.latest["EXTENDED_SYS_STATE"].landed_state in (mavlink2.MAV_LANDED_STATE_ON_GROUND,
+                                                           mavlink2.MAV_LANDED_STATE_TAKEOFF)
+    c.advance(4.0)
+    assert c.is_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)
+    assert -c.z_ned == pytest.approx(1.5, abs=0.15)
+
+
+def test_random_messages_never_crash_the_vehicle_or_corrupt_its_state():
+    """Fuzz: setpoints and commands with arbitrary (also non-finite) field values."""
+    rng = np.random.default_rng(11)
+    c = airborne()
+    specials = [math.nan, math.inf, -math.inf, 1e30, -1e30, 0.0, 1.0, -1.0]
+
+    def value() -> float:
+        return float(rng.choice(specials)) if rng.random() < 0.4 else float(rng.normal(0, 100))
+
+    commands = [400, 176, 21, 22, 511, 510, 512, 520, 31000]
+    for _ in range(150):
+        kind = rng.integers(4)
+        if kind == 0:
+            c.send(mavlink2.MAVLink_set_attitude_target_message(
+                0, 1, 1, int(rng.integers(256)), [value() for _ in range(4)], value(), value(), value(),
+                value()))
+        elif kind == 1:
+            c.send(mavlink2.MAVLink_set_actuator_control_target_message(
+                0, int(rng.integers(3)), 1, 1, [value() for _ in range(8)]))
+        elif kind == 2:
+            c.send(mavlink2.MAVLink_hil_actuator_controls_message(0, [value() for _ in range(16)], 0, 0))
+        else:
+            cmd = int(rng.choice(commands))
+            c.send(c.codec.command_long(1, 1, cmd, [value() for _ in range(7)]))
+    assert np.all(np.isfinite(c.vehicle.physics.x))
+    assert np.all(np.isfinite(c.vehicle.physics.omega_rad_s))
+    assert c.vehicle.stats()["setpoints_rejected"] > 0

@@ -18,7 +18,7 @@ from nmpc_offboard.codec import mavlink2, px4_custom_mode, rates_setpoint_msg
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.setpoints import RatesThrust, SetpointScales
 from nmpc_offboard.transport import UdpLink
-from sitl_stub.cli import build_parser
+from sitl_stub.cli import build_parser, main
 from tests.conftest import REPO_ROOT, child_env, free_udp_port
 from tests.sitl_helpers import UdpClient
 
@@ -59,11 +59,16 @@ def test_help_documents_every_option():
                                   ["--signing-key", "/nonexistent/key"], ["--params", "/nonexistent.toml"],
                                   ["--udp", "127.0.0.1:1", "--udp-listen", "127.0.0.1:2"],
                                   ["--physics-rate", "100"], ["--no-such-option"]])
-def test_bad_arguments_give_one_line_and_exit_2(args):
-    out = run_cli(*args)
-    assert out.returncode == 2
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sitl-stub: error:"), out.stderr
+def test_bad_arguments_give_one_line_and_exit_2(args, capsys):
+    assert main(args) == 2  # in-process: the same main() the console script runs
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("sitl-stub: error:"), err
+
+
+def test_a_bad_argument_in_a_real_process_exits_2_with_one_line():
+    out = run_cli("--disturb", "x")
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
 
 
 def lockstep_flight(gcs: UdpClient, z_target_m: float, steps: int) -> list[float]:
