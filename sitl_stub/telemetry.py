@@ -41,12 +41,14 @@ US_PER_S = 1_000_000
 SENSOR_MESSAGES = ("ATTITUDE", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY", "HIGHRES_IMU")
 ONE_HZ = ("HEARTBEAT", "SYS_STATUS", "EXTENDED_SYS_STATE", "SYSTEM_TIME")
 FAST = (*SENSOR_MESSAGES, "ACTUATOR_OUTPUT_STATUS")
-STREAMED = (*ONE_HZ, *FAST)
+FIVE_HZ = ("GLOBAL_POSITION_INT", "GPS_RAW_INT")  # for ground stations that want a map position
+STREAMED = (*ONE_HZ, *FAST, *FIVE_HZ)
 MESSAGE_IDS = {name: getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in
                (*STREAMED, "AUTOPILOT_VERSION", "HOME_POSITION")}
 NAMES_BY_ID = {v: k for k, v in MESSAGE_IDS.items()}
 
 HOME_LAT_E7, HOME_LON_E7, HOME_ALT_MM = 473977420, 85455940, 488_000  # PX4 SITL's default home
+EARTH_RADIUS_M = 6_371_000.0
 MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
 _SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
@@ -79,7 +81,8 @@ class StreamSchedule:
 
     def __init__(self, rate_hz: float):
         fast_us = max(1, round(US_PER_S / rate_hz))
-        self.default_us = {name: US_PER_S for name in ONE_HZ} | {name: fast_us for name in FAST}
+        self.default_us = ({name: US_PER_S for name in ONE_HZ} | {name: fast_us for name in FAST}
+                           | {name: US_PER_S // 5 for name in FIVE_HZ})
         self.interval_us: dict[str, int | None] = dict(self.default_us)
         self._next_us: dict[str, int] = dict.fromkeys(STREAMED, 0)
 
@@ -235,6 +238,24 @@ class Telemetry:
         act = [float(v) for v in snap.omega_rad_s] + [0.0] * 28
         return mavlink2.MAVLink_actuator_output_status_message(snap.t_us, 0b1111, act)
 
+    def _global_position_int(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        lat, lon, alt_mm = _geodetic(t.position_ned_m)
+        v = t.velocity_ned_m_s
+        yaw_cdeg = round(math.degrees(t.euler_ned_rad[2]) * 100) % 36000
+        return mavlink2.MAVLink_global_position_int_message(
+            _ms(snap.t_us), lat, lon, alt_mm, round(-t.position_ned_m[2] * 1000),
+            *(round(float(c) * 100) for c in v), yaw_cdeg)
+
+    def _gps_raw_int(self, snap: Snapshot) -> Any:
+        t, _ = self._measure(snap)
+        lat, lon, alt_mm = _geodetic(t.position_ned_m)
+        v = t.velocity_ned_m_s
+        cog = round(math.degrees(math.atan2(v[1], v[0])) * 100) % 36000
+        return mavlink2.MAVLink_gps_raw_int_message(
+            snap.t_us, mavlink2.GPS_FIX_TYPE_3D_FIX, lat, lon, alt_mm, 80, 120,
+            round(math.hypot(v[0], v[1]) * 100), cog, 12)
+
     def _autopilot_version(self, snap: Snapshot) -> Any:
         caps = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
@@ -249,6 +270,14 @@ class Telemetry:
 
 def _ms(t_us: int) -> int:
     return (int(t_us) // 1000) & 0xFFFFFFFF
+
+
+def _geodetic(position_ned_m: np.ndarray) -> tuple[int, int, int]:
+    """(lat·1e7, lon·1e7, alt mm AMSL) of a local NED position, flat earth around home."""
+    lat0 = math.radians(HOME_LAT_E7 * 1e-7)
+    lat = HOME_LAT_E7 + round(math.degrees(position_ned_m[0] / EARTH_RADIUS_M) * 1e7)
+    lon = HOME_LON_E7 + round(math.degrees(position_ned_m[1] / (EARTH_RADIUS_M * math.cos(lat0))) * 1e7)
+    return lat, lon, HOME_ALT_MM - round(position_ned_m[2] * 1000)
 
 
 def _noise(rng: np.random.Generator, sigma: float) -> np.ndarray:

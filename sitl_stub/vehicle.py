@@ -142,8 +142,15 @@ class Vehicle:
         return out
 
     def beacon(self) -> list[bytes]:
-        """A HEARTBEAT now (a lockstep vehicle waiting for setpoints still announces itself)."""
-        return [*self.start(), self._send(self.heartbeat())]
+        """A HEARTBEAT and EXTENDED_SYS_STATE now: a lockstep vehicle waiting for setpoints still
+        announces itself. Before the first step (t = 0) the state messages of t = 0 are repeated
+        too, for a client that started listening late."""
+        out = self.start()
+        snap = self.snapshot()
+        names = ["HEARTBEAT", "EXTENDED_SYS_STATE"]
+        if snap.t_us == 0:
+            names += ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"]
+        return out + [self._send(self.telemetry.build(name, snap)) for name in names]
 
     # ---- outgoing ------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:

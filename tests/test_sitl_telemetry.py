@@ -200,3 +200,13 @@ def test_forged_far_future_packet_does_not_lock_out_the_genuine_client():
     assert v.receive(forged) == []
     assert v.receive(genuine) and v.t_us == 200_000
     assert c.arm() == mavlink2.MAV_RESULT_ACCEPTED
+
+
+def test_global_position_is_home_plus_the_local_offset():
+    v = Vehicle(StubConfig(physics=PhysicsConfig(initial_position_enu_m=(100.0, 50.0, 10.0))))
+    c = Client(v)
+    g = c.latest["GLOBAL_POSITION_INT"]
+    assert g.relative_alt == 10_000 and g.alt == 488_000 + 10_000 and g.hdg == 9000  # facing east
+    assert (g.lat - 473977420) * 1e-7 == pytest.approx(math.degrees(50.0 / 6_371_000.0), rel=1e-3)
+    assert g.lon > 85455940 and c.latest["GPS_RAW_INT"].fix_type == mavlink2.GPS_FIX_TYPE_3D_FIX
+    assert counts(c.advance(1.0))["GLOBAL_POSITION_INT"] == 5
