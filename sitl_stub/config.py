@@ -172,6 +172,10 @@ class StubConfig:
             _finite_positive("lockstep_period_s", self.lockstep_period_s)
             if self.lockstep_period_s > 10.0:
                 raise ParamsError("lockstep_period_s", self.lockstep_period_s, "at most 10 s")
+            dt_us = self.physics.physics_dt_us
+            if round(self.lockstep_period_s * 1e6) % dt_us != 0:
+                raise ParamsError("lockstep_period_s", self.lockstep_period_s,
+                                  f"a whole number of physics steps ({dt_us} µs each)")
 
 
 def _finite_non_negative(name: str, value: float) -> None:

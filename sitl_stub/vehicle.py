@@ -111,7 +111,7 @@ class Vehicle:
             self.recorder.write_mavlink("rx", bytes(datagram), self._log_clock_ns(), None, None)
         for m in msgs:
             if self._recording:
-                self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.to_dict(), m.name)
+                self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.msg.to_dict(), m.name)
             out += self._dispatch(m)
         return out
 

@@ -58,7 +58,8 @@ def test_help_documents_every_option():
                                   ["--motor-fault", "1:7:0.5"], ["--speed", "0"], ["--rate", "-1"],
                                   ["--signing-key", "/nonexistent/key"], ["--params", "/nonexistent.toml"],
                                   ["--udp", "127.0.0.1:1", "--udp-listen", "127.0.0.1:2"],
-                                  ["--physics-rate", "100"], ["--no-such-option"]])
+                                  ["--physics-rate", "100"], ["--no-such-option"],
+                                  ["--lockstep", "--lockstep-period", "0.015"], ["--sysid", "0"]])
 def test_bad_arguments_give_one_line_and_exit_2(args, capsys):
     assert main(args) == 2  # in-process: the same main() the console script runs
     err = capsys.readouterr().err
