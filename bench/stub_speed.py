@@ -1,0 +1,51 @@
+"""How fast the stub simulates: wall time per lockstep step and the real-time factor.
+
+Run from the repository root: ``PYTHONPATH=. python bench/stub_speed.py [--steps N] [--log DIR]``.
+It drives an in-process vehicle (no sockets) through arming, OFFBOARD and an altitude hold in rates mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from nmpc_offboard.codec import MavlinkCodec, mavlink2, rates_setpoint_msg
+from nmpc_offboard.setpoints import RatesThrust
+from sitl_stub.config import StubConfig
+from sitl_stub.recording import NullRecorder, open_recorder
+from sitl_stub.vehicle import Vehicle
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--period", type=float, default=0.1)
+    ap.add_argument("--log", default=None)
+    args = ap.parse_args()
+    rec = NullRecorder() if args.log is None else open_recorder(args.log, {"bench": "stub_speed"}, {})
+    v = Vehicle(StubConfig(lockstep_period_s=args.period), recorder=rec)
+    codec = MavlinkCodec(255, 190)
+    v.start()
+    v.receive(codec.encode(codec.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])))
+    hover = v.config.physics.params.hover_thrust_n
+    z = vz = 0.0
+    t0 = time.perf_counter()
+    for k in range(args.steps):
+        sp = RatesThrust(np.zeros(3), hover * (1 + 0.6 * (1.0 - z) - 0.6 * vz))
+        for f in v.receive(codec.encode(rates_setpoint_msg(sp, v.scales))):
+            for m in codec.decode(f):
+                if m.name == "LOCAL_POSITION_NED":
+                    z, vz = -m.msg.z, -m.msg.vz
+        if k == 5:
+            v.receive(codec.encode(codec.command_long(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, [1, 6, 0])))
+    wall = time.perf_counter() - t0
+    rec.close()
+    sim = args.steps * args.period
+    print(f"{args.steps} lockstep steps of {args.period} s: {wall:.2f} s wall for {sim:.1f} s sim "
+          f"-> {1e3 * wall / args.steps:.2f} ms per step, {sim / wall:.1f}x real time; z = {z:.3f} m")
+
+
+if __name__ == "__main__":
+    main()
