@@ -159,11 +159,15 @@ class Autopilot:
         self.setpoint = checked
         self._last_setpoint_us = t_us
         self._stream_us.append(t_us)
+        self._trim_stream(t_us)
         return True
 
-    def stream_alive(self, t_us: int) -> bool:
+    def _trim_stream(self, t_us: int) -> None:
         while self._stream_us and self._stream_us[0] <= t_us - STREAM_WINDOW_US:
             self._stream_us.popleft()
+
+    def stream_alive(self, t_us: int) -> bool:
+        self._trim_stream(t_us)
         return (len(self._stream_us) >= STREAM_MIN_COUNT and self._last_setpoint_us is not None
                 and t_us - self._last_setpoint_us <= STREAM_MAX_AGE_US)
 
