@@ -18,7 +18,7 @@ from nmpc_offboard.codec import mavlink2, px4_custom_mode, rates_setpoint_msg
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.setpoints import RatesThrust, SetpointScales
 from nmpc_offboard.transport import UdpLink
-from sitl_stub.cli import build_parser, main
+from sitl_stub.cli import build_parser, config_from_args, main
 from tests.conftest import REPO_ROOT, child_env, free_udp_port
 from tests.sitl_helpers import UdpClient
 
@@ -189,3 +189,52 @@ def test_log_option_writes_a_flight_log_or_says_why_not(tmp_path):
             assert topics["/sim/ground_truth"] >= 20 and topics["/mavlink/tx"] >= 100
             assert topics["/mavlink/tx/ODOMETRY"] >= 20
         del link
+
+
+def test_options_reach_the_configuration(tmp_path):
+    params = tmp_path / "p.toml"
+    params.write_text("mass_kg = 0.8\nomega_max_rad_s = 500.0\n")
+    args = build_parser().parse_args([
+        "--params", str(params), "--scenario", "resistant", "--disturb", "8:dz:0.5",
+        "--disturb", "9.5:psi:-0.2", "--motor-fault", "3:2:0.5", "--wind", "1,2,3", "--gust", "0.5",
+        "--seed", "4", "--lockstep", "--lockstep-period", "0.05", "--rate", "100", "--latency", "0.02",
+        "--pos-noise", "0.01", "--offboard-timeout", "0.5", "--motor-lag", "0.02"])
+    cfg = config_from_args(args)
+    ph = cfg.physics
+    assert ph.params.mass_kg == 0.8 and ph.params.omega_max_rad_s == (500.0,) * 4
+    assert ph.friction == (2.91, 2.91, 4.36) and ph.noise_variance == 0.0
+    assert [(i.time_s, i.state, i.magnitude) for i in ph.impulses] == [(8.0, "dz", 0.5), (9.5, "psi", -0.2)]
+    assert [(f.time_s, f.rotor, f.fraction) for f in ph.motor_faults] == [(3.0, 2, 0.5)]
+    assert ph.wind_enu_m_s == (1.0, 2.0, 3.0) and ph.gust_sigma_m_s == 0.5
+    assert ph.motor_time_constant_s == 0.02
+    assert cfg.seed == 4 and cfg.lockstep_period_s == 0.05
+    assert cfg.sensors.telemetry_rate_hz == 100 and cfg.sensors.latency_s == 0.02
+    assert cfg.sensors.position_noise_m == 0.01 and cfg.autopilot.offboard_timeout_s == 0.5
+    assert config_from_args(build_parser().parse_args(["--scenario", "noisy"])).physics.noise_variance == 0.05
+
+
+def lockstep_process_telemetry(seed: int, steps: int = 15) -> list[tuple]:
+    port = free_udp_port()
+    with UdpLink.listen(("127.0.0.1", port)) as link, \
+            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--scenario", "noisy", "--seed", str(seed),
+                 "--pos-noise", "0.05", "--att-noise", "0.01"):
+        gcs = UdpClient(link)
+        gcs.wait_for("HEARTBEAT", 20.0)
+        gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1]))
+        gcs.wait_for("COMMAND_ACK", 5.0)
+        out = []
+        for k in range(steps):
+            gcs.send(rates_setpoint_msg(RatesThrust(np.zeros(3), P.hover_thrust_n * 1.2), SCALES))
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline:
+                msgs = gcs.pump(0.05)
+                out += [(m.name, m.msg.get_payload()) for m in msgs
+                        if m.name in ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")]
+                if any(m.name == "SYSTEM_TIME" and m.msg.time_boot_ms == 100 * (k + 1) for m in msgs):
+                    break
+        return out
+
+
+def test_two_lockstep_processes_with_the_same_seed_send_identical_telemetry():
+    a, b = lockstep_process_telemetry(3), lockstep_process_telemetry(3)
+    assert len(a) == 15 * 5 * 3 and a == b
