@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,32 @@ GROUND_EPS_M = 1e-9
 
 
 @dataclass(frozen=True)
+class _Coefficients:
+    """The derived values of :class:`VehicleParams` that (19) and (3) read, computed once.
+
+    ``VehicleParams`` derives them in properties on every access (so they can never go stale);
+    the integrator reads them ~40 times per step, so it hands the model this frozen snapshot
+    instead (same attribute names; rebuilt whenever the true parameters change, e.g. a fault).
+    """
+
+    a1: float
+    a2: float
+    a3: float
+    a4: float
+    a5: float
+    b1: float
+    b2: float
+    b3: float
+    mass_kg: float
+    gravity_m_s2: float
+    mixer: np.ndarray
+
+    @classmethod
+    def of(cls, p: VehicleParams) -> _Coefficients:
+        return cls(p.a1, p.a2, p.a3, p.a4, p.a5, p.b1, p.b2, p.b3, p.mass_kg, p.gravity_m_s2, p.mixer)
+
+
+@dataclass(frozen=True)
 class Disturbance:
     """The uncertainty acting right now: process noise ω (rad/s²) and air velocity (ENU m/s)."""
 
@@ -64,6 +91,7 @@ class Physics:
         self.t_us = 0
         self.x = hover_state(config.initial_position_enu_m, config.initial_yaw_rad)
         self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
+        self._coef = _Coefficients.of(self.params)
         self.omega_rad_s = np.zeros(4)
         self.omega_cmd_rad_s = np.zeros(4)
         self._friction = np.asarray(config.friction, dtype=float)
@@ -104,14 +132,15 @@ class Physics:
         self._update_rotors(dt_s)
         self._update_noise()
         self._update_gust(dt_s)
-        u = virtual_inputs(self.omega_rad_s, self.params)
+        coef: Any = self._coef  # duck-types VehicleParams for the model (see _Coefficients)
+        u = virtual_inputs(self.omega_rad_s, coef)
         if self._resting(u):
             self._rest()
         else:
             wind = self._wind + self._gust
 
             def f(x: np.ndarray, uu: np.ndarray) -> np.ndarray:
-                return continuous_dynamics(x, uu, self.params, self._friction, self._noise, wind)
+                return continuous_dynamics(x, uu, coef, self._friction, self._noise, wind)
 
             self.x = rk4_step(f, self.x, u, dt_s)
             self.on_ground = False
@@ -139,6 +168,7 @@ class Physics:
             fault = self._pending_faults.pop(0)
             self.params = self.params.with_fault(fault.rotor, fault.fraction)
             self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
+            self._coef = _Coefficients.of(self.params)
             self.omega_cmd_rad_s = _clip(self.omega_cmd_rad_s, self._omega_lo, self._omega_hi)
             self.events.append(f"motor {fault.rotor} fault: {fault.fraction:.0%} of max speed")
 
