@@ -28,9 +28,10 @@ import numpy as np
 from nmpc_offboard.codec import mavlink2, px4_custom_mode
 from nmpc_offboard.frames import (
     NedTelemetry,
+    euler_zyx_from_rotation,
     flu_to_frd,
-    rotation_from_euler_zyx,
     rotation_from_quaternion_wxyz,
+    rotation_ned_frd_to_enu_flu,
     state_to_ned,
 )
 from nmpc_offboard.model import PHI, PSI, THETA, Z
@@ -76,6 +77,17 @@ class Snapshot:
     gravity_m_s2: float = 9.81
 
 
+@dataclass(frozen=True)
+class _Sample:
+    """One instant's measurement (noise applied) in the wire's frames."""
+
+    t_us: int
+    ned: NedTelemetry
+    R_ned_frd: np.ndarray
+    euler_ned_rad: tuple[float, float, float]
+    specific_force_frd_m_s2: np.ndarray  # uses the measured attitude
+
+
 class StreamSchedule:
     """Per-message intervals on the sim clock; ``due(t)`` says what to send at time t."""
 
@@ -114,7 +126,7 @@ class Telemetry:
         self._rng = rng
         self._epoch_us = int(unix_epoch_s * US_PER_S)
         self._delayed: deque[tuple[int, Any]] = deque()
-        self._sample: tuple[int, NedTelemetry, np.ndarray] | None = None
+        self._sample: _Sample | None = None
 
     def collect(self, t_us: int, snapshot: Callable[[], Snapshot]) -> list[Any]:
         """Messages to send now: the streams due at ``t_us`` and released delayed ones.
@@ -140,10 +152,10 @@ class Telemetry:
         return getattr(self, "_" + name.lower())(snap)
 
     # ---- measurement with noise ----------------------------------------------------------------
-    def _measure(self, snap: Snapshot) -> tuple[NedTelemetry, np.ndarray]:
-        """(noisy NED telemetry, noisy specific force FRD), one sample per instant."""
-        if self._sample is not None and self._sample[0] == snap.t_us:
-            return self._sample[1], self._sample[2]
+    def _measure(self, snap: Snapshot) -> _Sample:
+        """The noisy measurement of one instant, computed once and shared by its messages."""
+        if self._sample is not None and self._sample.t_us == snap.t_us:
+            return self._sample
         c, rng = self.config, self._rng
         x = np.array(snap.x, dtype=float)
         if c.attitude_noise_rad > 0.0:
@@ -155,11 +167,12 @@ class Telemetry:
             q_wxyz=t.q_wxyz,
             body_rates_frd_rad_s=t.body_rates_frd_rad_s + _noise(rng, c.rate_noise_rad_s),
         )
-        R = rotation_from_euler_zyx(snap.x[PHI], snap.x[THETA], snap.x[PSI])  # world ENU ← FLU
+        R_ned_frd = rotation_from_quaternion_wxyz(t.q_wxyz)
+        R_enu_flu = rotation_ned_frd_to_enu_flu(R_ned_frd)
         f_enu = np.asarray(snap.accel_enu_m_s2) + np.array([0.0, 0.0, snap.gravity_m_s2])  # a − g
-        f_frd = flu_to_frd(R.T @ f_enu)
-        self._sample = (snap.t_us, t, f_frd)
-        return t, f_frd
+        self._sample = _Sample(snap.t_us, t, R_ned_frd, euler_zyx_from_rotation(R_ned_frd),
+                               flu_to_frd(R_enu_flu.T @ f_enu))
+        return self._sample
 
     # ---- builders ------------------------------------------------------------------------------
     def _heartbeat(self, snap: Snapshot) -> Any:
@@ -179,25 +192,27 @@ class Telemetry:
             px4_custom_mode(*snap.mode.value), status, 3)
 
     def _attitude(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
-        roll, pitch, yaw = t.euler_ned_rad
+        m = self._measure(snap)
+        t = m.ned
+        roll, pitch, yaw = m.euler_ned_rad
         p, q, r = (float(v) for v in t.body_rates_frd_rad_s)
         return mavlink2.MAVLink_attitude_message(_ms(snap.t_us), roll, pitch, yaw, p, q, r)
 
     def _attitude_quaternion(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
+        t = self._measure(snap).ned
         p, q, r = (float(v) for v in t.body_rates_frd_rad_s)
         return mavlink2.MAVLink_attitude_quaternion_message(
             _ms(snap.t_us), *(float(v) for v in t.q_wxyz), p, q, r, [0.0, 0.0, 0.0, 0.0])
 
     def _local_position_ned(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
+        t = self._measure(snap).ned
         return mavlink2.MAVLink_local_position_ned_message(
             _ms(snap.t_us), *(float(v) for v in t.position_ned_m), *(float(v) for v in t.velocity_ned_m_s))
 
     def _odometry(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
-        v_frd = rotation_from_quaternion_wxyz(t.q_wxyz).T @ t.velocity_ned_m_s
+        m = self._measure(snap)
+        t = m.ned
+        v_frd = m.R_ned_frd.T @ t.velocity_ned_m_s
         nan21 = [math.nan] * 21
         return mavlink2.MAVLink_odometry_message(
             snap.t_us, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD,
@@ -206,9 +221,9 @@ class Telemetry:
             0, mavlink2.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
     def _highres_imu(self, snap: Snapshot) -> Any:
-        t, f_frd = self._measure(snap)
-        R_ned_frd = rotation_from_quaternion_wxyz(t.q_wxyz)
-        mag = R_ned_frd.T @ MAG_NED_GAUSS
+        m = self._measure(snap)
+        t, f_frd = m.ned, m.specific_force_frd_m_s2
+        mag = m.R_ned_frd.T @ MAG_NED_GAUSS
         alt_m = float(snap.x[Z]) + HOME_ALT_MM / 1000.0
         pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
         return mavlink2.MAVLink_highres_imu_message(
@@ -239,16 +254,17 @@ class Telemetry:
         return mavlink2.MAVLink_actuator_output_status_message(snap.t_us, 0b1111, act)
 
     def _global_position_int(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
+        m = self._measure(snap)
+        t = m.ned
         lat, lon, alt_mm = _geodetic(t.position_ned_m)
         v = t.velocity_ned_m_s
-        yaw_cdeg = round(math.degrees(t.euler_ned_rad[2]) * 100) % 36000
+        yaw_cdeg = round(math.degrees(m.euler_ned_rad[2]) * 100) % 36000
         return mavlink2.MAVLink_global_position_int_message(
             _ms(snap.t_us), lat, lon, alt_mm, round(-t.position_ned_m[2] * 1000),
             *(round(float(c) * 100) for c in v), yaw_cdeg)
 
     def _gps_raw_int(self, snap: Snapshot) -> Any:
-        t, _ = self._measure(snap)
+        t = self._measure(snap).ned
         lat, lon, alt_mm = _geodetic(t.position_ned_m)
         v = t.velocity_ned_m_s
         cog = round(math.degrees(math.atan2(v[1], v[0])) * 100) % 36000
