@@ -277,6 +277,9 @@ class MavlinkCodec:
 
     def _decode_frame(self, frame: bytes) -> DecodedMessage | bool | None:
         """The message of one complete frame; None if dropped (counted); False if not a frame."""
+        if frame[0] == MAGIC_V2 and frame[2] & ~IFLAG_SIGNED:  # unknown incompat flag: must drop
+            self.stats.bad_crc += 1
+            return False
         try:
             msg = self._rx.decode(bytearray(frame))
         except mavlink2.MAVError:

@@ -72,6 +72,13 @@ def test_a_fake_frame_start_inside_garbage_does_not_swallow_the_next_frame():
     assert [m.frame for m in rx.decode(data)] == [good]
 
 
+def test_unknown_incompat_flags_are_dropped():
+    tx, rx = MavlinkCodec(1, 1), MavlinkCodec(255, 190)
+    frame = bytearray(tx.encode(heartbeat()))
+    frame[2] = 0x02
+    assert rx.decode(bytes(frame)) == [] and rx.stats.bad_crc == 1
+
+
 def test_random_bytes_never_raise():
     rng = np.random.default_rng(3)
     rx = MavlinkCodec(255, 190, signing_key=KEY)
