@@ -36,7 +36,7 @@ def test_rk4_at_500hz_agrees_with_a_tight_adaptive_reference():
                     method="DOP853", rtol=1e-11, atol=1e-12)
     assert ref.success
     err = np.abs(ph.x - ref.y[:, -1])
-    assert np.max(err) < 1e-6, dict(zip(STATE_NAMES, err, strict=True))
+    assert np.max(err) < 1e-8, dict(zip(STATE_NAMES, err, strict=True))
     assert np.max(np.abs(ph.x - x0)) > 0.1  # the test really moved the vehicle
 
 
