@@ -1,0 +1,195 @@
+"""What an offboard flight records: counters and tracking statistics, and the MCAP channels.
+
+:class:`FlightRecord` accumulates one entry per control step (estimate, reference, command,
+solve time) and the link counters, and turns them into the summary object (the fields of
+``simulate --json``, measured against the estimate: the controller does not know the truth).
+:class:`TickRecorder` writes the estimate, reference, prediction and solver statistics and the
+raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from nmpc_offboard.control import ControlResult
+from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx, wrap_to_pi
+from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.params import VehicleParams
+from nmpc_offboard.telemetry import Estimate
+
+# Topics of flight_logs.topics (DESIGN.md §7).
+ESTIMATOR_STATE = "/estimator/state"
+ESTIMATOR_POSE = "/estimator/pose"
+NMPC_REFERENCE = "/nmpc/reference"
+NMPC_PREDICTION = "/nmpc/prediction"
+NMPC_PREDICTED_PATH = "/nmpc/predicted_path"
+NMPC_SOLVER_STATS = "/nmpc/solver_stats"
+FRAME_WORLD = "world"
+
+_BOUND_TOL_RAD_S = 1e-6
+
+
+def _stats_ms(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p90": None, "p99": None, "max": None}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "p99": float(np.percentile(a, 99)), "max": float(np.max(a))}
+
+
+class FlightRecord:
+    """Per-step tracking data and link counters of one flight."""
+
+    def __init__(self, params: VehicleParams):
+        self.params = params
+        self.times_s: list[float] = []
+        self.errors: list[np.ndarray] = []  # [ex, ey, ez, eψ] estimate − reference
+        self.solve_ms: list[float] = []
+        self.steps = 0
+        self.overruns = 0
+        self.fallbacks = 0
+        self.hover_steps = 0
+        self.estimator_alarms = 0
+        self.rotor_bound_violations = 0
+        self.state_bound_violations = 0
+        self.frames_rx = 0
+        self.frames_tx = 0
+        self.ignored_messages = 0
+        self.send_errors = 0
+        self.last_send_error = ""
+        self.last_error_m = math.nan
+        self.last_solve_ms = math.nan
+
+    def add_step(self, t_s: float, estimate: Estimate, ref_now: np.ndarray, result: ControlResult,
+                 step_ms: float, overrun: bool) -> None:
+        x = estimate.x
+        err = np.array([x[X] - ref_now[0], x[Y] - ref_now[1], x[Z] - ref_now[2],
+                        wrap_to_pi(float(x[PSI] - ref_now[3]))])
+        self.times_s.append(t_s)
+        self.errors.append(err)
+        self.solve_ms.append(step_ms)
+        self.steps += 1
+        self.overruns += int(overrun)
+        self.fallbacks += int(result.status.is_fallback)
+        omega = np.asarray(result.omega_rad_s, dtype=float)
+        p = self.params
+        if not (np.all(np.isfinite(omega)) and np.all(omega >= p.omega_min - _BOUND_TOL_RAD_S)
+                and np.all(omega <= p.omega_max + _BOUND_TOL_RAD_S)):
+            self.rotor_bound_violations += 1
+        if abs(x[PHI]) > math.pi / 2 or abs(x[THETA]) > math.pi / 2:
+            self.state_bound_violations += 1
+        self.last_error_m = float(np.linalg.norm(err[:3]))
+        self.last_solve_ms = step_ms
+
+    def summary(self, controller: str) -> dict[str, Any]:
+        """The ``simulate --json`` fields (tracking measured on the estimate) plus link counters."""
+        e = np.asarray(self.errors, dtype=float).reshape(-1, 4)
+        axes = ("x", "y", "z", "psi")
+        if len(e):
+            rmse = {a: float(np.sqrt(np.mean(e[:, i] ** 2))) for i, a in enumerate(axes)}
+            max_abs = {a: float(np.max(np.abs(e[:, i]))) for i, a in enumerate(axes)}
+            rmse_pos = float(np.sqrt(np.mean(np.sum(e[:, :3] ** 2, axis=1))))
+        else:
+            rmse = dict.fromkeys(axes)
+            max_abs = dict.fromkeys(axes)
+            rmse_pos = None
+        return {
+            "controller": controller,
+            "tracking_source": "estimate",
+            "steps": self.steps,
+            "rmse": rmse,
+            "rmse_pos": rmse_pos,
+            "max_abs_error": max_abs,
+            "rotor_bound_violations": self.rotor_bound_violations,
+            "state_bound_violations": self.state_bound_violations,
+            "fallbacks": self.fallbacks,
+            "solve_ms": _stats_ms(self.solve_ms),
+            "overruns": self.overruns,
+            "overrun_fraction": self.overruns / self.steps if self.steps else 0.0,
+            "hover_steps": self.hover_steps,
+            "estimator_alarms": self.estimator_alarms,
+            "frames_rx": self.frames_rx,
+            "frames_tx": self.frames_tx,
+            "ignored_messages": self.ignored_messages,
+            "send_errors": self.send_errors,
+        }
+
+
+def _stamp(log_ns: int) -> dict[str, int]:
+    return {"sec": int(log_ns // 1_000_000_000), "nsec": int(log_ns % 1_000_000_000)}
+
+
+def _finite_list(values: Any) -> list:
+    """Nested lists of floats with NaN/inf as None (JSON has no NaN, DESIGN.md §7)."""
+    a = np.asarray(values, dtype=float)
+    if a.ndim == 0:
+        v = float(a)
+        return v if math.isfinite(v) else None  # type: ignore[return-value]
+    return [_finite_list(row) for row in a]
+
+
+def _pose_quaternion(x: np.ndarray) -> list[float]:
+    q = quaternion_wxyz_from_rotation(rotation_from_euler_zyx(x[PHI], x[THETA], x[PSI]))
+    return [float(v) for v in q]
+
+
+class TickRecorder:
+    """Writes the loop's exchanges and numerics to a ``flight_logs`` recorder."""
+
+    def __init__(self, recorder: Any):
+        self.recorder = recorder
+        self.errors = 0
+
+    def _guard(self, fn: Any, *args: Any, **kwargs: Any) -> None:
+        try:
+            fn(*args, **kwargs)
+        except Exception:  # the log must never stop the control loop
+            self.errors += 1
+
+    def rx(self, data: bytes, messages: list[Any], log_ns: int) -> None:
+        if len(messages) == 1:
+            m = messages[0]
+            self._guard(self.recorder.write_mavlink, "rx", data, log_ns, m.to_dict(), m.name)
+            return
+        self._guard(self.recorder.write_mavlink, "rx", data, log_ns, None, None)
+        for m in messages:
+            self._guard(self.recorder.write_json, f"/mavlink/rx/{m.name}", m.to_dict(), log_ns)
+
+    def tx(self, frame: bytes, msg: Any, log_ns: int) -> None:
+        decoded = msg.to_dict() if hasattr(msg, "to_dict") else None
+        name = msg.get_type() if hasattr(msg, "get_type") else None
+        if decoded is not None:
+            decoded.pop("mavpackettype", None)
+        self._guard(self.recorder.write_mavlink, "tx", frame, log_ns, decoded, name)
+
+    def log(self, level: str, message: str, log_ns: int) -> None:
+        self._guard(self.recorder.write_log, level, message, "nmpc_offboard", log_ns)
+
+    def step(self, log_ns: int, estimate: Estimate, ref: np.ndarray, result: ControlResult,
+             dt_s: float, command: Any) -> None:
+        stamp = _stamp(log_ns)
+        x = estimate.x
+        p_diag = estimate.p_diag if estimate.p_diag is not None else np.full(len(x), np.nan)
+        w = self.recorder.write_json
+        self._guard(w, ESTIMATOR_STATE, {"stamp": stamp, "x": _finite_list(x),
+                                         "P_diag": _finite_list(p_diag)}, log_ns)
+        self._guard(self.recorder.write_pose, ESTIMATOR_POSE, [float(x[X]), float(x[Y]), float(x[Z])],
+                    _pose_quaternion(x), FRAME_WORLD, log_ns)
+        self._guard(w, NMPC_REFERENCE, {"stamp": stamp, "ref": _finite_list(ref)}, log_ns)
+        pred = result.predicted_states
+        if pred is not None:
+            plan = result.info.get("omega_plan_rad_s") if isinstance(result.info, dict) else None
+            omega_plan = plan if plan is not None else [list(map(float, result.omega_rad_s))]
+            self._guard(w, NMPC_PREDICTION, {"stamp": stamp, "dt_s": dt_s, "x": _finite_list(pred),
+                                             "omega_rad_s": _finite_list(omega_plan)}, log_ns)
+            positions = [[float(s[X]), float(s[Y]), float(s[Z])] for s in pred]
+            quats = [_pose_quaternion(s) for s in pred]
+            self._guard(self.recorder.write_poses, NMPC_PREDICTED_PATH, positions, quats, FRAME_WORLD,
+                        log_ns)
+        self._guard(w, NMPC_SOLVER_STATS, {"stamp": stamp, "status": result.status.value,
+                                           "solve_ms": float(result.solve_ms),
+                                           "iterations": int(result.iterations),
+                                           "command": command.kind}, log_ns)

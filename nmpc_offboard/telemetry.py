@@ -1,0 +1,137 @@
+"""Telemetry as the offboard loop sees it: measurements in SI units and the estimator interface.
+
+Decoded MAVLink messages (objects with ``get_type()`` and fields as attributes; no pymavlink
+import here) become :class:`AttitudeSample` / :class:`PositionSample` in MAVLink's frames with
+the vehicle's timestamps. The loop talks to any estimator through :class:`StateEstimator`;
+:class:`TelemetryEstimator` is the simplest one (the latest telemetry converted to the state
+(5a) through :mod:`nmpc_offboard.frames`), used when no filter is wanted and by the tests.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from nmpc_offboard.frames import NedTelemetry, state_from_ned
+from nmpc_offboard.model import NX, PSI
+
+# Messages the estimators use, and the rates the loop asks for (MAV_CMD_SET_MESSAGE_INTERVAL).
+MSG_ID = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "ODOMETRY": 331,
+          "EXTENDED_SYS_STATE": 245, "HIGHRES_IMU": 105, "ATTITUDE": 30}
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """Attitude (NED ← FRD) and body rates (FRD) at vehicle time ``t_s``."""
+
+    t_s: float
+    q_wxyz: np.ndarray
+    body_rates_frd_rad_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class PositionSample:
+    """Position and velocity (NED) at vehicle time ``t_s``."""
+
+    t_s: float
+    position_ned_m: np.ndarray
+    velocity_ned_m_s: np.ndarray
+
+
+def _finite(values: list[float]) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def sample_from_message(msg: Any) -> AttitudeSample | PositionSample | None:
+    """The measurement a message carries, or None (other message, or non-finite values)."""
+    kind = msg.get_type()
+    if kind == "ATTITUDE_QUATERNION":
+        q = [float(msg.q1), float(msg.q2), float(msg.q3), float(msg.q4)]
+        rates = [float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed)]
+        if not _finite(q + rates) or sum(v * v for v in q) < 1e-6:
+            return None
+        return AttitudeSample(msg.time_boot_ms * 1e-3, np.array(q), np.array(rates))
+    if kind == "LOCAL_POSITION_NED":
+        pos = [float(msg.x), float(msg.y), float(msg.z)]
+        vel = [float(msg.vx), float(msg.vy), float(msg.vz)]
+        if not _finite(pos + vel):
+            return None
+        return PositionSample(msg.time_boot_ms * 1e-3, np.array(pos), np.array(vel))
+    return None
+
+
+def vehicle_time_s(msg: Any) -> float | None:
+    """The vehicle's timestamp of a message, seconds since boot (None if it has none)."""
+    if hasattr(msg, "time_boot_ms"):
+        return float(msg.time_boot_ms) * 1e-3
+    if hasattr(msg, "time_usec"):
+        return float(msg.time_usec) * 1e-6
+    return None
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The state estimate (5a) at time ``t_s``, its covariance diagonal and whether it is usable."""
+
+    t_s: float
+    x: np.ndarray
+    p_diag: np.ndarray | None
+    healthy: bool
+    reason: str = ""
+
+
+class StateEstimator(Protocol):
+    """What the offboard loop needs from an estimator."""
+
+    def on_message(self, msg: Any) -> None:
+        """Fuse a decoded message from the vehicle (ignore what is not telemetry)."""
+
+    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
+        """The rotor speeds commanded from vehicle time ``t_s`` on (process model input)."""
+
+    def estimate(self, t_s: float) -> Estimate | None:
+        """The estimate at vehicle time ``t_s``, or None before the first usable telemetry."""
+
+
+class TelemetryEstimator:
+    """No filter: the latest attitude and position telemetry, converted to the state (5a).
+
+    Unhealthy when either stream is older than ``stale_after_s`` of vehicle time.
+    """
+
+    def __init__(self, stale_after_s: float = 0.5):
+        self.stale_after_s = stale_after_s
+        self._attitude: AttitudeSample | None = None
+        self._position: PositionSample | None = None
+        self._yaw_rad = 0.0
+        self.rejected = 0
+
+    def on_message(self, msg: Any) -> None:
+        sample = sample_from_message(msg)
+        if sample is None:
+            if msg.get_type() in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+                self.rejected += 1
+            return
+        if isinstance(sample, AttitudeSample):
+            if self._attitude is None or sample.t_s >= self._attitude.t_s:
+                self._attitude = sample
+        elif self._position is None or sample.t_s >= self._position.t_s:
+            self._position = sample
+
+    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
+        del t_s, omega_rad_s  # no process model
+
+    def estimate(self, t_s: float) -> Estimate | None:
+        att, pos = self._attitude, self._position
+        if att is None or pos is None:
+            return None
+        x = state_from_ned(NedTelemetry(pos.position_ned_m, pos.velocity_ned_m_s, att.q_wxyz,
+                                        att.body_rates_frd_rad_s), yaw_reference_rad=self._yaw_rad)
+        self._yaw_rad = float(x[PSI])
+        age_s = t_s - min(att.t_s, pos.t_s)
+        healthy = bool(np.all(np.isfinite(x))) and age_s <= self.stale_after_s
+        reason = "" if healthy else f"telemetry {age_s:.2f} s old"
+        return Estimate(t_s, x, np.zeros(NX), healthy, reason)
