@@ -75,15 +75,13 @@ from nmpc_offboard.vehicle import (
 
 
 class Link(Protocol):
-    """Datagrams to and from the vehicle (the transport)."""
-
-    description: str
+    """Datagrams to and from the vehicle (:mod:`nmpc_offboard.transport`)."""
 
     def recv(self, timeout_s: float) -> bytes | None:
         """One datagram, or None when ``timeout_s`` passed without one."""
 
-    def send(self, data: bytes) -> None:
-        """Send one datagram (to the vehicle's address, once known)."""
+    def send(self, data: bytes) -> object:
+        """Send one datagram (to the vehicle's address, once known); False if it was not sent."""
 
 
 class Wire(Protocol):
@@ -176,8 +174,8 @@ class OffboardConfig:
         return self.ts_s if self.rate_hz is None else 1.0 / self.rate_hz
 
 
-# The telemetry a lockstep tick waits for (the vehicle's clock must have passed the next tick).
-LOCKSTEP_MARKERS = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED")
+# The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
+LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
 
 
 class OffboardLoop:
@@ -185,8 +183,10 @@ class OffboardLoop:
 
     def __init__(self, config: OffboardConfig, link: Link, wire: Wire, estimator: StateEstimator,
                  controller: Controller, reference: Any, params: VehicleParams, recorder: Any,
-                 clock: Clock, on_status: Callable[[str], None] | None = None):
+                 clock: Clock, on_status: Callable[[str], None] | None = None,
+                 address: str = "the link"):
         self.config = config
+        self.address = address
         self.link = link
         self.wire = wire
         self.estimator = estimator
@@ -319,11 +319,11 @@ class OffboardLoop:
             if left <= 0:
                 who = "" if self.config.target_system is None else f" (system {self.config.target_system})"
                 raise LinkError(
-                    f"no HEARTBEAT from a vehicle{who} on {self.link.description} within "
+                    f"no HEARTBEAT from a vehicle{who} on {self.address} within "
                     f"{self.config.heartbeat_timeout_s:g} s; is it running and sending to this address?")
             self._receive(min(left, 0.2))
         self._last_rx_host_s = self.clock.monotonic_s()
-        self.log.log("info", f"vehicle system {self.target_system} heard on {self.link.description}, "
+        self.log.log("info", f"vehicle system {self.target_system} heard on {self.address}, "
                      f"mode {self.vehicle.mode_name}", self._log_ns())
 
     def _wait_tick(self) -> bool:
@@ -376,7 +376,7 @@ class OffboardLoop:
 
     def _link_lost_message(self) -> str:
         silent = self.clock.monotonic_s() - self._last_rx_host_s
-        return (f"link lost: nothing from system {self.target_system} on {self.link.description} "
+        return (f"link lost: nothing from system {self.target_system} on {self.address} "
                 f"for {silent:.1f} s (timeout {self.config.telemetry_timeout_s:g} s); stopped "
                 f"commanding, the vehicle's offboard-loss failsafe takes over")
 
@@ -396,7 +396,7 @@ class OffboardLoop:
                                         round(t * 1000.0))
         self._send(frame, msg)
         self._last_command = command
-        self.estimator.set_input(t, command.omega_rad_s)
+        self.estimator.set_input(t, self._input_for_estimator(command))
         self._send_due_commands()
         self._status()
 
@@ -521,10 +521,11 @@ class OffboardLoop:
 
     def _send(self, frame: bytes, msg: Any) -> None:
         try:
-            self.link.send(frame)
+            sent = self.link.send(frame)
         except OSError as exc:  # a refused datagram (peer gone) shows up as silence: keep going
+            sent, self.record.last_send_error = False, str(exc)
+        if sent is False:
             self.record.send_errors += 1
-            self.record.last_send_error = str(exc)
             return
         self.record.frames_tx += 1
         self.log.tx(frame, msg, self._log_ns())
@@ -552,6 +553,17 @@ class OffboardLoop:
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _input_for_estimator(self, command: VehicleCommand) -> np.ndarray:
+        """The rotor speeds the process model should apply from now on.
+
+        On the ground (disarmed or reported landed) the ground carries whatever the rotors do not:
+        the EKF's model has no ground contact, so less than hover thrust there is fed as hover.
+        """
+        on_ground = not self.vehicle.armed or bool(self.vehicle.landed)
+        if on_ground and command.thrust_n < self.params.hover_thrust_n:
+            return np.full(4, self.params.hover_omega_rad_s)
+        return command.omega_rad_s
 
     def _shifted_command(self, mode: OutputMode) -> VehicleCommand:
         """After an overrun: the previous plan's input for this tick (held when it has none)."""

@@ -15,8 +15,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from nmpc_offboard.frames import NedTelemetry, state_from_ned
-from nmpc_offboard.model import NX, PSI
+from nmpc_offboard.frames import NedTelemetry, attitude_from_ned, ned_to_enu, state_from_ned
+from nmpc_offboard.model import NX, PSI, virtual_inputs
+from nmpc_offboard.params import VehicleParams
 
 # Messages the estimators use, and the rates the loop asks for (MAV_CMD_SET_MESSAGE_INTERVAL).
 MSG_ID = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "ODOMETRY": 331,
@@ -135,3 +136,65 @@ class TelemetryEstimator:
         healthy = bool(np.all(np.isfinite(x))) and age_s <= self.stale_after_s
         reason = "" if healthy else f"telemetry {age_s:.2f} s old"
         return Estimate(t_s, x, np.zeros(NX), healthy, reason)
+
+
+class EkfEstimator:
+    """:class:`StateEstimator` over the EKF of :mod:`nmpc_offboard.estimator`.
+
+    Telemetry is converted to the paper's frames here (through :mod:`nmpc_offboard.frames`):
+    ATTITUDE_QUATERNION gives (φ, θ, ψ) and the Euler rates, LOCAL_POSITION_NED the position and
+    velocity in ENU. Yaw is unwrapped against the estimate (erratum 9). With the paper's reduced
+    set (20) the same messages feed ``update_reduced``-equivalent updates through the filter's own
+    measurement-set switch.
+    """
+
+    def __init__(self, ekf: Any, params: VehicleParams):
+        self.ekf = ekf
+        self.params = params
+        self.rejected = 0
+        self._yaw_rad = 0.0
+
+    def on_message(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind not in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+            return
+        sample = sample_from_message(msg)
+        if sample is None:
+            self.rejected += 1
+            return
+        if isinstance(sample, AttitudeSample):
+            try:
+                angles, rates = attitude_from_ned(sample.q_wxyz, sample.body_rates_frd_rad_s,
+                                                  self._yaw_reference())
+            except ValueError:  # gimbal lock or an unusable quaternion
+                self.rejected += 1
+                return
+            self.ekf.update_attitude(sample.t_s, angles, rates)
+            return
+        self.ekf.update_position(sample.t_s, ned_to_enu(sample.position_ned_m))
+        self.ekf.update_velocity(sample.t_s, ned_to_enu(sample.velocity_ned_m_s))
+
+    def _yaw_reference(self) -> float:
+        x = self.ekf.state
+        if np.isfinite(x[PSI]):
+            self._yaw_rad = float(x[PSI])
+        return self._yaw_rad
+
+    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
+        u = virtual_inputs(np.asarray(omega_rad_s, dtype=float), self.params)
+        if np.all(np.isfinite(u)):
+            self.ekf.set_input(u, t_s)
+
+    def estimate(self, t_s: float) -> Estimate | None:
+        if not self.ekf.initialised:
+            return None
+        e = self.ekf.predict_to(t_s)
+        x = np.asarray(e.state, dtype=float)
+        return Estimate(t_s, x, np.asarray(e.covariance_diagonal, dtype=float), bool(e.health.healthy),
+                        e.health.reason)
+
+    @property
+    def counters(self) -> dict[str, int]:
+        out = dict(self.ekf.counters)
+        out["bridge.rejected"] = self.rejected
+        return out

@@ -178,6 +178,8 @@ class FakeVehicle:
             if self.lockstep and self.t_s <= self.silent_after_s:
                 self._advance(self.period_s)
                 self._telemetry()
+                self._emit(FakeMsg("SYSTEM_TIME", self.sysid, 1, time_boot_ms=round(self.t_s * 1000),
+                                   time_unix_usec=0))  # the end-of-step marker (sitl_stub.clock)
         elif kind == "COMMAND_LONG" and not self.ignore_commands:
             self._command(msg)
 

@@ -36,7 +36,8 @@ def make_loop(vehicle_kw=None, config_kw=None, controller_kw=None, extra=None, e
     statuses: list[str] = []
     loop = OffboardLoop(config, FakeLink(vehicle, clock, extra), FakeWire(),
                         estimator or TelemetryEstimator(), controller, HoldReference(), PARAMS,
-                        recorder, clock, on_status=statuses.append)
+                        recorder, clock, on_status=statuses.append,
+                        address=FakeLink.description)
     return loop, vehicle, controller, recorder, statuses
 
 

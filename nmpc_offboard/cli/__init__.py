@@ -28,6 +28,8 @@ PROG = "nmpc-offboard"
 SUBCOMMANDS: dict[str, str] = {
     "bounds": "bounds",
     "simulate": "simulate",
+    "fly": "fly",
+    "demo": "demo",
 }
 DEFAULT_SUBCOMMAND = "fly"
 

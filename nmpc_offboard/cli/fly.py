@@ -1,0 +1,278 @@
+"""``nmpc-offboard [fly] --udp HOST:PORT``: the offboard bridge (telemetry → EKF → NMPC → setpoints).
+
+The default subcommand. Builds the pieces (link, codec, estimator, NMPC, reference, recorder)
+and hands them to :class:`~nmpc_offboard.offboard.OffboardLoop`; SIGINT/SIGTERM ask the loop
+to hand back (AUTO.LOITER or AUTO.LAND) and the log is closed. Exit codes: 0 when the flight
+ended as planned (mission complete or stopped by a signal, control handed back), 1 when it
+ended by a failure (link lost, handshake refused, vehicle took control back, no telemetry), 2 for
+usage and connection errors (one line on stderr).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from typing import Any
+
+from nmpc_offboard.cli import UsageError, add_params_option
+from nmpc_offboard.output import OUTPUT_MODES
+
+ESTIMATORS = ("ekf", "telemetry")
+EXIT_FAILED = 1
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fly", help="the offboard bridge: fly a MAVLink vehicle with the NMPC "
+                       "(default command)",
+                       description="Connect to a MAVLink vehicle (PX4-like, or the bundled "
+                       "sitl-stub), run the EKF and the NMPC, and stream setpoints.")
+    add_fly_arguments(p)
+
+
+def add_fly_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``fly`` (the demo reuses them for the controller it runs)."""
+    link = p.add_argument_group("link")
+    where = link.add_mutually_exclusive_group()
+    where.add_argument("--udp", metavar="HOST:PORT", default=None,
+                       help="listen here for the vehicle, like a ground station (PX4 SITL sends to "
+                       "127.0.0.1:14550)")
+    where.add_argument("--tcp", metavar="HOST:PORT", default=None, help="connect over TCP")
+    where.add_argument("--serial", metavar="DEV", default=None, help="serial device, with --baud")
+    link.add_argument("--baud", metavar="N", type=int, default=57600, help="serial baud rate")
+    link.add_argument("--signing-key", metavar="FILE", default=None,
+                      help="MAVLink 2 signing key (32 raw bytes or 64 hex digits)")
+    link.add_argument("--target-system", metavar="N", type=int, default=None,
+                      help="the vehicle's system id; traffic from other systems is ignored "
+                      "(default: the first vehicle heard)")
+    link.add_argument("--heartbeat-timeout", metavar="S", type=float, default=10.0,
+                      help="give up when no vehicle HEARTBEAT arrives within S s (default 10)")
+    link.add_argument("--link-timeout", metavar="S", type=float, default=1.0,
+                      help="no telemetry for S s = link lost: stop commanding (default 1)")
+    mission = p.add_argument_group("mission")
+    src = mission.add_mutually_exclusive_group()
+    src.add_argument("--reference", metavar="FILE.csv", default=None,
+                     help="reference CSV with header t,x,y,z,psi (s, m ENU z up, rad)")
+    src.add_argument("--trajectory", metavar="NAME", default=None,
+                     help="built-in reference (default: paper); see `simulate --help`")
+    mission.add_argument("--duration", metavar="S", type=float, default=None,
+                         help="fly S s of mission, then hand back (default: the end of the reference)")
+    mission.add_argument("--arm", action="store_true",
+                         help="switch the vehicle to OFFBOARD and arm it (otherwise wait for a GCS "
+                         "or pilot to do it)")
+    mission.add_argument("--handback", choices=("loiter", "land"), default="loiter",
+                         help="mode requested when the mission ends or on SIGINT/SIGTERM")
+    ctl = p.add_argument_group("control")
+    ctl.add_argument("--output", choices=OUTPUT_MODES, default="rotors",
+                     help="setpoints: rotors (HIL_ACTUATOR_CONTROLS), thrust-torque "
+                     "(SET_ACTUATOR_CONTROL_TARGET) or rates (SET_ATTITUDE_TARGET; also PX4/ArduPilot)")
+    ctl.add_argument("--rate", metavar="HZ", type=float, default=None,
+                     help="control rate (default 1/Ts)")
+    ctl.add_argument("--lockstep", action="store_true",
+                     help="the vehicle advances one period per setpoint (sitl-stub --lockstep)")
+    ctl.add_argument("--horizon", metavar="N", type=int, default=10, help="H_p (default 10)")
+    ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
+    ctl.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
+                     help="NMPC limit on |roll| and |pitch| in rad")
+    ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
+                     help="ekf (default) or telemetry (the latest telemetry, no filter)")
+    ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
+                     help="EKF measurement set: full telemetry, or the paper's (20)")
+    add_params_option(p)
+    out = p.add_argument_group("output")
+    out.add_argument("--log", metavar="DIR", default=None, help="record an MCAP flight log into DIR")
+    out.add_argument("--quiet", action="store_true", help="no live status line")
+    out.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = fly(args)
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+    elif not args.quiet:
+        print_summary(summary, sys.stdout)
+    if not summary["ok"]:
+        print(f"nmpc-offboard: error: {summary['message']}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def _check(args: argparse.Namespace) -> None:
+    def positive(option: str, value: float | None) -> None:
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise UsageError(f"{option} {value}: expected a number > 0")
+
+    positive("--duration", args.duration)
+    positive("--rate", args.rate)
+    positive("--ts", args.ts)
+    positive("--heartbeat-timeout", args.heartbeat_timeout)
+    positive("--link-timeout", args.link_timeout)
+    if args.horizon < 1:
+        raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
+    if args.target_system is not None and not 1 <= args.target_system <= 255:
+        raise UsageError(f"--target-system {args.target_system}: expected 1..255")
+    if args.max_tilt is not None and not (math.isfinite(args.max_tilt) and 0 < args.max_tilt <= math.pi / 2):
+        raise UsageError(f"--max-tilt {args.max_tilt}: expected radians in (0, π/2]")
+    if args.tcp is not None:
+        raise UsageError("--tcp is not supported yet (the transport has UDP only); use --udp HOST:PORT")
+    if args.serial is not None:
+        raise UsageError("--serial is not supported yet (the transport has UDP only); use --udp "
+                         "HOST:PORT, e.g. through mavlink-router")
+
+
+def load_reference(args: argparse.Namespace) -> Any:
+    from nmpc_offboard.reference import load_reference_csv, paper_mission, reference_from_name
+
+    if args.reference is not None:
+        return load_reference_csv(args.reference)
+    if args.trajectory is not None:
+        return reference_from_name(args.trajectory)
+    return paper_mission()
+
+
+def build_controller(args: argparse.Namespace, params: Any) -> Any:
+    from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+
+    return Nmpc(NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt), params)
+
+
+def build_estimator(args: argparse.Namespace, params: Any) -> Any:
+    from nmpc_offboard.telemetry import EkfEstimator, TelemetryEstimator
+
+    if args.estimator == "telemetry":
+        return TelemetryEstimator()
+    from nmpc_offboard.estimator import Estimator
+    from nmpc_offboard.estimator_config import EstimatorConfig
+
+    return EkfEstimator(Estimator(params, EstimatorConfig(measurements=args.measurements)), params)
+
+
+def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
+    from nmpc_offboard.offboard import OffboardConfig
+    from nmpc_offboard.output import OutputMode
+
+    duration = args.duration if args.duration is not None else float(reference.duration_s)
+    return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
+                          rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
+                          target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
+                          telemetry_timeout_s=args.link_timeout, handback=args.handback)
+
+
+class SystemClock:
+    def monotonic_s(self) -> float:
+        return time.monotonic()
+
+    def wall_ns(self) -> int:
+        return time.time_ns()
+
+
+def status_printer(quiet: bool) -> Callable[[str], None] | None:
+    """One live line on stderr (rewritten in place on a terminal, a line every 5 s otherwise)."""
+    if quiet:
+        return None
+    tty = sys.stderr.isatty()
+    last = [-math.inf]
+
+    def show(text: str) -> None:
+        if tty:
+            sys.stderr.write("\r" + text[:160].ljust(100))
+            sys.stderr.flush()
+        elif time.monotonic() - last[0] >= 5.0:
+            last[0] = time.monotonic()
+            print(text, file=sys.stderr, flush=True)
+
+    return show
+
+
+@contextmanager
+def stop_on_signals(request_stop: Callable[[], None]):
+    """SIGINT/SIGTERM → ``request_stop()`` (the loop hands back); restores the handlers after."""
+    previous = {}
+
+    def handler(signum: int, frame: Any) -> None:
+        request_stop()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, handler)
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def open_recorder(log_dir: str | None, args: argparse.Namespace, params: Any) -> Any:
+    from flight_logs import FlightLogWriter, NullRecorder
+
+    if log_dir is None:
+        return NullRecorder()
+    config = {k: v for k, v in vars(args).items() if isinstance(v, (str, int, float, bool, type(None)))}
+    metadata = {"command": "fly", "output": args.output, "lockstep": args.lockstep,
+                "omega_max_rad_s": list(params.omega_max_rad_s), "config": config}
+    attachments = {"params.json": json.dumps(params.to_dict()).encode()}
+    return FlightLogWriter.create(log_dir, role="controller", metadata=metadata, attachments=attachments)
+
+
+def fly(args: argparse.Namespace, link: Any = None, address: str | None = None) -> dict:
+    """Build everything and fly; the summary dict. ``link`` may be given (the demo binds it)."""
+    from nmpc_offboard.codec import MavlinkCodec, load_signing_key
+    from nmpc_offboard.errors import LinkError
+    from nmpc_offboard.offboard import OffboardLoop
+    from nmpc_offboard.params import load_params
+    from nmpc_offboard.transport import UdpLink, parse_address
+    from nmpc_offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
+
+    _check(args)
+    if link is None and args.udp is None:
+        raise UsageError("where is the vehicle? give --udp HOST:PORT (e.g. --udp 127.0.0.1:14550)")
+    params = load_params(args.params)
+    reference = load_reference(args)
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    config = offboard_config(args, reference)
+    controller = build_controller(args, params)
+    estimator = build_estimator(args, params)
+    if link is None:
+        bind = parse_address(args.udp)
+        link = UdpLink.listen(bind)
+        address = f"udp {bind[0]}:{bind[1]}"
+    codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID, signing_key=key)
+    recorder = open_recorder(args.log, args, params)
+    try:
+        loop = OffboardLoop(config, link, OffboardWire(codec, params), estimator, controller, reference,
+                            params, recorder, SystemClock(), on_status=status_printer(args.quiet),
+                            address=address or "the link")
+        with stop_on_signals(loop.request_stop):
+            try:
+                summary = loop.run()
+            except LinkError:
+                raise
+        if not args.quiet and sys.stderr.isatty():
+            sys.stderr.write("\n")
+        summary["codec"] = codec.stats.as_dict()
+        summary["log"] = str(getattr(recorder, "path", None) or "") or None
+        summary["reference"] = getattr(reference, "name", None)
+        return summary
+    finally:
+        recorder.close()
+        link.close()
+
+
+def print_summary(s: dict, stream: Any) -> None:
+    def f(v: Any, unit: str = "") -> str:
+        return "n/a" if v is None else f"{v:.4g}{unit}"
+
+    rmse, ms = s["rmse"], s["solve_ms"]
+    print(f"{s['controller']} over MAVLink ({s['output']}, {'lockstep' if s['lockstep'] else 'real time'}): "
+          f"{s['exit_reason']}, {s['steps']} steps, {f(s['sim_s'], ' s')} flown in {f(s['wall_s'], ' s')}",
+          file=stream)
+    print("  RMSE vs estimate " + "  ".join(f"{a}={f(rmse[a])}" for a in ("x", "y", "z", "psi"))
+          + f"  pos={f(s['rmse_pos'], ' m')}", file=stream)
+    print(f"  overruns {s['overruns']}, fallbacks {s['fallbacks']}, hover steps {s['hover_steps']}, "
+          f"rotor-bound violations {s['rotor_bound_violations']}", file=stream)
+    print(f"  step time median {f(ms['median'], ' ms')}, p99 {f(ms['p99'], ' ms')}, "
+          f"max {f(ms['max'], ' ms')}; frames rx {s['frames_rx']}, tx {s['frames_tx']}", file=stream)
