@@ -45,7 +45,12 @@ class FlightRecord:
 
     def __init__(self, params: VehicleParams):
         self.params = params
-        self.times_s: list[float] = []
+        self.times_s: list[float] = []  # mission time of each step
+        self.vehicle_times_s: list[float] = []  # control instant on the vehicle's clock
+        self.references: list[np.ndarray] = []  # ref row 0 [x, y, z, ψ]
+        self.commanded: list[np.ndarray] = []  # the controller's rotor speeds Ω1..Ω4
+        self.statuses: list[str] = []
+        self.flight_start_vehicle_s: float | None = None
         self.errors: list[np.ndarray] = []  # [ex, ey, ez, eψ] estimate − reference
         self.solve_ms: list[float] = []
         self.steps = 0
@@ -66,6 +71,10 @@ class FlightRecord:
     def add_step(self, t_s: float, estimate: Estimate, ref_now: np.ndarray, result: ControlResult,
                  step_ms: float, overrun: bool) -> None:
         x = estimate.x
+        self.vehicle_times_s.append(float(estimate.t_s))
+        self.references.append(np.array(ref_now, dtype=float))
+        self.commanded.append(np.array(result.omega_rad_s, dtype=float))
+        self.statuses.append(result.status.value)
         err = np.array([x[X] - ref_now[0], x[Y] - ref_now[1], x[Z] - ref_now[2],
                         wrap_to_pi(float(x[PSI] - ref_now[3]))])
         self.times_s.append(t_s)
@@ -115,6 +124,7 @@ class FlightRecord:
             "frames_tx": self.frames_tx,
             "ignored_messages": self.ignored_messages,
             "send_errors": self.send_errors,
+            "flight_start_vehicle_s": self.flight_start_vehicle_s,
         }
 
 

@@ -446,6 +446,7 @@ class OffboardLoop:
         self._phase_t_s = self._t_ctrl_s
         if phase is Phase.FLYING:
             self._t_flight_s = self._t_ctrl_s
+            self.record.flight_start_vehicle_s = self._t_ctrl_s
             self._offboard_seen = self.vehicle.in_offboard
             self._non_offboard_beats = 0
             self.controller.reset()

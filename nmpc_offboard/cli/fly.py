@@ -220,8 +220,17 @@ def open_recorder(log_dir: str | None, args: argparse.Namespace, params: Any) ->
 
 def fly(args: argparse.Namespace, link: Any = None, address: str | None = None) -> dict:
     """Build everything and fly; the summary dict. ``link`` may be given (the demo binds it)."""
+    return fly_loop(args, link, address)[0]
+
+
+def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = None,
+             on_ready: Callable[[], None] | None = None) -> tuple[dict, Any]:
+    """:func:`fly`, also returning the loop (its ``record`` has the per-step data).
+
+    ``on_ready`` is called once the controller is built, just before listening for the vehicle
+    (the demo starts the vehicle then, so the NMPC build does not count against its timeouts).
+    """
     from nmpc_offboard.codec import MavlinkCodec, load_signing_key
-    from nmpc_offboard.errors import LinkError
     from nmpc_offboard.offboard import OffboardLoop
     from nmpc_offboard.params import load_params
     from nmpc_offboard.transport import UdpLink, parse_address
@@ -246,17 +255,16 @@ def fly(args: argparse.Namespace, link: Any = None, address: str | None = None) 
         loop = OffboardLoop(config, link, OffboardWire(codec, params), estimator, controller, reference,
                             params, recorder, SystemClock(), on_status=status_printer(args.quiet),
                             address=address or "the link")
+        if on_ready is not None:
+            on_ready()
         with stop_on_signals(loop.request_stop):
-            try:
-                summary = loop.run()
-            except LinkError:
-                raise
+            summary = loop.run()
         if not args.quiet and sys.stderr.isatty():
             sys.stderr.write("\n")
         summary["codec"] = codec.stats.as_dict()
         summary["log"] = str(getattr(recorder, "path", None) or "") or None
         summary["reference"] = getattr(reference, "name", None)
-        return summary
+        return summary, loop
     finally:
         recorder.close()
         link.close()
