@@ -11,6 +11,7 @@ usage and connection errors (one line on stderr).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import signal
@@ -18,6 +19,7 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from nmpc_offboard.cli import UsageError, add_params_option
@@ -215,6 +217,9 @@ def open_recorder(log_dir: str | None, args: argparse.Namespace, params: Any) ->
     metadata = {"command": "fly", "output": args.output, "lockstep": args.lockstep,
                 "omega_max_rad_s": list(params.omega_max_rad_s), "config": config}
     attachments = {"params.json": json.dumps(params.to_dict()).encode()}
+    if getattr(args, "reference", None) is not None:  # replay needs the file, not just its path
+        with contextlib.suppress(OSError):  # unreadable: load_reference has already said so
+            attachments["reference.csv"] = Path(args.reference).read_bytes()
     return FlightLogWriter.create(log_dir, role="controller", metadata=metadata, attachments=attachments)
 
 
