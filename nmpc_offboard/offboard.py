@@ -128,6 +128,7 @@ class ExitReason(enum.Enum):
     HANDSHAKE_FAILED = "handshake_failed"  # OFFBOARD or arming refused / not acknowledged
     LEFT_OFFBOARD = "left_offboard"  # the vehicle (failsafe, pilot) took control back
     NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
+    ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
 
     @property
     def ok(self) -> bool:
@@ -162,6 +163,7 @@ class OffboardConfig:
     telemetry_rate_hz: float = 50.0
     status_interval_s: float = 0.5
     lockstep_settle_s: float = 0.25
+    unhealthy_handback_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.handback not in ("loiter", "land"):
@@ -218,6 +220,7 @@ class OffboardLoop:
         self._offboard_seen = False
         self._non_offboard_beats = 0
         self._unhealthy = False
+        self._unhealthy_since_s = 0.0
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
         self._handback_cmd: Command | None = None
@@ -233,6 +236,8 @@ class OffboardLoop:
         vehicle is heard."""
         self._wait_for_vehicle()
         self._request_telemetry()
+        if not self.config.lockstep:  # phase timers run on the control clock from here on
+            self._t_ctrl_s = self._vehicle_now_s(self.clock.monotonic_s())
         self._enter(Phase.PREFLIGHT)
         while self.phase is not Phase.DONE:
             if not self._wait_tick():
@@ -306,6 +311,11 @@ class OffboardLoop:
         t_vehicle = vehicle_time_s(msg)
         if t_vehicle is not None:
             offset = now_host_s - t_vehicle
+            if self._clock_offset_s is None and not self.config.lockstep:
+                # The control clock switches from host time to the vehicle's: restart the
+                # preflight timer on it (no telemetry before, so nothing else was timed yet).
+                self._phase_t_s = t_vehicle
+                self._last_heartbeat_s = -math.inf
             if self._clock_offset_s is None or offset < self._clock_offset_s:
                 self._clock_offset_s = offset
             if name in LOCKSTEP_MARKERS:
@@ -451,6 +461,7 @@ class OffboardLoop:
             self._non_offboard_beats = 0
             self.controller.reset()
         self.log.log("info", f"phase: {phase.value}", self._log_ns())
+        self._status(final=True)
 
     def _finish(self, reason: ExitReason, message: str) -> None:
         self._exit = reason
@@ -581,12 +592,23 @@ class OffboardLoop:
         return command_from_plan(mode, omega, self.params, next_state, kind="shifted")
 
     def _hover(self, estimate: Estimate | None) -> VehicleCommand:
+        """Hover on a bad estimate; if it lasts, hand the vehicle back to its own autopilot.
+
+        A hover command holds thrust, not position: a vehicle moving when the estimate went bad
+        keeps moving. So after ``unhealthy_handback_s`` the loop requests AUTO.LOITER (or LAND).
+        """
         self.record.hover_steps += 1
+        why = "no estimate" if estimate is None else (estimate.reason or "unhealthy")
         if not self._unhealthy:
             self._unhealthy = True
-            why = "no estimate" if estimate is None else (estimate.reason or "unhealthy")
+            self._unhealthy_since_s = self._t_ctrl_s
             self.record.estimator_alarms += 1
             self.log.log("warning", f"estimator unhealthy ({why}): hover setpoint", self._log_ns())
+        elif (self.phase is Phase.FLYING
+              and self._t_ctrl_s - self._unhealthy_since_s >= self.config.unhealthy_handback_s):
+            self._begin_handback(ExitReason.ESTIMATOR_UNHEALTHY,
+                                 f"estimator unhealthy for {self._t_ctrl_s - self._unhealthy_since_s:.1f} s "
+                                 f"({why})")
         return hover_command(self.config.output, self.params)
 
     # ---- reporting ---------------------------------------------------------------------------------
@@ -607,7 +629,7 @@ class OffboardLoop:
         err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
         solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
         flags = " EST-UNHEALTHY" if self._unhealthy else ""
-        text = (f"t={t_mission:6.1f}s  err={err}  solve={solve}  {self.phase.value:<8} "
+        text = (f"{self.phase.value}: t={t_mission:6.1f}s  err={err}  solve={solve}  "
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
                 f"overruns={r.overruns} fallbacks={r.fallbacks}{flags}")
         self.on_status(text)

@@ -123,10 +123,12 @@ class FakeVehicle:
     _host_origin_s: float | None = None
 
     def __post_init__(self) -> None:
-        self._host_origin_s = self.clock.t_s
+        self._host_origin_s = self.clock.t_s - self.t_s  # the vehicle may have booted long ago
+        self._next_hb_s = self.t_s
+        self._next_tel_s = self.t_s + self.telemetry_period_s
         if self.heartbeat_at_start:
             self._heartbeat()
-            self._next_hb_s = 1.0
+            self._next_hb_s = self.t_s + 1.0
         if self.send_telemetry:
             self._telemetry()
 

@@ -174,7 +174,8 @@ class UnhealthyAfter(TelemetryEstimator):
 
 def test_unhealthy_estimator_gives_hover_setpoints_and_a_report():
     loop, vehicle, controller, recorder, _ = make_loop(estimator=UnhealthyAfter(2.0),
-                                                       config_kw={"duration_s": 2.0})
+                                                       config_kw={"duration_s": 2.0,
+                                                                  "unhealthy_handback_s": 5.0})
     summary = loop.run()
     assert summary["hover_steps"] > 5 and summary["estimator_alarms"] == 1
     hover = [m.command for _, m in vehicle.sent("SETPOINT") if m.command.kind == "hover"]
@@ -255,3 +256,21 @@ def test_bad_config_is_rejected():
         OffboardConfig(handback="fly-away")
     with pytest.raises(ValueError, match="rate_hz"):
         OffboardConfig(rate_hz=0.0)
+
+
+def test_real_time_preflight_streams_a_second_on_a_vehicle_that_booted_long_ago():
+    loop, vehicle, *_ = make_loop(vehicle_kw={"lockstep": False, "t_s": 50.0},
+                                  config_kw={"lockstep": False, "duration_s": 1.0})
+    summary = loop.run()
+    assert summary["ok"]
+    t_mode = commands(vehicle, 176)[0][0]
+    assert len([t for t, _ in vehicle.sent("SETPOINT") if t < t_mode]) >= 9
+
+
+def test_a_lasting_bad_estimate_hands_the_vehicle_back():
+    loop, vehicle, *_ = make_loop(estimator=UnhealthyAfter(2.0), config_kw={"duration_s": 10.0})
+    summary = loop.run()
+    assert summary["exit_reason"] == "estimator_unhealthy" and not summary["ok"]
+    assert "AUTO.LOITER" in summary["message"] and "innovation check failed" in summary["message"]
+    assert vehicle.custom_mode == px4_custom_mode(4, 3)
+    assert 9 <= summary["hover_steps"] <= 13  # about unhealthy_handback_s = 1 s of hover

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_offboard.cli import UsageError
+from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4
 from nmpc_offboard.output import OUTPUT_MODES
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
@@ -45,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", metavar="N", type=int, default=0, help="stub noise seed (default 0)")
     p.add_argument("--compare", action="store_true",
                    help="also run `simulate` on the same scenario and report the RMSE ratio")
+    p.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
+                   help=f"EKF translational acceleration noise, m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress and status lines")
     p.add_argument("--json", action="store_true", help="print summary.json's object on stdout")
@@ -62,6 +65,7 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         heartbeat_timeout=20.0, link_timeout=5.0, reference=None, trajectory=args.trajectory,
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
         lockstep=True, horizon=10, ts=0.1, max_tilt=None, estimator="ekf", measurements="full",
+        accel_noise=args.accel_noise,
         params=None, log=str(out_dir), quiet=args.quiet, json=False)
 
 

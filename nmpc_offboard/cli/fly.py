@@ -24,6 +24,9 @@ from nmpc_offboard.cli import UsageError, add_params_option
 from nmpc_offboard.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
+# The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s,
+# so the EKF must allow accelerations of that size or it gates the telemetry out (measured).
+EKF_ACCEL_VAR_M2_S4 = 25.0
 EXIT_FAILED = 1
 
 
@@ -52,8 +55,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                       "(default: the first vehicle heard)")
     link.add_argument("--heartbeat-timeout", metavar="S", type=float, default=10.0,
                       help="give up when no vehicle HEARTBEAT arrives within S s (default 10)")
-    link.add_argument("--link-timeout", metavar="S", type=float, default=1.0,
-                      help="no telemetry for S s = link lost: stop commanding (default 1)")
+    link.add_argument("--link-timeout", metavar="S", type=float, default=None,
+                      help="no telemetry for S s (wall clock) = link lost: stop commanding "
+                      "(default 1; 5 with --lockstep, where a busy vehicle may pause)")
     mission = p.add_argument_group("mission")
     src = mission.add_mutually_exclusive_group()
     src.add_argument("--reference", metavar="FILE.csv", default=None,
@@ -83,6 +87,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
                      help="EKF measurement set: full telemetry, or the paper's (20)")
+    ctl.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
+                     help="EKF process noise: variance of the unmodelled translational "
+                     f"acceleration (friction, wind), m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
     add_params_option(p)
     out = p.add_argument_group("output")
     out.add_argument("--log", metavar="DIR", default=None, help="record an MCAP flight log into DIR")
@@ -112,6 +119,7 @@ def _check(args: argparse.Namespace) -> None:
     positive("--ts", args.ts)
     positive("--heartbeat-timeout", args.heartbeat_timeout)
     positive("--link-timeout", args.link_timeout)
+    positive("--accel-noise", args.accel_noise)
     if args.horizon < 1:
         raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
     if args.target_system is not None and not 1 <= args.target_system <= 255:
@@ -149,7 +157,8 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
     from nmpc_offboard.estimator import Estimator
     from nmpc_offboard.estimator_config import EstimatorConfig
 
-    return EkfEstimator(Estimator(params, EstimatorConfig(measurements=args.measurements)), params)
+    config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise)
+    return EkfEstimator(Estimator(params, config), params)
 
 
 def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
@@ -160,7 +169,13 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
     return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
-                          telemetry_timeout_s=args.link_timeout, handback=args.handback)
+                          telemetry_timeout_s=link_timeout_s(args), handback=args.handback)
+
+
+def link_timeout_s(args: argparse.Namespace) -> float:
+    if args.link_timeout is not None:
+        return float(args.link_timeout)
+    return 5.0 if args.lockstep else 1.0
 
 
 class SystemClock:
@@ -176,14 +191,16 @@ def status_printer(quiet: bool) -> Callable[[str], None] | None:
     if quiet:
         return None
     tty = sys.stderr.isatty()
-    last = [-math.inf]
+    last = {"t": -math.inf, "phase": ""}
 
     def show(text: str) -> None:
         if tty:
             sys.stderr.write("\r" + text[:160].ljust(100))
             sys.stderr.flush()
-        elif time.monotonic() - last[0] >= 5.0:
-            last[0] = time.monotonic()
+            return
+        phase = text.split(":", 1)[0]  # the loop's phase leads the line
+        if time.monotonic() - last["t"] >= 5.0 or phase != last["phase"]:
+            last["t"], last["phase"] = time.monotonic(), phase
             print(text, file=sys.stderr, flush=True)
 
     return show
@@ -239,14 +256,14 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     _check(args)
     if link is None and args.udp is None:
         raise UsageError("where is the vehicle? give --udp HOST:PORT (e.g. --udp 127.0.0.1:14550)")
+    bind = parse_address(args.udp) if link is None else None
     params = load_params(args.params)
     reference = load_reference(args)
     key = load_signing_key(args.signing_key) if args.signing_key else None
     config = offboard_config(args, reference)
     controller = build_controller(args, params)
     estimator = build_estimator(args, params)
-    if link is None:
-        bind = parse_address(args.udp)
+    if bind is not None:
         link = UdpLink.listen(bind)
         address = f"udp {bind[0]}:{bind[1]}"
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID, signing_key=key)
