@@ -241,11 +241,12 @@ def vehicle_frames(path: str | Path) -> tuple[str, list[Frame]]:
 
 
 def resend_frames(frames: Sequence[Frame], link: Any, speed: float, source_topic: str = "",
-                  sleep: Callable[[float], None] = time.sleep,
+                  destination: str = "", sleep: Callable[[float], None] = time.sleep,
                   monotonic: Callable[[], float] = time.monotonic) -> ResendResult:
     """Send each frame at its recorded log time (relative to the first, divided by ``speed``).
 
-    Bounded by the log's duration / speed; Ctrl-C stops it (``interrupted``), never raises.
+    Bounded by the log's duration / speed; Ctrl-C stops it (``interrupted``). The first frame
+    failing to go out (no such host) is a :class:`ReplayError`; later failures are counted.
     """
     if not (math.isfinite(speed) and speed > 0):
         raise ReplayError(f"--speed {speed}: expected a number > 0")
@@ -261,6 +262,9 @@ def resend_frames(frames: Sequence[Frame], link: Any, speed: float, source_topic
             if wait_s > 0:
                 sleep(wait_s)
             if link.send(f.data) is False:
+                if sent == 0:  # e.g. a host name that does not resolve: say so, do not try 1000 times
+                    raise ReplayError(f"cannot send to {destination or 'the link'} (unknown host or "
+                                      "unreachable network?)")
                 errors += 1
                 continue
             sent += 1
@@ -329,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
         raise ReplayError(f"--speed {args.speed}: expected a number > 0")
     topic, frames = vehicle_frames(args.file)
     with open_udpout(args.mavlink) as link:
-        result = resend_frames(frames, link, speed, topic)
+        result = resend_frames(frames, link, speed, topic, args.mavlink)
     if args.json:
         print(json.dumps(result.as_dict(), allow_nan=False))
     else:
