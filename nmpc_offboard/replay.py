@@ -47,6 +47,7 @@ from nmpc_offboard.replay_source import (
     load_run_reference,
     read_frames,
     run_role,
+    tick_grid_origin_ns,
 )
 
 PROG = "flight-log replay"
@@ -107,7 +108,7 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     add_fly_arguments(parser)
     ns = parser.parse_args([])
     known = vars(ns)
-    ignored = tuple(sorted(k for k in run.config if k not in known))
+    ignored = tuple(sorted(k for k in run.config if k not in known and k != "command"))
     for key, value in {**run.config, **(overrides or {})}.items():
         if key in known:
             setattr(ns, key, value)
@@ -133,7 +134,12 @@ def build_replay_loop(run: RecordedRun, overrides: dict[str, Any] | None = None
     reference = load_run_reference(run, ns)
     config = offboard_config(ns, reference)
     clock = ReplayClock()
-    link = ReplayLink(run.frames, clock, config.lockstep)
+    origin_ns = None
+    if not config.lockstep:  # real time: start the clock on the recorded tick grid (approximate)
+        first_ns = run.frames[0].publish_time_ns if run.frames else 0
+        ticks_ns = [f.publish_time_ns for f in run.tx() if _is_setpoint_frame(f.data)]
+        origin_ns = tick_grid_origin_ns(ticks_ns, config.period_s, first_ns)
+    link = ReplayLink(run.frames, clock, config.lockstep, origin_ns)
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID)
     loop = OffboardLoop(config, link, OffboardWire(codec, params), build_estimator(ns, params),
                         build_controller(ns, params), reference, params, NullRecorder(), clock,
@@ -171,6 +177,10 @@ def _decode_setpoints(frames: Sequence[bytes]) -> list[tuple[bytes, Any]]:
             if dm.name in SETPOINT_MESSAGES:
                 out.append((bytes(dm.frame), dm.msg))
     return out
+
+
+def _is_setpoint_frame(frame: bytes) -> bool:
+    return bool(_decode_setpoints([frame]))
 
 
 def setpoint_values(msg: Any) -> np.ndarray:

@@ -141,6 +141,24 @@ def _json_attachment(path: Path, attachments: dict[str, bytes], name: str) -> di
     return value
 
 
+def tick_grid_origin_ns(tick_publish_ns: Sequence[int], period_s: float, before_ns: int) -> int:
+    """Wall time of a point of the recorded loop's tick grid, at or before ``before_ns``.
+
+    A real-time loop ticks at ``start + k·period`` of its host clock and sends the setpoint a
+    little later (the step's latency): the setpoint whose latency is least, modulo the period,
+    marks the grid best. A replayed loop whose clock starts there ticks at the same instants.
+    """
+    if not tick_publish_ns:
+        return before_ns
+    period_ns = max(1, round(period_s * 1e9))
+    t0 = tick_publish_ns[0]
+    residuals = [((t - t0 + period_ns // 2) % period_ns) - period_ns // 2 for t in tick_publish_ns]
+    grid = t0 + min(residuals)
+    if grid > before_ns:
+        grid -= -(-(grid - before_ns) // period_ns) * period_ns
+    return grid
+
+
 def load_run_reference(run: RecordedRun, fly_args: Any) -> Any:
     """The reference the run flew: the attached CSV, a built-in trajectory, or the paper's."""
     from nmpc_offboard.cli.fly import load_reference
@@ -184,17 +202,18 @@ class ReplayLink:
 
     ``lockstep`` True: datagram k is released once ``len(sent)`` reaches the number of frames the
     recorded loop had sent before it. False: released at its recorded publish (wall) time,
-    measured from the first frame.
+    measured from ``origin_ns`` (default: the first frame's), which is the clock's zero.
     """
 
     is_stream = False
 
-    def __init__(self, frames: Sequence[Frame], clock: ReplayClock, lockstep: bool):
+    def __init__(self, frames: Sequence[Frame], clock: ReplayClock, lockstep: bool,
+                 origin_ns: int | None = None):
         self.clock = clock
         self.lockstep = lockstep
         self.sent: list[bytes] = []
         self._rx: list[tuple[int, float, bytes]] = []
-        t0 = frames[0].publish_time_ns if frames else 0
+        t0 = origin_ns if origin_ns is not None else (frames[0].publish_time_ns if frames else 0)
         tx_before = 0
         for f in frames:
             if f.direction == "tx":

@@ -233,3 +233,12 @@ def test_bad_input_gives_one_line_and_exit_2(tmp_path, capsys, case, args, expec
     out, err = capsys.readouterr()
     assert out == "" and err.count("\n") == 1 and err.startswith("flight-log: error: ")
     assert expected in err and "Traceback" not in err
+
+
+def test_tick_grid_origin_is_the_least_late_setpoint_modulo_the_period():
+    from nmpc_offboard.replay_source import tick_grid_origin_ns
+
+    latencies_ns = [3_000_000, 500_000, 15_000_000, 2_000_000]
+    ticks = [10_000_000_000 + k * 100_000_000 + lat for k, lat in enumerate(latencies_ns)]
+    origin = tick_grid_origin_ns(ticks, 0.1, before_ns=9_950_000_000)
+    assert origin == 9_900_000_000 + 500_000  # on the grid (+ the least latency), before the first frame
