@@ -242,3 +242,20 @@ def test_tick_grid_origin_is_the_least_late_setpoint_modulo_the_period():
     ticks = [10_000_000_000 + k * 100_000_000 + lat for k, lat in enumerate(latencies_ns)]
     origin = tick_grid_origin_ns(ticks, 0.1, before_ns=9_950_000_000)
     assert origin == 9_900_000_000 + 500_000  # on the grid (+ the least latency), before the first frame
+
+
+@pytest.mark.sitl
+def test_a_fresh_demo_flight_replays_bit_identical(tmp_path):
+    """Independent of the samples' age: record a 1 s flight now (noisy, torque setpoints), replay it."""
+    demo = subprocess.run([sys.executable, "-m", "nmpc_offboard", "demo", "--duration", "1", "--scenario",
+                           "noisy", "--output", "thrust-torque", "--out", str(tmp_path), "--no-plots",
+                           "--quiet"], capture_output=True, text=True, env=child_env(), cwd=REPO_ROOT,
+                          timeout=90)
+    assert demo.returncode == 0, demo.stderr
+    (log,) = tmp_path.glob("controller-*.mcap")
+    proc = flight_log("replay", str(log), "--json")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["identical"] and out["max_abs_diff"] == 0.0
+    assert out["setpoint_message"] == "SET_ACTUATOR_CONTROL_TARGET"
+    assert out["steps"] == setpoint_count(log, "SET_ACTUATOR_CONTROL_TARGET") > 20
