@@ -65,7 +65,8 @@ _NON_COMMAND_FIELDS = ("time_usec", "time_boot_ms", "target_system", "target_com
 class SetpointComparison:
     """Recorded vs replayed setpoint frames, in order.
 
-    ``identical``: the same number of frames, each byte for byte the same. ``max_abs_diff``: the
+    ``identical``: the same number of frames, each byte for byte the same (sequence number, ids,
+    payload; a signature aside). ``max_abs_diff``: the
     largest difference of a command field (normalised controls, rates, thrust, quaternion) over
     the frames both have; None when there is none to compare.
     """
@@ -183,6 +184,16 @@ def _is_setpoint_frame(frame: bytes) -> bool:
     return bool(_decode_setpoints([frame]))
 
 
+def _frame_key(frame: bytes) -> bytes:
+    """A frame without what signing adds (flag, CRC over it, signature): seq, ids, msg id, payload.
+
+    The replay does not sign (the key is not in the log), so a signed flight compares on this.
+    """
+    if frame[:1] != b"\xfd" or len(frame) < 12:
+        return bytes(frame)
+    return bytes(frame[1:2]) + bytes(frame[4:10 + frame[1]])
+
+
 def setpoint_values(msg: Any) -> np.ndarray:
     """The command carried by a setpoint message, as one flat float vector."""
     values: list[float] = []
@@ -207,7 +218,7 @@ def compare_setpoints(recorded_frames: Sequence[bytes],
         va, vb = setpoint_values(ma), setpoint_values(mb)
         d = float(np.max(np.abs(va - vb))) if va.shape == vb.shape and va.size else math.inf
         max_diff = d if max_diff is None else max(max_diff, d)
-        if first is None and (fa != fb or ma.get_type() != mb.get_type()):
+        if first is None and (_frame_key(fa) != _frame_key(fb) or ma.get_type() != mb.get_type()):
             first = k
     if first is None and len(rec) != len(rep):
         first = n

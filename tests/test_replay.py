@@ -259,3 +259,21 @@ def test_a_fresh_demo_flight_replays_bit_identical(tmp_path):
     assert out["identical"] and out["max_abs_diff"] == 0.0
     assert out["setpoint_message"] == "SET_ACTUATOR_CONTROL_TARGET"
     assert out["steps"] == setpoint_count(log, "SET_ACTUATOR_CONTROL_TARGET") > 20
+
+
+def test_a_signed_recording_compares_equal_to_the_unsigned_replay_of_the_same_setpoint():
+    from nmpc_offboard.codec import rotors_setpoint_msg
+    from nmpc_offboard.params import VehicleParams
+    from nmpc_offboard.setpoints import RotorSpeeds, SetpointScales
+
+    scales = SetpointScales.from_params(VehicleParams())
+
+    def frame(omega: float, key: bytes | None) -> bytes:
+        codec = MavlinkCodec(255, 191, signing_key=key)
+        return codec.encode(rotors_setpoint_msg(RotorSpeeds([omega] * 4), scales, time_usec=1000))
+
+    signed, unsigned = frame(225.0, b"k" * 32), frame(225.0, None)
+    assert signed != unsigned and len(signed) == len(unsigned) + 13
+    assert compare_setpoints([signed], [unsigned]).identical
+    other = compare_setpoints([signed], [frame(226.0, None)])
+    assert not other.identical and other.max_abs_diff == pytest.approx(1.0 / 400.0, rel=1e-6)
