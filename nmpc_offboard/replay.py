@@ -84,6 +84,7 @@ class ReplayResult:
     comparison: SetpointComparison
     lockstep: bool
     exit_reason: str | None
+    log_complete: bool
     rx_frames: int
     rx_frames_used: int
     ignored_config_keys: tuple[str, ...]
@@ -162,9 +163,25 @@ def replay_controller(run: RecordedRun, overrides: dict[str, Any] | None = None)
         summary = loop.run()
     except LinkError as exc:
         raise ReplayError(f"{run.path}: the replayed controller never heard the vehicle ({exc})") from None
-    comparison = compare_setpoints([f.data for f in run.tx()], link.sent)
-    return ReplayResult(comparison, loop.config.lockstep, summary.get("exit_reason"), len(run.rx()),
-                        link.delivered, ignored, time.perf_counter() - t0)
+    recorded = [f.data for f in run.tx()]
+    replayed = link.sent
+    if not run.complete:  # the log stops before the flight did: compare what it holds
+        replayed = _setpoint_prefix(replayed, len(_decode_setpoints(recorded)))
+    comparison = compare_setpoints(recorded, replayed)
+    return ReplayResult(comparison, loop.config.lockstep, summary.get("exit_reason"), run.complete,
+                        len(run.rx()), link.delivered, ignored, time.perf_counter() - t0)
+
+
+def _setpoint_prefix(frames: Sequence[bytes], setpoints: int) -> list[bytes]:
+    """The frames up to (and including) the ``setpoints``-th setpoint frame."""
+    out: list[bytes] = []
+    count = 0
+    for frame in frames:
+        if count >= setpoints:
+            break
+        out.append(frame)
+        count += _is_setpoint_frame(frame)
+    return out
 
 
 def _decode_setpoints(frames: Sequence[bytes]) -> list[tuple[bytes, Any]]:
@@ -339,7 +356,8 @@ def _print_replay(path: str, r: ReplayResult, as_json: bool) -> None:
                f"DIFFERENT from setpoint {c.first_diff_step} (max |diff| {c.max_abs_diff})")
     print(f"{path}: {c.steps} recorded {c.setpoint_message} setpoints, {c.replayed_steps} replayed: "
           f"{verdict}; replay {r.exit_reason}, {r.rx_frames_used}/{r.rx_frames} rx frames, "
-          f"{'lockstep' if r.lockstep else 'real time (approximate)'}, {r.wall_s:.2f} s")
+          f"{'lockstep' if r.lockstep else 'real time (approximate)'}, {r.wall_s:.2f} s"
+          f"{'' if r.log_complete else '; the log ends before the flight did (compared what it holds)'}")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -29,7 +29,9 @@ from nmpc_offboard.errors import NmpcError
 
 MAVLINK_RX = "/mavlink/rx"  # flight_logs.topics
 MAVLINK_TX = "/mavlink/tx"
+LOG_TOPIC = "/log"
 RUN_METADATA = "run"
+RUN_ENDED_LINE = "offboard run ended"  # the loop's last /log line (OffboardLoop.run)
 ROLE_CONTROLLER = "controller"
 PARAMS_ATTACHMENT = "params.json"
 REFERENCE_ATTACHMENT = "reference.csv"
@@ -56,7 +58,9 @@ class RecordedRun:
 
     ``config`` is the recorded ``fly`` options (argparse destinations → values); ``params`` the
     :meth:`VehicleParams.to_dict` form; ``reference_csv`` the bytes of the flown reference file
-    (None for a built-in trajectory); ``frames`` rx and tx in the loop's order.
+    (None for a built-in trajectory); ``frames`` rx and tx in the loop's order. ``complete`` is
+    False when the log lacks the loop's final "offboard run ended" line (a killed run,
+    recovered): its end is then not the flight's.
     """
 
     path: Path
@@ -65,6 +69,7 @@ class RecordedRun:
     params: dict[str, Any] | None
     reference_csv: bytes | None
     frames: tuple[Frame, ...] = field(repr=False)
+    complete: bool = True
 
     @property
     def lockstep(self) -> bool:
@@ -109,10 +114,12 @@ def load_recorded_run(path: str | os.PathLike[str]) -> RecordedRun:
         config = _recorded_config(p, metadata[RUN_METADATA])
         attachments = {a.name: a.data for a in log.attachments()}
         frames = tuple(read_frames(log, (MAVLINK_RX, MAVLINK_TX)))
+        complete = any(str(payload.get("message", "")).startswith(RUN_ENDED_LINE)
+                       for _, payload in log.payloads(LOG_TOPIC) if isinstance(payload, dict))
     params = _json_attachment(p, attachments, PARAMS_ATTACHMENT)
     if not any(f.direction == "rx" for f in frames):
         raise ReplayError(f"{p}: no {MAVLINK_RX} frames: nothing to replay")
-    return RecordedRun(p, role, config, params, attachments.get(REFERENCE_ATTACHMENT), frames)
+    return RecordedRun(p, role, config, params, attachments.get(REFERENCE_ATTACHMENT), frames, complete)
 
 
 def _recorded_config(path: Path, run: dict[str, str]) -> dict[str, Any]:

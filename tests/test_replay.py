@@ -277,3 +277,14 @@ def test_a_signed_recording_compares_equal_to_the_unsigned_replay_of_the_same_se
     assert compare_setpoints([signed], [unsigned]).identical
     other = compare_setpoints([signed], [frame(226.0, None)])
     assert not other.identical and other.max_abs_diff == pytest.approx(1.0 / 400.0, rel=1e-6)
+
+
+def test_a_log_cut_short_compares_what_it_holds(rotors_run):
+    """A killed (then recovered) run: the log ends before the flight; the replay goes on a little."""
+    cut = dataclasses.replace(rotors_run, frames=rotors_run.frames[: len(rotors_run.frames) * 2 // 3],
+                              complete=False)
+    result = replay_controller(cut)
+    c = result.comparison
+    assert c.identical and c.max_abs_diff == 0.0 and not result.log_complete
+    assert 20 < c.steps == c.replayed_steps < setpoint_count(ROTORS, "HIL_ACTUATOR_CONTROLS")
+    assert rotors_run.complete
