@@ -12,7 +12,9 @@ Two uses of a controller log (``nmpc-offboard fly/demo --log``):
 * ``flight-log replay FILE --mavlink udpout:HOST:PORT [--speed X]`` re-sends the vehicle side of
   the flight (a controller log's ``/mavlink/rx`` or a stub log's ``/mavlink/tx``) with its
   recorded timing (log time, divided by X) through :mod:`nmpc_offboard.transport`
-  (:func:`resend_frames`), so a ground station can be pointed at a recorded flight.
+  (:func:`resend_frames`), so a ground station can be pointed at a recorded flight. In lockstep
+  a controller log stamps what it received with the control tick's time, so its frames go out in
+  one burst per tick; a stub log stamps each frame with the vehicle's own instant.
 
 ``flight_logs.cli`` reaches :func:`main` through one lazy import; :func:`main` parses its own
 arguments and prints its own one-line errors (exit code 2).
@@ -338,7 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Re-run the controller on a controller log and compare the "
                 "setpoints (exit 0 identical, 1 different), or re-send the vehicle-side traffic of a "
                 "controller or stub log over UDP.")
-    p.add_argument("file", metavar="FILE")
+    p.add_argument("file", metavar="FILE", help="an MCAP log of nmpc-offboard fly/demo --log (or, with "
+                   "--mavlink, of sitl-stub --log)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--mavlink", metavar="udpout:HOST:PORT", default=None,
                    help="re-send the recorded vehicle traffic there instead of re-running")
