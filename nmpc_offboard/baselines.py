@@ -1,0 +1,405 @@
+"""The controllers the paper argues against: a linear MPC at hover and a cascaded PID.
+
+Both implement :class:`nmpc_offboard.control.Controller`, run at the same period as the NMPC and
+command rotor speeds directly, so the comparison (``bench/compare_controllers.py``) isolates the
+control law:
+
+* :class:`LinearMpc` — the model (2) linearised at hover and discretised exactly as the NMPC's
+  prediction (the Jacobians of the RK4 step (10a)), the same cost (12)–(14) (squared errors,
+  erratum 8), horizon, period and the exact rotor set: it optimises w = Ω² in the per-rotor box
+  [Ω_min², Ω_max²] with U = M·w of (3), which is linear, so each step is one convex QP. The
+  hover point is taken at the current heading estimate (a family of hover linearisations
+  scheduled on ψ, the usual practice); ``linearise_at_heading=False`` keeps ψ = 0.
+* :class:`CascadedPid` — position PID (with the reference's velocity and acceleration as
+  feed-forward) → thrust vector → roll/pitch setpoints with a tilt limit → attitude P → Euler-rate
+  P → torques, then the lower level Ω = √(M⁻¹U) of (18)/erratum 3 with a saturating allocation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from nmpc_offboard import model
+from nmpc_offboard.control import Controller, ControlResult, SolveStatus
+from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.params import VehicleParams
+
+QP_SOLVERS: tuple[str, ...] = ("daqp", "qpoases", "osqp", "qrqp")
+BASELINES: tuple[str, ...] = ("lmpc", "pid")
+_BOUND_TOL_REL = 1e-6  # accepted QP bound violation, relative to max Ω_max²
+
+
+def _check_positive(name: str, value: object, allow_zero: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < 0.0 or (value == 0.0 and not allow_zero):
+        raise ParamsError(name, value, "a finite number >= 0" if allow_zero else "a finite number > 0")
+
+
+def _check_fields_positive(config: object, allow_zero: tuple[str, ...] = ()) -> None:
+    for f in fields(config):  # type: ignore[arg-type]
+        value = getattr(config, f.name)
+        if isinstance(value, float) or (isinstance(value, int) and not isinstance(value, bool)):
+            _check_positive(f.name, value, allow_zero=f.name in allow_zero)
+
+
+def aligned_reference(reference: np.ndarray, psi_rad: float, horizon: int) -> np.ndarray:
+    """Check the (H_p+1, 4) reference window and shift its heading by 2πk next to ψ̂.
+
+    Heading is continuous (erratum 9), but the estimate and the reference may differ by whole
+    turns; the tracking error is taken modulo 2π, so the whole window is moved by one multiple.
+    """
+    ref = np.array(reference, dtype=float)
+    if ref.ndim != 2 or ref.shape[1] != 4 or ref.shape[0] < horizon + 1:
+        raise ParamsError("reference", ref.shape, f"an array of shape ({horizon + 1}, 4) of x, y, z, psi")
+    if not np.all(np.isfinite(ref)):
+        raise ParamsError("reference", "non-finite values", "finite x, y, z, psi")
+    ref = ref[: horizon + 1]
+    ref[:, 3] += 2.0 * math.pi * round((psi_rad - ref[0, 3]) / (2.0 * math.pi))
+    return ref
+
+
+def _finite_state(x_hat: np.ndarray) -> np.ndarray:
+    x = np.asarray(x_hat, dtype=float).reshape(-1)
+    if x.shape != (NX,) or not np.all(np.isfinite(x)):
+        raise ParamsError("x_hat", x_hat, "12 finite values in the state order (5a)")
+    return x
+
+
+def allocate_saturated(u14: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, bool]:
+    """Lower level (18) with saturation: Ω = √(M⁻¹U), giving up yaw, then roll/pitch, if needed.
+
+    w(s) = M⁻¹U is affine in a scale s of the torques, so the largest feasible s is exact: first
+    the yaw torque U4 is scaled, then (with U4 = 0) U2 and U3; whatever remains is clipped into
+    [Ω_min², Ω_max²]. Returns (Ω, saturated).
+    """
+    lo, hi = params.omega_min**2, params.omega_max**2
+    u = np.asarray(u14, dtype=float)
+    w = model.omega_squared_from_forces(u, params)
+    saturated = not (np.all(w >= lo) and np.all(w <= hi))
+    for idx in ((3,), (1, 2)):
+        if not saturated:
+            break
+        head = u.copy()
+        head[list(idx)] = 0.0
+        base = model.omega_squared_from_forces(head, params)
+        slope = w - base
+        s_max = _largest_feasible_scale(base, slope, lo, hi)
+        if s_max is not None:
+            w = base + s_max * slope
+            break
+        u, w = head, base
+    return np.sqrt(np.clip(w, lo, hi)), saturated
+
+
+def _largest_feasible_scale(base: np.ndarray, slope: np.ndarray, lo: np.ndarray,
+                            hi: np.ndarray) -> float | None:
+    """max s in [0, 1] with lo <= base + s·slope <= hi, or None if even s = 0 is infeasible."""
+    s_lo, s_hi = 0.0, 1.0
+    for b, c, lo_i, hi_i in zip(base, slope, lo, hi, strict=True):
+        if abs(c) < 1e-12:
+            if not lo_i - 1e-9 <= b <= hi_i + 1e-9:
+                return None
+            continue
+        a1, a2 = (lo_i - b) / c, (hi_i - b) / c
+        s_lo, s_hi = max(s_lo, min(a1, a2)), min(s_hi, max(a1, a2))
+    return s_hi if s_lo <= s_hi else None
+
+
+def slew_scale(params: VehicleParams) -> np.ndarray:
+    """S of the slew cost (14): the range of U1..U4 over the rotor box, Σ_j |M_ij|(Ω_max,j² − Ω_min,j²).
+
+    Δũ is divided by S component-wise, so λ_Δu weighs dimensionless fractions of the available
+    range (U1..U3 are in N, U4 in N·m) — the NMPC's default ("range") scaling. Ω_r has no slew
+    term in either controller (the NMPC holds it over a prediction, erratum 2).
+    """
+    scale = np.abs(params.mixer) @ (params.omega_max**2 - params.omega_min**2)
+    return np.where(scale > 0.0, scale, 1.0)
+
+
+# ---- linear MPC ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LinearMpcConfig:
+    """Settings of :class:`LinearMpc` (defaults: the paper's, §5)."""
+
+    ts_s: float = 0.1
+    horizon: int = 10
+    lambda_x: float = 10.0
+    lambda_y: float = 10.0
+    lambda_z: float = 10.0
+    lambda_psi: float = 10.0
+    lambda_du: float = 0.1
+    max_angle_rad: float = math.pi / 2.0  # (1a)-(1b)
+    qp_solver: str = "daqp"
+    linearise_at_heading: bool = True
+
+    def __post_init__(self) -> None:
+        _check_fields_positive(self, allow_zero=("lambda_x", "lambda_y", "lambda_z", "lambda_psi",
+                                                 "lambda_du"))
+        if not isinstance(self.horizon, int) or isinstance(self.horizon, bool) or self.horizon < 1:
+            raise ParamsError("horizon", self.horizon, "an integer >= 1")
+        if self.max_angle_rad > math.pi / 2.0:
+            raise ParamsError("max_angle_rad", self.max_angle_rad, "a number in (0, pi/2] (1a)-(1b)")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ParamsError("qp_solver", self.qp_solver, f"one of {', '.join(QP_SOLVERS)}")
+
+
+class LinearMpc:
+    """Linear MPC on (2) linearised at hover; one QP in w = Ω² per step (see module doc)."""
+
+    name = "lmpc"
+
+    def __init__(self, params: VehicleParams, config: LinearMpcConfig | None = None):
+        self.config = config or LinearMpcConfig()
+        self._build(params)
+        self.reset()
+
+    def _build(self, params: VehicleParams) -> None:
+        cfg, H = self.config, self.config.horizon
+        self.params = params
+        F = model.discrete_model_function(params, cfg.ts_s, "rk4")
+        xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", model.NU_VIRTUAL)
+        x_next = F(xs, us)
+        jac = ca.Function("hover_jacobians", [xs, us], [ca.jacobian(x_next, xs), ca.jacobian(x_next, us)])
+        psi_lin = ca.SX.sym("psi_lin")
+        x_bar = ca.vertcat(ca.SX.zeros(PSI), psi_lin, ca.SX.zeros(NX - PSI - 1))
+        A, B = jac(x_bar, ca.DM(model.hover_virtual_input(params)))
+        # U1..U4 = M·w exactly (3); the Ω_r column of B is zero at hover (φ̇ = θ̇ = 0).
+        G = ca.DM(params.mixer)
+        u_bar = model.hover_virtual_input(params)[:4]
+        B = B[:, :4]
+        scale = ca.DM(1.0 / slew_scale(params))
+        w = ca.SX.sym("w", 4 * H)
+        x0, ref = ca.SX.sym("x0", NX), ca.SX.sym("ref", 4 * H)
+        w_prev = ca.SX.sym("w_prev", 4)
+        lam = (cfg.lambda_x, cfg.lambda_y, cfg.lambda_z, cfg.lambda_psi)
+        dx, cost, g, predicted = x0 - x_bar, 0, [], [x0]
+        u_last = ca.mtimes(G, w_prev)
+        for i in range(H):
+            u_i = ca.mtimes(G, w[4 * i: 4 * i + 4])
+            dx = ca.mtimes(A, dx) + ca.mtimes(B, u_i - u_bar)  # (10a) linearised
+            xi = dx + x_bar
+            predicted.append(xi)
+            for a, idx in enumerate((X, Y, Z, PSI)):  # (12)-(13), squared errors
+                cost += lam[a] * (xi[idx] - ref[4 * i + a]) ** 2
+            cost += cfg.lambda_du * ca.sumsqr(scale * (u_i - u_last))  # (14), squared
+            u_last = u_i
+            g += [xi[PHI], xi[THETA]]
+        p = ca.vertcat(x0, ref, w_prev, psi_lin)
+        opts: dict = {"error_on_fail": False}
+        if cfg.qp_solver == "qpoases":
+            opts.update(printLevel="none")
+        elif cfg.qp_solver == "osqp":
+            opts.update(osqp={"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000})
+        elif cfg.qp_solver == "qrqp":
+            opts.update(print_iter=False, print_header=False)
+        self._solver = ca.qpsol("lmpc", cfg.qp_solver, {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p},
+                                opts)
+        self._predict = ca.Function("predict", [w, p], [ca.horzcat(*predicted).T])
+        self._lbg = -cfg.max_angle_rad * np.ones(2 * H)
+
+    def reset(self) -> None:
+        self._w_prev = np.clip(np.full(4, self.params.hover_omega_rad_s**2),
+                               self.params.omega_min**2, self.params.omega_max**2)
+        self._plan: np.ndarray | None = None  # (H, 4) w of the last accepted solution
+        self.fallbacks = 0
+
+    def step(self, t_s: float, x_hat: np.ndarray, reference: np.ndarray,
+             params: VehicleParams | None = None) -> ControlResult:
+        """Solve the QP at ``x_hat`` and apply the first w; fall back on a failed solve."""
+        cfg, H = self.config, self.config.horizon
+        if params is not None and params != self.params:
+            same_body = params.replace(omega_min_rad_s=self.params.omega_min_rad_s,
+                                       omega_max_rad_s=self.params.omega_max_rad_s) == self.params
+            if same_body:
+                self.params = params
+            else:
+                self._build(params)
+        p = self.params
+        x = _finite_state(x_hat)
+        ref = aligned_reference(reference, x[PSI], H)
+        psi_lin = x[PSI] if cfg.linearise_at_heading else 0.0
+        lo, hi = p.omega_min**2, p.omega_max**2
+        par = np.concatenate([x, ref[1:].reshape(-1), self._w_prev, [psi_lin]])
+        w0 = np.tile(np.clip(self._w_prev, lo, hi), H) if self._plan is None else np.concatenate(
+            [self._plan[1:].reshape(-1), self._plan[-1]])
+        sol = self._solver(x0=w0, p=par, lbx=np.tile(lo, H), ubx=np.tile(hi, H),
+                           lbg=self._lbg, ubg=-self._lbg)
+        stats = self._solver.stats()
+        w_opt = np.asarray(sol["x"], dtype=float).reshape(-1)
+        violation = float(np.max(np.maximum(np.tile(lo, H) - w_opt, w_opt - np.tile(hi, H))))
+        ok = (bool(stats.get("success", False)) and np.all(np.isfinite(w_opt))
+              and violation <= _BOUND_TOL_REL * float(np.max(hi)))
+        info = {"qp_status": str(stats.get("return_status", "")), "qp_bound_violation": violation,
+                "fallbacks": self.fallbacks}
+        solve_ms = 1e3 * float(stats.get("t_wall_total", 0.0))
+        predicted = None
+        if ok:
+            plan = np.clip(w_opt.reshape(H, 4), lo, hi)
+            status = SolveStatus.OK
+            predicted = np.asarray(self._predict(plan.reshape(-1), par), dtype=float)
+        else:
+            self.fallbacks += 1
+            info["fallbacks"] = self.fallbacks
+            if self._plan is not None:
+                plan = np.clip(np.vstack([self._plan[1:], self._plan[-1:]]), lo, hi)
+                status = SolveStatus.FALLBACK_SHIFTED
+            else:
+                hover_w = model.omega_squared_from_forces(model.hover_virtual_input(p)[:4], p)
+                plan = np.tile(np.clip(hover_w, lo, hi), (H, 1))
+                status = SolveStatus.FALLBACK_HOVER
+        self._plan = plan if ok else (plan if status is SolveStatus.FALLBACK_SHIFTED else None)
+        self._w_prev = plan[0]
+        omega = np.clip(np.sqrt(plan[0]), p.omega_min, p.omega_max)
+        return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, p), status=status,
+                             solve_ms=solve_ms, iterations=int(stats.get("iter_count", 0) or 0),
+                             predicted_states=predicted, saturated=False, info=info)
+
+
+# ---- cascaded PID ----------------------------------------------------------------------------
+def pd_gains_for_pole(pole: float, ts_s: float) -> tuple[float, float]:
+    """(k_p, k_d) putting both poles of a double integrator under a zero-order hold at ``pole``.
+
+    With a = −k_p·e − k_d·ė held over Ts, the closed loop has the characteristic polynomial
+    z² + (k_p Ts²/2 + k_d Ts − 2) z + (k_p Ts²/2 − k_d Ts + 1); matching (z − pole)² gives
+    k_p = (1 − pole)²/Ts² and k_d = (1 − pole)(3 + pole)/(2 Ts). pole = 0 is dead-beat.
+    """
+    if not 0.0 <= pole < 1.0:
+        raise ParamsError("pole", pole, "a number in [0, 1)")
+    return (1.0 - pole) ** 2 / ts_s**2, (1.0 - pole) * (3.0 + pole) / (2.0 * ts_s)
+
+
+@dataclass(frozen=True)
+class PidConfig:
+    """Gains of :class:`CascadedPid` (SI units; continuous-time gains tuned for Ts = 0.1 s).
+
+    The attitude loop is α = k_rate·(k_att·(angle_sp − angle) − rate), a PD (k_p = k_att·k_rate,
+    k_d = k_rate). The defaults are :meth:`from_poles` with attitude pole 0.1 (near dead-beat at
+    the NMPC's 0.1 s period), position xy 0.65 (slower than the attitude loop, as a cascade
+    needs), z 0.6, yaw 0.4 — chosen by a grid search over the poles on step and figure-eight
+    missions with and without friction and noise, and checked to stay stable with 30 % inertia
+    and 10 % mass error (a free search over raw gains found 15 % lower nominal errors but
+    crashed with that model error, so it was not taken).
+    """
+
+    ts_s: float = 0.1
+    kp_xy_per_s2: float = 12.25
+    kd_xy_per_s: float = 6.3875
+    ki_xy_per_s3: float = 0.3
+    kp_z_per_s2: float = 16.0
+    kd_z_per_s: float = 7.2
+    ki_z_per_s3: float = 0.5
+    integral_limit_m_s2: float = 2.0  # anti-windup: cap on the integral's acceleration
+    max_tilt_rad: float = math.radians(35.0)
+    k_att_per_s: float = 81.0 / 13.95
+    k_rate_per_s: float = 13.95
+    k_yaw_per_s: float = 36.0 / 10.2
+    k_yaw_rate_per_s: float = 10.2
+    feedforward: bool = True  # reference velocity/acceleration from the window
+
+    def __post_init__(self) -> None:
+        _check_fields_positive(self, allow_zero=("ki_xy_per_s3", "ki_z_per_s3", "integral_limit_m_s2",
+                                                 "kd_xy_per_s", "kd_z_per_s"))
+        if self.max_tilt_rad >= math.pi / 2.0:
+            raise ParamsError("max_tilt_rad", self.max_tilt_rad, "a number in (0, pi/2)")
+
+    @classmethod
+    def from_poles(cls, attitude: float = 0.1, xy: float = 0.65, z: float = 0.6, yaw: float = 0.4,
+                   ts_s: float = 0.1, **others: object) -> PidConfig:
+        """Gains from discrete pole locations at period ``ts_s`` (see :func:`pd_gains_for_pole`)."""
+        kp_a, kd_a = pd_gains_for_pole(attitude, ts_s)
+        kp_xy, kd_xy = pd_gains_for_pole(xy, ts_s)
+        kp_z, kd_z = pd_gains_for_pole(z, ts_s)
+        kp_y, kd_y = pd_gains_for_pole(yaw, ts_s)
+        return cls(ts_s=ts_s, kp_xy_per_s2=kp_xy, kd_xy_per_s=kd_xy, kp_z_per_s2=kp_z, kd_z_per_s=kd_z,
+                   k_att_per_s=kp_a / kd_a, k_rate_per_s=kd_a, k_yaw_per_s=kp_y / kd_y,
+                   k_yaw_rate_per_s=kd_y, **others)  # type: ignore[arg-type]
+
+
+class CascadedPid:
+    """Position PID → thrust and roll/pitch setpoints → attitude/rate loops → torques → rotors."""
+
+    name = "pid"
+
+    def __init__(self, params: VehicleParams, config: PidConfig | None = None):
+        self.params = params
+        self.config = config or PidConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self._integral_m_s = np.zeros(3)  # ∫ position error dt
+
+    def step(self, t_s: float, x_hat: np.ndarray, reference: np.ndarray,
+             params: VehicleParams | None = None) -> ControlResult:
+        """One period of the cascade; never leaves the rotor bounds (saturating allocation)."""
+        if params is not None:
+            self.params = params
+        p = self.params
+        x = _finite_state(x_hat)
+        horizon = 2 if np.asarray(reference).shape[0] >= 3 else 0
+        ref = aligned_reference(reference, x[PSI], horizon)
+        acc_des, yaw_rate_ff = self._outer_loop(x, ref)
+        u14, tilt_sp = self._inner_loop(x, ref[0, 3], yaw_rate_ff, acc_des)
+        omega, saturated = allocate_saturated(u14, p)
+        return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, p),
+                             status=SolveStatus.OK, solve_ms=0.0, saturated=saturated,
+                             info={"roll_sp_rad": tilt_sp[0], "pitch_sp_rad": tilt_sp[1]})
+
+    def _outer_loop(self, x: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
+        """Desired world acceleration (ENU) from the position PID plus feed-forward."""
+        cfg = self.config
+        pos, vel = x[[X, Y, Z]], x[[DX, DY, DZ]]
+        v_ff, a_ff, yaw_rate_ff = np.zeros(3), np.zeros(3), 0.0
+        if cfg.feedforward and ref.shape[0] >= 3:
+            v_ff = (ref[1, :3] - ref[0, :3]) / cfg.ts_s
+            a_ff = (ref[2, :3] - 2.0 * ref[1, :3] + ref[0, :3]) / cfg.ts_s**2
+            yaw_rate_ff = (ref[1, 3] - ref[0, 3]) / cfg.ts_s
+        err = ref[0, :3] - pos
+        kp = np.array([cfg.kp_xy_per_s2, cfg.kp_xy_per_s2, cfg.kp_z_per_s2])
+        kd = np.array([cfg.kd_xy_per_s, cfg.kd_xy_per_s, cfg.kd_z_per_s])
+        ki = np.array([cfg.ki_xy_per_s3, cfg.ki_xy_per_s3, cfg.ki_z_per_s3])
+        self._integral_m_s += err * cfg.ts_s
+        cap = cfg.integral_limit_m_s2 / np.maximum(ki, 1e-12)
+        self._integral_m_s = np.clip(self._integral_m_s, -cap, cap)
+        return kp * err + kd * (v_ff - vel) + ki * self._integral_m_s + a_ff, yaw_rate_ff
+
+    def _inner_loop(self, x: np.ndarray, psi_ref: float, yaw_rate_ff: float,
+                    acc_des: np.ndarray) -> tuple[np.ndarray, tuple[float, float]]:
+        """Thrust vector → (U1, roll/pitch setpoints) → Euler-rate loops → U2..U4 of (2a)-(2c)."""
+        p, cfg = self.params, self.config
+        g = p.gravity_m_s2
+        force = p.mass_kg * (acc_des + np.array([0.0, 0.0, g]))
+        force[2] = max(force[2], 0.1 * p.mass_kg * g)  # keep the thrust axis pointing up
+        horiz_max = force[2] * math.tan(cfg.max_tilt_rad)
+        horiz = math.hypot(force[0], force[1])
+        if horiz > horiz_max:
+            force[:2] *= horiz_max / horiz
+        n = force / np.linalg.norm(force)
+        cpsi, spsi = math.cos(x[PSI]), math.sin(x[PSI])
+        n_x, n_y = cpsi * n[0] + spsi * n[1], -spsi * n[0] + cpsi * n[1]  # R_z(−ψ)·n
+        roll_sp = math.asin(float(np.clip(-n_y, -1.0, 1.0)))  # body z = [cφsθ, −sφ, cφcθ] (2e)-(2f)
+        pitch_sp = math.atan2(n_x, n[2])
+        phi, theta = x[PHI], x[THETA]
+        body_z = np.array([math.cos(phi) * math.sin(theta) * cpsi + math.sin(phi) * spsi,
+                           math.cos(phi) * math.sin(theta) * spsi - math.sin(phi) * cpsi,
+                           math.cos(phi) * math.cos(theta)])
+        u1 = max(float(force @ body_z), 0.0)  # the part of the demanded force the rotors can give now
+        alpha_phi = cfg.k_rate_per_s * (cfg.k_att_per_s * (roll_sp - phi) - x[DPHI])
+        alpha_theta = cfg.k_rate_per_s * (cfg.k_att_per_s * (pitch_sp - theta) - x[DTHETA])
+        yaw_rate_sp = cfg.k_yaw_per_s * (psi_ref - x[PSI]) + yaw_rate_ff
+        alpha_psi = cfg.k_yaw_rate_per_s * (yaw_rate_sp - x[DPSI])
+        u14 = np.array([u1, alpha_phi / p.b1, alpha_theta / p.b2, alpha_psi / p.b3])  # (2a)-(2c)
+        return u14, (roll_sp, pitch_sp)
+
+
+def make_baseline(name: str, params: VehicleParams, ts_s: float = 0.1, horizon: int = 10) -> Controller:
+    """The baseline controller ``name`` ("lmpc" or "pid") with default settings at period ts_s."""
+    if name == "lmpc":
+        return LinearMpc(params, LinearMpcConfig(ts_s=ts_s, horizon=horizon))
+    if name == "pid":
+        return CascadedPid(params, PidConfig(ts_s=ts_s))
+    raise ParamsError("controller", name, f"one of {', '.join(BASELINES)}")
