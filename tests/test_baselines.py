@@ -1,0 +1,243 @@
+"""Tests of the baseline controllers (linear MPC at hover, cascaded PID) and their helpers.
+
+The closed loops here are tiny on purpose (a few seconds of flight against the nominal model
+integrated with 2 ms RK4 sub-steps); the long comparison lives in bench/compare_controllers.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nmpc_offboard import model
+from nmpc_offboard.baselines import (
+    CascadedPid,
+    LinearMpc,
+    LinearMpcConfig,
+    PidConfig,
+    aligned_reference,
+    allocate_saturated,
+    make_baseline,
+    pd_gains_for_pole,
+)
+from nmpc_offboard.control import SolveStatus
+from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.model import DPHI, DZ, PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.params import VehicleParams
+
+PARAMS = VehicleParams()
+TS_S = 0.1
+H = 10
+
+
+def _fly(controller, target, x0, duration_s=4.0, params=PARAMS, plant_params=PARAMS):
+    """Closed loop on the nominal model (2); returns (states after each step, results)."""
+    controller.reset()
+    x = np.array(x0, dtype=float)
+    states, results = [], []
+    ref = np.tile(np.asarray(target, dtype=float), (H + 1, 1))
+    for k in range(round(duration_s / TS_S)):
+        r = controller.step(k * TS_S, x, ref, params)
+        u = model.virtual_inputs(r.omega_rad_s, plant_params)
+        x = model.discrete_step(lambda xx, uu: model.continuous_dynamics(xx, uu, plant_params),
+                                x, u, TS_S, "rk4", 50)
+        states.append(x)
+        results.append(r)
+    return np.array(states), results
+
+
+def _assert_within_rotor_bounds(results, params=PARAMS):
+    for r in results:
+        assert np.all(r.omega_rad_s >= params.omega_min - 1e-9)
+        assert np.all(r.omega_rad_s <= params.omega_max + 1e-9)
+        np.testing.assert_allclose(r.u_tilde, model.virtual_inputs(r.omega_rad_s, params))
+
+
+CONTROLLERS = {
+    "lmpc": lambda: LinearMpc(PARAMS),
+    "pid": lambda: CascadedPid(PARAMS),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(CONTROLLERS))
+def controller(request):
+    return CONTROLLERS[request.param]()
+
+
+def test_holds_hover_from_perturbed_state(controller):
+    x0 = model.hover_state((0.2, -0.1, 1.0), yaw_rad=0.3)
+    x0[PHI], x0[DPHI], x0[THETA], x0[DZ] = 0.15, -0.5, -0.1, 0.4
+    states, results = _fly(controller, [0.0, 0.0, 1.0, 0.0], x0, duration_s=5.0)
+    final = states[-1]
+    assert np.linalg.norm(final[[X, Y, Z]] - [0.0, 0.0, 1.0]) < 0.05
+    assert abs(final[PSI]) < 0.05
+    assert abs(final[PHI]) < 0.02 and abs(final[THETA]) < 0.02
+    assert all(r.status is SolveStatus.OK for r in results)
+    _assert_within_rotor_bounds(results)
+
+
+@pytest.mark.parametrize("axis, target", [(X, [0.5, 0.0, 1.0, 0.0]), (Z, [0.0, 0.0, 1.5, 0.0])])
+def test_tracks_a_step(controller, axis, target):
+    states, results = _fly(controller, target, model.hover_state((0.0, 0.0, 1.0)), duration_s=4.0)
+    pos = states[:, [X, Y, Z]]
+    assert np.linalg.norm(pos[-1] - target[:3]) < 0.05
+    # It moves towards the target without a large overshoot.
+    start = 0.0 if axis == X else 1.0
+    step = (target[0] if axis == X else target[2]) - start
+    travelled = (states[:, axis] - start) / step
+    assert travelled.max() < 1.25
+    _assert_within_rotor_bounds(results)
+
+
+def test_rotor_speeds_stay_in_bounds_on_an_extreme_demand_with_a_fault(controller):
+    faulty = PARAMS.with_fault(3, 0.75)
+    states, results = _fly(controller, [3.0, -3.0, 4.0, 2.0], model.hover_state((0, 0, 1.0)),
+                           duration_s=2.0, params=faulty, plant_params=faulty)
+    _assert_within_rotor_bounds(results, faulty)
+    assert any(np.isclose(r.omega_rad_s, faulty.omega_max).any() or np.isclose(r.omega_rad_s, 0).any()
+               for r in results), "the demand should drive some rotor to a bound"
+
+
+def test_heading_reference_is_taken_modulo_two_pi(controller):
+    x = model.hover_state((0, 0, 1.0), yaw_rad=0.2)
+    ref = np.tile([0.3, 0.0, 1.0, 0.4], (H + 1, 1))
+    controller.reset()
+    a = controller.step(0.0, x, ref)
+    ref[:, 3] += 4.0 * math.pi
+    controller.reset()
+    b = controller.step(0.0, x, ref)
+    np.testing.assert_allclose(a.omega_rad_s, b.omega_rad_s, rtol=1e-6, atol=1e-6)
+
+
+def test_bad_inputs_give_clear_errors(controller):
+    ref = np.zeros((H + 1, 4))
+    bad_x = model.hover_state()
+    bad_x[Z] = math.nan
+    with pytest.raises(ParamsError, match="x_hat"):
+        controller.step(0.0, bad_x, ref)
+    with pytest.raises(ParamsError, match="reference"):
+        controller.step(0.0, model.hover_state(), np.zeros((H + 1, 3)))
+    with pytest.raises(ParamsError, match="reference"):
+        controller.step(0.0, model.hover_state(), np.full((H + 1, 4), math.inf))
+
+
+# ---- linear MPC specifics -------------------------------------------------------------------
+def test_lmpc_prediction_matches_the_nonlinear_model_near_hover():
+    # A heavy slew weight keeps the first move small, where the linearisation must be accurate.
+    lmpc = LinearMpc(PARAMS, LinearMpcConfig(lambda_du=1e4))
+    x = model.hover_state((0.0, 0.0, 1.0), yaw_rad=0.7)
+    r = lmpc.step(0.0, x, np.tile([0.5, -0.5, 1.2, 0.9], (H + 1, 1)))
+    F = model.discrete_model_function(PARAMS, TS_S, "rk4")
+    x1 = np.asarray(F(x, r.u_tilde)).ravel()
+    assert r.predicted_states.shape == (H + 1, 12)
+    np.testing.assert_allclose(r.predicted_states[0], x)
+    moved = np.linalg.norm(x1 - x)
+    assert moved > 1e-3
+    assert np.linalg.norm(r.predicted_states[1] - x1) < 0.02 * moved
+
+
+def test_lmpc_qp_solution_respects_its_constraints():
+    cfg = LinearMpcConfig(max_angle_rad=0.3)
+    lmpc = LinearMpc(PARAMS, cfg)
+    x = model.hover_state((0.0, 0.0, 1.0))
+    ref = np.tile([4.0, 3.0, 2.0, 0.0], (H + 1, 1))
+    r = lmpc.step(0.0, x, ref)
+    assert r.status is SolveStatus.OK
+    assert r.info["qp_bound_violation"] <= 1e-6 * PARAMS.omega_max.max() ** 2
+    angles = r.predicted_states[1:, [PHI, THETA]]
+    assert np.abs(angles).max() <= cfg.max_angle_rad + 1e-6
+    assert np.abs(angles).max() >= cfg.max_angle_rad - 1e-3, "the tilt bound should be active"
+
+
+@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
+def test_lmpc_qp_solvers_agree(solver):
+    x = model.hover_state((0.0, 0.0, 1.0))
+    ref = np.tile([0.4, 0.2, 1.2, 0.3], (H + 1, 1))
+    a = LinearMpc(PARAMS).step(0.0, x, ref)
+    b = LinearMpc(PARAMS, LinearMpcConfig(qp_solver=solver)).step(0.0, x, ref)
+    assert b.status is SolveStatus.OK
+    np.testing.assert_allclose(a.omega_rad_s**2, b.omega_rad_s**2, atol=1e-3 * PARAMS.omega_max.max() ** 2)
+
+
+def test_lmpc_falls_back_when_the_qp_is_infeasible():
+    lmpc = LinearMpc(PARAMS, LinearMpcConfig(max_angle_rad=0.2))
+    # Rolling at 8 rad/s past the bound: no input can bring φ back inside ±0.2 rad in one step.
+    bad = model.hover_state((0.0, 0.0, 1.0))
+    bad[PHI], bad[DPHI] = 0.19, 8.0
+    first = lmpc.step(0.0, bad, np.tile([0, 0, 1.0, 0], (H + 1, 1)))
+    assert first.status is SolveStatus.FALLBACK_HOVER
+    ok = lmpc.step(0.1, model.hover_state((0.0, 0.0, 1.0)), np.tile([0.3, 0, 1.0, 0], (H + 1, 1)))
+    assert ok.status is SolveStatus.OK
+    shifted = lmpc.step(0.2, bad, np.tile([0, 0, 1.0, 0], (H + 1, 1)))
+    assert shifted.status is SolveStatus.FALLBACK_SHIFTED
+    assert lmpc.fallbacks == 2 and shifted.info["fallbacks"] == 2
+    _assert_within_rotor_bounds([first, ok, shifted])
+
+
+def test_lmpc_config_is_validated():
+    for kwargs in ({"horizon": 0}, {"qp_solver": "nope"}, {"max_angle_rad": 2.0}, {"ts_s": -0.1},
+                   {"lambda_du": math.nan}):
+        with pytest.raises(ParamsError):
+            LinearMpcConfig(**kwargs)
+
+
+# ---- PID specifics ----------------------------------------------------------------------------
+def test_pd_pole_placement_gives_the_requested_poles():
+    for pole in (0.0, 0.3, 0.65):
+        kp, kd = pd_gains_for_pole(pole, TS_S)
+        phi = np.array([[1.0, TS_S], [0.0, 1.0]])
+        gamma = np.array([[TS_S**2 / 2.0], [TS_S]])
+        closed = phi - gamma @ np.array([[kp, kd]])
+        np.testing.assert_allclose(np.linalg.eigvals(closed), [pole, pole], atol=1e-6)
+
+
+def test_pid_defaults_are_the_documented_poles():
+    a, b = PidConfig(), PidConfig.from_poles()
+    for name in a.__dataclass_fields__:
+        assert getattr(a, name) == pytest.approx(getattr(b, name)), name
+
+
+def test_pid_config_is_validated():
+    for kwargs in ({"max_tilt_rad": 1.6}, {"kp_xy_per_s2": -1.0}, {"ts_s": 0.0},
+                   {"k_rate_per_s": math.inf}):
+        with pytest.raises(ParamsError):
+            PidConfig(**kwargs)
+    with pytest.raises(ParamsError):
+        pd_gains_for_pole(1.0, TS_S)
+
+
+def test_allocation_is_exact_when_feasible_and_keeps_thrust_when_not():
+    omega = np.array([200.0, 230.0, 250.0, 210.0])
+    u14 = model.virtual_inputs(omega, PARAMS)[:4]
+    out, saturated = allocate_saturated(u14, PARAMS)
+    np.testing.assert_allclose(out, omega)
+    assert not saturated
+    # A hover thrust with an impossible yaw torque: yaw is given up, thrust and roll/pitch kept.
+    demand = np.array([PARAMS.hover_thrust_n, 0.2, -0.1, 1.0])
+    out, saturated = allocate_saturated(demand, PARAMS)
+    assert saturated
+    got = model.virtual_inputs(out, PARAMS)[:4]
+    np.testing.assert_allclose(got[:3], demand[:3], rtol=1e-9, atol=1e-9)
+    assert 0.0 < got[3] < demand[3]
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        demand = rng.normal(0.0, [10.0, 3.0, 3.0, 0.3]) + np.array([6.0, 0.0, 0.0, 0.0])
+        out, _ = allocate_saturated(demand, PARAMS)
+        assert np.all(out >= PARAMS.omega_min) and np.all(out <= PARAMS.omega_max)
+
+
+def test_aligned_reference_shifts_whole_turns_only():
+    ref = np.tile([0.0, 0.0, 1.0, 7.0], (H + 1, 1))
+    out = aligned_reference(ref, 0.5, H)
+    assert out[0, 3] == pytest.approx(7.0 - 2.0 * math.pi)
+    assert ref[0, 3] == 7.0  # the caller's array is not modified
+
+
+def test_make_baseline_builds_both_and_rejects_others():
+    assert make_baseline("lmpc", PARAMS).name == "lmpc"
+    pid = make_baseline("pid", PARAMS, ts_s=0.05)
+    assert pid.name == "pid" and pid.config.ts_s == 0.05
+    with pytest.raises(ParamsError, match="controller"):
+        make_baseline("nmpc", PARAMS)
