@@ -12,7 +12,8 @@ control law:
   scheduled on ψ, the usual practice); ``linearise_at_heading=False`` keeps ψ = 0.
 * :class:`CascadedPid` — position PID (with the reference's velocity and acceleration as
   feed-forward) → thrust vector → roll/pitch setpoints with a tilt limit → attitude P → Euler-rate
-  P → torques, then the lower level Ω = √(M⁻¹U) of (18)/erratum 3 with a saturating allocation.
+  P → torques, then the lower level Ω = √(M⁻¹U) of (18)/erratum 3 with the saturation priority of
+  :func:`nmpc_offboard.allocation.allocate` (thrust, then roll/pitch, then yaw).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from nmpc_offboard import model
+from nmpc_offboard.allocation import allocate
 from nmpc_offboard.control import Controller, ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
@@ -68,46 +70,6 @@ def _finite_state(x_hat: np.ndarray) -> np.ndarray:
     if x.shape != (NX,) or not np.all(np.isfinite(x)):
         raise ParamsError("x_hat", x_hat, "12 finite values in the state order (5a)")
     return x
-
-
-def allocate_saturated(u14: np.ndarray, params: VehicleParams) -> tuple[np.ndarray, bool]:
-    """Lower level (18) with saturation: Ω = √(M⁻¹U), giving up yaw, then roll/pitch, if needed.
-
-    w(s) = M⁻¹U is affine in a scale s of the torques, so the largest feasible s is exact: first
-    the yaw torque U4 is scaled, then (with U4 = 0) U2 and U3; whatever remains is clipped into
-    [Ω_min², Ω_max²]. Returns (Ω, saturated).
-    """
-    lo, hi = params.omega_min**2, params.omega_max**2
-    u = np.asarray(u14, dtype=float)
-    w = model.omega_squared_from_forces(u, params)
-    saturated = not (np.all(w >= lo) and np.all(w <= hi))
-    for idx in ((3,), (1, 2)):
-        if not saturated:
-            break
-        head = u.copy()
-        head[list(idx)] = 0.0
-        base = model.omega_squared_from_forces(head, params)
-        slope = w - base
-        s_max = _largest_feasible_scale(base, slope, lo, hi)
-        if s_max is not None:
-            w = base + s_max * slope
-            break
-        u, w = head, base
-    return np.sqrt(np.clip(w, lo, hi)), saturated
-
-
-def _largest_feasible_scale(base: np.ndarray, slope: np.ndarray, lo: np.ndarray,
-                            hi: np.ndarray) -> float | None:
-    """max s in [0, 1] with lo <= base + s·slope <= hi, or None if even s = 0 is infeasible."""
-    s_lo, s_hi = 0.0, 1.0
-    for b, c, lo_i, hi_i in zip(base, slope, lo, hi, strict=True):
-        if abs(c) < 1e-12:
-            if not lo_i - 1e-9 <= b <= hi_i + 1e-9:
-                return None
-            continue
-        a1, a2 = (lo_i - b) / c, (hi_i - b) / c
-        s_lo, s_hi = max(s_lo, min(a1, a2)), min(s_hi, max(a1, a2))
-    return s_hi if s_lo <= s_hi else None
 
 
 def slew_scale(params: VehicleParams) -> np.ndarray:
@@ -344,10 +306,12 @@ class CascadedPid:
         ref = aligned_reference(reference, x[PSI], horizon)
         acc_des, yaw_rate_ff = self._outer_loop(x, ref)
         u14, tilt_sp = self._inner_loop(x, ref[0, 3], yaw_rate_ff, acc_des)
-        omega, saturated = allocate_saturated(u14, p)
+        alloc = allocate(u14, p)  # (18) with thrust > roll/pitch > yaw priority
+        omega = np.array(alloc.omega_rad_s)
         return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, p),
-                             status=SolveStatus.OK, solve_ms=0.0, saturated=saturated,
-                             info={"roll_sp_rad": tilt_sp[0], "pitch_sp_rad": tilt_sp[1]})
+                             status=SolveStatus.OK, solve_ms=0.0, saturated=alloc.saturated,
+                             info={"roll_sp_rad": tilt_sp[0], "pitch_sp_rad": tilt_sp[1],
+                                   "given_up": list(alloc.given_up)})
 
     def _outer_loop(self, x: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
         """Desired world acceleration (ENU) from the position PID plus feed-forward."""

@@ -18,7 +18,6 @@ from nmpc_offboard.baselines import (
     LinearMpcConfig,
     PidConfig,
     aligned_reference,
-    allocate_saturated,
     make_baseline,
     pd_gains_for_pole,
 )
@@ -206,26 +205,6 @@ def test_pid_config_is_validated():
             PidConfig(**kwargs)
     with pytest.raises(ParamsError):
         pd_gains_for_pole(1.0, TS_S)
-
-
-def test_allocation_is_exact_when_feasible_and_keeps_thrust_when_not():
-    omega = np.array([200.0, 230.0, 250.0, 210.0])
-    u14 = model.virtual_inputs(omega, PARAMS)[:4]
-    out, saturated = allocate_saturated(u14, PARAMS)
-    np.testing.assert_allclose(out, omega)
-    assert not saturated
-    # A hover thrust with an impossible yaw torque: yaw is given up, thrust and roll/pitch kept.
-    demand = np.array([PARAMS.hover_thrust_n, 0.2, -0.1, 1.0])
-    out, saturated = allocate_saturated(demand, PARAMS)
-    assert saturated
-    got = model.virtual_inputs(out, PARAMS)[:4]
-    np.testing.assert_allclose(got[:3], demand[:3], rtol=1e-9, atol=1e-9)
-    assert 0.0 < got[3] < demand[3]
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        demand = rng.normal(0.0, [10.0, 3.0, 3.0, 0.3]) + np.array([6.0, 0.0, 0.0, 0.0])
-        out, _ = allocate_saturated(demand, PARAMS)
-        assert np.all(out >= PARAMS.omega_min) and np.all(out <= PARAMS.omega_max)
 
 
 def test_aligned_reference_shifts_whole_turns_only():
