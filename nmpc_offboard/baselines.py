@@ -29,6 +29,7 @@ from nmpc_offboard.allocation import allocate
 from nmpc_offboard.control import Controller, ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.nmpc import unwrap_reference
 from nmpc_offboard.params import VehicleParams
 
 QP_SOLVERS: tuple[str, ...] = ("daqp", "qpoases", "osqp", "qrqp")
@@ -49,27 +50,30 @@ def _check_fields_positive(config: object, allow_zero: tuple[str, ...] = ()) -> 
             _check_positive(f.name, value, allow_zero=f.name in allow_zero)
 
 
-def aligned_reference(reference: np.ndarray, psi_rad: float, horizon: int) -> np.ndarray:
-    """Check the (H_p+1, 4) reference window and shift its heading by 2πk next to ψ̂.
+def checked_inputs(x_hat: np.ndarray, reference: np.ndarray, rows: int
+                   ) -> tuple[np.ndarray, np.ndarray] | str:
+    """(x̂, reference window with ψ unwrapped next to ψ̂), or the reason they are unusable.
 
-    Heading is continuous (erratum 9), but the estimate and the reference may differ by whole
-    turns; the tracking error is taken modulo 2π, so the whole window is moved by one multiple.
+    A bad estimate or reference on the control path is a fallback, not an exception (as in the
+    NMPC). The window keeps its first ``rows`` rows; heading is shifted by whole turns only
+    (erratum 9, :func:`nmpc_offboard.nmpc.unwrap_reference`).
     """
-    ref = np.array(reference, dtype=float)
-    if ref.ndim != 2 or ref.shape[1] != 4 or ref.shape[0] < horizon + 1:
-        raise ParamsError("reference", ref.shape, f"an array of shape ({horizon + 1}, 4) of x, y, z, psi")
-    if not np.all(np.isfinite(ref)):
-        raise ParamsError("reference", "non-finite values", "finite x, y, z, psi")
-    ref = ref[: horizon + 1]
-    ref[:, 3] += 2.0 * math.pi * round((psi_rad - ref[0, 3]) / (2.0 * math.pi))
-    return ref
-
-
-def _finite_state(x_hat: np.ndarray) -> np.ndarray:
     x = np.asarray(x_hat, dtype=float).reshape(-1)
+    ref = np.asarray(reference, dtype=float)
     if x.shape != (NX,) or not np.all(np.isfinite(x)):
-        raise ParamsError("x_hat", x_hat, "12 finite values in the state order (5a)")
-    return x
+        return "non-finite or malformed state estimate"
+    if ref.ndim != 2 or ref.shape[1] != 4 or ref.shape[0] < rows or not np.all(np.isfinite(ref)):
+        return f"reference must be finite with at least {rows} rows of x, y, z, psi"
+    return x, unwrap_reference(ref[:rows], float(x[PSI]))
+
+
+def _hover_command(params: VehicleParams, status: SolveStatus, reason: str, fallbacks: int
+                   ) -> ControlResult:
+    alloc = allocate(model.hover_virtual_input(params)[:4], params)
+    omega = np.array(alloc.omega_rad_s)
+    return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, params), status=status,
+                         solve_ms=0.0, saturated=alloc.saturated,
+                         info={"fallback_reason": reason, "fallbacks": fallbacks})
 
 
 def slew_scale(params: VehicleParams) -> np.ndarray:
@@ -117,8 +121,28 @@ class LinearMpc:
 
     def __init__(self, params: VehicleParams, config: LinearMpcConfig | None = None):
         self.config = config or LinearMpcConfig()
+        self._initial_params = params
         self._build(params)
         self.reset()
+
+    @property
+    def ts_s(self) -> float:
+        return self.config.ts_s
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    def _use_params(self, params: VehicleParams) -> None:
+        """New rotor limits take effect at once; any other change rebuilds the QP."""
+        if params == self.params:
+            return
+        same_body = params.replace(omega_min_rad_s=self.params.omega_min_rad_s,
+                                   omega_max_rad_s=self.params.omega_max_rad_s) == self.params
+        if same_body:
+            self.params = params
+        else:
+            self._build(params)
 
     def _build(self, params: VehicleParams) -> None:
         cfg, H = self.config, self.config.horizon
@@ -165,61 +189,69 @@ class LinearMpc:
         self._lbg = -cfg.max_angle_rad * np.ones(2 * H)
 
     def reset(self) -> None:
+        """Forget the warm start and the previous input; restore the construction parameters."""
+        self._use_params(self._initial_params)
         self._w_prev = np.clip(np.full(4, self.params.hover_omega_rad_s**2),
                                self.params.omega_min**2, self.params.omega_max**2)
         self._plan: np.ndarray | None = None  # (H, 4) w of the last accepted solution
+        self._plan_age = 0  # steps since that solution
         self.fallbacks = 0
 
     def step(self, t_s: float, x_hat: np.ndarray, reference: np.ndarray,
              params: VehicleParams | None = None) -> ControlResult:
         """Solve the QP at ``x_hat`` and apply the first w; fall back on a failed solve."""
         cfg, H = self.config, self.config.horizon
-        if params is not None and params != self.params:
-            same_body = params.replace(omega_min_rad_s=self.params.omega_min_rad_s,
-                                       omega_max_rad_s=self.params.omega_max_rad_s) == self.params
-            if same_body:
-                self.params = params
-            else:
-                self._build(params)
+        if params is not None:
+            self._use_params(params)
         p = self.params
-        x = _finite_state(x_hat)
-        ref = aligned_reference(reference, x[PSI], H)
+        checked = checked_inputs(x_hat, reference, H + 1)
+        if isinstance(checked, str):
+            return self._fallback(checked, 0.0)
+        x, ref = checked
         psi_lin = x[PSI] if cfg.linearise_at_heading else 0.0
-        lo, hi = p.omega_min**2, p.omega_max**2
+        lo, hi = np.tile(p.omega_min**2, H), np.tile(p.omega_max**2, H)
         par = np.concatenate([x, ref[1:].reshape(-1), self._w_prev, [psi_lin]])
-        w0 = np.tile(np.clip(self._w_prev, lo, hi), H) if self._plan is None else np.concatenate(
+        w0 = np.tile(self._w_prev, H) if self._plan is None else np.concatenate(
             [self._plan[1:].reshape(-1), self._plan[-1]])
-        sol = self._solver(x0=w0, p=par, lbx=np.tile(lo, H), ubx=np.tile(hi, H),
-                           lbg=self._lbg, ubg=-self._lbg)
+        sol = self._solver(x0=np.clip(w0, lo, hi), p=par, lbx=lo, ubx=hi, lbg=self._lbg,
+                           ubg=-self._lbg)
         stats = self._solver.stats()
+        solve_ms = 1e3 * float(stats.get("t_wall_total", 0.0))
         w_opt = np.asarray(sol["x"], dtype=float).reshape(-1)
-        violation = float(np.max(np.maximum(np.tile(lo, H) - w_opt, w_opt - np.tile(hi, H))))
-        ok = (bool(stats.get("success", False)) and np.all(np.isfinite(w_opt))
-              and violation <= _BOUND_TOL_REL * float(np.max(hi)))
+        violation = float(np.max(np.maximum(lo - w_opt, w_opt - hi)))
+        if not (bool(stats.get("success", False)) and np.all(np.isfinite(w_opt))):
+            return self._fallback(f"qp: {stats.get('return_status', 'failed')}", solve_ms)
+        if violation > _BOUND_TOL_REL * float(np.max(hi)):  # a solver reporting success wrongly
+            return self._fallback(f"qp solution leaves the rotor box by {violation:.3g}", solve_ms)
+        plan = np.clip(w_opt, lo, hi).reshape(H, 4)
+        self._plan, self._plan_age = plan, 0
+        predicted = np.asarray(self._predict(plan.reshape(-1), par), dtype=float)
         info = {"qp_status": str(stats.get("return_status", "")), "qp_bound_violation": violation,
                 "fallbacks": self.fallbacks}
-        solve_ms = 1e3 * float(stats.get("t_wall_total", 0.0))
-        predicted = None
-        if ok:
-            plan = np.clip(w_opt.reshape(H, 4), lo, hi)
-            status = SolveStatus.OK
-            predicted = np.asarray(self._predict(plan.reshape(-1), par), dtype=float)
-        else:
-            self.fallbacks += 1
-            info["fallbacks"] = self.fallbacks
-            if self._plan is not None:
-                plan = np.clip(np.vstack([self._plan[1:], self._plan[-1:]]), lo, hi)
-                status = SolveStatus.FALLBACK_SHIFTED
-            else:
-                hover_w = model.omega_squared_from_forces(model.hover_virtual_input(p)[:4], p)
-                plan = np.tile(np.clip(hover_w, lo, hi), (H, 1))
-                status = SolveStatus.FALLBACK_HOVER
-        self._plan = plan if ok else (plan if status is SolveStatus.FALLBACK_SHIFTED else None)
-        self._w_prev = plan[0]
-        omega = np.clip(np.sqrt(plan[0]), p.omega_min, p.omega_max)
+        return self._command(plan[0], SolveStatus.OK, solve_ms, int(stats.get("iter_count", 0) or 0),
+                             predicted, info)
+
+    def _command(self, w: np.ndarray, status: SolveStatus, solve_ms: float, iterations: int,
+                 predicted: np.ndarray | None, info: dict) -> ControlResult:
+        p = self.params
+        omega = np.clip(np.sqrt(np.maximum(w, 0.0)), p.omega_min, p.omega_max)
+        self._w_prev = omega**2
         return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, p), status=status,
-                             solve_ms=solve_ms, iterations=int(stats.get("iter_count", 0) or 0),
-                             predicted_states=predicted, saturated=False, info=info)
+                             solve_ms=solve_ms, iterations=iterations, predicted_states=predicted,
+                             saturated=False, info=info)
+
+    def _fallback(self, reason: str, solve_ms: float) -> ControlResult:
+        """The next input of the last good plan while it lasts (H steps), then hover."""
+        self.fallbacks += 1
+        info = {"fallback_reason": reason, "fallbacks": self.fallbacks}
+        if self._plan is not None and self._plan_age + 1 < self.config.horizon:
+            self._plan_age += 1
+            return self._command(self._plan[self._plan_age], SolveStatus.FALLBACK_SHIFTED, solve_ms,
+                                 0, None, info)
+        self._plan = None
+        result = _hover_command(self.params, SolveStatus.FALLBACK_HOVER, reason, self.fallbacks)
+        self._w_prev = result.omega_rad_s**2
+        return result
 
 
 # ---- cascaded PID ----------------------------------------------------------------------------
@@ -286,14 +318,22 @@ class CascadedPid:
     """Position PID → thrust and roll/pitch setpoints → attitude/rate loops → torques → rotors."""
 
     name = "pid"
+    horizon = 2  # reference rows used: the present and two more for the feed-forward
 
     def __init__(self, params: VehicleParams, config: PidConfig | None = None):
-        self.params = params
+        self._initial_params = params
         self.config = config or PidConfig()
         self.reset()
 
+    @property
+    def ts_s(self) -> float:
+        return self.config.ts_s
+
     def reset(self) -> None:
+        """Clear the integrators; restore the construction parameters."""
+        self.params = self._initial_params
         self._integral_m_s = np.zeros(3)  # ∫ position error dt
+        self.fallbacks = 0
 
     def step(self, t_s: float, x_hat: np.ndarray, reference: np.ndarray,
              params: VehicleParams | None = None) -> ControlResult:
@@ -301,9 +341,12 @@ class CascadedPid:
         if params is not None:
             self.params = params
         p = self.params
-        x = _finite_state(x_hat)
-        horizon = 2 if np.asarray(reference).shape[0] >= 3 else 0
-        ref = aligned_reference(reference, x[PSI], horizon)
+        rows = 3 if np.ndim(reference) == 2 and np.shape(reference)[0] >= 3 else 1
+        checked = checked_inputs(x_hat, reference, rows)
+        if isinstance(checked, str):
+            self.fallbacks += 1
+            return _hover_command(p, SolveStatus.FALLBACK_HOVER, checked, self.fallbacks)
+        x, ref = checked
         acc_des, yaw_rate_ff = self._outer_loop(x, ref)
         u14, tilt_sp = self._inner_loop(x, ref[0, 3], yaw_rate_ff, acc_des)
         alloc = allocate(u14, p)  # (18) with thrust > roll/pitch > yaw priority

@@ -1,7 +1,7 @@
 """Tests of the baseline controllers (linear MPC at hover, cascaded PID) and their helpers.
 
-The closed loops here are tiny on purpose (a few seconds of flight against the nominal model
-integrated with 2 ms RK4 sub-steps); the long comparison lives in bench/compare_controllers.py.
+The closed loops here are tiny on purpose (a few seconds of flight with simulate.run_closed_loop
+against the plant (19)); the long comparison lives in bench/compare_controllers.py.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from nmpc_offboard.baselines import (
     LinearMpc,
     LinearMpcConfig,
     PidConfig,
-    aligned_reference,
+    checked_inputs,
     make_baseline,
     pd_gains_for_pole,
 )
@@ -25,29 +25,23 @@ from nmpc_offboard.control import SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DPHI, DZ, PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.params import VehicleParams
+from nmpc_offboard.reference import hover_reference
+from nmpc_offboard.simulate import run_closed_loop
 
 PARAMS = VehicleParams()
 TS_S = 0.1
 H = 10
 
 
-def _fly(controller, target, x0, duration_s=4.0, params=PARAMS, plant_params=PARAMS):
-    """Closed loop on the nominal model (2); returns (states after each step, results)."""
-    controller.reset()
-    x = np.array(x0, dtype=float)
-    states, results = [], []
-    ref = np.tile(np.asarray(target, dtype=float), (H + 1, 1))
-    for k in range(round(duration_s / TS_S)):
-        r = controller.step(k * TS_S, x, ref, params)
-        u = model.virtual_inputs(r.omega_rad_s, plant_params)
-        x = model.discrete_step(lambda xx, uu: model.continuous_dynamics(xx, uu, plant_params),
-                                x, u, TS_S, "rk4", 50)
-        states.append(x)
-        results.append(r)
-    return np.array(states), results
+def _fly(controller, target, x0, duration_s=4.0, faults=(), scenario="deterministic"):
+    """A short closed loop against the plant (19) with a constant target; returns the run."""
+    ref = hover_reference(position_m=target[:3], yaw_rad=target[3], duration_s=duration_s)
+    return run_closed_loop(controller, ref, scenario, initial_state=np.asarray(x0, dtype=float),
+                           faults=faults)
 
 
 def _assert_within_rotor_bounds(results, params=PARAMS):
+    """Every ControlResult commands rotor speeds inside the box, with the matching ũ of (3)."""
     for r in results:
         assert np.all(r.omega_rad_s >= params.omega_min - 1e-9)
         assert np.all(r.omega_rad_s <= params.omega_max + 1e-9)
@@ -68,35 +62,38 @@ def controller(request):
 def test_holds_hover_from_perturbed_state(controller):
     x0 = model.hover_state((0.2, -0.1, 1.0), yaw_rad=0.3)
     x0[PHI], x0[DPHI], x0[THETA], x0[DZ] = 0.15, -0.5, -0.1, 0.4
-    states, results = _fly(controller, [0.0, 0.0, 1.0, 0.0], x0, duration_s=5.0)
-    final = states[-1]
+    run = _fly(controller, [0.0, 0.0, 1.0, 0.0], x0, duration_s=5.0)
+    final = run.x[-1]
     assert np.linalg.norm(final[[X, Y, Z]] - [0.0, 0.0, 1.0]) < 0.05
     assert abs(final[PSI]) < 0.05
     assert abs(final[PHI]) < 0.02 and abs(final[THETA]) < 0.02
-    assert all(r.status is SolveStatus.OK for r in results)
-    _assert_within_rotor_bounds(results)
+    summary = run.summary()
+    assert summary["fallbacks"] == 0 and summary["rotor_bound_violations"] == 0
 
 
 @pytest.mark.parametrize("axis, target", [(X, [0.5, 0.0, 1.0, 0.0]), (Z, [0.0, 0.0, 1.5, 0.0])])
 def test_tracks_a_step(controller, axis, target):
-    states, results = _fly(controller, target, model.hover_state((0.0, 0.0, 1.0)), duration_s=4.0)
-    pos = states[:, [X, Y, Z]]
+    run = _fly(controller, target, model.hover_state((0.0, 0.0, 1.0)), duration_s=4.0)
+    pos = run.x[:, [X, Y, Z]]
     assert np.linalg.norm(pos[-1] - target[:3]) < 0.05
     # It moves towards the target without a large overshoot.
     start = 0.0 if axis == X else 1.0
     step = (target[0] if axis == X else target[2]) - start
-    travelled = (states[:, axis] - start) / step
+    travelled = (run.x[:, axis] - start) / step
     assert travelled.max() < 1.25
-    _assert_within_rotor_bounds(results)
+    summary = run.summary()
+    assert summary["fallbacks"] == 0 and summary["rotor_bound_violations"] == 0
 
 
 def test_rotor_speeds_stay_in_bounds_on_an_extreme_demand_with_a_fault(controller):
-    faulty = PARAMS.with_fault(3, 0.75)
-    states, results = _fly(controller, [3.0, -3.0, 4.0, 2.0], model.hover_state((0, 0, 1.0)),
-                           duration_s=2.0, params=faulty, plant_params=faulty)
-    _assert_within_rotor_bounds(results, faulty)
-    assert any(np.isclose(r.omega_rad_s, faulty.omega_max).any() or np.isclose(r.omega_rad_s, 0).any()
-               for r in results), "the demand should drive some rotor to a bound"
+    # Rotor 3 keeps 75 % of its speed from t = 0.5 s; the controller is told at that step.
+    run = _fly(controller, [3.0, -3.0, 4.0, 2.0], model.hover_state((0, 0, 1.0)), duration_s=2.0,
+               faults=[(0.5, 3, 0.75)])
+    assert run.rotor_bound_violations() == 0
+    late = run.omega_commanded[run.t >= 0.5]
+    assert np.all(late[:, 2] <= 0.75 * PARAMS.omega_max[2] + 1e-9)
+    at_bound = np.isclose(run.omega_commanded, run.omega_max) | np.isclose(run.omega_commanded, 0.0)
+    assert at_bound.any(), "the demand should drive some rotor to a bound"
 
 
 def test_heading_reference_is_taken_modulo_two_pi(controller):
@@ -110,16 +107,21 @@ def test_heading_reference_is_taken_modulo_two_pi(controller):
     np.testing.assert_allclose(a.omega_rad_s, b.omega_rad_s, rtol=1e-6, atol=1e-6)
 
 
-def test_bad_inputs_give_clear_errors(controller):
+def test_bad_inputs_give_a_hover_fallback(controller):
+    controller.reset()
     ref = np.zeros((H + 1, 4))
     bad_x = model.hover_state()
     bad_x[Z] = math.nan
-    with pytest.raises(ParamsError, match="x_hat"):
-        controller.step(0.0, bad_x, ref)
-    with pytest.raises(ParamsError, match="reference"):
-        controller.step(0.0, model.hover_state(), np.zeros((H + 1, 3)))
-    with pytest.raises(ParamsError, match="reference"):
-        controller.step(0.0, model.hover_state(), np.full((H + 1, 4), math.inf))
+    results = [controller.step(0.0, bad_x, ref),
+               controller.step(0.1, model.hover_state(), np.zeros((H + 1, 3))),
+               controller.step(0.2, model.hover_state(), np.full((H + 1, 4), math.inf))]
+    for r in results:
+        assert r.status is SolveStatus.FALLBACK_HOVER
+        assert "state" in r.info["fallback_reason"] or "reference" in r.info["fallback_reason"]
+    assert controller.fallbacks == 3
+    hover = model.virtual_inputs(results[0].omega_rad_s, PARAMS)
+    assert hover[0] == pytest.approx(PARAMS.hover_thrust_n)
+    _assert_within_rotor_bounds(results)
 
 
 # ---- linear MPC specifics -------------------------------------------------------------------
@@ -169,10 +171,12 @@ def test_lmpc_falls_back_when_the_qp_is_infeasible():
     assert first.status is SolveStatus.FALLBACK_HOVER
     ok = lmpc.step(0.1, model.hover_state((0.0, 0.0, 1.0)), np.tile([0.3, 0, 1.0, 0], (H + 1, 1)))
     assert ok.status is SolveStatus.OK
-    shifted = lmpc.step(0.2, bad, np.tile([0, 0, 1.0, 0], (H + 1, 1)))
-    assert shifted.status is SolveStatus.FALLBACK_SHIFTED
-    assert lmpc.fallbacks == 2 and shifted.info["fallbacks"] == 2
-    _assert_within_rotor_bounds([first, ok, shifted])
+    shifted = [lmpc.step(0.2 + 0.1 * i, bad, np.tile([0, 0, 1.0, 0], (H + 1, 1))) for i in range(H)]
+    # The plan of the good step is used up after H − 1 shifts; then hover.
+    assert [r.status for r in shifted] == [SolveStatus.FALLBACK_SHIFTED] * (H - 1) + [
+        SolveStatus.FALLBACK_HOVER]
+    assert lmpc.fallbacks == H + 1 and shifted[-1].info["fallbacks"] == H + 1
+    _assert_within_rotor_bounds([first, ok, *shifted])
 
 
 def test_lmpc_config_is_validated():
@@ -207,11 +211,12 @@ def test_pid_config_is_validated():
         pd_gains_for_pole(1.0, TS_S)
 
 
-def test_aligned_reference_shifts_whole_turns_only():
+def test_checked_inputs_unwrap_heading_by_whole_turns_only():
     ref = np.tile([0.0, 0.0, 1.0, 7.0], (H + 1, 1))
-    out = aligned_reference(ref, 0.5, H)
+    x, out = checked_inputs(model.hover_state(yaw_rad=0.5), ref, H + 1)
     assert out[0, 3] == pytest.approx(7.0 - 2.0 * math.pi)
     assert ref[0, 3] == 7.0  # the caller's array is not modified
+    assert isinstance(checked_inputs(model.hover_state(), ref, H + 2), str)
 
 
 def test_make_baseline_builds_both_and_rejects_others():
