@@ -272,25 +272,28 @@ class PidConfig:
     """Gains of :class:`CascadedPid` (SI units; continuous-time gains tuned for Ts = 0.1 s).
 
     The attitude loop is α = k_rate·(k_att·(angle_sp − angle) − rate), a PD (k_p = k_att·k_rate,
-    k_d = k_rate). The defaults are :meth:`from_poles` with attitude pole 0.1 (near dead-beat at
-    the NMPC's 0.1 s period), position xy 0.65 (slower than the attitude loop, as a cascade
-    needs), z 0.6, yaw 0.4 — chosen by a grid search over the poles on step and figure-eight
-    missions with and without friction and noise, and checked to stay stable with 30 % inertia
-    and 10 % mass error (a free search over raw gains found 15 % lower nominal errors but
-    crashed with that model error, so it was not taken).
+    k_d = k_rate). The defaults are :meth:`from_poles` with attitude pole 0 (dead-beat at the
+    NMPC's 0.1 s period), position xy 0.7, z 0.5, yaw 0.4, and a 55° tilt limit. They were chosen
+    by a grid search over poles and tilt limit on the paper mission and the fast figure-eight
+    (with and without friction), keeping only gains whose linearised closed loop at hover is
+    well damped (spectral radius ≈ 0.81, damping ≈ 0.3) and that stay stable with 30 % inertia
+    and 10 % mass error. Faster xy poles (0.55–0.65) tracked the missions up to 15 % better
+    but ring for seconds after a perturbation (spectral radius 0.86–0.96), so they were not
+    taken; a free search over raw gains did better still on the missions but crashed with model
+    error.
     """
 
     ts_s: float = 0.1
-    kp_xy_per_s2: float = 12.25
-    kd_xy_per_s: float = 6.3875
+    kp_xy_per_s2: float = 9.0
+    kd_xy_per_s: float = 5.55
     ki_xy_per_s3: float = 0.3
-    kp_z_per_s2: float = 16.0
-    kd_z_per_s: float = 7.2
+    kp_z_per_s2: float = 25.0
+    kd_z_per_s: float = 8.75
     ki_z_per_s3: float = 0.5
     integral_limit_m_s2: float = 2.0  # anti-windup: cap on the integral's acceleration
-    max_tilt_rad: float = math.radians(35.0)
-    k_att_per_s: float = 81.0 / 13.95
-    k_rate_per_s: float = 13.95
+    max_tilt_rad: float = math.radians(55.0)
+    k_att_per_s: float = 100.0 / 15.0
+    k_rate_per_s: float = 15.0
     k_yaw_per_s: float = 36.0 / 10.2
     k_yaw_rate_per_s: float = 10.2
     feedforward: bool = True  # reference velocity/acceleration from the window
@@ -302,7 +305,7 @@ class PidConfig:
             raise ParamsError("max_tilt_rad", self.max_tilt_rad, "a number in (0, pi/2)")
 
     @classmethod
-    def from_poles(cls, attitude: float = 0.1, xy: float = 0.65, z: float = 0.6, yaw: float = 0.4,
+    def from_poles(cls, attitude: float = 0.0, xy: float = 0.7, z: float = 0.5, yaw: float = 0.4,
                    ts_s: float = 0.1, **others: object) -> PidConfig:
         """Gains from discrete pole locations at period ``ts_s`` (see :func:`pd_gains_for_pole`)."""
         kp_a, kd_a = pd_gains_for_pole(attitude, ts_s)

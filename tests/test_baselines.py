@@ -202,6 +202,24 @@ def test_pid_defaults_are_the_documented_poles():
         assert getattr(a, name) == pytest.approx(getattr(b, name)), name
 
 
+def test_pid_linearised_closed_loop_at_hover_is_well_damped():
+    """Twin check of the tuning: finite-difference Jacobian of x ↦ F(x, pid(x)) at hover."""
+    pid = CascadedPid(PARAMS, PidConfig(ki_xy_per_s3=0.0, ki_z_per_s3=0.0))
+    F = model.discrete_model_function(PARAMS, TS_S, "rk4", 10)
+    ref = np.tile([0.0, 0.0, 1.0, 0.7], (H + 1, 1))
+    x0 = model.hover_state((0.0, 0.0, 1.0), yaw_rad=0.7)
+
+    def closed(x):
+        pid.reset()
+        return np.asarray(F(x, pid.step(0.0, x, ref).u_tilde)).ravel()
+
+    J = np.column_stack([(closed(x0 + e) - closed(x0 - e)) / 2e-6 for e in 1e-6 * np.eye(12)])
+    eig = np.linalg.eigvals(J)
+    assert np.max(np.abs(eig)) < 0.85
+    worst = eig[np.argmax(np.abs(eig))]
+    assert abs(worst.imag) < abs(worst.real)
+
+
 def test_pid_config_is_validated():
     for kwargs in ({"max_tilt_rad": 1.6}, {"kp_xy_per_s2": -1.0}, {"ts_s": 0.0},
                    {"k_rate_per_s": math.inf}):
