@@ -305,6 +305,21 @@ class PidConfig:
             raise ParamsError("max_tilt_rad", self.max_tilt_rad, "a number in (0, pi/2)")
 
     @classmethod
+    def for_period(cls, ts_s: float, **others: object) -> PidConfig:
+        """The defaults moved to another period with the same continuous-time closed-loop poles.
+
+        A discrete pole p at 0.1 s is the continuous rate −ln(p)/0.1, i.e. p^(Ts/0.1) at Ts; the
+        dead-beat attitude pole has no such rate, so below 0.1 s the attitude loop gets a double
+        pole at 36 rad/s (rate-loop gain ≈ 55 rad/s at 100 Hz, typical of small multirotors).
+        """
+        _check_positive("ts_s", ts_s)
+        if ts_s >= 0.1:
+            return cls(ts_s=ts_s, **others)  # type: ignore[arg-type]
+        ratio = ts_s / 0.1
+        return cls.from_poles(attitude=math.exp(-36.0 * ts_s), xy=0.7**ratio, z=0.5**ratio,
+                              yaw=0.4**ratio, ts_s=ts_s, **others)
+
+    @classmethod
     def from_poles(cls, attitude: float = 0.0, xy: float = 0.7, z: float = 0.5, yaw: float = 0.4,
                    ts_s: float = 0.1, **others: object) -> PidConfig:
         """Gains from discrete pole locations at period ``ts_s`` (see :func:`pd_gains_for_pole`)."""
@@ -411,5 +426,5 @@ def make_baseline(name: str, params: VehicleParams, ts_s: float = 0.1, horizon: 
     if name == "lmpc":
         return LinearMpc(params, LinearMpcConfig(ts_s=ts_s, horizon=horizon))
     if name == "pid":
-        return CascadedPid(params, PidConfig(ts_s=ts_s))
+        return CascadedPid(params, PidConfig.for_period(ts_s))
     raise ParamsError("controller", name, f"one of {', '.join(BASELINES)}")

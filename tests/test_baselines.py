@@ -220,6 +220,15 @@ def test_pid_linearised_closed_loop_at_hover_is_well_damped():
     assert abs(worst.imag) < abs(worst.real)
 
 
+def test_pid_for_period_keeps_the_continuous_poles():
+    fast = PidConfig.for_period(0.01)
+    kp, kd = pd_gains_for_pole(0.7**0.1, 0.01)
+    assert (fast.kp_xy_per_s2, fast.kd_xy_per_s) == pytest.approx((kp, kd))
+    # Close to the 0.1 s gains in continuous time (a pole's rate is kept, not its gains exactly).
+    assert fast.kp_xy_per_s2 == pytest.approx(PidConfig().kp_xy_per_s2, rel=0.5)
+    assert PidConfig.for_period(0.2).ts_s == 0.2
+
+
 def test_pid_config_is_validated():
     for kwargs in ({"max_tilt_rad": 1.6}, {"kp_xy_per_s2": -1.0}, {"ts_s": 0.0},
                    {"k_rate_per_s": math.inf}):
@@ -240,6 +249,9 @@ def test_checked_inputs_unwrap_heading_by_whole_turns_only():
 def test_make_baseline_builds_both_and_rejects_others():
     assert make_baseline("lmpc", PARAMS).name == "lmpc"
     pid = make_baseline("pid", PARAMS, ts_s=0.05)
-    assert pid.name == "pid" and pid.config.ts_s == 0.05
+    assert pid.name == "pid" and pid.config.ts_s == 0.05 and pid.ts_s == 0.05
+    assert make_baseline("pid", PARAMS).config == PidConfig()
+    lmpc = make_baseline("lmpc", PARAMS, ts_s=0.05, horizon=6)
+    assert (lmpc.ts_s, lmpc.horizon) == (0.05, 6)
     with pytest.raises(ParamsError, match="controller"):
         make_baseline("nmpc", PARAMS)
