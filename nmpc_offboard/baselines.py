@@ -30,6 +30,7 @@ from nmpc_offboard.control import Controller, ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.nmpc import unwrap_reference
+from nmpc_offboard.ocp import DU_SCALINGS, NmpcConfig, du_scale
 from nmpc_offboard.params import VehicleParams
 
 QP_SOLVERS: tuple[str, ...] = ("daqp", "qpoases", "osqp", "qrqp")
@@ -76,17 +77,6 @@ def _hover_command(params: VehicleParams, status: SolveStatus, reason: str, fall
                          info={"fallback_reason": reason, "fallbacks": fallbacks})
 
 
-def slew_scale(params: VehicleParams) -> np.ndarray:
-    """S of the slew cost (14): the range of U1..U4 over the rotor box, Σ_j |M_ij|(Ω_max,j² − Ω_min,j²).
-
-    Δũ is divided by S component-wise, so λ_Δu weighs dimensionless fractions of the available
-    range (U1..U3 are in N, U4 in N·m) — the NMPC's default ("range") scaling. Ω_r has no slew
-    term in either controller (the NMPC holds it over a prediction, erratum 2).
-    """
-    scale = np.abs(params.mixer) @ (params.omega_max**2 - params.omega_min**2)
-    return np.where(scale > 0.0, scale, 1.0)
-
-
 # ---- linear MPC ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class LinearMpcConfig:
@@ -100,6 +90,7 @@ class LinearMpcConfig:
     lambda_psi: float = 10.0
     lambda_du: float = 0.1
     max_angle_rad: float = math.pi / 2.0  # (1a)-(1b)
+    du_scaling: str = "range"  # Δũ divided by the range of U1..U4 over the rotor box, as the NMPC
     qp_solver: str = "daqp"
     linearise_at_heading: bool = True
 
@@ -110,6 +101,8 @@ class LinearMpcConfig:
             raise ParamsError("horizon", self.horizon, "an integer >= 1")
         if self.max_angle_rad > math.pi / 2.0:
             raise ParamsError("max_angle_rad", self.max_angle_rad, "a number in (0, pi/2] (1a)-(1b)")
+        if self.du_scaling not in DU_SCALINGS:
+            raise ParamsError("du_scaling", self.du_scaling, f"one of {', '.join(DU_SCALINGS)}")
         if self.qp_solver not in QP_SOLVERS:
             raise ParamsError("qp_solver", self.qp_solver, f"one of {', '.join(QP_SOLVERS)}")
 
@@ -158,7 +151,8 @@ class LinearMpc:
         G = ca.DM(params.mixer)
         u_bar = model.hover_virtual_input(params)[:4]
         B = B[:, :4]
-        scale = ca.DM(1.0 / slew_scale(params))
+        # The NMPC's slew scaling S (ocp.du_scale): Ω_r has no slew term in either controller.
+        scale = ca.DM(1.0 / du_scale(NmpcConfig(du_scaling=cfg.du_scaling), params))
         w = ca.SX.sym("w", 4 * H)
         x0, ref = ca.SX.sym("x0", NX), ca.SX.sym("ref", 4 * H)
         w_prev = ca.SX.sym("w_prev", 4)

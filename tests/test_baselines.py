@@ -24,6 +24,7 @@ from nmpc_offboard.baselines import (
 from nmpc_offboard.control import SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DPHI, DZ, PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import hover_reference
 from nmpc_offboard.simulate import run_closed_loop
@@ -137,6 +138,26 @@ def test_lmpc_prediction_matches_the_nonlinear_model_near_hover():
     moved = np.linalg.norm(x1 - x)
     assert moved > 1e-3
     assert np.linalg.norm(r.predicted_states[1] - x1) < 0.02 * moved
+
+
+def test_lmpc_agrees_with_the_nmpc_to_first_order_near_hover():
+    """Twin check: same cost, horizon and input set, so near hover the two optima coincide
+    up to the linearisation error, which is second order in the offset."""
+    nmpc = Nmpc(NmpcConfig(), PARAMS)
+    lmpc = LinearMpc(PARAMS)
+    x = model.hover_state((0.0, 0.0, 1.0), yaw_rad=0.3)
+    gaps = []
+    for d in (0.001, 0.002):
+        ref = np.tile([d, -d, 1.0 + d, 0.3 + d], (H + 1, 1))
+        nmpc.reset()
+        lmpc.reset()
+        a, b = lmpc.step(0.0, x, ref), nmpc.step(0.0, x, ref)
+        assert a.status is SolveStatus.OK and b.status is SolveStatus.OK
+        assert np.abs(a.predicted_states - b.predicted_states).max() < 1e-3
+        gaps.append(np.abs(a.omega_rad_s**2 - b.omega_rad_s**2).max())
+    hover_w = PARAMS.hover_omega_rad_s**2
+    assert gaps[0] < 1e-4 * hover_w
+    assert 2.5 < gaps[1] / gaps[0] < 6.0  # quadrupled when the offset doubles
 
 
 def test_lmpc_qp_solution_respects_its_constraints():
