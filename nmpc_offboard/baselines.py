@@ -107,6 +107,35 @@ class LinearMpcConfig:
             raise ParamsError("qp_solver", self.qp_solver, f"one of {', '.join(QP_SOLVERS)}")
 
 
+def hover_linearisation(params: VehicleParams, ts_s: float) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """(A(ψ), B(ψ), x̄(ψ), ψ): Jacobians of the RK4 step (10a) at hover with heading ψ symbolic.
+
+    Hover (φ = θ = 0, rates and velocities 0, U1 = mg) is an equilibrium at every position and
+    heading, so x(k+1) − x̄ ≈ A (x(k) − x̄) + B (U(k) − ū) holds with x̄ at the origin. B keeps
+    the U1..U4 columns: the Ω_r column is zero at hover (it multiplies φ̇ and θ̇ in (2a)-(2b)).
+    """
+    F = model.discrete_model_function(params, ts_s, "rk4")
+    xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", model.NU_VIRTUAL)
+    x_next = F(xs, us)
+    jac = ca.Function("hover_jacobians", [xs, us], [ca.jacobian(x_next, xs), ca.jacobian(x_next, us)])
+    psi_lin = ca.SX.sym("psi_lin")
+    x_bar = ca.vertcat(ca.SX.zeros(PSI), psi_lin, ca.SX.zeros(NX - PSI - 1))
+    A, B = jac(x_bar, ca.DM(model.hover_virtual_input(params)))
+    return A, B[:, :4], x_bar, psi_lin
+
+
+def _qp_options(solver: str) -> dict:
+    """Quiet, accurate settings per conic plugin; failures are a status, not an exception."""
+    opts: dict = {"error_on_fail": False}
+    if solver == "qpoases":
+        opts["printLevel"] = "none"
+    elif solver == "osqp":
+        opts["osqp"] = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000}
+    elif solver == "qrqp":
+        opts.update(print_iter=False, print_header=False)
+    return opts
+
+
 class LinearMpc:
     """Linear MPC on (2) linearised at hover; one QP in w = Ω² per step (see module doc)."""
 
@@ -138,24 +167,16 @@ class LinearMpc:
             self._build(params)
 
     def _build(self, params: VehicleParams) -> None:
+        """Transcribe the QP once (condensed: the states are affine in w) and build its solver."""
         cfg, H = self.config, self.config.horizon
         self.params = params
-        F = model.discrete_model_function(params, cfg.ts_s, "rk4")
-        xs, us = ca.SX.sym("x", NX), ca.SX.sym("u", model.NU_VIRTUAL)
-        x_next = F(xs, us)
-        jac = ca.Function("hover_jacobians", [xs, us], [ca.jacobian(x_next, xs), ca.jacobian(x_next, us)])
-        psi_lin = ca.SX.sym("psi_lin")
-        x_bar = ca.vertcat(ca.SX.zeros(PSI), psi_lin, ca.SX.zeros(NX - PSI - 1))
-        A, B = jac(x_bar, ca.DM(model.hover_virtual_input(params)))
-        # U1..U4 = M·w exactly (3); the Ω_r column of B is zero at hover (φ̇ = θ̇ = 0).
-        G = ca.DM(params.mixer)
+        A, B, x_bar, psi_lin = hover_linearisation(params, cfg.ts_s)
+        G = ca.DM(params.mixer)  # U1..U4 = M·w exactly (3)
         u_bar = model.hover_virtual_input(params)[:4]
-        B = B[:, :4]
         # The NMPC's slew scaling S (ocp.du_scale): Ω_r has no slew term in either controller.
         scale = ca.DM(1.0 / du_scale(NmpcConfig(du_scaling=cfg.du_scaling), params))
         w = ca.SX.sym("w", 4 * H)
-        x0, ref = ca.SX.sym("x0", NX), ca.SX.sym("ref", 4 * H)
-        w_prev = ca.SX.sym("w_prev", 4)
+        x0, ref, w_prev = ca.SX.sym("x0", NX), ca.SX.sym("ref", 4 * H), ca.SX.sym("w_prev", 4)
         lam = (cfg.lambda_x, cfg.lambda_y, cfg.lambda_z, cfg.lambda_psi)
         dx, cost, g, predicted = x0 - x_bar, 0, [], [x0]
         u_last = ca.mtimes(G, w_prev)
@@ -168,17 +189,10 @@ class LinearMpc:
                 cost += lam[a] * (xi[idx] - ref[4 * i + a]) ** 2
             cost += cfg.lambda_du * ca.sumsqr(scale * (u_i - u_last))  # (14), squared
             u_last = u_i
-            g += [xi[PHI], xi[THETA]]
+            g += [xi[PHI], xi[THETA]]  # (1a)-(1b) on x(k+1..k+H)
         p = ca.vertcat(x0, ref, w_prev, psi_lin)
-        opts: dict = {"error_on_fail": False}
-        if cfg.qp_solver == "qpoases":
-            opts.update(printLevel="none")
-        elif cfg.qp_solver == "osqp":
-            opts.update(osqp={"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000})
-        elif cfg.qp_solver == "qrqp":
-            opts.update(print_iter=False, print_header=False)
         self._solver = ca.qpsol("lmpc", cfg.qp_solver, {"x": w, "f": cost, "g": ca.vertcat(*g), "p": p},
-                                opts)
+                                _qp_options(cfg.qp_solver))
         self._predict = ca.Function("predict", [w, p], [ca.horzcat(*predicted).T])
         self._lbg = -cfg.max_angle_rad * np.ones(2 * H)
 

@@ -173,13 +173,13 @@ def test_lmpc_qp_solution_respects_its_constraints():
     assert np.abs(angles).max() >= cfg.max_angle_rad - 1e-3, "the tilt bound should be active"
 
 
-@pytest.mark.parametrize("solver", ["qpoases", "osqp"])
+@pytest.mark.parametrize("solver", ["qpoases", "osqp", "qrqp"])
 def test_lmpc_qp_solvers_agree(solver):
     x = model.hover_state((0.0, 0.0, 1.0))
     ref = np.tile([0.4, 0.2, 1.2, 0.3], (H + 1, 1))
     a = LinearMpc(PARAMS).step(0.0, x, ref)
     b = LinearMpc(PARAMS, LinearMpcConfig(qp_solver=solver)).step(0.0, x, ref)
-    assert b.status is SolveStatus.OK
+    assert a.status is SolveStatus.OK and b.status is SolveStatus.OK
     np.testing.assert_allclose(a.omega_rad_s**2, b.omega_rad_s**2, atol=1e-3 * PARAMS.omega_max.max() ** 2)
 
 
