@@ -7,13 +7,14 @@ with the in-process closed loop against (19), and prints RMSE per axis and of th
 as Markdown tables (``--json``: one JSON object instead).
 
     python bench/compare_controllers.py                 # the full table (about a minute)
-    python bench/compare_controllers.py --extras        # plus a tilt-limited LMPC and a 100 Hz PID
+    python bench/compare_controllers.py --extras        # plus offset-free NMPC, tilt-limited LMPC, 100 Hz PID
     python bench/compare_controllers.py --json > table.json
 
 All controllers run at Ts = 0.1 s (the NMPC's period) and command rotor speeds held between
 steps, so the table compares control laws, not loop rates; ``--extras`` adds a PID at 100 Hz
-(``PidConfig.for_period``) to show what a fast inner loop buys it, and a linear MPC whose
-roll/pitch bound is 0.5 rad instead of (1a)-(1b)'s ±π/2, inside which its hover model holds.
+(``PidConfig.for_period``) to show what a fast inner loop buys it, a linear MPC whose
+roll/pitch bound is 0.5 rad instead of (1a)-(1b)'s ±π/2, inside which its hover model holds,
+and the NMPC's opt-in offset-free variant (an estimated acceleration bias against drag).
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import reference_from_name
 from nmpc_offboard.simulate import SCENARIOS, run_closed_loop
 
-MISSIONS = {"paper": "default mission (paper, 20 s)",
-            "figure8-fast": "aggressive mission (2 m figure-eight in 6 s, ±π/2 heading sweep, 12 s)"}
+MISSIONS = {"paper": "default mission (paper: take-off, 1 m moves along x, y, z, heading turn)",
+            "figure8-fast": "aggressive mission (2 m figure-eight in 6 s after a 2 s run-up, "
+                            "±π/2 heading sweep)"}
 AGGRESSIVE = "figure8-fast"
 TILT_LIMITED_LMPC_RAD = 0.5
 
@@ -45,11 +47,13 @@ class Entry:
 
     label: str
     ts_s: float
-    kind: str  # nmpc | lmpc | lmpc-tilt | pid
+    kind: str  # nmpc | nmpc-offset-free | lmpc | lmpc-tilt | pid
 
     def build(self, params: VehicleParams):
         if self.kind == "nmpc":
             return Nmpc(NmpcConfig(ts_s=self.ts_s), params)
+        if self.kind == "nmpc-offset-free":
+            return Nmpc(NmpcConfig(ts_s=self.ts_s, offset_free=True), params)
         if self.kind == "lmpc":
             return LinearMpc(params, LinearMpcConfig(ts_s=self.ts_s))
         if self.kind == "lmpc-tilt":
@@ -58,7 +62,8 @@ class Entry:
 
 
 BASE_ENTRIES = (Entry("nmpc", 0.1, "nmpc"), Entry("lmpc", 0.1, "lmpc"), Entry("pid", 0.1, "pid"))
-EXTRA_ENTRIES = (Entry(f"lmpc, tilt ≤ {TILT_LIMITED_LMPC_RAD} rad", 0.1, "lmpc-tilt"),
+EXTRA_ENTRIES = (Entry("nmpc, offset-free", 0.1, "nmpc-offset-free"),
+                 Entry(f"lmpc, tilt ≤ {TILT_LIMITED_LMPC_RAD} rad", 0.1, "lmpc-tilt"),
                  Entry("pid @ 100 Hz", 0.01, "pid"))
 
 
@@ -91,7 +96,8 @@ def markdown(rows: list[dict]) -> str:
     """One Markdown table per mission, then the acceptance check of issue 3."""
     out = []
     for mission in dict.fromkeys(r["mission"] for r in rows):
-        out.append(f"### {MISSIONS.get(mission, mission)}\n")
+        seconds = next(r["duration_s"] for r in rows if r["mission"] == mission)
+        out.append(f"### {MISSIONS.get(mission, mission)}, {seconds:g} s\n")
         out.append("| scenario | controller | RMSE x (m) | RMSE y (m) | RMSE z (m) | RMSE ψ (rad) "
                    "| RMSE pos (m) | max tilt (rad) | min z (m) | fallbacks | rotor viol. "
                    "| median step (ms) |")
@@ -130,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--controllers", nargs="+", default=["nmpc", "lmpc", "pid"],
                         choices=["nmpc", "lmpc", "pid"])
     parser.add_argument("--extras", action="store_true",
-                        help=f"also a linear MPC with tilt ≤ {TILT_LIMITED_LMPC_RAD} rad and a PID at 100 Hz")
+                        help="also the offset-free NMPC, a linear MPC with tilt ≤ "
+                             f"{TILT_LIMITED_LMPC_RAD} rad and a PID at 100 Hz")
     parser.add_argument("--seed", type=int, default=0, help="seed of the process noise")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
