@@ -29,10 +29,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import codac as cd
 import numpy as np
 
 from nmpc_offboard.allocation import COMPONENT_NAMES, allocate, mixer_inverse
+from nmpc_offboard.codac_env import cd, codac_rounding
 from nmpc_offboard.errors import InfeasibleError
 from nmpc_offboard.model import NU_VIRTUAL, VIRTUAL_INPUT_NAMES
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams, check_fault
@@ -133,24 +133,27 @@ class VirtualInputContractor:
     def __init__(self, params: VehicleParams):
         self.params = params
         b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
-        v = cd.VectorVar(_NDOM)
-        w = [v[i] for i in range(NUM_ROTORS)]
-        u = [v[NUM_ROTORS + j] for j in range(NU_VIRTUAL)]
-        s = [cd.sqr(wi) for wi in w]
-        rows = [
-            b * (s[0] + s[1] + s[2] + s[3]) - u[0],  # (3) U1
-            b * (s[1] - s[3]) - u[1],  # (3) U2
-            b * (s[2] - s[0]) - u[2],  # (3) U3
-            d * (-s[0] + s[1] - s[2] + s[3]) - u[3],  # (3) U4
-            -w[0] + w[1] - w[2] + w[3] - u[4],  # (3) Ω_r
-        ]
-        # Redundant rows Ω_i² = (M⁻¹U)_i, written with divisions by the exact doubles 4b, 2b,
-        # 4d so that codac's outward rounding encloses the real M⁻¹ (a rounded M⁻¹ matrix
-        # would contradict the rows above by 1e-16 and empty degenerate boxes).
-        t, r, p, y = u[0] / (4.0 * b), u[1] / (2.0 * b), u[2] / (2.0 * b), u[3] / (4.0 * d)
-        rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
-        self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
-        self._ctc = cd.CtcFixpoint(cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9)))
+        with codac_rounding():  # codac's arithmetic needs its rounding mode (codac_env.py)
+            v = cd.VectorVar(_NDOM)
+            w = [v[i] for i in range(NUM_ROTORS)]
+            u = [v[NUM_ROTORS + j] for j in range(NU_VIRTUAL)]
+            s = [cd.sqr(wi) for wi in w]
+            rows = [
+                b * (s[0] + s[1] + s[2] + s[3]) - u[0],  # (3) U1
+                b * (s[1] - s[3]) - u[1],  # (3) U2
+                b * (s[2] - s[0]) - u[2],  # (3) U3
+                d * (-s[0] + s[1] - s[2] + s[3]) - u[3],  # (3) U4
+                -w[0] + w[1] - w[2] + w[3] - u[4],  # (3) Ω_r
+            ]
+            # Redundant rows Ω_i² = (M⁻¹U)_i, written with divisions by the exact doubles 4b, 2b,
+            # 4d so that codac's outward rounding encloses the real M⁻¹ (a rounded M⁻¹ matrix
+            # would contradict the rows above by 1e-16 and empty degenerate boxes).
+            t, r, p, y = u[0] / (4.0 * b), u[1] / (2.0 * b), u[2] / (2.0 * b), u[3] / (4.0 * d)
+            rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
+            self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
+            # One HC4 pass suffices: forward it is already the exact hull, backward the exact
+            # projection below finishes the job (a CtcFixpoint only doubled the time).
+            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9))
 
     def contract_step(self, omega_lo: Sequence[float], omega_hi: Sequence[float],
                       u_lo: Sequence[float] | None = None, u_hi: Sequence[float] | None = None
@@ -169,12 +172,13 @@ class VirtualInputContractor:
             slack = [_ROUND_REL * k for k in (b * full, b * full, b * full, d * full, sum(wh))]
             ul = [x - e for x, e in zip(ul, slack, strict=True)]
             uh = [x + e for x, e in zip(uh, slack, strict=True)]
-        box = cd.IntervalVector([[a, c] for a, c in zip(wl + ul, wh + uh, strict=True)])
-        self._ctc.contract(box)
-        if box.is_empty():
-            return None
-        lo = np.array([box[i].lb() for i in range(_NDOM)])
-        hi = np.array([box[i].ub() for i in range(_NDOM)])
+        with codac_rounding():
+            box = cd.IntervalVector([[a, c] for a, c in zip(wl + ul, wh + uh, strict=True)])
+            self._ctc.contract(box)
+            if box.is_empty():
+                return None
+            lo = np.array(box.lb(), dtype=float).reshape(_NDOM)
+            hi = np.array(box.ub(), dtype=float).reshape(_NDOM)
         if u_lo is None and u_hi is None:
             return lo, hi  # forward: the interval image is already the exact hull
         return _sharpen(self.params, lo, hi)

@@ -196,3 +196,21 @@ def test_rotor_bounds_validation():
         rotor_bounds_over_horizon(P, 0)
     with pytest.raises(ValueError):
         rotor_bounds_over_horizon(P, 3, faults=[(0, 5, 0.5)])
+
+
+def test_codac_leaves_the_process_rounding_mode_alone():
+    from nmpc_offboard.codac_env import CODAC_MODE, rounding_mode
+
+    before = rounding_mode()
+    contract_virtual_inputs(P, 2, u_lo=[1.0, -INF, -INF, -INF, -INF])
+    check_hover(P)
+    assert rounding_mode() == before == 0  # FE_TONEAREST
+    assert np.float64(1.0) / np.float64(3.0) == 0.3333333333333333  # not rounded upward
+    assert CODAC_MODE != 0  # codac itself wants upward rounding (measured: 2048 on x86-64)
+    # ... and codac still rounds outward inside its mode: 1/3 is a proper interval.
+    from nmpc_offboard.codac_env import cd, codac_rounding
+
+    with codac_rounding():
+        third = cd.Interval(1.0) / cd.Interval(3.0)
+        lb, ub = third.lb(), third.ub()
+    assert lb < ub
