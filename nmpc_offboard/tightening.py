@@ -212,7 +212,8 @@ def tighten_bounds(lower: Sequence[float] | np.ndarray, upper: Sequence[float] |
         if on_empty == "raise":
             raise InfeasibleError(f"state {STATE_NAMES[j]!r} at step {step + 1}: margin "
                                   f"{m[step, j]:.4g} leaves nothing of [{lo[j]:.4g}, {hi[j]:.4g}]")
-        mid = np.broadcast_to(0.5 * (lo + hi), t_lo.shape)
+        with np.errstate(invalid="ignore"):  # (−inf + inf) where unbounded: not used there
+            mid = np.broadcast_to(0.5 * (lo + hi), t_lo.shape)
         t_lo = np.where(bad, mid, t_lo)
         t_hi = np.where(bad, mid, t_hi)
     return t_lo, t_hi
