@@ -14,8 +14,9 @@ are signed, not [0, x_max].
   result is intersected with the exact projection of the polytope {Ω² ∈ box, M·Ω² ∈ U box}:
   the "+" layout splits it into two planar polygons (rotors 1-3 and 2-4) coupled by one more
   planar polygon (their sums), each a box cut by a 45°-rotated box, whose projections are
-  closed-form. The Ω_r bound in that direction is the image of the exact rotor hull (sound; not
-  necessarily tight when the rotor speeds are coupled).
+  closed-form. The Ω_r bound in that direction is sound but not claimed tight (Ω_r is not a
+  function of U1..U4): the tighter of the rotor-hull image and (Ω2²−Ω1²)/(Ω1+Ω2) + (Ω4²−Ω3²)/
+  (Ω3+Ω4) evaluated over the boxes.
 
 Rotor bounds may differ per step (a fault from step k changes only the steps ≥ k). The exact
 feasible set of [U1..U4] (not only its bounding box) is :func:`feasible_polytope`, 8 linear
@@ -401,10 +402,33 @@ def _sharpen(params: VehicleParams, lo: np.ndarray, hi: np.ndarray
     for i, (a, c) in enumerate(ranges):
         if max(lo[i], a) <= min(hi[i], c):  # otherwise rounding: keep codac's (sound) bounds
             new_lo[i], new_hi[i] = max(lo[i], a), min(hi[i], c)
-    # Ω_r: the image of the (sharper) rotor hull, intersected with what codac found.
-    wl, wh = new_lo[:4], new_hi[:4]
-    r_lo = max(lo[8], -wh[0] + wl[1] - wh[2] + wl[3])
-    r_hi = min(hi[8], -wl[0] + wh[1] - wl[2] + wh[3])
-    if r_lo <= r_hi:
+    r_lo, r_hi = _omega_r_range(new_lo, new_hi, scale)
+    r_lo, r_hi = max(lo[8], r_lo), min(hi[8], r_hi)
+    if r_lo <= r_hi:  # otherwise rounding: keep codac's
         new_lo[8], new_hi[8] = r_lo, r_hi
     return new_lo, new_hi
+
+
+def _omega_r_range(lo: np.ndarray, hi: np.ndarray, scale: np.ndarray) -> tuple[float, float]:
+    """An outer range of Ω_r over a [Ω, U] box (sound, usually much tighter than the image of
+    the rotor hull when the torques are small).
+
+    Ω_r = (Ω2 − Ω1) + (Ω4 − Ω3) = (s2 − s1)/(Ω1 + Ω2) + (s4 − s3)/(Ω3 + Ω4) with s = Ω², and
+    by (3) s2 − s1 = (R + P + Y)/2, s4 − s3 = (Y − R − P)/2 (R = U2/b, P = U3/b, Y = U4/d): the
+    torque box bounds the numerators, the rotor box the denominators.
+    """
+    wl, wh = lo[:4], hi[:4]
+    out_lo = -wh[0] + wl[1] - wh[2] + wl[3]  # image of the rotor box
+    out_hi = -wl[0] + wh[1] - wl[2] + wh[3]
+    rl, pl, yl = lo[5:8] / scale[1:]
+    rh, ph, yh = hi[5:8] / scale[1:]
+    num = [(0.5 * (rl + pl + yl), 0.5 * (rh + ph + yh)), (0.5 * (yl - rh - ph), 0.5 * (yh - rl - pl))]
+    den = [(wl[0] + wl[1], wh[0] + wh[1]), (wl[2] + wl[3], wh[2] + wh[3])]
+    if min(den[0][0], den[1][0]) <= 0.0 or not all(np.isfinite(np.ravel(num))):
+        return out_lo, out_hi
+    t_lo = t_hi = 0.0
+    for (n_lo, n_hi), (d_lo, d_hi) in zip(num, den, strict=True):
+        q = (n_lo / d_lo, n_lo / d_hi, n_hi / d_lo, n_hi / d_hi)
+        t_lo, t_hi = t_lo + min(q), t_hi + max(q)
+    eps = _ROUND_REL * 1e3 * max(abs(t_lo), abs(t_hi), 1.0)
+    return max(out_lo, t_lo - eps), min(out_hi, t_hi + eps)

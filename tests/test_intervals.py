@@ -214,3 +214,22 @@ def test_codac_leaves_the_process_rounding_mode_alone():
         third = cd.Interval(1.0) / cd.Interval(3.0)
         lb, ub = third.lb(), third.ub()
     assert lb < ub
+
+
+def test_backward_omega_r_bound_is_sound_and_uses_the_torque_box():
+    rng = np.random.default_rng(11)
+    mg = P.hover_thrust_n
+    u_lo = np.array([0.8 * mg, -0.05, -0.05, -0.005, -INF])
+    u_hi = np.array([1.2 * mg, 0.05, 0.05, 0.005, INF])
+    boxes = contract_virtual_inputs(P, 1, u_lo=u_lo, u_hi=u_hi)
+    r_lo, r_hi = boxes.u_lo[0, 4], boxes.u_hi[0, 4]
+    hull_image = boxes.omega_hi[0, 1] + boxes.omega_hi[0, 3] - boxes.omega_lo[0, 0] \
+        - boxes.omega_lo[0, 2]
+    assert r_hi < 0.3 * hull_image  # much tighter than the image of the rotor hull
+    omega = rng.uniform(boxes.omega_lo[0], boxes.omega_hi[0], (200_000, 4))
+    u = (P.mixer @ (omega**2).T).T
+    inside = np.all((u >= u_lo[:4]) & (u <= u_hi[:4]), axis=1)
+    assert inside.sum() > 100
+    omega_r = -omega[:, 0] + omega[:, 1] - omega[:, 2] + omega[:, 3]
+    assert np.all(omega_r[inside] >= r_lo) and np.all(omega_r[inside] <= r_hi)
+    assert np.max(np.abs(omega_r[inside])) > 0.5 * r_hi  # and not vacuous
