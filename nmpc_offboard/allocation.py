@@ -25,6 +25,7 @@ the allocation of the hover demand [mg, 0, 0, 0] with ``saturated=True`` and
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -86,14 +87,21 @@ def mixer_inverse(params: VehicleParams) -> np.ndarray:
 def _bounds_squared(params: VehicleParams, omega_min_rad_s: Sequence[float] | np.ndarray | None,
                     omega_max_rad_s: Sequence[float] | np.ndarray | None
                     ) -> tuple[list[float], list[float], np.ndarray, np.ndarray]:
-    wlo = params.omega_min if omega_min_rad_s is None else np.asarray(omega_min_rad_s, dtype=float)
-    whi = params.omega_max if omega_max_rad_s is None else np.asarray(omega_max_rad_s, dtype=float)
-    if wlo.shape != (NUM_ROTORS,) or whi.shape != (NUM_ROTORS,):
-        raise ValueError("rotor bounds must have 4 values each")
-    if not (np.all(np.isfinite(wlo)) and np.all(np.isfinite(whi)) and np.all(wlo >= 0.0)
-            and np.all(wlo <= whi)):
-        raise ValueError(f"invalid rotor bounds: min {wlo.tolist()}, max {whi.tolist()}")
-    return [float(v) * float(v) for v in wlo], [float(v) * float(v) for v in whi], wlo, whi
+    """Per-rotor bounds as Python floats (fast scalar arithmetic) and as arrays (clipping)."""
+    wlo = params.omega_min_rad_s if omega_min_rad_s is None else _rotor_values(omega_min_rad_s)
+    whi = params.omega_max_rad_s if omega_max_rad_s is None else _rotor_values(omega_max_rad_s)
+    custom = omega_min_rad_s is not None or omega_max_rad_s is not None  # params: pre-validated
+    if custom and not all(math.isfinite(a) and math.isfinite(c) and 0.0 <= a <= c
+                          for a, c in zip(wlo, whi, strict=True)):
+        raise ValueError(f"invalid rotor bounds: min {list(wlo)}, max {list(whi)}")
+    return [v * v for v in wlo], [v * v for v in whi], np.array(wlo), np.array(whi)
+
+
+def _rotor_values(values: Sequence[float] | np.ndarray) -> tuple[float, ...]:
+    out = tuple(float(v) for v in np.ravel(values))
+    if len(out) != NUM_ROTORS:
+        raise ValueError(f"rotor bounds must have 4 values, got {len(out)}")
+    return out
 
 
 def allocate(
@@ -114,7 +122,7 @@ def allocate(
     u = u[:4]
     lo, hi, wlo, whi = _bounds_squared(params, omega_min_rad_s, omega_max_rad_s)
     b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
-    finite = bool(np.all(np.isfinite(u)))
+    finite = all(math.isfinite(v) for v in u.tolist())
     target = u if finite else np.array([params.hover_thrust_n, 0.0, 0.0, 0.0])
     s, changed = _allocate_squared(float(target[0]) / b, float(target[1]) / b,
                                    float(target[2]) / b, float(target[3]) / d, lo, hi)

@@ -91,7 +91,8 @@ class ModelErrorBounds:
     tilt_max_rad : envelope |φ|, |θ| of both trajectories (≤ π/2); it tightens the vertical
         channel, where ∂(cos φ cos θ)/∂φ = −sin φ cos θ is small near hover.
     speed_max_m_s : envelope of the nominal speeds per axis [x, y, z] (friction term).
-    omega_r_max_rad_s : |Ω_r| bound (default 2·Ω_max of the vehicle when None).
+    omega_r_max_rad_s : |Ω_r| bound (default 2·Ω_max of the vehicle when None; much smaller
+        for a box on the inputs: see :func:`input_envelope`).
     thrust_max_n : U1 bound (default b·ΣΩ_max² of the vehicle when None).
     """
 
@@ -126,6 +127,23 @@ class ModelErrorBounds:
 
     def array(self, name: str) -> np.ndarray:
         return self._arrays[name].copy()
+
+
+def input_envelope(params: VehicleParams, u_lo: Sequence[float], u_hi: Sequence[float]
+                   ) -> tuple[float, float]:
+    """(thrust_max_n, omega_r_max_rad_s) for :class:`ModelErrorBounds` from a box on
+    [U1..U4] the prediction respects (backward contraction of Algorithm 1, intervals.py).
+
+    Raises :class:`~nmpc_offboard.errors.InfeasibleError` when no rotor speeds fit the box.
+    """
+    from nmpc_offboard.intervals import contract_virtual_inputs, rotor_boxes_for
+
+    lo = np.append(np.asarray(u_lo, dtype=float)[:4], -np.inf)
+    hi = np.append(np.asarray(u_hi, dtype=float)[:4], np.inf)
+    rotor_boxes_for(params, lo, hi)  # raises when empty
+    boxes = contract_virtual_inputs(params, 1, u_lo=lo, u_hi=hi)
+    omega_r = max(abs(float(boxes.u_lo[0, 4])), abs(float(boxes.u_hi[0, 4])))
+    return float(boxes.u_hi[0, 0]), omega_r
 
 
 def lipschitz_matrix(params: VehicleParams, bounds: ModelErrorBounds) -> np.ndarray:

@@ -149,3 +149,12 @@ def test_shortfall_is_demand_minus_achieved():
     np.testing.assert_allclose(res.shortfall, u - res.u14)
     with pytest.raises(ValueError):
         res.omega_rad_s[0] = 1.0  # results are read-only
+
+
+def test_invalid_rotor_bounds_are_a_value_error():
+    with pytest.raises(ValueError, match="invalid rotor bounds"):
+        allocate([6.0, 0, 0, 0], P, omega_min_rad_s=[300.0] * 4, omega_max_rad_s=[200.0] * 4)
+    with pytest.raises(ValueError, match="invalid rotor bounds"):
+        allocate([6.0, 0, 0, 0], P, omega_max_rad_s=[400.0, np.nan, 400.0, 400.0])
+    with pytest.raises(ValueError, match="4 values"):
+        allocate([6.0, 0, 0, 0], P, omega_max_rad_s=[400.0] * 3)

@@ -176,3 +176,15 @@ def test_tighten_bounds_when_the_margin_eats_the_range():
     assert lo[2, Z] == hi[2, Z] == 0.5 and (lo[1, Z], hi[1, Z]) == (0.4, 0.6)
     with pytest.raises(InfeasibleError, match="'z' at step 3"):
         tighten_bounds(lower, upper, m, on_empty="raise")
+
+
+def test_input_envelope_from_the_contractor():
+    from nmpc_offboard.tightening import input_envelope
+
+    mg = P.hover_thrust_n
+    thrust, omega_r = input_envelope(P, [0.8 * mg, -0.05, -0.05, -0.005], [1.2 * mg, 0.05, 0.05,
+                                                                            0.005])
+    assert thrust == pytest.approx(1.2 * mg, rel=1e-6)
+    assert 5.0 < omega_r < 40.0  # vs 2·Ω_max = 800 without the input box
+    with pytest.raises(InfeasibleError):
+        input_envelope(P, [30.0, 0, 0, 0], [31.0, 0, 0, 0])
