@@ -26,6 +26,7 @@ pitch, yaw, in that priority) have to be given up for a demanded trim.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -163,7 +164,15 @@ class VirtualInputContractor:
         ul = [-np.inf] * NU_VIRTUAL if u_lo is None else [float(x) for x in u_lo]
         uh = [np.inf] * NU_VIRTUAL if u_hi is None else [float(x) for x in u_hi]
         wl, wh = [float(x) for x in omega_lo], [float(x) for x in omega_hi]
-        if any(lo > hi for lo, hi in zip(wl + ul, wh + uh, strict=True)):
+        if len(wl) != NUM_ROTORS or len(wh) != NUM_ROTORS or len(ul) != NU_VIRTUAL \
+                or len(uh) != NU_VIRTUAL:
+            raise ValueError("expected 4 rotor bounds and 5 virtual-input bounds per side")
+        if not all(math.isfinite(a) and math.isfinite(c) and 0.0 <= a <= c
+                   for a, c in zip(wl, wh, strict=True)):
+            raise ValueError(f"invalid rotor bounds: min {wl}, max {wh} (need 0 <= min <= max)")
+        if any(math.isnan(x) for x in ul + uh):
+            raise ValueError(f"NaN in the virtual-input box [{ul}, {uh}]")
+        if any(lo > hi for lo, hi in zip(ul, uh, strict=True)):
             return None
         if u_lo is not None or u_hi is not None:
             # A ũ box computed in floating point (a point box above all) may exclude its own

@@ -233,3 +233,16 @@ def test_backward_omega_r_bound_is_sound_and_uses_the_torque_box():
     omega_r = -omega[:, 0] + omega[:, 1] - omega[:, 2] + omega[:, 3]
     assert np.all(omega_r[inside] >= r_lo) and np.all(omega_r[inside] <= r_hi)
     assert np.max(np.abs(omega_r[inside])) > 0.5 * r_hi  # and not vacuous
+
+
+def test_invalid_boxes_are_value_errors():
+    with pytest.raises(ValueError, match="rotor bounds"):
+        contract_virtual_inputs(P, 1, omega_lo=[-1.0, 0, 0, 0])
+    with pytest.raises(ValueError, match="rotor bounds"):
+        contract_virtual_inputs(P, 1, omega_hi=[400.0, np.nan, 400.0, 400.0])
+    with pytest.raises(ValueError, match="NaN"):
+        contract_virtual_inputs(P, 1, u_lo=[np.nan, 0, 0, 0, 0])
+    with pytest.raises(ValueError, match="shape"):
+        contract_virtual_inputs(P, 3, omega_hi=np.full((2, 4), 400.0))
+    # An inverted ũ box is simply empty.
+    assert contract_virtual_inputs(P, 1, u_lo=[5, 0, 0, 0, 0], u_hi=[4, 0, 0, 0, 0]).empty[0]
