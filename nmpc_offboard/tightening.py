@@ -19,18 +19,22 @@ How the half-widths m_i are obtained (sound under the assumptions listed below):
 - The result is inflated by 1e-9 (relative) for floating-point rounding.
 
 Entries of L (state order (5a)): 1 for every position/angle ← its rate; for (2a)-(2c) the
-derivatives of the gyroscopic/coupling terms, e.g. ∂φ̈/∂θ̇ = a1·ψ̇ + a2·Ω_r ⇒ |a1|·R + |a2|·Ω_r,max;
-for (2d)-(2f) the thrust-direction terms (cos φ cos θ etc. have partial derivatives bounded by
-1 in each angle, by Cauchy-Schwarz) ⇒ U1,max/m per angle. The friction of the true model,
-−K_a·v = −K_a·v_nominal − K_a·e_v, only damps the error in its second part (K_a ≥ 0), so L
-gets nothing from it and c gets K_a,max·|v_nominal|.
+derivatives of the gyroscopic/coupling terms, e.g. a1(θ̇ψ̇ − θ̇'ψ̇') = a1(θ̇·Δψ̇ + ψ̇'·Δθ̇) with
+ψ̇' nominal (≤ R) and θ̇ true (≤ R + its margin), and a2·Ω_r·Δθ̇ (|Ω_r| ≤ Ω_r,max); for
+(2d)-(2f) the thrust-direction terms, whose partial derivatives in each angle are bounded by 1
+(Cauchy-Schwarz), and for cos φ cos θ by sin(tilt + margin) ⇒ U1,max/m times that. The friction
+of the true model, −K_a·v = −K_a·v_nominal − K_a·e_v, only damps the error in its second part
+(K_a ≥ 0), so L gets nothing from it and c gets K_a,max·|v_nominal|. Because L depends on the
+margin itself, each step is solved for a self-consistent end-of-step margin (see
+:func:`prediction_error_margins`).
 
-Assumptions (the caller's to guarantee, e.g. by constraints on the nominal prediction):
-both trajectories keep |φ̇|, |θ̇|, |ψ̇| ≤ ``rate_max_rad_s`` and |φ|, |θ| ≤ ``tilt_max_rad``;
-|Ω_r| ≤ ``omega_r_max_rad_s`` and U1 ≤ ``thrust_max_n`` (the defaults hold for any rotor
-speeds within their bounds: see intervals.py); the nominal speeds stay within
-``speed_max_m_s``; the friction gains lie in [0, K_a,max] and the angular-acceleration
-disturbances in [−ω_max, ω_max] (any time variation). The discretisation error of the
+Assumptions (the caller's to guarantee, e.g. by constraints on the nominal prediction): the
+NOMINAL prediction keeps |φ̇|, |θ̇|, |ψ̇| ≤ ``rate_max_rad_s``, |φ|, |θ| ≤ ``tilt_max_rad`` and
+speeds within ``speed_max_m_s`` (between samples too); the inputs keep |Ω_r| ≤
+``omega_r_max_rad_s`` and U1 ≤ ``thrust_max_n`` (the defaults hold for any rotor speeds within
+their bounds; :func:`input_envelope` gives smaller ones for an input box); the friction gains
+lie in [0, K_a,max] and the angular-acceleration disturbances in [−ω_max, ω_max] (any time
+variation). Nothing is assumed about the true trajectory. The discretisation error of the
 prediction model F itself is not included: with RK4 at Ts = 0.1 s it is orders of magnitude
 below these margins; with explicit Euler (one-step attitude error up to 0.5 rad, DESIGN.md §8)
 put a bound on it in ``additive_per_step``.
@@ -87,9 +91,9 @@ class ModelErrorBounds:
     disturbance_max_rad_s2 : |ω| bound of (19a-c) per axis [φ̈, θ̈, ψ̈] (rad/s²).
     additive_per_step : |w(k)| bound of (6a) per state (12,), added at every step.
     initial_error : |x̂(k) − x(k)| bound per state (12,) (estimation error).
-    rate_max_rad_s : envelope |φ̇|, |θ̇|, |ψ̇| of both trajectories.
-    tilt_max_rad : envelope |φ|, |θ| of both trajectories (≤ π/2); it tightens the vertical
-        channel, where ∂(cos φ cos θ)/∂φ = −sin φ cos θ is small near hover.
+    rate_max_rad_s : envelope |φ̇|, |θ̇|, |ψ̇| of the nominal prediction.
+    tilt_max_rad : envelope |φ|, |θ| of the nominal prediction (≤ π/2); it tightens the
+        vertical channel, where ∂(cos φ cos θ)/∂φ = −sin φ cos θ is small near hover.
     speed_max_m_s : envelope of the nominal speeds per axis [x, y, z] (friction term).
     omega_r_max_rad_s : |Ω_r| bound (default 2·Ω_max of the vehicle when None; much smaller
         for a box on the inputs: see :func:`input_envelope`).
@@ -146,10 +150,13 @@ def input_envelope(params: VehicleParams, u_lo: Sequence[float], u_hi: Sequence[
     return float(boxes.u_hi[0, 0]), omega_r
 
 
-def lipschitz_matrix(params: VehicleParams, bounds: ModelErrorBounds) -> np.ndarray:
-    """L (12, 12) ≥ 0 with |f(x) − f(x')| ≤ L |x − x'| for the nominal (2) over the envelope
-    (see the module docstring)."""
+def lipschitz_matrix(params: VehicleParams, bounds: ModelErrorBounds,
+                     error: np.ndarray | None = None) -> np.ndarray:
+    """L (12, 12) ≥ 0 with |f(x_true) − f(x_nom)| ≤ L |x_true − x_nom| for the nominal (2),
+    for a nominal state in the envelope of ``bounds`` and a true state within ``error`` (12,)
+    of it (default 0: the envelope of both). See the module docstring."""
     p = params
+    e = np.zeros(NX) if error is None else np.asarray(error, dtype=float)
     rate = float(bounds.rate_max_rad_s)
     omega_r = (2.0 * float(np.max(p.omega_max)) if bounds.omega_r_max_rad_s is None
                else float(bounds.omega_r_max_rad_s))
@@ -157,14 +164,18 @@ def lipschitz_matrix(params: VehicleParams, bounds: ModelErrorBounds) -> np.ndar
     L = np.zeros((NX, NX))
     for pos, vel in ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY)):
         L[pos, vel] = 1.0
-    L[DPHI, DTHETA] = abs(p.a1) * rate + abs(p.a2) * omega_r  # (2a)
-    L[DPHI, DPSI] = abs(p.a1) * rate
+    # (2a): a1(θ̇ψ̇ − θ̇'ψ̇') = a1(θ̇ Δψ̇ + ψ̇' Δθ̇), θ̇ true (nominal + error), ψ̇' nominal.
+    L[DPHI, DTHETA] = abs(p.a1) * rate + abs(p.a2) * omega_r
+    L[DPHI, DPSI] = abs(p.a1) * (rate + e[DTHETA])
     L[DTHETA, DPHI] = abs(p.a3) * rate + abs(p.a4) * omega_r  # (2b)
-    L[DTHETA, DPSI] = abs(p.a3) * rate
-    L[DPSI, DPHI] = L[DPSI, DTHETA] = abs(p.a5) * rate  # (2c)
+    L[DTHETA, DPSI] = abs(p.a3) * (rate + e[DPHI])
+    L[DPSI, DPHI] = abs(p.a5) * rate  # (2c)
+    L[DPSI, DTHETA] = abs(p.a5) * (rate + e[DPHI])
     acc = thrust / p.mass_kg
-    # (2d): |∂(cos φ cos θ)/∂φ| = |sin φ cos θ| ≤ sin(tilt_max), likewise for θ.
-    L[DZ, PHI] = L[DZ, THETA] = acc * math.sin(float(bounds.tilt_max_rad))
+    tilt = float(bounds.tilt_max_rad)
+    # (2d): |∂(cos φ cos θ)/∂φ| = |sin φ cos θ| ≤ sin|φ| along the segment true–nominal.
+    L[DZ, PHI] = acc * math.sin(min(tilt + e[PHI], _ANGLE_LIMIT_RAD))
+    L[DZ, THETA] = acc * math.sin(min(tilt + e[THETA], _ANGLE_LIMIT_RAD))
     L[DX, PHI] = L[DX, THETA] = L[DX, PSI] = acc  # (2e)
     L[DY, PHI] = L[DY, THETA] = L[DY, PSI] = acc  # (2f)
     # Friction −K_a·v_true = −K_a·v_nom − K_a·e_v (erratum 6: friction, not +K_a·v): the second
@@ -181,24 +192,43 @@ def model_error_rate(bounds: ModelErrorBounds) -> np.ndarray:
     return c
 
 
-def prediction_error_margins(params: VehicleParams, bounds: ModelErrorBounds, dt_s: float,
-                             horizon: int) -> np.ndarray:
-    """Half-widths (H_p, 12) enclosing |x(k+i) − x(k+i|k)|, row i−1 for step i = 1..H_p."""
-    if not (math.isfinite(dt_s) and dt_s > 0.0):
-        raise ParamsError("dt_s", dt_s, "a finite number > 0 (s)")
-    if not isinstance(horizon, int) or horizon < 1:
-        raise ParamsError("horizon", horizon, "an integer >= 1")
-    L = lipschitz_matrix(params, bounds)
+def _comparison_step(L: np.ndarray, r0: np.ndarray, c: np.ndarray, dt_s: float) -> np.ndarray:
+    """r(dt) of ṙ = L r + c from r0, exactly (augmented matrix exponential)."""
     aug = np.zeros((2 * NX, 2 * NX))
     aug[:NX, :NX] = L
     aug[:NX, NX:] = np.eye(NX)
     E = expm(aug * dt_s)
-    phi, gamma = np.maximum(E[:NX, :NX], 0.0), np.maximum(E[:NX, NX:], 0.0)
-    drift = gamma @ model_error_rate(bounds) + bounds.array("additive_per_step")
+    return np.maximum(E[:NX, :NX], 0.0) @ r0 + np.maximum(E[:NX, NX:], 0.0) @ c
+
+
+def prediction_error_margins(params: VehicleParams, bounds: ModelErrorBounds, dt_s: float,
+                             horizon: int, max_iterations: int = 30) -> np.ndarray:
+    """Half-widths (H_p, 12) enclosing |x(k+i) − x(k+i|k)|, row i−1 for step i = 1..H_p.
+
+    The envelope of ``bounds`` (rates, tilt, speeds) is the nominal prediction's; the true
+    state's follows from the margins themselves: per step, L is evaluated for a guessed
+    end-of-step error g and accepted once the resulting r(Ts) ≤ g (r grows monotonically, so
+    the guess then held over the whole step); otherwise g grows by 25 %. Steps where this does
+    not settle within ``max_iterations`` (the error escapes every envelope) get ``inf``.
+    """
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ParamsError("dt_s", dt_s, "a finite number > 0 (s)")
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ParamsError("horizon", horizon, "an integer >= 1")
+    c = model_error_rate(bounds)
+    w = bounds.array("additive_per_step")
     r = bounds.array("initial_error")
-    out = np.empty((horizon, NX))
+    out = np.full((horizon, NX), np.inf)
     for i in range(horizon):
-        r = phi @ r + drift
+        guess = _comparison_step(lipschitz_matrix(params, bounds, r), r, c, dt_s)
+        for _ in range(max_iterations):
+            guess = guess * 1.25 + 1e-12
+            r_end = _comparison_step(lipschitz_matrix(params, bounds, guess), r, c, dt_s)
+            if np.all(r_end <= guess):
+                break
+        else:
+            break  # no settled envelope: this and later steps stay inf
+        r = r_end + w
         out[i] = r
     out = out * (1.0 + _ROUND_REL) + _ROUND_REL * 1e-3
     out.setflags(write=False)
@@ -223,7 +253,9 @@ def tighten_bounds(lower: Sequence[float] | np.ndarray, upper: Sequence[float] |
                          f"{hi.shape}, {m.shape}")
     if on_empty not in ("collapse", "raise"):
         raise ValueError(f"on_empty must be 'collapse' or 'raise', got {on_empty!r}")
-    t_lo, t_hi = lo[None, :] + m, hi[None, :] - m
+    with np.errstate(invalid="ignore"):  # −inf + inf: an unbounded side stays unbounded
+        t_lo = np.where(np.isneginf(lo)[None, :], -np.inf, lo[None, :] + m)
+        t_hi = np.where(np.isposinf(hi)[None, :], np.inf, hi[None, :] - m)
     bad = t_lo > t_hi
     if np.any(bad):
         step, j = (int(v) for v in np.argwhere(bad)[0])

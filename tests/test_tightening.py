@@ -83,11 +83,12 @@ def test_margins_enclose_the_true_prediction_error_for_many_seeds():
     worst_ratio = 0.0
     for seed in range(25):
         err, true_path, nom_path = _run(seed)
-        # The envelope assumed by BOUNDS held (otherwise the test would prove nothing).
-        for path in (true_path, nom_path):
-            assert np.max(np.abs(path[:, RATES])) <= 1.5
-            assert np.max(np.abs(path[:, [PHI, THETA]])) <= 0.6
-        assert np.max(np.abs(nom_path[:, [DX, DY, DZ]])) <= 2.0 * 0.9  # margin: samples only
+        # The nominal envelope assumed by BOUNDS held (otherwise the test would prove nothing);
+        # it is checked at the samples only, hence the 10 % headroom.
+        assert np.max(np.abs(nom_path[:, RATES])) <= 1.5 * 0.9
+        assert np.max(np.abs(nom_path[:, [PHI, THETA]])) <= 0.6 * 0.9
+        assert np.max(np.abs(nom_path[:, [DX, DY, DZ]])) <= 2.0 * 0.9
+        assert np.all(np.isfinite(true_path))
         assert np.all(err <= margins), f"seed {seed}: {np.argwhere(err > margins)}"
         worst_ratio = max(worst_ratio, float(np.max(err / margins)))
     assert worst_ratio > 0.01  # the margins are not vacuous
@@ -188,3 +189,13 @@ def test_input_envelope_from_the_contractor():
     assert 5.0 < omega_r < 40.0  # vs 2·Ω_max = 800 without the input box
     with pytest.raises(InfeasibleError):
         input_envelope(P, [30.0, 0, 0, 0], [31.0, 0, 0, 0])
+
+
+def test_an_error_that_escapes_every_envelope_gets_an_infinite_margin():
+    m = prediction_error_margins(P, ModelErrorBounds(disturbance_max_rad_s2=50.0), DT_S, 10)
+    assert np.all(np.isfinite(m[0])) and np.all(np.isinf(m[-1]))
+    lower, upper = StateConstraints(z_floor_m=0.0, geofence_enu_m=((-1, 1), (-1, 1), (0, 2))
+                                    ).base_bounds()
+    lo, hi = tighten_bounds(lower, upper, m)
+    assert lo[-1, Z] == hi[-1, Z] == 1.0  # collapsed to the middle of the fence
+    assert np.isneginf(lo[-1, PSI]) and np.isposinf(hi[-1, DZ])  # unbounded stays unbounded
