@@ -199,3 +199,21 @@ def test_an_error_that_escapes_every_envelope_gets_an_infinite_margin():
     lo, hi = tighten_bounds(lower, upper, m)
     assert lo[-1, Z] == hi[-1, Z] == 1.0  # collapsed to the middle of the fence
     assert np.isneginf(lo[-1, PSI]) and np.isposinf(hi[-1, DZ])  # unbounded stays unbounded
+
+
+def test_yaw_margin_is_reached_by_the_worst_case_disturbance():
+    """A constant worst-case ψ̈ disturbance and an aligned initial error meet the margin."""
+    w_max, e0 = 0.5, np.zeros(NX)
+    e0[PSI], e0[DPSI] = 0.01, 0.02
+    b = ModelErrorBounds(disturbance_max_rad_s2=(0.0, 0.0, w_max), initial_error=e0)
+    m = prediction_error_margins(P, b, DT_S, HORIZON)
+    u = np.array([P.hover_thrust_n, 0.0, 0.0, 0.0, 0.0])
+    x_true, x_nom = e0.copy(), np.zeros(NX)
+    for i in range(HORIZON):
+        for _ in range(round(DT_S / FINE_S)):
+            x_true = rk4_step(lambda x, uu: continuous_dynamics(x, uu, P, None, (0, 0, w_max)),
+                              x_true, u, FINE_S)
+        x_nom = np.asarray(F_NOMINAL(x_nom, u)).ravel()
+        err = np.abs(x_true - x_nom)
+        assert np.all(err <= m[i])
+        assert err[PSI] >= (1 - 1e-6) * m[i, PSI] and err[DPSI] >= (1 - 1e-6) * m[i, DPSI]
