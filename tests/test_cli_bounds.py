@@ -94,3 +94,10 @@ def test_subprocess_json():
     assert proc.returncode == 0, proc.stderr
     rep = json.loads(proc.stdout)
     assert KEYS <= rep.keys() and rep["horizon"] == 10
+
+
+def test_unit_table_follows_the_model_names():
+    from nmpc_offboard.cli.bounds import _UNITS
+    from nmpc_offboard.model import VIRTUAL_INPUT_NAMES
+
+    assert tuple(_UNITS) == VIRTUAL_INPUT_NAMES

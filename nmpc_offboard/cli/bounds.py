@@ -11,18 +11,14 @@ import argparse
 import json
 import math
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from nmpc_offboard.cli import UsageError, add_params_option, parse_fault
-from nmpc_offboard.intervals import (
-    check_hover,
-    contract_virtual_inputs,
-    contractor_for,
-    rotor_bounds_over_horizon,
-)
-from nmpc_offboard.model import VIRTUAL_INPUT_NAMES
-from nmpc_offboard.params import VehicleParams, load_params
 
+if TYPE_CHECKING:
+    from nmpc_offboard.params import VehicleParams
+
+# The names of ũ (model.VIRTUAL_INPUT_NAMES) with their units, in that order.
 _UNITS = {"U1": "N", "U2": "N", "U3": "N", "U4": "N·m", "Omega_r": "rad/s"}
 
 
@@ -61,6 +57,8 @@ def _horizon(text: str) -> int:
 
 
 def _params(args: argparse.Namespace) -> VehicleParams:
+    from nmpc_offboard.params import load_params
+
     params = load_params(args.params)
     if args.omega_max is not None:
         params = params.with_omega_max(_positive_float(args.omega_max, "--omega-max"))
@@ -75,6 +73,13 @@ def _finite(x: float) -> float | None:
 
 def bounds_report(params: VehicleParams, horizon: int) -> dict[str, Any]:
     """The JSON object of the command (boxes of the first step at top level)."""
+    from nmpc_offboard.intervals import (  # numerics on demand: other commands need no codac
+        check_hover,
+        contract_virtual_inputs,
+        contractor_for,
+        rotor_bounds_over_horizon,
+    )
+
     lo, hi = rotor_bounds_over_horizon(params, horizon)
     contractor_for(params)  # built once per vehicle; contract_ms times the contraction only
     boxes = contract_virtual_inputs(params, horizon, lo, hi, clock=time.perf_counter)
@@ -84,7 +89,7 @@ def bounds_report(params: VehicleParams, horizon: int) -> dict[str, Any]:
         d = boxes.step_dict(i)
         steps.append({k: ([_finite(x) for x in v] if isinstance(v, list) else v)
                       for k, v in d.items()})
-    out: dict[str, Any] = {name: steps[0][name] for name in VIRTUAL_INPUT_NAMES}
+    out: dict[str, Any] = {name: steps[0][name] for name in _UNITS}
     out.update(
         rotor_max=[float(w) for w in params.omega_max],
         rotor_min=[float(w) for w in params.omega_min],
@@ -105,7 +110,7 @@ def _table(rep: dict[str, Any]) -> str:
         + "   min: " + "  ".join(f"{w:.1f}" for w in rep["rotor_min"]),
         f"{'input':<9}{'unit':<7}{'lower':>14}{'upper':>14}",
     ]
-    for name in VIRTUAL_INPUT_NAMES:
+    for name in _UNITS:
         lo, hi = rep[name]
         lines.append(f"{name:<9}{_UNITS[name]:<7}{_fmt(lo):>14}{_fmt(hi):>14}")
     same = all(s == rep["steps"][0] for s in rep["steps"])
