@@ -154,8 +154,10 @@ class VirtualInputContractor:
             rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
             self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
             # One HC4 pass suffices: forward it is already the exact hull, backward the exact
-            # projection below finishes the job (a CtcFixpoint only doubled the time).
-            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9))
+            # projection below finishes the job (a CtcFixpoint only doubled the time). No
+            # centered form: each variable occurs once per row, so it cannot help, and it costs
+            # 2.7x the time (measured).
+            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9), False)
 
     def contract_step(self, omega_lo: Sequence[float], omega_hi: Sequence[float],
                       u_lo: Sequence[float] | None = None, u_hi: Sequence[float] | None = None
