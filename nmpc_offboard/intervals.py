@@ -49,6 +49,12 @@ def _ro(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _ro_bool(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=bool)
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class VirtualInputBoxes:
     """Contracted boxes over a horizon; row i is the input step ũ(k+i|k).
@@ -276,7 +282,7 @@ def contract_virtual_inputs(
     return VirtualInputBoxes(
         u_lo=_ro(lo[:, NUM_ROTORS:]), u_hi=_ro(hi[:, NUM_ROTORS:]),
         omega_lo=_ro(lo[:, :NUM_ROTORS]), omega_hi=_ro(hi[:, :NUM_ROTORS]),
-        empty=_ro(empty).astype(bool), contract_ms=ms,
+        empty=_ro_bool(empty), contract_ms=ms,
     )
 
 
