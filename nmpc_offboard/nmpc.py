@@ -176,7 +176,8 @@ class Nmpc:
         status = SolveStatus.OK if sol.success else SolveStatus.MAX_ITER
         return self._command(w[0], status, wall_ms, sol.iterations, states,
                              {"solver_status": sol.status, "cost": sol.cost,
-                              "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed})
+                              "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed,
+                              "solver_cpu_ms": sol.cpu_ms})
 
     @property
     def bias_m_s2(self) -> np.ndarray:

@@ -40,6 +40,8 @@ class BackendSolution:
     cost : objective at z.
     max_residual : largest |g| at z (dynamics / initial-state violation).
     wall_ms : wall time of the solve as the solver measured it (ms).
+    cpu_ms : CPU time of the solve (ms); unlike wall time it does not grow when other processes
+        share the core, so it is the better figure on a busy machine.
     """
 
     z: np.ndarray
@@ -52,6 +54,7 @@ class BackendSolution:
     cost: float
     max_residual: float
     wall_ms: float = 0.0
+    cpu_ms: float = 0.0
 
 
 class Backend(Protocol):
@@ -118,6 +121,7 @@ class IpoptBackend:
             cost=float(out["f"]),
             max_residual=float(np.max(np.abs(g))) if g.size else 0.0,
             wall_ms=1e3 * float(stats.get("t_wall_total", 0.0)),
+            cpu_ms=1e3 * float(stats.get("t_proc_total", 0.0)),
         )
 
 

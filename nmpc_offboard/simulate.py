@@ -129,7 +129,8 @@ class SimulationResult:
     speeds applied (clipped to what the motors can do); omega_min/omega_max the true limits.
     fine_t/fine_x are the plant's sub-step samples (for bound checks and plots). solve_ms is
     the wall time of each ``controller.step`` call measured by the loop (solver plus Python
-    overhead); reported_ms is what the controller itself reported (e.g. IPOPT's wall time).
+    overhead); reported_ms is what the controller itself reported (e.g. IPOPT's wall time);
+    solver_cpu_ms the solver's CPU time where the controller reports ``info["solver_cpu_ms"]``.
     """
 
     scenario: str
@@ -152,6 +153,7 @@ class SimulationResult:
     state_hi: np.ndarray
     reported_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    solver_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     impulses: tuple[tuple[int, float], ...] = ()
     faults: tuple[TimedFault, ...] = ()
     diverged: bool = False
@@ -214,6 +216,8 @@ class SimulationResult:
             },
             "controller_reported_ms_median": _num(np.median(self.reported_ms))
             if self.reported_ms.size else None,
+            "solver_cpu_ms_median": _num(np.median(self.solver_cpu_ms))
+            if self.solver_cpu_ms.size else None,
             "iterations_mean": _num(np.mean(self.iterations)) if self.iterations.size else None,
             "min_z_m": _num(np.min(self.fine_x[:, Z])) if self.fine_x.size else None,
             "max_tilt_rad": _num(np.max(np.abs(self.fine_x[:, [PHI, THETA]])))
@@ -303,8 +307,9 @@ def run_closed_loop(
         u = virtual_inputs(applied, plant)
         noise = sigma * rng.standard_normal(3) if sigma > 0.0 else np.zeros(3)
         x_next, traj = step_plant(x, u, ka, noise, wind)
-        rec.add(k, t, x, window[0], applied, commanded, plant, u, (wall_ms, res.solve_ms,
-                res.iterations), res.status.value, np.asarray(traj).T)
+        timing = (wall_ms, res.solve_ms, res.iterations, float(res.info.get("solver_cpu_ms", 0.0)))
+        rec.add(k, t, x, window[0], applied, commanded, plant, u, timing, res.status.value,
+                np.asarray(traj).T)
         x = np.asarray(x_next).reshape(NX)
         if progress is not None:
             progress(k + 1, steps)
@@ -332,15 +337,16 @@ class _Recorder:
         self.ms = np.zeros(steps)
         self.reported = np.zeros(steps)
         self.iterations = np.zeros(steps, dtype=int)
+        self.cpu = np.zeros(steps)
         self.status: list[str] = []
         self.fine = np.zeros((steps * substeps, NX))
 
     def add(self, k: int, t: float, x: np.ndarray, ref: np.ndarray, omega: np.ndarray,
             cmd: np.ndarray, plant: VehicleParams, u: np.ndarray,
-            timing: tuple[float, float, int], status: str, traj: np.ndarray) -> None:
+            timing: tuple[float, float, int, float], status: str, traj: np.ndarray) -> None:
         self.t[k], self.x[k], self.ref[k], self.omega[k], self.cmd[k] = t, x, ref, omega, cmd
         self.lo[k], self.hi[k], self.u[k] = plant.omega_min, plant.omega_max, u
-        self.ms[k], self.reported[k], self.iterations[k] = timing
+        self.ms[k], self.reported[k], self.iterations[k], self.cpu[k] = timing
         self.status.append(status)
         self.fine[k * self.substeps:(k + 1) * self.substeps] = traj
         self.n = k + 1
@@ -356,6 +362,7 @@ class _Recorder:
             omega_commanded=self.cmd[:n], omega_min=self.lo[:n], omega_max=self.hi[:n],
             u_tilde=self.u[:n], solve_ms=self.ms[:n], status=self.status[:n],
             reported_ms=self.reported[:n], iterations=self.iterations[:n],
+            solver_cpu_ms=self.cpu[:n],
             fine_t=(np.arange(fine_n) + 1) * (ts_s / substeps), fine_x=self.fine[:fine_n],
             state_lo=lo, state_hi=hi, impulses=scen.impulses, faults=faults, diverged=diverged,
         )
