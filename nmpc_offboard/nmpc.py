@@ -93,10 +93,12 @@ class Nmpc:
         self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
 
     def reset(self) -> None:
-        """Forget the plan, the multipliers, the applied input and any declared fault
-        (a new flight: the parameters given at construction apply again)."""
+        """Forget the plan, the multipliers, the applied input and any declared fault or rotor
+        limit (a new flight: the parameters given at construction apply again). State bounds
+        set with :meth:`set_state_bounds` are configuration and are kept."""
         if self.params != self._initial_params:
             self.set_params(self._initial_params)
+        self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
         self._plan: _Plan | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
@@ -151,6 +153,7 @@ class Nmpc:
         if params is not None:
             self.set_params(params)
         h = self.config.horizon
+        self._step_input = None
         x_hat = np.asarray(x_hat, dtype=float).reshape(-1)
         reference = np.asarray(reference, dtype=float)
         if x_hat.shape != (NX,) or not np.all(np.isfinite(x_hat)):
@@ -266,8 +269,8 @@ class Nmpc:
         omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
         u_tilde = virtual_inputs(omega, self.params)
         self._last_u = u_tilde
-        if self._step_input is not None:
-            self._previous = (*self._step_input, u_tilde)
+        # The (x̂, ũ) pair of this step for the next bias update; none after a bad estimate.
+        self._previous = None if self._step_input is None else (*self._step_input, u_tilde)
         if self.config.offset_free:
             info["bias_m_s2"] = self._bias.tolist()
         info = dict(info, fallback_count=self.fallback_count)
