@@ -10,6 +10,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import sys
 
 from nmpc_offboard.cli import UsageError, add_params_option, parse_timed_fault
@@ -80,10 +81,14 @@ def run(args: argparse.Namespace) -> int:
         from nmpc_offboard.plots import write_plots
 
         summary["plots"] = [str(p) for p in write_plots(result, args.plot)]
-    if args.json:
-        print(json.dumps(summary, allow_nan=False))
-    else:
-        _print_summary(summary)
+    try:
+        if args.json:
+            print(json.dumps(summary, allow_nan=False), flush=True)
+        else:
+            _print_summary(summary)
+            sys.stdout.flush()
+    except BrokenPipeError:  # e.g. piped into `head`: not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
 
 
