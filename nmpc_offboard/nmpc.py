@@ -7,7 +7,7 @@ changes run-time values: the estimate x̂ (16e), the reference window, the previ
 online) and the per-step state bounds (e.g. interval-tightened ones).
 
 Lower level (§4.3, erratum 3): the optimiser's variables are W = Ω² inside the rotor box, so
-Ω = √W is exact and always feasible; no separate allocation is needed.
+the allocation (18) of ũ = M·W is Ω = √W, exact and never saturated.
 
 Failures never leave the vehicle without a command: a failed or non-finite solve applies the
 next input of the last good plan (:attr:`SolveStatus.FALLBACK_SHIFTED`), and once that plan is
@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nmpc_offboard.allocation import allocate
 from nmpc_offboard.control import ControlResult, SolveStatus
 from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input, virtual_inputs
 from nmpc_offboard.ocp import (
@@ -265,8 +266,17 @@ class Nmpc:
 
     def _command(self, w0: np.ndarray, status: SolveStatus, wall_ms: float, iterations: int,
                  states: np.ndarray | None, info: dict) -> ControlResult:
-        """Lower level (§4.3): Ω = √W, then ũ by (3); remember ũ for the next slew term."""
-        omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
+        """Lower level (§4.3, (18)): the rotor speeds for ũ = M·W, then ũ by (3); remember ũ
+        for the next slew term.
+
+        W is inside the rotor box, so the allocation is Ω = √W exactly (never saturated); going
+        through :func:`~nmpc_offboard.allocation.allocate` keeps one lower level for every
+        controller and guards the command with its saturation priority all the same.
+        """
+        lo, hi = np.sqrt(self._w_lo[0]), np.sqrt(self._w_hi[0])
+        alloc = allocate(self.params.mixer @ np.clip(w0, self._w_lo[0], self._w_hi[0]),
+                         self.params, lo, hi)
+        omega = alloc.omega_rad_s
         u_tilde = virtual_inputs(omega, self.params)
         self._last_u = u_tilde
         # The (x̂, ũ) pair of this step for the next bias update; none after a bad estimate.
@@ -275,7 +285,8 @@ class Nmpc:
             info["bias_m_s2"] = self._bias.tolist()
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
-                             iterations=iterations, predicted_states=states, info=info)
+                             iterations=iterations, predicted_states=states,
+                             saturated=alloc.saturated, info=info)
 
 
 def _shift_rows(a: np.ndarray, shift: int) -> np.ndarray:

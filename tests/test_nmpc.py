@@ -237,3 +237,11 @@ def test_acceleration_bias_enters_each_prediction_step_as_a_constant_force():
     for i in (1, 2):  # hover is an equilibrium, so the residual is minus the bias offset
         assert r[i][[9, 11, 7]] == pytest.approx(-ts * bias)
         assert r[i][[8, 10, 6]] == pytest.approx(-0.5 * ts**2 * bias)
+
+
+def test_lower_level_returns_the_square_root_of_the_optimal_w_unsaturated(nmpc):
+    nmpc.reset()
+    res = nmpc.step(0.0, hover_state((0, 0, 1)), window([3.0, -3.0, 4.0, 1.0]))
+    w0 = nmpc._plan.w[0]  # the optimal squared rotor speeds of the first step
+    assert res.omega_rad_s == pytest.approx(np.sqrt(w0), abs=1e-6)
+    assert not res.saturated
