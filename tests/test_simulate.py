@@ -10,6 +10,7 @@ from nmpc_offboard.control import ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DZ, PSI, X, Y, Z, hover_state, virtual_inputs
 from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.ocp import default_state_bounds
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.plots import write_plots
 from nmpc_offboard.reference import StepEvent, hover_reference, step_sequence
@@ -191,3 +192,26 @@ def test_offset_free_ignores_impulses(nmpc):
     plain = run_closed_loop(nmpc, ref, scen)
     assert np.max(np.abs(c.bias_m_s2)) < 1e-6  # the kick was not mistaken for a force
     assert r.x[:, Z] == pytest.approx(plain.x[:, Z], abs=1e-6)
+
+
+def floor_mission():
+    """Hover at 1 m, then a reference below the floor at 0.5 m: the floor constraint is active."""
+    return step_sequence("descend", (0.0, 0.0, 1.0, 0.0), [StepEvent(0.5, 2, 0.0),
+                                                          StepEvent(1.0, 0, 1.0)], 3.0, 1.0)
+
+
+def test_per_step_state_bounds_keep_the_true_state_above_a_floor():
+    # The mechanism the interval tightening uses: per-step bounds (H_p, 12) handed to the NMPC.
+    # Here a constant 1 mm margin; the untightened floor is crossed between samples and through
+    # the model error, the tightened one is not.
+    floor = 0.5
+    untightened = Nmpc(NmpcConfig(z_floor_m=floor), P)
+    r0 = run_closed_loop(untightened, floor_mission(), "noisy", seed=1)
+    tightened = Nmpc(NmpcConfig(z_floor_m=floor), P)
+    lo, hi = default_state_bounds(tightened.config)
+    lo[:, Z] += 1e-3
+    tightened.set_state_bounds(lo, hi)
+    r1 = run_closed_loop(tightened, floor_mission(), "noisy", seed=1)
+    assert r0.fine_x[:, Z].min() < floor and r0.summary()["state_bound_violations"] > 0
+    assert r1.fine_x[:, Z].min() >= floor and r1.summary()["state_bound_violations"] == 0
+    assert r0.summary()["fallbacks"] == r1.summary()["fallbacks"] == 0
