@@ -92,3 +92,16 @@ def test_long_runs_show_progress_on_stderr_but_not_with_json(capsys):
     assert main(["simulate", "--trajectory", "hover", "--duration", "10", "--json"]) == 0
     out = capsys.readouterr()
     assert out.err == "" and json.loads(out.out)["steps"] == 100
+
+
+def test_tightened_floor_from_the_command_line(capsys):
+    args = ["simulate", "--scenario", "noisy", "--trajectory", "hover", "--duration", "1",
+            "--z-floor", "0.99", "--json"]
+    assert main(args) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main([*args, "--tighten"]) == 0
+    tight = json.loads(capsys.readouterr().out)
+    assert tight["min_z_m"] > plain["min_z_m"]  # hovering at 1 m: pushed up off the floor
+    assert tight["state_bound_violations"] == 0 and tight["fallbacks"] == 0
+    assert main(["simulate", "--tighten"]) == 2
+    assert "--z-floor" in capsys.readouterr().err

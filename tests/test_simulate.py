@@ -10,11 +10,12 @@ from nmpc_offboard.control import ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DZ, PSI, X, Y, Z, hover_state, virtual_inputs
 from nmpc_offboard.nmpc import Nmpc, NmpcConfig
-from nmpc_offboard.ocp import default_state_bounds
+from nmpc_offboard.nmpc_bounds import scenario_error_bounds, tightened_state_bounds
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.plots import write_plots
 from nmpc_offboard.reference import StepEvent, hover_reference, step_sequence
 from nmpc_offboard.simulate import SCENARIOS, Scenario, run_closed_loop
+from nmpc_offboard.tightening import StateConstraints
 
 P = VehicleParams()
 SUMMARY_KEYS = {"scenario", "controller", "steps", "rmse", "rmse_pos", "max_abs_error",
@@ -200,18 +201,18 @@ def floor_mission():
                                                           StepEvent(1.0, 0, 1.0)], 3.0, 1.0)
 
 
-def test_per_step_state_bounds_keep_the_true_state_above_a_floor():
-    # The mechanism the interval tightening uses: per-step bounds (H_p, 12) handed to the NMPC.
-    # Here a constant 1 mm margin; the untightened floor is crossed between samples and through
-    # the model error, the tightened one is not.
-    floor = 0.5
-    untightened = Nmpc(NmpcConfig(z_floor_m=floor), P)
-    r0 = run_closed_loop(untightened, floor_mission(), "noisy", seed=1)
-    tightened = Nmpc(NmpcConfig(z_floor_m=floor), P)
-    lo, hi = default_state_bounds(tightened.config)
-    lo[:, Z] += 1e-3
+def test_interval_tightened_floor_holds_where_the_plain_floor_is_crossed():
+    # Noisy scenario of §5; the reference dives below a floor at 0.5 m, so the floor is active.
+    floor, scen = 0.5, Scenario.from_name("noisy")
+    config = NmpcConfig(z_floor_m=floor)
+    plain = run_closed_loop(Nmpc(config, P), floor_mission(), scen, seed=1)
+    tightened = Nmpc(config, P)
+    lo, hi = tightened_state_bounds(config, P, StateConstraints(z_floor_m=floor),
+                                    scenario_error_bounds(scen.friction_per_s, scen.noise_variance))
+    assert np.all(lo[:, Z] > floor)
     tightened.set_state_bounds(lo, hi)
-    r1 = run_closed_loop(tightened, floor_mission(), "noisy", seed=1)
-    assert r0.fine_x[:, Z].min() < floor and r0.summary()["state_bound_violations"] > 0
-    assert r1.fine_x[:, Z].min() >= floor and r1.summary()["state_bound_violations"] == 0
-    assert r0.summary()["fallbacks"] == r1.summary()["fallbacks"] == 0
+    safe = run_closed_loop(tightened, floor_mission(), scen, seed=1)
+    assert plain.fine_x[:, Z].min() < floor and plain.summary()["state_bound_violations"] > 0
+    assert safe.fine_x[:, Z].min() >= floor and safe.summary()["state_bound_violations"] == 0
+    assert plain.summary()["fallbacks"] == safe.summary()["fallbacks"] == 0
+    assert safe.fine_x[-1, Z] == pytest.approx(lo[0, Z], abs=2e-3)  # it rests on the tightened floor

@@ -52,6 +52,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="NMPC floor constraint z >= M on the predicted states")
     p.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
                    help="NMPC limit on |roll| and |pitch| in rad (default ±π/2 of (1a)-(1b))")
+    p.add_argument("--tighten", action="store_true", default=None,
+                   help="tighten --z-floor/--max-tilt by interval enclosures of the scenario's "
+                   "model error (friction, 4σ of the noise), so the TRUE state keeps them")
     p.add_argument("--offset-free", action="store_true", default=None,
                    help="NMPC estimates a constant acceleration bias (drag, wind) online")
 
@@ -105,10 +108,13 @@ def _check_numbers(args: argparse.Namespace) -> None:
     if args.z_floor is not None and not math.isfinite(args.z_floor):
         raise UsageError(f"--z-floor {args.z_floor}: expected a finite height in m")
     nmpc_only = {"--discretisation": args.discretisation, "--z-floor": args.z_floor,
-                 "--max-tilt": args.max_tilt, "--offset-free": args.offset_free}
+                 "--max-tilt": args.max_tilt, "--offset-free": args.offset_free,
+                 "--tighten": args.tighten}
     for option, value in nmpc_only.items():
         if value is not None and args.controller != "nmpc":
             raise UsageError(f"{option} applies to --controller nmpc only")
+    if args.tighten and args.z_floor is None and args.max_tilt is None:
+        raise UsageError("--tighten needs a constraint to tighten: --z-floor and/or --max-tilt")
 
 
 def _make_controller(args: argparse.Namespace, params):  # -> Controller
@@ -119,7 +125,17 @@ def _make_controller(args: argparse.Namespace, params):  # -> Controller
                             discretisation=args.discretisation or "rk4",
                             z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt,
                             offset_free=bool(args.offset_free))
-        return Nmpc(config, params)
+        controller = Nmpc(config, params)
+        if args.tighten:
+            from nmpc_offboard.nmpc_bounds import scenario_error_bounds, tightened_state_bounds
+            from nmpc_offboard.simulate import Scenario
+            from nmpc_offboard.tightening import StateConstraints
+
+            scen = Scenario.from_name(args.scenario)
+            constraints = StateConstraints(z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt)
+            bounds = scenario_error_bounds(scen.friction_per_s, scen.noise_variance)
+            controller.set_state_bounds(*tightened_state_bounds(config, params, constraints, bounds))
+        return controller
     try:
         baselines = importlib.import_module("nmpc_offboard.baselines")
         make_baseline = baselines.make_baseline
