@@ -145,11 +145,17 @@ def circle_reference(radius_m: float = 1.0, period_s: float = 8.0, altitude_m: f
     return Reference("circle", laps * period_s, sampler)
 
 
-def _ramped_time(t: np.ndarray, ramp_s: float) -> np.ndarray:
-    """τ(t) with τ' rising linearly 0 → 1 over ``ramp_s``: a path started at rest."""
+def _ramped_time(t: np.ndarray, ramp_s: float, path_s: float) -> np.ndarray:
+    """τ(t) ∈ [0, path_s] whose rate τ' rises linearly 0 → 1 over ``ramp_s``, stays 1, and falls
+    back to 0 over the last ``ramp_s``: a path started and ended at rest. It lasts
+    path_s + ramp_s."""
     if ramp_s <= 0.0:
         return t
-    return np.where(t < ramp_s, 0.5 * t**2 / ramp_s, t - 0.5 * ramp_s)
+    end = path_s + ramp_s
+    up = 0.5 * t**2 / ramp_s
+    cruise = t - 0.5 * ramp_s
+    down = path_s - 0.5 * (end - t) ** 2 / ramp_s
+    return np.where(t < ramp_s, up, np.where(t > end - ramp_s, down, cruise))
 
 
 def figure_eight_reference(size_m: float = 1.0, period_s: float = 10.0, altitude_m: float = 1.0,
@@ -157,22 +163,26 @@ def figure_eight_reference(size_m: float = 1.0, period_s: float = 10.0, altitude
                            name: str = "figure8") -> Reference:
     """A lemniscate x = a sin ωτ, y = (a/2) sin 2ωτ; optional heading ψ = A sin ωτ.
 
-    With ``ramp_s`` > 0 the path speeds up from rest over that time (τ(t) of
-    :func:`_ramped_time`), so the vehicle is not asked to jump to full speed at t = 0.
+    With ``ramp_s`` > 0 the path speeds up from rest over that time and slows down to rest over
+    the last ``ramp_s`` (τ(t) of :func:`_ramped_time`): no jump to full speed at t = 0, no
+    sudden stop at the end.
     """
     omega = 2.0 * math.pi / period_s
+    path_s = laps * period_s
+    if ramp_s > 0.5 * path_s:
+        raise ParamsError("ramp_s", ramp_s, f"at most half the path time {0.5 * path_s} s")
 
     def sampler(t: np.ndarray) -> np.ndarray:
-        phase = omega * _ramped_time(t, ramp_s)
+        phase = omega * _ramped_time(t, ramp_s, path_s)
         return np.column_stack([size_m * np.sin(phase), 0.5 * size_m * np.sin(2.0 * phase),
                                 np.full(t.size, altitude_m), heading_sweep_rad * np.sin(phase)])
 
-    return Reference(name, laps * period_s + 0.5 * max(ramp_s, 0.0), sampler)
+    return Reference(name, path_s + max(ramp_s, 0.0), sampler)
 
 
 def fast_figure_eight_reference() -> Reference:
     """The aggressive comparison mission: 2 m figure-eight in 6 s (≈ 2.5 m/s, up to ≈ 5 m/s²)
-    with a ±π/2 heading sweep, two laps after a 2 s run-up from rest."""
+    with a ±π/2 heading sweep, two laps, 2 s run-up from rest and 2 s run-out to rest (14 s)."""
     return figure_eight_reference(size_m=2.0, period_s=6.0, laps=2.0,
                                   heading_sweep_rad=math.pi / 2, ramp_s=2.0, name="figure8-fast")
 

@@ -128,7 +128,12 @@ def test_table_reference_validates_shapes():
     assert math.isfinite(Reference.from_table("one", np.array([0.0]), np.ones((1, 4))).duration_s)
 
 
-def test_ramped_figure_eight_starts_at_rest():
+def test_ramped_figure_eight_starts_and_ends_at_rest_after_whole_laps():
     ref = reference_from_name("figure8-fast")
-    early = ref.sample([0.0, 0.01])
-    assert np.linalg.norm(early[1, :2] - early[0, :2]) / 0.01 < 0.05  # ≈ 0 m/s at t = 0
+    assert ref.duration_s == pytest.approx(14.0)
+    for t0 in (0.0, ref.duration_s - 0.01):
+        a, b = ref.sample([t0, t0 + 0.01])
+        assert np.linalg.norm(b[:2] - a[:2]) / 0.01 < 0.05  # ≈ 0 m/s at both ends
+    assert ref.sample([ref.duration_s])[0] == pytest.approx([0.0, 0.0, 1.0, 0.0], abs=1e-9)
+    t = np.linspace(0.0, ref.duration_s, 1401)
+    assert np.max(np.abs(np.diff(ref.sample(t), axis=0))) < 0.03  # continuous
