@@ -25,6 +25,10 @@ Formulation (DESIGN.md §4, §5):
   dimensionless (U1 and U2, U3 are in N, U4 in N·m; the paper does not say how it scales them).
   ``du_scaling="none"`` gives the unscaled paper form. The ψ error is taken as is: the caller
   unwraps the reference near the current heading (erratum 9).
+- Parameters p (layout: :attr:`OcpDescription.p_slices`): x̂, the reference window (H+1)×4,
+  the previous applied ũ, the weights λ (run-time, so one can be relaxed), and a translational
+  acceleration bias added to every prediction step (zero unless the offset-free option of the
+  controller estimates it; not in the paper).
 """
 
 from __future__ import annotations
