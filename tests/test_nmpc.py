@@ -173,6 +173,7 @@ def test_non_finite_state_falls_back_to_shifted_plan_then_hover():
     c = Nmpc(NmpcConfig(horizon=3), P)
     good = c.step(0.0, hover_state((0, 0, 1)), window([1.0, 0.0, 1.0, 0.0], 3))
     assert good.status is SolveStatus.OK
+    plan_w = c._plan.w.copy()  # the accepted plan's squared rotor speeds, (H, 4)
     bad_x = hover_state((0, 0, 1))
     bad_x[Z] = math.nan
     statuses = [c.step(0.1 * k, bad_x, window([1.0, 0.0, 1.0, 0.0], 3)) for k in range(1, 5)]
@@ -180,6 +181,9 @@ def test_non_finite_state_falls_back_to_shifted_plan_then_hover():
     assert kinds == [SolveStatus.FALLBACK_SHIFTED, SolveStatus.FALLBACK_SHIFTED,
                      SolveStatus.FALLBACK_HOVER, SolveStatus.FALLBACK_HOVER]
     assert c.fallback_count == 4
+    # The shifted plan: the inputs the good solve planned for steps 1 and 2.
+    assert statuses[0].omega_rad_s == pytest.approx(np.sqrt(plan_w[1]), abs=1e-6)
+    assert statuses[1].omega_rad_s == pytest.approx(np.sqrt(plan_w[2]), abs=1e-6)
     for r in statuses:
         assert np.all(np.isfinite(r.omega_rad_s))
         assert np.all(r.omega_rad_s >= P.omega_min) and np.all(r.omega_rad_s <= P.omega_max)
