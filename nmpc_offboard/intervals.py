@@ -49,6 +49,12 @@ def _ro(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _ro_bool(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=bool)
+    a.setflags(write=False)
+    return a
+
+
 @dataclass(frozen=True)
 class VirtualInputBoxes:
     """Contracted boxes over a horizon; row i is the input step ũ(k+i|k).
@@ -154,8 +160,10 @@ class VirtualInputContractor:
             rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
             self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
             # One HC4 pass suffices: forward it is already the exact hull, backward the exact
-            # projection below finishes the job (a CtcFixpoint only doubled the time).
-            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9))
+            # projection below finishes the job (a CtcFixpoint only doubled the time). No
+            # centered form: each variable occurs once per row, so it cannot help, and it costs
+            # 2.7x the time (measured).
+            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9), False)
 
     def contract_step(self, omega_lo: Sequence[float], omega_hi: Sequence[float],
                       u_lo: Sequence[float] | None = None, u_hi: Sequence[float] | None = None
@@ -274,7 +282,7 @@ def contract_virtual_inputs(
     return VirtualInputBoxes(
         u_lo=_ro(lo[:, NUM_ROTORS:]), u_hi=_ro(hi[:, NUM_ROTORS:]),
         omega_lo=_ro(lo[:, :NUM_ROTORS]), omega_hi=_ro(hi[:, :NUM_ROTORS]),
-        empty=_ro(empty).astype(bool), contract_ms=ms,
+        empty=_ro_bool(empty), contract_ms=ms,
     )
 
 
