@@ -22,8 +22,11 @@ import numpy as np
 import pytest
 
 from flight_logs.reader import open_log
+from nmpc_offboard.codec import MavlinkCodec
 from nmpc_offboard.model import PSI, X, Y, Z
+from nmpc_offboard.transport import UdpLink
 from nmpc_offboard.truth import read_ground_truth
+from nmpc_offboard.vehicle import px4_mode_name
 from tests.conftest import REPO_ROOT, child_env, free_udp_port
 
 pytestmark = pytest.mark.sitl
@@ -156,12 +159,39 @@ def _kill_stub_midflight(f: Flight) -> None:
 
 
 def _kill_controller_midflight(f: Flight) -> None:
-    """SIGKILL the controller while it flies in real time; let the stub's failsafe land."""
-    _wait_flying(f, 1.5)  # take-off to 1 m takes about 1 s of the mission
+    """SIGKILL the controller while it flies in real time; watch the stub's failsafe land.
+
+    After the kill the test takes the controller's port and listens like a ground station until
+    the vehicle reports it has landed and disarmed (bounded), so a slow machine only slows it.
+    """
+    _wait_flying(f, 0.8)  # mid take-off, before a starved stub could make the loop hand back
     f.ctl.kill()
     _collect(f)
-    time.sleep(5.0)  # offboard-loss timeout 0.5 s + hold 0.5 s + 1 m at 0.5 m/s + disarm 1 s
+    f.notes["after_kill"] = _watch_vehicle(f.port, LANDING_TIMEOUT_S)
     f.stub_out = _stop(f.stub)
+
+
+LANDING_TIMEOUT_S = 40.0
+
+
+def _watch_vehicle(port: int, timeout_s: float) -> dict:
+    """Modes, arming and landed state the vehicle reports, until it is landed and disarmed."""
+    codec = MavlinkCodec(255, 190)
+    seen = {"modes": [], "armed": None, "landed": None, "landed_and_disarmed": False}
+    deadline = time.monotonic() + timeout_s
+    with UdpLink.listen(("127.0.0.1", port)) as link:
+        while time.monotonic() < deadline and not seen["landed_and_disarmed"]:
+            data = link.recv(0.2)
+            for m in codec.decode(data) if data else []:
+                if m.name == "HEARTBEAT" and m.sysid == 1:
+                    seen["armed"] = bool(m.msg.base_mode & 128)
+                    mode = px4_mode_name(m.msg.custom_mode)
+                    if not seen["modes"] or seen["modes"][-1] != mode:
+                        seen["modes"].append(mode)
+                elif m.name == "EXTENDED_SYS_STATE":
+                    seen["landed"] = m.msg.landed_state == 1
+                seen["landed_and_disarmed"] = bool(seen["landed"]) and seen["armed"] is False
+    return seen
 
 
 SCENARIO_FLIGHTS = {
@@ -285,18 +315,19 @@ def test_killed_stub_is_reported_as_link_loss(flights):
 
 def test_killed_controller_makes_the_stub_failsafe_land(flights):
     f = flights["kill-controller"]
+    assert f.notes.get("flew"), "the controller reached the flying phase"
     assert f.ctl.returncode == -signal.SIGKILL
-    t_gt, x_gt, _ = read_ground_truth(f.log("stub"))
-    with open_log(f.log("stub")) as log:
+    seen = f.notes["after_kill"]
+    assert seen["landed_and_disarmed"], seen
+    assert "AUTO.LAND" in seen["modes"], seen  # offboard loss → hold → land (stub failsafe)
+    with open_log(f.log("stub")) as log:  # the stub's log closed cleanly after all that
         truth = [p for _, p in log.payloads("/sim/ground_truth")]
     modes = [p["mode"] for p in truth]
-    assert "OFFBOARD" in modes, "the controller flew before it was killed"
-    assert max(x_gt[:, Z]) > 0.2, "the vehicle took off"
-    last_offboard = max(i for i, m in enumerate(modes) if m == "OFFBOARD")
-    after = set(modes[last_offboard + 1:])
-    assert after & {"HOLD", "LAND"}, after  # the stub's names of AUTO.LOITER and AUTO.LAND
-    assert truth[-1]["landed"] and x_gt[-1, Z] < 0.05
-    assert "Failsafe" in f.stub_out or "failsafe" in f.stub_out.lower() or truth[-1]["landed"]
+    armed_offboard = [i for i, p in enumerate(truth) if p["mode"] == "OFFBOARD" and p["armed"]]
+    assert armed_offboard, "the vehicle was armed in OFFBOARD by the controller"
+    after = modes[armed_offboard[-1] + 1:]
+    assert after[0] == "HOLD" and "LAND" in after  # the stub's names of AUTO.LOITER, AUTO.LAND
+    assert truth[-1]["landed"] and not truth[-1]["armed"] and truth[-1]["x"][Z] < 0.05
 
 
 def test_real_time_flight_counts_and_reports_overruns(flights):
