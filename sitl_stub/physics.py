@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,32 @@ GROUND_EPS_M = 1e-9
 
 
 @dataclass(frozen=True)
+class _Coefficients:
+    """The derived values of :class:`VehicleParams` that (19) and (3) read, computed once.
+
+    ``VehicleParams`` derives them in properties on every access (so they can never go stale);
+    the integrator reads them ~40 times per step, so it hands the model this frozen snapshot
+    instead (same attribute names; rebuilt whenever the true parameters change, e.g. a fault).
+    """
+
+    a1: float
+    a2: float
+    a3: float
+    a4: float
+    a5: float
+    b1: float
+    b2: float
+    b3: float
+    mass_kg: float
+    gravity_m_s2: float
+    mixer: np.ndarray
+
+    @classmethod
+    def of(cls, p: VehicleParams) -> _Coefficients:
+        return cls(p.a1, p.a2, p.a3, p.a4, p.a5, p.b1, p.b2, p.b3, p.mass_kg, p.gravity_m_s2, p.mixer)
+
+
+@dataclass(frozen=True)
 class Disturbance:
     """The uncertainty acting right now: process noise ω (rad/s²) and air velocity (ENU m/s)."""
 
@@ -63,6 +90,8 @@ class Physics:
         self._rng = rng
         self.t_us = 0
         self.x = hover_state(config.initial_position_enu_m, config.initial_yaw_rad)
+        self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
+        self._coef = _Coefficients.of(self.params)
         self.omega_rad_s = np.zeros(4)
         self.omega_cmd_rad_s = np.zeros(4)
         self._friction = np.asarray(config.friction, dtype=float)
@@ -73,7 +102,7 @@ class Physics:
         self._wind = np.asarray(config.wind_enu_m_s, dtype=float)
         self._pending_impulses = sorted(config.impulses, key=lambda e: e.time_s)
         self._pending_faults = sorted(config.motor_faults, key=lambda e: e.time_s)
-        self.on_ground = self.x[Z] <= GROUND_EPS_M
+        self.on_ground = bool(self.x[Z] <= GROUND_EPS_M)
         self.touchdown_speed_m_s: float | None = None
         self.events: list[str] = []  # human-readable notes (impulses, faults) for STATUSTEXT
 
@@ -94,7 +123,7 @@ class Physics:
         w = np.asarray(omega_rad_s, dtype=float)
         if w.shape != (4,) or not np.all(np.isfinite(w)):
             return
-        self.omega_cmd_rad_s = np.clip(w, self.params.omega_min, self.params.omega_max)
+        self.omega_cmd_rad_s = _clip(w, self._omega_lo, self._omega_hi)
 
     def step(self) -> None:
         """Advance one physics step of ``dt_us``."""
@@ -103,14 +132,15 @@ class Physics:
         self._update_rotors(dt_s)
         self._update_noise()
         self._update_gust(dt_s)
-        u = virtual_inputs(self.omega_rad_s, self.params)
+        coef: Any = self._coef  # duck-types VehicleParams for the model (see _Coefficients)
+        u = virtual_inputs(self.omega_rad_s, coef)
         if self._resting(u):
             self._rest()
         else:
             wind = self._wind + self._gust
 
             def f(x: np.ndarray, uu: np.ndarray) -> np.ndarray:
-                return continuous_dynamics(x, uu, self.params, self._friction, self._noise, wind)
+                return continuous_dynamics(x, uu, coef, self._friction, self._noise, wind)
 
             self.x = rk4_step(f, self.x, u, dt_s)
             self.on_ground = False
@@ -137,18 +167,19 @@ class Physics:
         while self._pending_faults and self._pending_faults[0].time_s * US_PER_S <= self.t_us:
             fault = self._pending_faults.pop(0)
             self.params = self.params.with_fault(fault.rotor, fault.fraction)
-            self.omega_cmd_rad_s = np.clip(self.omega_cmd_rad_s, self.params.omega_min,
-                                           self.params.omega_max)
+            self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
+            self._coef = _Coefficients.of(self.params)
+            self.omega_cmd_rad_s = _clip(self.omega_cmd_rad_s, self._omega_lo, self._omega_hi)
             self.events.append(f"motor {fault.rotor} fault: {fault.fraction:.0%} of max speed")
 
     def _update_rotors(self, dt_s: float) -> None:
         tau = self.config.motor_time_constant_s
-        cmd = np.clip(self.omega_cmd_rad_s, self.params.omega_min, self.params.omega_max)
+        cmd = self.omega_cmd_rad_s
         if tau <= 0.0:
-            self.omega_rad_s = cmd
+            self.omega_rad_s = cmd.copy()
         else:
-            self.omega_rad_s = self.omega_rad_s + (cmd - self.omega_rad_s) * (1.0 - math.exp(-dt_s / tau))
-        self.omega_rad_s = np.clip(self.omega_rad_s, self.params.omega_min, self.params.omega_max)
+            w = self.omega_rad_s + (cmd - self.omega_rad_s) * (1.0 - math.exp(-dt_s / tau))
+            self.omega_rad_s = _clip(w, self._omega_lo, self._omega_hi)
 
     def _update_noise(self) -> None:
         if self._noise_std <= 0.0 or self.t_us < self._next_noise_us:
@@ -175,3 +206,8 @@ class Physics:
         for i in (PHI, DPHI, THETA, DTHETA, DPSI, Z, DZ, DX, DY):
             self.x[i] = 0.0
         self.on_ground = True
+
+
+def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip without its overhead (this runs several times per physics step)."""
+    return np.minimum(np.maximum(v, lo), hi)

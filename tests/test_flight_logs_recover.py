@@ -48,7 +48,9 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
         first = proc.stdout.readline().split()
         assert first[0] == "started", first
         path = Path(first[1])
-        deadline = time.monotonic() + 3.0
+        # 2.6 s: between two flushes (they come every 1.0 s from the start), so a real part of
+        # a second is unflushed when the kill lands
+        deadline = time.monotonic() + 2.6
         lines = []
         while time.monotonic() < deadline:
             lines.append(proc.stdout.readline())
@@ -59,7 +61,7 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
         proc.wait(10)
     assert proc.returncode == -signal.SIGKILL
     last_reported_ns = int(rest[-1]) if rest else 0
-    assert last_reported_ns > 2.5e9
+    assert last_reported_ns > 2.3e9
 
     with pytest.raises(LogReadError, match="recover"):
         open_log(path)  # the indexed reader refuses the unfinished file ...
@@ -70,6 +72,7 @@ def test_sigkill_then_recover_loses_at_most_about_one_second(tmp_path: Path) -> 
     print(f"SIGKILL after {last_reported_ns / 1e9:.2f} s: recovered {report.messages} messages, "
           f"lost the last {lost_s:.3f} s")
     assert 0 <= lost_s <= MAX_LOSS_S
+    assert report.last_log_time_ns > 1.5e9  # the flushes at 1 s and 2 s are in
 
     with open_log(report.output) as log:
         assert log.verify() == report.messages
@@ -123,3 +126,32 @@ def test_recover_refuses_empty_and_non_mcap_files(tmp_path: Path, content: bytes
     with pytest.raises(LogReadError) as info:
         recover(path)
     assert not info.value.recoverable and "try: flight-log recover" not in str(info.value)
+
+
+def test_a_process_that_forgets_close_still_leaves_a_finished_file(tmp_path: Path) -> None:
+    script = ("import sys\nfrom flight_logs import FlightLogWriter\n"
+              "log = FlightLogWriter.create(sys.argv[1])\n"
+              "for i in range(100):\n    log.write_json('/a', {'i': i}, i)\nprint(log.path)\n")
+    result = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True,
+                            text=True, env=child_env(), timeout=60)
+    assert result.returncode == 0, result.stderr
+    with open_log(result.stdout.strip()) as log:
+        assert log.verify() == 100
+
+
+def test_flush_makes_everything_so_far_recoverable_without_close(tmp_path: Path) -> None:
+    log = FlightLogWriter.create(tmp_path, flush_interval_s=3600.0)
+    try:
+        for i in range(300):
+            log.write_json("/a", {"i": i}, i)
+        log.flush()
+        deadline = time.monotonic() + 5.0
+        while log.stats()["written"] < 300 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)  # the flush item follows the messages
+        snapshot = tmp_path / "snapshot.mcap"
+        snapshot.write_bytes(log.path.read_bytes())  # what a SIGKILL right now would leave
+    finally:
+        log.close()
+    report = recover(snapshot, tmp_path / "out.mcap")
+    assert report.messages == 300 and report.metadata == 1
