@@ -129,6 +129,7 @@ class ExitReason(enum.Enum):
     LEFT_OFFBOARD = "left_offboard"  # the vehicle (failsafe, pilot) took control back
     NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
     ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
+    VEHICLE_STALLED = "vehicle_stalled"  # lockstep: heard, but it stopped advancing
 
     @property
     def ok(self) -> bool:
@@ -223,6 +224,9 @@ class OffboardLoop:
         self._unhealthy_since_s = 0.0
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
+        self._stalled = False
+        self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
+        self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
 
     # ---- public --------------------------------------------------------------------------------
@@ -241,7 +245,10 @@ class OffboardLoop:
         self._enter(Phase.PREFLIGHT)
         while self.phase is not Phase.DONE:
             if not self._wait_tick():
-                self._finish(ExitReason.LINK_LOST, self._link_lost_message())
+                if self._stalled:
+                    self._finish(ExitReason.VEHICLE_STALLED, self._stalled_message())
+                else:
+                    self._finish(ExitReason.LINK_LOST, self._link_lost_message())
                 break
             self._on_tick()
         self._status(final=True)
@@ -319,6 +326,8 @@ class OffboardLoop:
             if self._clock_offset_s is None or offset < self._clock_offset_s:
                 self._clock_offset_s = offset
             if name in LOCKSTEP_MARKERS:
+                if t_vehicle > self._marker_t.get(name, -math.inf):
+                    self._last_progress_host_s = now_host_s
                 self._marker_t[name] = max(self._marker_t.get(name, -math.inf), t_vehicle)
         self.estimator.on_message(msg)
 
@@ -369,15 +378,26 @@ class OffboardLoop:
                 break
             if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
                 return False
+            stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
+            if now - stepped_s > self.config.telemetry_timeout_s:
+                self._stalled = True  # heard (heartbeats) but not stepping
+                return False
             if min(have) > self._t_ctrl_s:  # the vehicle advanced, but by less than a period
                 settle_until = settle_until or now + self.config.lockstep_settle_s
                 if now >= settle_until:
                     break
             self._receive(0.05)
+        self._last_tick_host_s = self.clock.monotonic_s()
         have_t = min(self._marker_t.get(k, -math.inf) for k in LOCKSTEP_MARKERS)
         self._t_ctrl_s = max(self._t_ctrl_s, have_t) if math.isfinite(have_t) else self._t_ctrl_s
         self._tick += 1
         return True
+
+    def _stalled_message(self) -> str:
+        return (f"the lockstep vehicle (system {self.target_system} on {self.address}) stopped "
+                f"advancing: no end-of-step SYSTEM_TIME for {self.config.telemetry_timeout_s:g} s although "
+                f"it is heard; are the setpoints rejected (check --signing-key on both sides) or is "
+                f"it not in lockstep?")
 
     def _vehicle_now_s(self, host_s: float) -> float:
         if self._clock_offset_s is None:

@@ -110,6 +110,7 @@ class FakeVehicle:
     ignore_commands: bool = False
     leave_offboard_at_s: float = math.inf
     heartbeat_at_start: bool = True
+    stall_after_s: float = math.inf  # lockstep: ignore setpoints from then on, keep beaconing
     send_telemetry: bool = True
     x: np.ndarray = field(default_factory=lambda: hover_state((0.0, 0.0, 0.0)))
     t_s: float = 0.0
@@ -176,6 +177,8 @@ class FakeVehicle:
         self.received.append((self.t_s, msg))
         kind = msg.get_type()
         if kind == "SETPOINT":
+            if self.t_s >= self.stall_after_s:
+                return
             self.last_setpoint_s = self.t_s
             if self.lockstep and self.t_s <= self.silent_after_s:
                 self._advance(self.period_s)
@@ -246,6 +249,7 @@ class FakeLink:
         self.vehicle = vehicle
         self.clock = clock
         self.extra = list(extra or [])
+        self._beacon_s = -math.inf
 
     def recv(self, timeout_s: float) -> Any:
         if self.extra:
@@ -260,6 +264,9 @@ class FakeLink:
         if v.outbox:
             return v.outbox.pop(0)
         self.clock.t_s += timeout_s
+        if v.lockstep and v.t_s >= v.stall_after_s and self.clock.t_s - self._beacon_s >= 1.0:
+            self._beacon_s = self.clock.t_s  # a stalled lockstep vehicle still sends heartbeats
+            v._heartbeat()
         return None
 
     def send(self, data: Any) -> None:

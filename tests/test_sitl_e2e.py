@@ -216,8 +216,12 @@ def flights(tmp_path_factory) -> dict[str, Flight]:
                                       start_stub=False)
         for name, stub_args in SCENARIO_FLIGHTS.items():
             started[name] = _start(tmp, name, stub_args, ["--output", "rotors"])
+        key = tmp / "signing.key"  # the thrust-torque flight is signed on both sides
+        key.write_text("5a" * 32 + "\n")
         for mode in OUTPUT_FLIGHTS:
-            started[mode] = _start(tmp, mode, ["--scenario", "deterministic"], ["--output", mode])
+            signed = ["--signing-key", str(key)] if mode == "thrust-torque" else []
+            started[mode] = _start(tmp, mode, ["--scenario", "deterministic", *signed],
+                                   ["--output", mode, *signed])
         started["kill-stub"] = _start(tmp, "kill-stub", [], ["--link-timeout", "1.0"], duration_s=60.0,
                                       watch=True)
         _kill_stub_midflight(started["kill-stub"])
@@ -370,3 +374,12 @@ def test_bad_arguments_give_one_line_and_exit_code_2(args, text):
     assert proc.returncode == 2, proc.stderr
     assert text in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
+
+
+def test_a_signed_flight_verifies_every_frame(flights):
+    f = flights["thrust-torque"]
+    codec = f.summary["codec"]
+    stats = f.stub_stats()
+    assert codec["frames_ok"] > 0 and codec["rejected_unsigned"] == 0
+    assert codec["rejected_bad_signature"] == 0 and stats["rejected_unsigned"] == 0
+    assert stats["frames_ok"] == f.summary["frames_tx"]

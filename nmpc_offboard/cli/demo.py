@@ -28,6 +28,7 @@ from nmpc_offboard.output import OUTPUT_MODES
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
 # Figure 5: ±0.5 m/s impulses in ż at k = 80 and k = 120 of the mission (Ts = 0.1 s).
 DISTURBANCE_IMPULSES = ((8.0, 0.5), (12.0, -0.5))
+IMPULSE_LEAD_S = 0.005
 STUB_STOP_TIMEOUT_S = 5.0
 
 
@@ -75,8 +76,10 @@ def stub_command(port: int, scenario: str, log_dir: Path, seed: int, flight_star
     cmd = [sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{port}", "--lockstep",
            "--lockstep-period", repr(period_s), "--log", str(log_dir), "--seed", str(seed)]
     if scenario == "disturbance":
+        # A few ms before the control instant, so the step k telemetry already carries the kick,
+        # as in `simulate` (the impulse is applied "before the controller's step k").
         for t_s, dv in DISTURBANCE_IMPULSES:
-            cmd += ["--disturb", f"{flight_start_s + t_s:.3f}:dz:{dv}"]
+            cmd += ["--disturb", f"{flight_start_s + t_s - IMPULSE_LEAD_S:.3f}:dz:{dv}"]
     else:
         cmd += ["--scenario", scenario]
     return cmd
