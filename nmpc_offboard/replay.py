@@ -113,6 +113,9 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     ns = parser.parse_args([])
     known = vars(ns)
     ignored = tuple(sorted(k for k in run.config if k not in known and k != "command"))
+    unknown = sorted(set(overrides or {}) - set(known))
+    if unknown:
+        raise ReplayError(f"unknown fly option(s) to override: {', '.join(unknown)}")
     for key, value in {**run.config, **(overrides or {})}.items():
         if key in known:
             setattr(ns, key, value)
@@ -160,7 +163,12 @@ def replay_controller(run: RecordedRun, overrides: dict[str, Any] | None = None)
     from nmpc_offboard.errors import LinkError
 
     t0 = time.perf_counter()
-    loop, link, ignored = build_replay_loop(run, overrides)
+    try:
+        loop, link, ignored = build_replay_loop(run, overrides)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, NmpcError):
+            raise
+        raise ReplayError(f"{run.path}: the recorded configuration cannot be rebuilt ({exc})") from None
     try:
         summary = loop.run()
     except LinkError as exc:

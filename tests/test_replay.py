@@ -288,3 +288,23 @@ def test_a_log_cut_short_compares_what_it_holds(rotors_run):
     assert c.identical and c.max_abs_diff == 0.0 and not result.log_complete
     assert 20 < c.steps == c.replayed_steps < setpoint_count(ROTORS, "HIL_ACTUATOR_CONTROLS")
     assert rotors_run.complete
+
+
+@pytest.mark.parametrize("config, expected", [
+    ({"horizon": "ten"}, "cannot be rebuilt"),
+    ({"horizon": 0}, "--horizon 0"),
+    ({"trajectory": "no-such-trajectory"}, "no-such-trajectory"),
+])
+def test_a_bad_recorded_configuration_is_a_clear_error(rotors_run, config, expected):
+    from nmpc_offboard.errors import NmpcError
+
+    bad = dataclasses.replace(rotors_run, config={**rotors_run.config, **config})
+    with pytest.raises(NmpcError, match=expected):
+        replay_controller(bad)
+
+
+def test_an_unknown_override_is_refused(rotors_run):
+    from nmpc_offboard.replay_source import ReplayError
+
+    with pytest.raises(ReplayError, match="horizn"):
+        replay_controller(rotors_run, overrides={"horizn": 5})
