@@ -121,8 +121,30 @@ class IpoptBackend:
         )
 
 
+def _rti(qp: str, compiled: bool) -> Callable[[OcpDescription], Backend]:
+    """Real-time iteration backends (nmpc_offboard.backends.rti), imported when chosen."""
+
+    def make(description: OcpDescription) -> Backend:
+        from nmpc_offboard.backends.rti import RtiBackend, RtiOptions
+
+        return RtiBackend(description, RtiOptions(qp=qp, compiled=compiled))
+
+    return make
+
+
+def _fatrop(description: OcpDescription) -> Backend:
+    from nmpc_offboard.backends.fatrop import FatropBackend
+
+    return FatropBackend(description)
+
+
 BACKEND_FACTORIES: dict[str, Callable[[OcpDescription], Backend]] = {
     "ipopt": IpoptBackend,
+    "rti": _rti("hpipm", compiled=False),  # HPIPM, interpreted CasADi
+    "rti-c": _rti("hpipm", compiled=True),  # HPIPM, generated C (cached)
+    "rti-dense": _rti("condensed", compiled=False),  # condensed + daqp, interpreted
+    "rti-dense-c": _rti("condensed", compiled=True),  # condensed + daqp, generated C
+    "fatrop": _fatrop,
 }
 
 

@@ -1,0 +1,182 @@
+"""Generated C for CasADi functions: compile once with the system compiler, cache, reload.
+
+CasADi's virtual machine evaluates a fused NMPC step (linearisation + QP) in about a millisecond;
+the same function as generated C compiled with ``-O3`` runs several times faster
+(DESIGN.md §8). Compiling takes 5-50 s, so the shared library is cached under the user cache
+directory, keyed by a hash of the generated source (which encodes the model, the parameters and
+the configuration) plus the compiler and flags: the second build of the same controller loads
+the library in milliseconds. When no compiler works (none installed, ``CC`` pointing nowhere, a
+compile error) :func:`compile_cached` returns ``None`` and says why, and the caller keeps the
+interpreted function — slower, same numbers.
+
+This module is build infrastructure, not numerics: it runs subprocesses, touches the file system
+and measures how long a compilation takes (through the injected ``clock``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+
+Log = Callable[[str], None]
+
+CACHE_ENV = "NMPC_OFFBOARD_CACHE"
+DEFAULT_CFLAGS: tuple[str, ...] = ("-O3", "-march=native", "-fPIC", "-shared")
+COMPILE_TIMEOUT_S = 600.0
+
+# CasADi 3.8's generated HPIPM call copies a partly initialised ``d_ocp_qp_ipm_arg`` over the
+# one HPIPM created: five fields (dual_gap_max, lam0_min, t0_min, t0_init, update_fact_exit)
+# hold stack garbage and the solver returns "max iterations" on every call. The patch takes
+# those fields from HPIPM's own defaults for the same mode.
+_HPIPM_ARG_COPY = "memcpy(&myarg, &p->hpipm_options, sizeof(struct d_ocp_qp_ipm_arg));"
+_HPIPM_ARG_FIX = (
+    "d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) p->hpipm_options.mode, &myarg);\n"
+    "    { struct d_ocp_qp_ipm_arg nmpc_fix = p->hpipm_options;\n"
+    "      nmpc_fix.dual_gap_max = myarg.dual_gap_max; nmpc_fix.lam0_min = myarg.lam0_min;\n"
+    "      nmpc_fix.t0_min = myarg.t0_min; nmpc_fix.t0_init = myarg.t0_init;\n"
+    "      nmpc_fix.update_fact_exit = myarg.update_fact_exit; nmpc_fix.memsize = myarg.memsize;\n"
+    "      memcpy(&myarg, &nmpc_fix, sizeof(struct d_ocp_qp_ipm_arg)); }"
+)
+
+
+@dataclass(frozen=True)
+class BuildInfo:
+    """What :func:`compile_cached` did, for logs and tests."""
+
+    library: Path | None  # the shared library loaded, None when falling back
+    compiled: bool  # True when this call ran the compiler (a cache miss)
+    compile_s: float  # compiler wall time, 0 when the cache was hit
+    reason: str  # one line: "cache hit", "compiled", or why the fallback was taken
+
+
+def cache_dir(env: Mapping[str, str] | None = None) -> Path:
+    """Where libraries are kept: ``$NMPC_OFFBOARD_CACHE``, else ``$XDG_CACHE_HOME/nmpc-offboard``,
+    else ``~/.cache/nmpc-offboard``."""
+    env = os.environ if env is None else env
+    if env.get(CACHE_ENV):
+        return Path(env[CACHE_ENV])
+    base = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "nmpc-offboard"
+
+
+def find_compiler(env: Mapping[str, str] | None = None) -> str | None:
+    """The C compiler to use: ``$CC`` if set (and only it), else ``gcc`` or ``cc`` on PATH."""
+    env = os.environ if env is None else env
+    requested = env.get("CC")
+    if requested:
+        return shutil.which(requested)
+    return shutil.which("gcc") or shutil.which("cc")
+
+
+def casadi_dirs() -> tuple[Path, Path]:
+    """(include dir, library dir) of the installed CasADi, which ships HPIPM, BLASFEO, daqp."""
+    root = Path(ca.__file__).resolve().parent
+    return root / "include", root
+
+
+def generate_source(fn: ca.Function, directory: Path) -> Path:
+    """Write ``fn`` as C into ``directory`` and apply the known fixes; returns the file."""
+    name = f"{fn.name()}.c"
+    cg = ca.CodeGenerator(name, {"with_header": False})
+    cg.add(fn)
+    cg.generate(str(directory) + os.sep)
+    path = directory / name
+    source = path.read_text()
+    if _HPIPM_ARG_COPY in source:
+        source = source.replace(_HPIPM_ARG_COPY, _HPIPM_ARG_FIX)
+    path.write_text(source)
+    return path
+
+
+def library_key(source: str, compiler: str, cflags: Sequence[str], libs: Sequence[str]) -> str:
+    """Hash of everything the library depends on: source (model + configuration), compiler,
+    flags, linked libraries and the CasADi version whose runtime headers the source includes."""
+    digest = hashlib.sha256()
+    for part in (source, compiler, " ".join(cflags), " ".join(libs), ca.__version__):
+        digest.update(part.encode())
+        digest.update(b"\0")
+    return digest.hexdigest()[:24]
+
+
+def compile_cached(
+    fn: ca.Function,
+    libs: Sequence[str] = (),
+    log: Log | None = None,
+    env: Mapping[str, str] | None = None,
+    cflags: Sequence[str] = DEFAULT_CFLAGS,
+    clock: Callable[[], float] = time.perf_counter,
+) -> tuple[ca.Function | None, BuildInfo]:
+    """Load ``fn`` as compiled C, compiling it on a cache miss; ``(None, info)`` on any failure.
+
+    ``libs`` are linked from CasADi's directory (e.g. ``("hpipm", "blasfeo")`` for an HPIPM
+    call). ``log`` receives one line before a compilation starts (what and where) and one after
+    (how long), so a first run says why it is slow.
+    """
+    say = log or (lambda _msg: None)
+    compiler = find_compiler(env)
+    if compiler is None:
+        requested = (os.environ if env is None else env).get("CC")
+        why = f"C compiler {requested!r} not found" if requested else "no C compiler (gcc, cc) found"
+        say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+        return None, BuildInfo(None, False, 0.0, why)
+    include, libdir = casadi_dirs()
+    link = [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *(f"-l{lib}" for lib in libs), "-lm"]
+    with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
+        src = generate_source(fn, Path(tmp))
+        key = library_key(src.read_text(), compiler, cflags, link)
+        target = cache_dir(env) / f"{fn.name()}-{key}.so"
+        if target.is_file():
+            loaded = _load(fn.name(), target, say)
+            if loaded is not None:
+                return loaded, BuildInfo(target, False, 0.0, "cache hit")
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            why = f"cache directory {target.parent} not writable ({exc.strerror})"
+            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            return None, BuildInfo(None, False, 0.0, why)
+        say(f"compiling {fn.name()} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
+            f"into {target} (once per model and configuration, may take up to a minute)")
+        partial = Path(tmp) / target.name
+        cmd = [compiler, *cflags, f"-I{include}", str(src), "-o", str(partial), *link]
+        start = clock()
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S,
+                                  check=False)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            why = f"compiler failed to run: {exc}"
+            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            return None, BuildInfo(None, False, 0.0, why)
+        elapsed = clock() - start
+        if done.returncode != 0:
+            tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+            why = f"compiler exited with {done.returncode}: {tail}"
+            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            return None, BuildInfo(None, True, elapsed, why)
+        # Atomic publish: a concurrent process sees either no library or a complete one.
+        fd, staging = tempfile.mkstemp(dir=target.parent, suffix=".so.part")
+        os.close(fd)
+        shutil.copyfile(partial, staging)
+        os.replace(staging, target)
+    say(f"compiled {fn.name()} in {elapsed:.1f} s")
+    loaded = _load(fn.name(), target, say)
+    if loaded is None:
+        return None, BuildInfo(None, True, elapsed, "compiled library failed to load")
+    return loaded, BuildInfo(target, True, elapsed, "compiled")
+
+
+def _load(name: str, path: Path, say: Log) -> ca.Function | None:
+    try:
+        return ca.external(name, str(path), {"record_time": True})
+    except RuntimeError as exc:
+        say(f"{name}: cannot load {path} ({str(exc).splitlines()[-1]}); rebuilding or falling back")
+        return None

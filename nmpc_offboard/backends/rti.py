@@ -1,0 +1,145 @@
+"""Real-time iteration (RTI): one Gauss-Newton QP per control step, for Problem 1.
+
+The controller (:class:`~nmpc_offboard.nmpc.Nmpc`) hands every backend the shifted previous
+plan as the initial guess, with the estimate embedded in X_0, and the shifted multipliers. An
+RTI backend linearises the prediction at that guess and solves one QP (:mod:`.qp`): the plan
+improves by one SQP iteration per control period while the problem moves on, which is enough
+once the plan has been converged (Diehl's real-time iteration). From a cold guess one QP per
+step tracks 70-190 % worse (DESIGN.md §8), so the backend iterates the QP until the step is
+small (a full SQP, capped at ``max_sqp_iter``) when
+
+- there is no previous plan (start-up, after a fallback, or ``warm_start=False``: the
+  controller then passes no multipliers), or
+- the reference jumped: the new window differs from the previous one shifted by a step by more
+  than ``jump_threshold`` (m for x, y, z; rad for ψ).
+
+The fused step is a CasADi Function, evaluated interpreted or — ``compiled=True`` — as
+generated C built once and cached (:mod:`.codegen`), falling back to the interpreted function
+when no compiler works. Both give the same numbers.
+
+Each iterate is applied (that is the method), so a QP that solved reports ``success``; a full
+SQP that stopped at its cap reports ``hit_limit`` with status ``"sqp_capped"``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from nmpc_offboard.backends import codegen
+from nmpc_offboard.backends.layout import build_layout
+from nmpc_offboard.backends.qp import condensed_step, hpipm_step
+from nmpc_offboard.ocp import NREF, OcpDescription
+from nmpc_offboard.ocp_backends import BackendSolution
+
+LOG = logging.getLogger("nmpc_offboard.backends")
+
+QP_FORMS: tuple[str, ...] = ("hpipm", "condensed")
+_LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
+
+
+@dataclass(frozen=True)
+class RtiOptions:
+    """Settings of the real-time iteration.
+
+    Attributes
+    ----------
+    qp : "hpipm" (multiple shooting, linear in H_p) or "condensed" (daqp, short horizons).
+    compiled : evaluate the fused step as generated C (cached); falls back when no compiler.
+    max_sqp_iter : cap of the full SQP at start-up and after a reference jump.
+    sqp_tol : the full SQP stops when the largest change of a state (SI units) or of a scaled
+        rotor variable Ω²/Ω_max² is below this.
+    jump_threshold : reference change (m, rad) beyond the shifted previous window that counts
+        as a jump.
+    damping : Levenberg-Marquardt μ on the scaled rotor variables (see :mod:`.qp`).
+    """
+
+    qp: str = "hpipm"
+    compiled: bool = False
+    max_sqp_iter: int = 30
+    sqp_tol: float = 1e-6
+    jump_threshold: float = 0.25
+    damping: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.qp not in QP_FORMS:
+            raise ValueError(f"qp must be one of {QP_FORMS}, got {self.qp!r}")
+        if self.max_sqp_iter < 1:
+            raise ValueError(f"max_sqp_iter must be >= 1, got {self.max_sqp_iter}")
+
+
+def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.Function:
+    """The interpreted fused GN-QP step of :mod:`.qp` for this description."""
+    if options.qp == "hpipm":
+        return hpipm_step(build_layout(description), damping=options.damping)
+    return condensed_step(description, damping=options.damping)
+
+
+class RtiBackend:
+    """A :class:`~nmpc_offboard.ocp_backends.Backend` running the real-time iteration."""
+
+    def __init__(self, description: OcpDescription, options: RtiOptions | None = None,
+                 log: codegen.Log | None = None):
+        self.description = description
+        self.options = RtiOptions() if options is None else options
+        self._step = build_step_function(description, self.options)
+        self.build_info: codegen.BuildInfo | None = None
+        if self.options.compiled:
+            compiled, self.build_info = codegen.compile_cached(
+                self._step, _LIBS[self.options.qp], log=log or LOG.info)
+            if compiled is not None:
+                self._step = compiled
+        self._ref_slice = description.p_slices["reference"]
+        self._last_ref: np.ndarray | None = None
+        self._w_scale = float(np.max(np.square(description.params.omega_max)))
+        self._change_scale = np.ones(description.n_z)
+        self._change_scale[description.w_index] = self._w_scale
+        self._zeros_x = np.zeros(description.n_z)
+        self._zeros_g = np.zeros(description.n_g)
+
+    @property
+    def compiled(self) -> bool:
+        """True when the step runs as generated C."""
+        return self.build_info is not None and self.build_info.library is not None
+
+    def solve(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, z0: np.ndarray,
+              lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> BackendSolution:
+        ref = p[self._ref_slice].reshape(-1, NREF)
+        full = lam_x0 is None or self._jumped(ref)
+        self._last_ref = ref.copy()
+        lam_x = self._zeros_x if lam_x0 is None else lam_x0
+        lam_g = self._zeros_g if lam_g0 is None else lam_g0
+        z = np.asarray(z0, dtype=float)
+        cap = self.options.max_sqp_iter if full else 1
+        change = np.inf
+        iterations = 0
+        wall_s = 0.0
+        try:
+            for iterations in range(1, cap + 1):  # noqa: B007 - the count is reported
+                out = self._step(z, p, lbz, ubz, lam_x, lam_g)
+                wall_s += float(self._step.stats().get("t_wall_total", 0.0))
+                z_next = np.asarray(out[0]).reshape(-1)
+                change = float(np.max(np.abs(z_next - z) / self._change_scale))
+                z, lam_x, lam_g = (z_next, np.asarray(out[1]).reshape(-1),
+                                   np.asarray(out[2]).reshape(-1))
+                if change < self.options.sqp_tol:
+                    break
+        except RuntimeError as exc:
+            self._last_ref = None  # re-converge from the next guess
+            return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False, hit_limit=False,
+                                   status=f"qp_failed: {str(exc).splitlines()[-1][:120]}",
+                                   iterations=iterations, cost=float("nan"),
+                                   max_residual=float("inf"))
+        capped = full and change >= self.options.sqp_tol
+        status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
+        return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=True, hit_limit=capped,
+                               status=status, iterations=iterations, cost=float(out[3]),
+                               max_residual=float(out[4]), wall_ms=1e3 * wall_s)
+
+    def _jumped(self, ref: np.ndarray) -> bool:
+        if self._last_ref is None or self._last_ref.shape != ref.shape:
+            return True
+        return bool(np.max(np.abs(ref[:-1] - self._last_ref[1:])) > self.options.jump_threshold)
