@@ -32,6 +32,9 @@ Log = Callable[[str], None]
 CACHE_ENV = "NMPC_OFFBOARD_CACHE"
 DEFAULT_CFLAGS: tuple[str, ...] = ("-O3", "-march=native", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
+# Wall clock handed to backends that report their own solve time (numeric modules take time as
+# an argument and never import ``time`` themselves).
+DEFAULT_CLOCK: Callable[[], float] = time.perf_counter
 
 # CasADi 3.8's generated HPIPM call copies a partly initialised ``d_ocp_qp_ipm_arg`` over the
 # one HPIPM created: five fields (dual_gap_max, lam0_min, t0_min, t0_init, update_fact_exit)

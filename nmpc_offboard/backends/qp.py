@@ -170,60 +170,84 @@ def condensed_step(description: OcpDescription, daqp_options: dict | None = None
                    damping: float = DAMPING) -> ca.Function:
     """The fused single-shooting (condensed) GN-QP step with daqp (see module docstring)."""
     d = description
-    h = d.horizon
     ws = float(np.max(np.square(d.params.omega_max)))
-    stage_fn = _stage_function(d)
+    condense = _condensing_function(d, ws, damping)
     z_bar, p, lbz, ubz, lam_x0, lam_g0 = _common_symbols(d)
-    hess_z = ca.Function("hess_z", [d.p], [ca.hessian(d.cost, d.z)[0]])(p)
-    grad_fn = ca.Function("grad_z", [d.z, d.p], [ca.gradient(d.cost, d.z)])
-    omega_r = p[d.p_slices["u_prev"].start + 4]
-    x0 = p[d.p_slices["x0"]]
-    _, wbar = _trajectory(d, z_bar)
-
-    # Roll the model out from x̂ with the planned inputs; Γ_i = ∂X_i/∂S by the recursion.
-    x, xs, a_list, b_list = x0, [x0], [], []
-    for i in range(h):
-        x, a_i, b_i = stage_fn(x, wbar[:, i], omega_r)
-        xs.append(x)
-        a_list.append(a_i)
-        b_list.append(b_i * ws)
-    gammas = [ca.MX(NX, NW * h)]
-    for i in range(h):
-        g_next = ca.mtimes(a_list[i], gammas[-1])
-        g_next = ca.horzcat(g_next[:, : i * NW], g_next[:, i * NW:(i + 1) * NW] + b_list[i],
-                            g_next[:, (i + 1) * NW:])
-        gammas.append(g_next)
-    # T = ∂z/∂S, interleaved like z: [Γ_0; ws·E_0; Γ_1; ws·E_1; ...; Γ_H].
-    t_rows = []
-    for i in range(h + 1):
-        t_rows.append(gammas[i])
-        if i < h:
-            e_i = np.zeros((NW, NW * h))
-            e_i[:, i * NW:(i + 1) * NW] = ws * np.eye(NW)
-            t_rows.append(ca.MX(ca.DM(e_i)))
-    t = ca.vertcat(*t_rows)
-    z_roll = ca.vertcat(*[ca.vertcat(xs[i], wbar[:, i]) for i in range(h)], xs[h])
-    hess_s = ca.mtimes([t.T, hess_z, t]) + damping * ca.MX.eye(NW * h)
-    grad_s = ca.mtimes(t.T, grad_fn(z_roll, p))
-    gamma = ca.vertcat(*gammas[1:])
-    x_roll = ca.vertcat(*xs[1:])
-    x_lo = ca.vertcat(*[lbz[int(d.x_index[i, 0]):int(d.x_index[i, -1]) + 1] for i in range(1, h + 1)])
-    x_hi = ca.vertcat(*[ubz[int(d.x_index[i, 0]):int(d.x_index[i, -1]) + 1] for i in range(1, h + 1)])
-    w_lo = ca.vertcat(*[lbz[int(d.w_index[i, 0]):int(d.w_index[i, -1]) + 1] for i in range(h)]) / ws
-    w_hi = ca.vertcat(*[ubz[int(d.w_index[i, 0]):int(d.w_index[i, -1]) + 1] for i in range(h)]) / ws
-    s_bar = ca.vec(wbar) / ws
+    hess_s, grad_s, gamma, x_roll, s_bar, w_lo, w_hi, x_lo, x_hi = condense(z_bar, p, lbz, ubz)
     qp = ca.conic("gn_qp_daqp", "daqp", {"h": hess_s.sparsity(), "a": gamma.sparsity()},
-                  {"error_on_fail": True, "daqp": dict(daqp_options or {})})
-    sol = qp(h=hess_s, g=grad_s, a=gamma, lba=_clip_inf(x_lo) - x_roll, uba=_clip_inf(x_hi) - x_roll,
+                  {"error_on_fail": ERROR_ON_FAIL, "daqp": dict(daqp_options or {})})
+    sol = qp(h=hess_s, g=grad_s, a=gamma, lba=x_lo - x_roll, uba=x_hi - x_roll,
              lbx=w_lo - s_bar, ubx=w_hi - s_bar)
-    ds = sol["x"]
-    x_new = x_roll + ca.mtimes(gamma, ds)
-    w_new = ca.reshape((s_bar + ds) * ws, NW, h)
-    z_next = ca.vertcat(*[ca.vertcat(x0 if i == 0 else x_new[(i - 1) * NX:i * NX], w_new[:, i])
-                          for i in range(h)], x_new[(h - 1) * NX:])
-    lam_x = ca.MX.zeros(d.n_z)
-    lam_g = ca.MX.zeros(d.n_g)
-    cost, residual = _objective_and_residual(d, stage_fn, z_next, p)
+    finish = _condensed_result_function(d, ws, gamma.sparsity())
+    z_next, cost, residual = finish(p, x_roll, gamma, s_bar, sol["x"])
     return ca.Function("rti_condensed", [z_bar, p, lbz, ubz, lam_x0, lam_g0],
-                       [z_next, lam_x, lam_g, cost, residual], STEP_INPUTS, STEP_OUTPUTS,
-                       {"record_time": True})
+                       [z_next, ca.MX.zeros(d.n_z), ca.MX.zeros(d.n_g), cost, residual],
+                       STEP_INPUTS, STEP_OUTPUTS, {"record_time": True})
+
+
+def _condensing_function(d: OcpDescription, ws: float, damping: float) -> ca.Function:
+    """SX: (z̄, p, lbz, ubz) -> the dense QP in ΔS at the rollout of z̄'s inputs from x̂.
+
+    The Hessian is Tᵀ H_z T restricted to the z entries the cost touches (tracked states and
+    rotor variables), T = ∂z/∂S through the rollout: the same flops as a hand-written
+    condensing, unrolled by CasADi into straight-line C.
+    """
+    h = d.horizon
+    z, p = d.z, d.p
+    lbz, ubz = ca.SX.sym("lbz", d.n_z), ca.SX.sym("ubz", d.n_z)
+    s = ca.SX.sym("s", NW * h)
+    omega_r = p[d.p_slices["u_prev"].start + 4]
+    x = p[d.p_slices["x0"]]
+    mixer = ca.DM(d.params.mixer)
+    xs = [x]
+    for i in range(h):
+        x = d.discrete_model(x, ca.vertcat(ca.mtimes(mixer, ws * s[i * NW:(i + 1) * NW]), omega_r))
+        xs.append(x)
+    z_roll = _interleave(xs, [ws * s[i * NW:(i + 1) * NW] for i in range(h)])
+    hess_z, grad_z = ca.hessian(d.cost, z)
+    touched = sorted(set(hess_z.sparsity().row()))
+    t_k = ca.jacobian(z_roll[touched], s)
+    hess_s = ca.mtimes([t_k.T, hess_z[touched, touched], t_k]) + damping * ca.SX.eye(NW * h)
+    grad_s = ca.mtimes(ca.jacobian(z_roll, s).T, ca.substitute(grad_z, z, z_roll))
+    states = ca.vertcat(*xs[1:])
+    gamma = ca.jacobian(states, s)
+    x_rows = np.concatenate([d.x_index[i] for i in range(1, h + 1)])
+    w_rows = d.w_index.ravel()
+    zbar = ca.SX.sym("z_bar", d.n_z)
+    s_bar = zbar[w_rows] / ws
+    subst = [s], [s_bar]
+    hess_s, grad_s, gamma, states = ca.substitute([hess_s, grad_s, gamma, states], *subst)
+    return ca.Function(
+        "condense", [zbar, p, lbz, ubz],
+        [hess_s, grad_s, gamma, states, s_bar, lbz[w_rows] / ws, ubz[w_rows] / ws,
+         ca.fmax(lbz[x_rows], -INF), ca.fmin(ubz[x_rows], INF)])
+
+
+def _interleave(xs, ws_list):
+    parts = []
+    for i, w in enumerate(ws_list):
+        parts += [xs[i], w]
+    parts.append(xs[-1])
+    return ca.vertcat(*parts)
+
+
+def _condensed_result_function(d: OcpDescription, ws: float, gamma_sp: ca.Sparsity
+                               ) -> ca.Function:
+    """SX: (p, X̄, Γ, S̄, ΔS) -> (z_next with the linearised prediction, cost, max gap)."""
+    h = d.horizon
+    p = d.p
+    x_roll = ca.SX.sym("x_roll", NX * h)
+    gamma = ca.SX.sym("gamma", gamma_sp)
+    s_bar, ds = ca.SX.sym("s_bar", NW * h), ca.SX.sym("ds", NW * h)
+    x_new = x_roll + ca.mtimes(gamma, ds)
+    w_new = ws * (s_bar + ds)
+    xs = [p[d.p_slices["x0"]]] + [x_new[i * NX:(i + 1) * NX] for i in range(h)]
+    wl = [w_new[i * NW:(i + 1) * NW] for i in range(h)]
+    z_next = _interleave(xs, wl)
+    cost = ca.substitute(d.cost, d.z, z_next)
+    mixer = ca.DM(d.params.mixer)
+    omega_r = p[d.p_slices["u_prev"].start + 4]
+    gaps = [d.discrete_model(xs[i], ca.vertcat(ca.mtimes(mixer, wl[i]), omega_r)) - xs[i + 1]
+            for i in range(h)]
+    return ca.Function("finish", [p, x_roll, gamma, s_bar, ds],
+                       [z_next, cost, ca.mmax(ca.fabs(ca.vertcat(*gaps)))])

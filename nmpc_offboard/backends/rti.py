@@ -24,6 +24,7 @@ SQP that stopped at its cap reports ``hit_limit`` with status ``"sqp_capped"``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -82,8 +83,10 @@ class RtiBackend:
     """A :class:`~nmpc_offboard.ocp_backends.Backend` running the real-time iteration."""
 
     def __init__(self, description: OcpDescription, options: RtiOptions | None = None,
-                 log: codegen.Log | None = None):
+                 log: codegen.Log | None = None,
+                 clock: Callable[[], float] | None = codegen.DEFAULT_CLOCK):
         self.description = description
+        self._clock = clock
         self.options = RtiOptions() if options is None else options
         self._step = build_step_function(description, self.options)
         self.build_info: codegen.BuildInfo | None = None
@@ -99,6 +102,29 @@ class RtiBackend:
         self._change_scale[description.w_index] = self._w_scale
         self._zeros_x = np.zeros(description.n_z)
         self._zeros_g = np.zeros(description.n_g)
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """Zero-copy evaluation: a plain call converts six arrays to DM and back (~70 µs);
+        CasADi's buffer API reads and writes these NumPy arrays in place (~1 µs)."""
+        f = self._step
+        self._buf, self._trigger = f.buffer()
+        self._args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+
+    def _evaluate(self, *args: np.ndarray) -> bool:
+        """One fused step on the bound buffers; False when the QP failed."""
+        for dst, src in zip(self._args, args, strict=True):
+            dst[:] = src
+        try:
+            self._trigger()
+        except RuntimeError:
+            return False
+        return self._buf.ret() == 0 and bool(np.all(np.isfinite(self._res[0])))
 
     @property
     def compiled(self) -> bool:
@@ -116,28 +142,27 @@ class RtiBackend:
         cap = self.options.max_sqp_iter if full else 1
         change = np.inf
         iterations = 0
-        wall_s = 0.0
-        try:
-            for iterations in range(1, cap + 1):  # noqa: B007 - the count is reported
-                out = self._step(z, p, lbz, ubz, lam_x, lam_g)
-                wall_s += float(self._step.stats().get("t_wall_total", 0.0))
-                z_next = np.asarray(out[0]).reshape(-1)
-                change = float(np.max(np.abs(z_next - z) / self._change_scale))
-                z, lam_x, lam_g = (z_next, np.asarray(out[1]).reshape(-1),
-                                   np.asarray(out[2]).reshape(-1))
-                if change < self.options.sqp_tol:
-                    break
-        except RuntimeError as exc:
-            self._last_ref = None  # re-converge from the next guess
-            return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False, hit_limit=False,
-                                   status=f"qp_failed: {str(exc).splitlines()[-1][:120]}",
-                                   iterations=iterations, cost=float("nan"),
-                                   max_residual=float("inf"))
+        start = self._clock() if self._clock is not None else 0.0
+        for iterations in range(1, cap + 1):
+            if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g):
+                self._last_ref = None  # re-converge from the next guess
+                return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False,
+                                       hit_limit=False, status="qp_failed",
+                                       iterations=iterations, cost=float("nan"),
+                                       max_residual=float("inf"), wall_ms=self._ms(start))
+            z_next, lam_x, lam_g = (r.copy() for r in self._res[:3])
+            change = float(np.max(np.abs(z_next - z) / self._change_scale))
+            z = z_next
+            if change < self.options.sqp_tol:
+                break
         capped = full and change >= self.options.sqp_tol
         status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
         return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=True, hit_limit=capped,
-                               status=status, iterations=iterations, cost=float(out[3]),
-                               max_residual=float(out[4]), wall_ms=1e3 * wall_s)
+                               status=status, iterations=iterations, cost=float(self._res[3][0]),
+                               max_residual=float(self._res[4][0]), wall_ms=self._ms(start))
+
+    def _ms(self, start: float) -> float:
+        return 0.0 if self._clock is None else 1e3 * (self._clock() - start)
 
     def _jumped(self, ref: np.ndarray) -> bool:
         if self._last_ref is None or self._last_ref.shape != ref.shape:
