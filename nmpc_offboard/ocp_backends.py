@@ -138,6 +138,12 @@ def _fatrop(description: OcpDescription) -> Backend:
     return FatropBackend(description)
 
 
+def _opti_cold(description: OcpDescription) -> Backend:
+    from nmpc_offboard.backends.opti import OptiColdBackend
+
+    return OptiColdBackend(description)
+
+
 BACKEND_FACTORIES: dict[str, Callable[[OcpDescription], Backend]] = {
     "ipopt": IpoptBackend,
     "rti": _rti("hpipm", compiled=False),  # HPIPM, interpreted CasADi
@@ -145,6 +151,7 @@ BACKEND_FACTORIES: dict[str, Callable[[OcpDescription], Backend]] = {
     "rti-dense": _rti("condensed", compiled=False),  # condensed + daqp, interpreted
     "rti-dense-c": _rti("condensed", compiled=True),  # condensed + daqp, generated C
     "fatrop": _fatrop,
+    "opti-cold": _opti_cold,  # paper-style baseline: Opti + IPOPT, cold start every step
 }
 
 

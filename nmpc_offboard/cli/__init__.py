@@ -28,6 +28,7 @@ PROG = "nmpc-offboard"
 SUBCOMMANDS: dict[str, str] = {
     "bounds": "bounds",
     "simulate": "simulate",
+    "bench": "bench",
 }
 DEFAULT_SUBCOMMAND = "fly"
 
