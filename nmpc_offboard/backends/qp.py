@@ -2,7 +2,7 @@
 
 Each builder returns one CasADi Function with the signature
 
-    (z̄, p, lbz, ubz, lam_x0, lam_g0) -> (z_next, lam_x, lam_g, cost, max_residual)
+    (z̄, p, lbz, ubz, lam_x0, lam_g0, μ) -> (z_next, lam_x, lam_g, cost, max_residual)
 
 in the description's own variables (z, p and the simple bounds of
 :meth:`~nmpc_offboard.ocp.OcpDescription.bounds`), so the real-time iteration can call it
@@ -30,11 +30,10 @@ from nmpc_offboard.backends.layout import StagewiseLayout
 from nmpc_offboard.model import NX
 from nmpc_offboard.ocp import NW, OcpDescription
 
-STEP_INPUTS = ("z_bar", "p", "lbz", "ubz", "lam_x0", "lam_g0")
+STEP_INPUTS = ("z_bar", "p", "lbz", "ubz", "lam_x0", "lam_g0", "damping")
 STEP_OUTPUTS = ("z_next", "lam_x", "lam_g", "cost", "max_residual")
 INF = 1e4  # "unbounded" inside the QPs: HPIPM stalls (50 iterations) when free bounds are 1e8
 ERROR_ON_FAIL = True
-DAMPING = 1e-2  # μ of the Levenberg-Marquardt term on S = W / Ω_max² (see _damping)
 
 
 def _stage_function(description: OcpDescription) -> ca.Function:
@@ -55,7 +54,8 @@ def _common_symbols(description: OcpDescription):
     ubz = ca.MX.sym("ubz", description.n_z)
     lam_x0 = ca.MX.sym("lam_x0", description.n_z)
     lam_g0 = ca.MX.sym("lam_g0", description.n_g)
-    return z_bar, p, lbz, ubz, lam_x0, lam_g0
+    damping = ca.MX.sym("damping")
+    return z_bar, p, lbz, ubz, lam_x0, lam_g0, damping
 
 
 def _trajectory(description: OcpDescription, z) -> tuple[ca.MX, ca.MX]:
@@ -80,8 +80,8 @@ def _clip_inf(v):
     return ca.fmin(ca.fmax(v, -INF), INF)
 
 
-def _damping(layout: StagewiseLayout, damping: float) -> ca.DM:
-    """Levenberg-Marquardt term μ·I on the scaled rotor variables.
+def _damping_pattern(layout: StagewiseLayout) -> ca.DM:
+    """Where the Levenberg-Marquardt term μ·I on the scaled rotor variables goes.
 
     The slew weight is small, so the Gauss-Newton Hessian is nearly singular in the inputs near
     the end of the horizon, where the model's curvature (which Gauss-Newton drops) dominates;
@@ -89,17 +89,17 @@ def _damping(layout: StagewiseLayout, damping: float) -> ca.DM:
     at a fixed point, so the converged plan is unchanged.
     """
     diag = np.zeros(layout.n_v)
-    diag[layout.v_s.ravel()] = damping
+    diag[layout.v_s.ravel()] = 1.0
     return ca.DM(ca.Sparsity.diag(layout.n_v), diag)
 
 
 def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
-               damping: float = DAMPING, debug: bool = False) -> ca.Function:
+               debug: bool = False) -> ca.Function:
     """The fused multiple-shooting GN-QP step with HPIPM (see module docstring)."""
     d = layout.description
     h, nvx, nvu, ws = d.horizon, layout.nv_x, layout.nv_u, layout.w_scale
     stage_fn = _stage_function(d)
-    z_bar, p, lbz, ubz, lam_x0, lam_g0 = _common_symbols(d)
+    z_bar, p, lbz, ubz, lam_x0, lam_g0, damping = _common_symbols(d)
     hess_v, hess_z, b_z = layout.cost_terms()(p)
     omega_r = p[d.p_slices["u_prev"].start + 4]
     x0 = p[d.p_slices["x0"]]
@@ -132,7 +132,7 @@ def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
     lbv = lbv * (1 - free) - INF * free
     ubv = ubv * (1 - free) + INF * free
 
-    hess_v = hess_v + ca.DM(_damping(layout, damping))
+    hess_v = hess_v + damping * _damping_pattern(layout)
     data = {"h": hess_v, "g": layout.gradient_v(hess_z, b_z, z_bar), "a": a, "lba": -gap,
             "uba": -gap, "lbx": lbv - v_bar, "ubx": ubv - v_bar}
     if debug:
@@ -151,7 +151,7 @@ def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
     lam_x = layout.to_z(sol["lam_x"] / ca.DM(layout.scale**2))
     lam_g = _lam_g_from_hpipm(layout, sol["lam_a"], sol["lam_x"])
     cost, residual = _objective_and_residual(d, stage_fn, z_next, p)
-    return ca.Function("rti_hpipm", [z_bar, p, lbz, ubz, lam_x0, lam_g0],
+    return ca.Function("rti_hpipm", [z_bar, p, lbz, ubz, lam_x0, lam_g0, damping],
                        [z_next, lam_x, lam_g, cost, residual], STEP_INPUTS, STEP_OUTPUTS,
                        {"record_time": True})
 
@@ -166,26 +166,27 @@ def _lam_g_from_hpipm(layout: StagewiseLayout, lam_a, lam_v):
     return ca.vertcat(*parts)
 
 
-def condensed_step(description: OcpDescription, daqp_options: dict | None = None,
-                   damping: float = DAMPING) -> ca.Function:
+def condensed_step(description: OcpDescription, daqp_options: dict | None = None
+                   ) -> ca.Function:
     """The fused single-shooting (condensed) GN-QP step with daqp (see module docstring)."""
     d = description
     ws = float(np.max(np.square(d.params.omega_max)))
-    condense = _condensing_function(d, ws, damping)
-    z_bar, p, lbz, ubz, lam_x0, lam_g0 = _common_symbols(d)
+    condense = _condensing_function(d, ws)
+    z_bar, p, lbz, ubz, lam_x0, lam_g0, damping = _common_symbols(d)
     hess_s, grad_s, gamma, x_roll, s_bar, w_lo, w_hi, x_lo, x_hi = condense(z_bar, p, lbz, ubz)
+    hess_s = hess_s + damping * ca.MX.eye(hess_s.size1())
     qp = ca.conic("gn_qp_daqp", "daqp", {"h": hess_s.sparsity(), "a": gamma.sparsity()},
                   {"error_on_fail": ERROR_ON_FAIL, "daqp": dict(daqp_options or {})})
     sol = qp(h=hess_s, g=grad_s, a=gamma, lba=x_lo - x_roll, uba=x_hi - x_roll,
              lbx=w_lo - s_bar, ubx=w_hi - s_bar)
     finish = _condensed_result_function(d, ws, gamma.sparsity())
     z_next, cost, residual = finish(p, x_roll, gamma, s_bar, sol["x"])
-    return ca.Function("rti_condensed", [z_bar, p, lbz, ubz, lam_x0, lam_g0],
+    return ca.Function("rti_condensed", [z_bar, p, lbz, ubz, lam_x0, lam_g0, damping],
                        [z_next, ca.MX.zeros(d.n_z), ca.MX.zeros(d.n_g), cost, residual],
                        STEP_INPUTS, STEP_OUTPUTS, {"record_time": True})
 
 
-def _condensing_function(d: OcpDescription, ws: float, damping: float) -> ca.Function:
+def _condensing_function(d: OcpDescription, ws: float) -> ca.Function:
     """SX: (z̄, p, lbz, ubz) -> the dense QP in ΔS at the rollout of z̄'s inputs from x̂.
 
     The Hessian is Tᵀ H_z T restricted to the z entries the cost touches (tracked states and
@@ -207,7 +208,7 @@ def _condensing_function(d: OcpDescription, ws: float, damping: float) -> ca.Fun
     hess_z, grad_z = ca.hessian(d.cost, z)
     touched = sorted(set(hess_z.sparsity().row()))
     t_k = ca.jacobian(z_roll[touched], s)
-    hess_s = ca.mtimes([t_k.T, hess_z[touched, touched], t_k]) + damping * ca.SX.eye(NW * h)
+    hess_s = ca.mtimes([t_k.T, hess_z[touched, touched], t_k])
     grad_s = ca.mtimes(ca.jacobian(z_roll, s).T, ca.substitute(grad_z, z, z_roll))
     states = ca.vertcat(*xs[1:])
     gamma = ca.jacobian(states, s)

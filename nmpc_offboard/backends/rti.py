@@ -55,15 +55,21 @@ class RtiOptions:
         rotor variable Ω²/Ω_max² is below this.
     jump_threshold : reference change (m, rad) beyond the shifted previous window that counts
         as a jump.
-    damping : Levenberg-Marquardt μ on the scaled rotor variables (see :mod:`.qp`).
+    damping : Levenberg-Marquardt μ on the scaled rotor variables in a real-time step (see
+        :mod:`.qp`); the full SQP adapts it, μ = clip(last change, damping, max_damping), so
+        large steps are damped and the end game converges at the Gauss-Newton rate.
+    max_damping : the largest μ of the full SQP.
+    cflags : compiler flags of the generated C (part of the cache key).
     """
 
     qp: str = "hpipm"
     compiled: bool = False
-    max_sqp_iter: int = 30
+    max_sqp_iter: int = 60
     sqp_tol: float = 1e-6
     jump_threshold: float = 0.25
-    damping: float = 0.1
+    damping: float = 1e-3
+    max_damping: float = 0.1
+    cflags: tuple[str, ...] = codegen.DEFAULT_CFLAGS
 
     def __post_init__(self) -> None:
         if self.qp not in QP_FORMS:
@@ -75,8 +81,8 @@ class RtiOptions:
 def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.Function:
     """The interpreted fused GN-QP step of :mod:`.qp` for this description."""
     if options.qp == "hpipm":
-        return hpipm_step(build_layout(description), damping=options.damping)
-    return condensed_step(description, damping=options.damping)
+        return hpipm_step(build_layout(description))
+    return condensed_step(description)
 
 
 class RtiBackend:
@@ -92,7 +98,8 @@ class RtiBackend:
         self.build_info: codegen.BuildInfo | None = None
         if self.options.compiled:
             compiled, self.build_info = codegen.compile_cached(
-                self._step, _LIBS[self.options.qp], log=log or LOG.info)
+                self._step, _LIBS[self.options.qp], log=log or LOG.info,
+                cflags=self.options.cflags)
             if compiled is not None:
                 self._step = compiled
         self._ref_slice = description.p_slices["reference"]
@@ -116,7 +123,7 @@ class RtiBackend:
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
 
-    def _evaluate(self, *args: np.ndarray) -> bool:
+    def _evaluate(self, *args: np.ndarray | float) -> bool:
         """One fused step on the bound buffers; False when the QP failed."""
         for dst, src in zip(self._args, args, strict=True):
             dst[:] = src
@@ -144,7 +151,9 @@ class RtiBackend:
         iterations = 0
         start = self._clock() if self._clock is not None else 0.0
         for iterations in range(1, cap + 1):
-            if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g):
+            mu = (min(self.options.max_damping, max(self.options.damping, change)) if full
+                  else self.options.damping)
+            if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g, mu):
                 self._last_ref = None  # re-converge from the next guess
                 return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False,
                                        hit_limit=False, status="qp_failed",

@@ -1,0 +1,293 @@
+"""Fast backends (nmpc_offboard.backends): same problem, same answers as IPOPT; bounds; the
+generated-C cache and its no-compiler fallback; ``bench --json``. Behaviour, not speed."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nmpc_offboard.backends import codegen
+from nmpc_offboard.backends.fatrop import FatropBackend
+from nmpc_offboard.backends.layout import build_layout
+from nmpc_offboard.backends.rti import RtiBackend, RtiOptions
+from nmpc_offboard.model import DZ, PHI, THETA, Z, hover_state, hover_virtual_input
+from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.ocp import build_problem, default_state_bounds, rotor_square_bounds
+from nmpc_offboard.ocp_backends import IpoptBackend
+from nmpc_offboard.params import VehicleParams
+from nmpc_offboard.reference import fast_figure_eight_reference
+from nmpc_offboard.simulate import run_closed_loop
+from tests.conftest import REPO_ROOT, child_env
+
+HORIZON = 6
+COMPILE_HORIZON = 3
+FAST_CFLAGS = ("-O1", "-fPIC", "-shared")  # the tests check behaviour; -O3 only costs time
+PARAMS = VehicleParams()
+W_SCALE = float(np.max(PARAMS.omega_max) ** 2)
+
+
+def _problem(horizon: int = HORIZON, **config):
+    d = build_problem(NmpcConfig(horizon=horizon, **config), PARAMS)
+    x0 = hover_state((0.0, 0.0, 1.0))
+    ref = np.zeros((horizon + 1, 4))
+    ref[:, 0], ref[:, 2], ref[:, 3] = 0.6, 1.3, 0.2  # a step in x, z and heading (columns x, y, z, ψ)
+    p = d.pack_parameters(x0, ref, hover_virtual_input(PARAMS))
+    w_lo, w_hi = rotor_square_bounds(PARAMS, horizon)
+    x_lo, x_hi = default_state_bounds(d.config)
+    lbz, ubz = d.bounds(w_lo, w_hi, x_lo, x_hi)
+    z0 = d.pack(np.tile(x0, (horizon + 1, 1)), np.full((horizon, 4), PARAMS.hover_omega_rad_s**2))
+    return d, p, lbz, ubz, z0
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return _problem()
+
+
+@pytest.fixture(scope="module")
+def ipopt_solution(problem):
+    d, p, lbz, ubz, z0 = problem
+    d_tight = build_problem(NmpcConfig(horizon=HORIZON, tol=1e-10, max_iter=500), PARAMS)
+    sol = IpoptBackend(d_tight).solve(p, lbz, ubz, z0, None, None)
+    assert sol.success, sol.status
+    return sol
+
+
+@pytest.fixture(scope="module")
+def compiled_cache(tmp_path_factory):
+    """One cache directory for the session's compilations (each variant compiled once)."""
+    if codegen.find_compiler() is None:
+        pytest.skip("no C compiler (gcc/cc) on this machine: generated-C tests need one")
+    return tmp_path_factory.mktemp("nmpc-cache")
+
+
+@pytest.fixture(scope="module")
+def compiled_backends(compiled_cache):
+    """(description, {qp: first compiled backend}, logged lines), built once per session."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv(codegen.CACHE_ENV, str(compiled_cache))
+    mp.delenv("CC", raising=False)
+    d = _problem(COMPILE_HORIZON)[0]
+    lines: list[str] = []
+    built = {qp: RtiBackend(d, RtiOptions(qp=qp, compiled=True, cflags=FAST_CFLAGS),
+                            log=lines.append) for qp in ("hpipm", "condensed")}
+    yield d, built, lines
+    mp.undo()
+
+
+def _first_input(z, d):
+    return d.unpack(z)[1][0]
+
+
+@pytest.mark.parametrize("qp", ["hpipm", "condensed"])
+def test_rti_full_sqp_converges_to_the_ipopt_solution(problem, ipopt_solution, qp):
+    d, p, lbz, ubz, z0 = problem
+    sol = RtiBackend(d, RtiOptions(qp=qp, max_sqp_iter=100)).solve(p, lbz, ubz, z0, None, None)
+    assert sol.success and sol.status == "sqp_converged", sol.status
+    np.testing.assert_allclose(_first_input(sol.z, d) / W_SCALE,
+                               _first_input(ipopt_solution.z, d) / W_SCALE, atol=1e-4)
+    assert sol.cost == pytest.approx(ipopt_solution.cost, rel=1e-5)
+    assert sol.max_residual < 1e-8
+
+
+def test_fatrop_solves_the_same_problem_as_ipopt(problem, ipopt_solution):
+    d, p, lbz, ubz, z0 = problem
+    sol = FatropBackend(d, max_iter=100).solve(p, lbz, ubz, z0, None, None)
+    assert sol.success, sol.status
+    np.testing.assert_allclose(_first_input(sol.z, d) / W_SCALE,
+                               _first_input(ipopt_solution.z, d) / W_SCALE, atol=1e-3)
+    assert sol.cost == pytest.approx(ipopt_solution.cost, rel=1e-4)
+
+
+def test_stagewise_cost_equals_the_description_cost_on_feasible_points(problem):
+    """The moved slew coupling changes the sparsity, not the value (P_i = W_{i-1})."""
+    d, p, *_ = problem
+    layout = build_layout(d)
+    hess_v, hess_z, b_z = (np.asarray(m) for m in layout.cost_terms()(p))
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=d.n_z)
+    z[d.w_index] = rng.uniform(0.0, W_SCALE, size=d.w_index.shape)
+    v = layout.to_v(z)
+    v[layout.v_p[0]] = 0.0  # P_0 carries no cost
+    assert 0.5 * v @ hess_v @ v == pytest.approx(0.5 * z @ hess_z @ z, rel=1e-10)
+    assert np.linalg.eigvalsh(hess_v).min() > -1e-9  # every stage stays convex
+    np.testing.assert_allclose(layout.to_z(layout.to_v(z)), z)
+
+
+@pytest.mark.parametrize("backend", ["rti", "rti-dense", "fatrop"])
+def test_closed_loop_tracking_matches_ipopt(backend):
+    mission = fast_figure_eight_reference()
+    runs = {}
+    for name in ("ipopt", backend):
+        ctrl = Nmpc(NmpcConfig(horizon=HORIZON, backend=name))
+        runs[name] = run_closed_loop(ctrl, mission, "deterministic", duration_s=3.0)
+    ref, got = runs["ipopt"].summary(), runs[backend].summary()
+    assert got["rmse_pos"] == pytest.approx(ref["rmse_pos"], rel=0.02)
+    assert got["rotor_bound_violations"] == 0 and got["state_bound_violations"] == 0
+    assert got["fallbacks"] == 0
+
+
+@pytest.mark.parametrize("qp", ["hpipm", "condensed"])
+def test_rti_respects_rotor_and_state_bounds(qp):
+    """A degraded rotor and a tight tilt/floor box: the plan stays inside both."""
+    d, p, lbz, ubz, z0 = _problem(max_tilt_rad=0.15, z_floor_m=0.95)
+    faulty = PARAMS.with_fault(2, 0.6)
+    w_lo, w_hi = rotor_square_bounds(faulty, HORIZON)
+    x_lo, x_hi = default_state_bounds(d.config)
+    lbz, ubz = d.bounds(w_lo, w_hi, x_lo, x_hi)
+    z0 = np.clip(z0, lbz, ubz)
+    backend = RtiBackend(d, RtiOptions(qp=qp))
+    sol = backend.solve(p, lbz, ubz, z0, None, None)
+    assert sol.success
+    states, w = d.unpack(sol.z)
+    assert np.all(w >= w_lo - 1e-6 * W_SCALE) and np.all(w <= w_hi + 1e-6 * W_SCALE)
+    assert np.max(w[:, 1]) <= (0.6 * PARAMS.omega_max[1]) ** 2 * (1 + 1e-6)
+    assert np.all(np.abs(states[1:, [PHI, THETA]]) <= 0.15 + 1e-5)
+    assert np.all(states[1:, Z] >= 0.95 - 1e-5)
+    # The bounds were active: without them the plan tilts further (else the test proves nothing).
+    d_free, *args = _problem()
+    free = RtiBackend(d_free, RtiOptions(qp=qp)).solve(*args, None, None)
+    assert np.max(np.abs(d_free.unpack(free.z)[0][1:, [PHI, THETA]])) > 0.15
+
+
+def test_infeasible_qp_is_a_status_and_the_controller_falls_back():
+    ctrl = Nmpc(NmpcConfig(horizon=HORIZON, backend="rti"))
+    x = hover_state((0.0, 0.0, 1.0))
+    ref = np.tile([0.0, 0.0, 1.0, 0.0], (HORIZON + 1, 1))
+    assert not ctrl.step(0.0, x, ref).status.is_fallback
+    lo, hi = default_state_bounds(ctrl.config)
+    lo[:, Z] = 50.0  # unreachable in 0.1 s
+    lo[:, DZ], hi[:, DZ] = -0.1, 0.1
+    ctrl.set_state_bounds(lo, hi)
+    res = ctrl.step(0.1, x, ref)
+    assert res.status.is_fallback
+    assert np.all(res.omega_rad_s <= PARAMS.omega_max) and np.all(np.isfinite(res.omega_rad_s))
+
+
+def test_rti_runs_one_qp_per_step_after_start_up_and_resolves_after_a_jump(problem):
+    d, p, lbz, ubz, z0 = problem
+    backend = RtiBackend(d, RtiOptions(qp="hpipm"))
+    first = backend.solve(p, lbz, ubz, z0, None, None)
+    assert first.status == "sqp_converged" and first.iterations > 1
+    again = backend.solve(p, lbz, ubz, first.z, first.lam_x, first.lam_g)
+    assert again.status == "rti" and again.iterations == 1
+    jumped = p.copy()
+    ref = jumped[d.p_slices["reference"]].reshape(-1, 4)
+    ref[:, 0] += 2.0
+    jumped[d.p_slices["reference"]] = ref.ravel()
+    assert backend.solve(jumped, lbz, ubz, first.z, first.lam_x, first.lam_g).iterations > 1
+
+
+def test_compiled_steps_match_the_interpreted_ones(compiled_backends):
+    d, built, _ = compiled_backends
+    _, p, lbz, ubz, z0 = _problem(COMPILE_HORIZON)
+    for qp, backend in built.items():
+        assert backend.compiled, backend.build_info
+        interpreted = RtiBackend(d, RtiOptions(qp=qp)).solve(p, lbz, ubz, z0, None, None)
+        compiled = backend.solve(p, lbz, ubz, z0, None, None)
+        assert compiled.status == interpreted.status == "sqp_converged"
+        np.testing.assert_allclose(compiled.z / np.maximum(1.0, np.abs(interpreted.z)),
+                                   interpreted.z / np.maximum(1.0, np.abs(interpreted.z)),
+                                   atol=1e-7)
+
+
+def test_second_build_loads_the_cache_without_compiling(compiled_backends, compiled_cache,
+                                                        monkeypatch):
+    d, built, lines = compiled_backends
+    assert any(line.startswith("compiling rti_hpipm") for line in lines)
+    assert any(line.startswith("compiled rti_condensed in ") for line in lines)
+    monkeypatch.setenv(codegen.CACHE_ENV, str(compiled_cache))
+    before = sorted(p.name for p in compiled_cache.iterdir())
+    again: list[str] = []
+    backend = RtiBackend(d, RtiOptions(qp="hpipm", compiled=True, cflags=FAST_CFLAGS),
+                         log=again.append)
+    assert backend.compiled and not backend.build_info.compiled
+    assert backend.build_info.reason == "cache hit" and again == []
+    assert sorted(p.name for p in compiled_cache.iterdir()) == before
+
+
+def test_a_changed_model_or_configuration_gets_its_own_library(tmp_path):
+    descriptions = {
+        "nominal": build_problem(NmpcConfig(horizon=COMPILE_HORIZON), PARAMS),
+        "heavier": build_problem(NmpcConfig(horizon=COMPILE_HORIZON), PARAMS.replace(mass_kg=0.8)),
+        "euler": build_problem(NmpcConfig(horizon=COMPILE_HORIZON, discretisation="euler"), PARAMS),
+    }
+    keys = {}
+    for name, d in descriptions.items():
+        out = tmp_path / name
+        out.mkdir()
+        source = codegen.generate_source(RtiBackend(d, RtiOptions(qp="hpipm"))._step, out)
+        assert "nmpc_fix" in source.read_text()  # the HPIPM argument patch was applied
+        keys[name] = codegen.library_key(source.read_text(), "gcc", FAST_CFLAGS, ())
+    assert len(set(keys.values())) == 3
+    assert codegen.library_key("x", "gcc", FAST_CFLAGS, ()) != codegen.library_key(
+        "x", "gcc", ("-O3",), ())
+
+
+def test_missing_compiler_falls_back_to_the_interpreted_step(monkeypatch, tmp_path):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv(codegen.CACHE_ENV, str(tmp_path / "cache"))
+    d, p, lbz, ubz, z0 = _problem(COMPILE_HORIZON)
+    lines: list[str] = []
+    backend = RtiBackend(d, RtiOptions(qp="hpipm", compiled=True), log=lines.append)
+    assert not backend.compiled
+    assert "not found" in backend.build_info.reason
+    assert len(lines) == 1 and "interpreted" in lines[0]
+    sol = backend.solve(p, lbz, ubz, z0, None, None)
+    assert sol.success and sol.status == "sqp_converged"
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_failing_compiler_falls_back_too(monkeypatch, tmp_path):
+    fake = tmp_path / "cc"
+    fake.write_text("#!/bin/sh\necho 'cc: internal error' >&2\nexit 3\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    monkeypatch.setenv(codegen.CACHE_ENV, str(tmp_path / "cache"))
+    d = _problem(COMPILE_HORIZON)[0]
+    backend = RtiBackend(d, RtiOptions(qp="condensed", compiled=True), log=lambda _m: None)
+    assert not backend.compiled
+    assert "exited with 3" in backend.build_info.reason
+    assert not list((tmp_path / "cache").glob("*.so"))
+
+
+def test_bench_json_prints_one_object_with_the_fields():
+    cmd = [sys.executable, "-m", "nmpc_offboard", "bench", "--json", "--horizon", "4",
+           "--backend", "rti", "--mission", "default", "--duration", "0.5",
+           "--baseline-horizon", "4"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=child_env(), cwd=REPO_ROOT,
+                          timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.count("\n") == 1
+    report = json.loads(done.stdout)
+    assert set(report) == {"machine", "baseline", "results"}
+    assert {"cpu", "cores", "python", "casadi"} <= set(report["machine"])
+    assert set(report["baseline"]) == {"backend", "horizon", "median_ms", "p99_ms", "rmse_pos"}
+    assert report["baseline"]["backend"] == "opti-cold" and report["baseline"]["horizon"] == 4
+    (row,) = report["results"]
+    assert {"backend", "horizon", "median_ms", "p90_ms", "p99_ms", "max_ms", "rmse_pos",
+            "rmse_pos_rel_diff", "violations", "speedup_vs_baseline", "default"} <= set(row)
+    assert row["backend"] == "rti" and row["horizon"] == 4 and row["violations"] == 0
+    assert row["median_ms"] <= row["p90_ms"] <= row["p99_ms"] <= row["max_ms"]
+    assert row["default"] is (NmpcConfig().backend == "rti")
+    assert done.stderr == ""
+
+
+def test_bench_rejects_an_unknown_backend_in_one_line():
+    cmd = [sys.executable, "-m", "nmpc_offboard", "bench", "--backend", "warp-drive"]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=child_env(), cwd=REPO_ROOT,
+                          timeout=60, check=False)
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and "warp-drive" in done.stderr
+
+
+def test_compiler_lookup_honours_cc(tmp_path):
+    assert codegen.find_compiler({"CC": str(tmp_path / "missing")}) is None
+    if shutil.which("gcc") is not None:
+        assert codegen.find_compiler({}) == shutil.which("gcc")
+        assert codegen.find_compiler({"CC": "gcc"}) == shutil.which("gcc")
