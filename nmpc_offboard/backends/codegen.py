@@ -169,6 +169,7 @@ def compile_cached(
         fd, staging = tempfile.mkstemp(dir=target.parent, suffix=".so.part")
         os.close(fd)
         shutil.copyfile(partial, staging)
+        os.chmod(staging, 0o755)  # mkstemp makes it private; a library is readable like any other
         os.replace(staging, target)
     say(f"compiled {fn.name()} in {elapsed:.1f} s")
     loaded = _load(fn.name(), target, say)
