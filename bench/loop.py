@@ -1,0 +1,82 @@
+"""Real-time factor and peak memory of the lockstep demo (controller + stub + logging).
+
+Run from the repository root: ``python bench/loop.py [--duration S] [--repeat N]``. It starts
+``python -m nmpc_offboard demo --quiet --json --no-plots`` (the full MAVLink loop against the
+SITL stub in lockstep, MCAP logging on) as a child process and reports
+
+- the real-time factor: simulated mission seconds / wall seconds of the whole demo process
+  (process start to exit, so start-up and any code generation are included), issue 7 target
+  ≥ 20×;
+- the controller process's peak resident memory (VmHWM of the demo process, which runs the
+  controller; the stub is a separate process), target ≤ 300 MB.
+
+Status: the ``demo`` subcommand lives on branch ``bridge``; until it is merged this script
+says so and exits with status 2 (pending). The demo flies with the NmpcConfig default backend,
+so the figure follows whichever backend is the default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+POLL_S = 0.05
+
+
+def peak_rss_mb(pid: int) -> float | None:
+    """VmHWM (peak resident set) of a live process, MB; None when unreadable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def run_demo(duration_s: float | None) -> dict:
+    with tempfile.TemporaryDirectory(prefix="nmpc-loop-") as out:
+        cmd = [sys.executable, "-m", "nmpc_offboard", "demo", "--quiet", "--json", "--no-plots",
+               "--out", out]
+        if duration_s is not None:
+            cmd += ["--duration", repr(duration_s)]
+        start = time.perf_counter()
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        peak = 0.0
+        while child.poll() is None:
+            rss = peak_rss_mb(child.pid)
+            peak = max(peak, rss or 0.0)
+            time.sleep(POLL_S)
+        wall_s = time.perf_counter() - start
+        stdout, stderr = child.communicate()
+    if child.returncode != 0:
+        raise SystemExit(f"loop: demo failed ({child.returncode}): {stderr.strip()[-300:]}")
+    summary = json.loads(stdout)
+    flown_s = float(summary.get("duration_s") or summary["steps"] * summary["ts_s"])
+    return {"flown_s": flown_s, "wall_s": wall_s, "real_time_factor": flown_s / wall_s,
+            "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos")}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=None, help="mission seconds")
+    parser.add_argument("--repeat", type=int, default=1, help="runs (best factor kept)")
+    args = parser.parse_args()
+    if importlib.util.find_spec("nmpc_offboard.cli.demo") is None:
+        print("loop: pending — the demo subcommand (branch bridge) is not in this checkout",
+              file=sys.stderr)
+        return 2
+    runs = [run_demo(args.duration) for _ in range(max(1, args.repeat))]
+    best = max(runs, key=lambda r: r["real_time_factor"])
+    print(json.dumps({"best": best, "runs": runs}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
