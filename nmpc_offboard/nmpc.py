@@ -7,7 +7,7 @@ changes run-time values: the estimate x̂ (16e), the reference window, the previ
 online) and the per-step state bounds (e.g. interval-tightened ones).
 
 Lower level (§4.3, erratum 3): the optimiser's variables are W = Ω² inside the rotor box, so
-Ω = √W is exact and always feasible; no separate allocation is needed.
+the allocation (18) of ũ = M·W is Ω = √W, exact and never saturated.
 
 Failures never leave the vehicle without a command: a failed or non-finite solve applies the
 next input of the last good plan (:attr:`SolveStatus.FALLBACK_SHIFTED`), and once that plan is
@@ -22,9 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nmpc_offboard.allocation import allocate
 from nmpc_offboard.control import ControlResult, SolveStatus
-from nmpc_offboard.model import NX, PSI, hover_virtual_input, virtual_inputs
+from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input, virtual_inputs
 from nmpc_offboard.ocp import (
+    NBIAS,
     NREF,
     NmpcConfig,
     OcpDescription,
@@ -92,14 +94,19 @@ class Nmpc:
         self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
 
     def reset(self) -> None:
-        """Forget the plan, the multipliers, the applied input and any declared fault
-        (a new flight: the parameters given at construction apply again)."""
+        """Forget the plan, the multipliers, the applied input and any declared fault or rotor
+        limit (a new flight: the parameters given at construction apply again). State bounds
+        set with :meth:`set_state_bounds` are configuration and are kept."""
         if self.params != self._initial_params:
             self.set_params(self._initial_params)
+        self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
         self._plan: _Plan | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self._last_u = hover_virtual_input(self.params)
+        self._bias = np.zeros(NBIAS)  # offset-free option: translational acceleration bias
+        self._previous: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, x̂, ũ applied)
+        self._step_input: tuple[float, np.ndarray] | None = None
         self.fallback_count = 0
 
     def set_params(self, params: VehicleParams) -> None:
@@ -147,15 +154,19 @@ class Nmpc:
         if params is not None:
             self.set_params(params)
         h = self.config.horizon
+        self._step_input = None
         x_hat = np.asarray(x_hat, dtype=float).reshape(-1)
         reference = np.asarray(reference, dtype=float)
         if x_hat.shape != (NX,) or not np.all(np.isfinite(x_hat)):
             return self._fallback("non-finite or malformed state estimate", 0.0)
         if reference.shape != (h + 1, NREF) or not np.all(np.isfinite(reference)):
             return self._fallback(f"reference must be finite with shape {(h + 1, NREF)}", 0.0)
+        self._step_input = (float(t_s), x_hat.copy())
+        if self.config.offset_free:
+            self._update_bias(float(t_s), x_hat)
         ref = unwrap_reference(reference, float(x_hat[PSI]))
         desc = self.description
-        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights())
+        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights(), self._bias)
         lbz, ubz = desc.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
         z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
         sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
@@ -169,7 +180,30 @@ class Nmpc:
         status = SolveStatus.OK if sol.success else SolveStatus.MAX_ITER
         return self._command(w[0], status, wall_ms, sol.iterations, states,
                              {"solver_status": sol.status, "cost": sol.cost,
-                              "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed})
+                              "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed,
+                              "solver_cpu_ms": sol.cpu_ms})
+
+    @property
+    def bias_m_s2(self) -> np.ndarray:
+        """The estimated translational acceleration bias [a_x, a_y, a_z] (offset-free option)."""
+        return self._bias.copy()
+
+    def _update_bias(self, t_s: float, x_hat: np.ndarray) -> None:
+        """Filter the one-step prediction error of the velocities into an acceleration bias.
+
+        Skipped when the steps are not one Ts apart, and when the error exceeds the limit on any
+        axis (a jump of the state, e.g. an impulse, is not a persistent disturbance).
+        """
+        if self._previous is None:
+            return
+        t_prev, x_prev, u_prev = self._previous
+        ts = self.config.ts_s
+        if abs((t_s - t_prev) - ts) > 0.01 * ts:
+            return
+        x_pred = np.asarray(self.description.discrete_model(x_prev, u_prev)).reshape(-1)
+        accel = (x_hat[[DX, DY, DZ]] - x_pred[[DX, DY, DZ]]) / ts
+        if np.all(np.abs(accel) <= self.config.bias_limit_m_s2):
+            self._bias += self.config.bias_filter * (accel - self._bias)
 
     @property
     def yaw_relaxed(self) -> bool:
@@ -232,13 +266,27 @@ class Nmpc:
 
     def _command(self, w0: np.ndarray, status: SolveStatus, wall_ms: float, iterations: int,
                  states: np.ndarray | None, info: dict) -> ControlResult:
-        """Lower level (§4.3): Ω = √W, then ũ by (3); remember ũ for the next slew term."""
-        omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
+        """Lower level (§4.3, (18)): the rotor speeds for ũ = M·W, then ũ by (3); remember ũ
+        for the next slew term.
+
+        W is inside the rotor box, so the allocation is Ω = √W exactly (never saturated); going
+        through :func:`~nmpc_offboard.allocation.allocate` keeps one lower level for every
+        controller and guards the command with its saturation priority all the same.
+        """
+        lo, hi = np.sqrt(self._w_lo[0]), np.sqrt(self._w_hi[0])
+        alloc = allocate(self.params.mixer @ np.clip(w0, self._w_lo[0], self._w_hi[0]),
+                         self.params, lo, hi)
+        omega = alloc.omega_rad_s
         u_tilde = virtual_inputs(omega, self.params)
         self._last_u = u_tilde
+        # The (x̂, ũ) pair of this step for the next bias update; none after a bad estimate.
+        self._previous = None if self._step_input is None else (*self._step_input, u_tilde)
+        if self.config.offset_free:
+            info["bias_m_s2"] = self._bias.tolist()
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
-                             iterations=iterations, predicted_states=states, info=info)
+                             iterations=iterations, predicted_states=states,
+                             saturated=alloc.saturated, info=info)
 
 
 def _shift_rows(a: np.ndarray, shift: int) -> np.ndarray:

@@ -291,3 +291,22 @@ def test_compiler_lookup_honours_cc(tmp_path):
     if shutil.which("gcc") is not None:
         assert codegen.find_compiler({}) == shutil.which("gcc")
         assert codegen.find_compiler({"CC": "gcc"}) == shutil.which("gcc")
+
+
+def test_backends_use_the_description_dynamics_including_the_bias_term():
+    """The prediction comes from the description's g (here with an acceleration bias), not
+    from a re-derived model: RTI and fatrop still agree with IPOPT."""
+    d, _, lbz, ubz, z0 = _problem(offset_free=True)
+    x0 = hover_state((0.0, 0.0, 1.0))
+    ref = np.tile([0.3, 0.0, 1.0, 0.0], (HORIZON + 1, 1))
+    p = d.pack_parameters(x0, ref, hover_virtual_input(PARAMS), bias_m_s2=np.array([0.5, -0.3, 0.8]))
+    tight = build_problem(NmpcConfig(horizon=HORIZON, offset_free=True, tol=1e-10, max_iter=500),
+                          PARAMS)
+    want = IpoptBackend(tight).solve(p, lbz, ubz, z0, None, None)
+    for backend in (RtiBackend(d, RtiOptions(qp="hpipm", max_sqp_iter=100)),
+                    RtiBackend(d, RtiOptions(qp="condensed", max_sqp_iter=100)),
+                    FatropBackend(d, max_iter=100)):
+        got = backend.solve(p, lbz, ubz, z0, None, None)
+        assert got.success and got.max_residual < 1e-6
+        np.testing.assert_allclose(_first_input(got.z, d) / W_SCALE,
+                                   _first_input(want.z, d) / W_SCALE, atol=1e-3)

@@ -38,6 +38,7 @@ def nmpc():
     ("horizon", 0), ("horizon", 2.5), ("ts_s", -0.1), ("ts_s", math.nan),
     ("discretisation", "rk45"), ("lambda_x", -1.0), ("du_scaling", "max"),
     ("max_tilt_rad", 2.0), ("max_tilt_rad", 0.0), ("z_floor_m", math.inf), ("backend", "acados"),
+    ("warm_start", 1), ("offset_free", "yes"), ("bias_filter", 0.0), ("bias_limit_m_s2", -1.0),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ParamsError, match=field):
@@ -172,6 +173,7 @@ def test_non_finite_state_falls_back_to_shifted_plan_then_hover():
     c = Nmpc(NmpcConfig(horizon=3), P)
     good = c.step(0.0, hover_state((0, 0, 1)), window([1.0, 0.0, 1.0, 0.0], 3))
     assert good.status is SolveStatus.OK
+    plan_w = c._plan.w.copy()  # the accepted plan's squared rotor speeds, (H, 4)
     bad_x = hover_state((0, 0, 1))
     bad_x[Z] = math.nan
     statuses = [c.step(0.1 * k, bad_x, window([1.0, 0.0, 1.0, 0.0], 3)) for k in range(1, 5)]
@@ -179,6 +181,9 @@ def test_non_finite_state_falls_back_to_shifted_plan_then_hover():
     assert kinds == [SolveStatus.FALLBACK_SHIFTED, SolveStatus.FALLBACK_SHIFTED,
                      SolveStatus.FALLBACK_HOVER, SolveStatus.FALLBACK_HOVER]
     assert c.fallback_count == 4
+    # The shifted plan: the inputs the good solve planned for steps 1 and 2.
+    assert statuses[0].omega_rad_s == pytest.approx(np.sqrt(plan_w[1]), abs=1e-6)
+    assert statuses[1].omega_rad_s == pytest.approx(np.sqrt(plan_w[2]), abs=1e-6)
     for r in statuses:
         assert np.all(np.isfinite(r.omega_rad_s))
         assert np.all(r.omega_rad_s >= P.omega_min) and np.all(r.omega_rad_s <= P.omega_max)
@@ -213,9 +218,34 @@ def test_parameter_layout_matches_the_packing():
     x0, ref, u_prev = np.arange(12.0), np.arange(12.0).reshape(3, 4) + 100, np.arange(5.0) + 200
     p = desc.pack_parameters(x0, ref, u_prev)
     sl = desc.p_slices
-    assert p.size == desc.p.numel() == sl["weights"].stop
+    assert p.size == desc.p.numel() == sl["bias"].stop
     assert np.array_equal(p[sl["x0"]], x0) and np.array_equal(p[sl["u_prev"]], u_prev)
     assert np.array_equal(p[sl["reference"]].reshape(3, 4), ref)
     assert np.array_equal(p[sl["weights"]], [10.0, 10.0, 10.0, 10.0, 0.1])
+    assert np.array_equal(p[sl["bias"]], np.zeros(3))
     with pytest.raises(ValueError):
         desc.pack_parameters(x0, np.zeros((2, 4)), u_prev)
+
+
+def test_acceleration_bias_enters_each_prediction_step_as_a_constant_force():
+    cfg = NmpcConfig(horizon=2)
+    desc = build_problem(cfg, P)
+    states = np.tile(hover_state((0, 0, 1)), (3, 1))
+    w = np.full((2, 4), P.hover_omega_rad_s**2)
+    g = ca.Function("g", [desc.z, desc.p], [desc.g])
+    u_prev = np.concatenate([P.mixer @ w[0], [0.0]])
+    bias = np.array([1.0, -2.0, 0.5])
+    p = desc.pack_parameters(states[0], np.zeros((3, 4)), u_prev, bias_m_s2=bias)
+    r = np.asarray(g(desc.pack(states, w), p)).ravel()[desc.g_index]
+    ts = cfg.ts_s
+    for i in (1, 2):  # hover is an equilibrium, so the residual is minus the bias offset
+        assert r[i][[9, 11, 7]] == pytest.approx(-ts * bias)
+        assert r[i][[8, 10, 6]] == pytest.approx(-0.5 * ts**2 * bias)
+
+
+def test_lower_level_returns_the_square_root_of_the_optimal_w_unsaturated(nmpc):
+    nmpc.reset()
+    res = nmpc.step(0.0, hover_state((0, 0, 1)), window([3.0, -3.0, 4.0, 1.0]))
+    w0 = nmpc._plan.w[0]  # the optimal squared rotor speeds of the first step
+    assert res.omega_rad_s == pytest.approx(np.sqrt(w0), abs=1e-6)
+    assert not res.saturated

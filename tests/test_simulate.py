@@ -10,10 +10,12 @@ from nmpc_offboard.control import ControlResult, SolveStatus
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import DZ, PSI, X, Y, Z, hover_state, virtual_inputs
 from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.nmpc_bounds import scenario_error_bounds, tightened_state_bounds
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.plots import write_plots
 from nmpc_offboard.reference import StepEvent, hover_reference, step_sequence
 from nmpc_offboard.simulate import SCENARIOS, Scenario, run_closed_loop
+from nmpc_offboard.tightening import StateConstraints
 
 P = VehicleParams()
 SUMMARY_KEYS = {"scenario", "controller", "steps", "rmse", "rmse_pos", "max_abs_error",
@@ -169,3 +171,48 @@ def test_rotor_below_hover_speed_relaxes_yaw_and_keeps_position(nmpc):
     assert nmpc.yaw_relaxed
     nmpc.reset()
     assert not nmpc.yaw_relaxed
+
+
+def test_offset_free_option_removes_the_steady_wind_offset():
+    windy = Scenario("windy", friction_per_s=(0.5, 0.5, 0.5), wind_enu_m_s=(3.0, -2.0, 0.0))
+    ref = hover_reference((0.0, 0.0, 1.0), duration_s=5.0)
+    plain = run_closed_loop(Nmpc(NmpcConfig(), P), ref, windy)
+    offset_free = Nmpc(NmpcConfig(offset_free=True), P)
+    fixed = run_closed_loop(offset_free, ref, windy)
+    assert np.hypot(*plain.x[-1, [X, Y]]) > 0.03  # the paper's NMPC is pushed off by the wind
+    assert np.hypot(*fixed.x[-1, [X, Y]]) < 1e-3
+    # Force per mass = K_a · wind, estimated as the bias.
+    assert offset_free.bias_m_s2 == pytest.approx([1.5, -1.0, 0.0], abs=0.02)
+
+
+def test_offset_free_ignores_impulses(nmpc):
+    scen = Scenario("kick", impulses=((10, 0.5),))
+    ref = hover_reference((0.0, 0.0, 1.0), duration_s=2.0)
+    c = Nmpc(NmpcConfig(offset_free=True), P)
+    r = run_closed_loop(c, ref, scen)
+    plain = run_closed_loop(nmpc, ref, scen)
+    assert np.max(np.abs(c.bias_m_s2)) < 1e-6  # the kick was not mistaken for a force
+    assert r.x[:, Z] == pytest.approx(plain.x[:, Z], abs=1e-6)
+
+
+def floor_mission():
+    """Hover at 1 m, then a reference below the floor at 0.5 m: the floor constraint is active."""
+    return step_sequence("descend", (0.0, 0.0, 1.0, 0.0), [StepEvent(0.5, 2, 0.0),
+                                                          StepEvent(1.0, 0, 1.0)], 3.0, 1.0)
+
+
+def test_interval_tightened_floor_holds_where_the_plain_floor_is_crossed():
+    # Noisy scenario of §5; the reference dives below a floor at 0.5 m, so the floor is active.
+    floor, scen = 0.5, Scenario.from_name("noisy")
+    config = NmpcConfig(z_floor_m=floor)
+    plain = run_closed_loop(Nmpc(config, P), floor_mission(), scen, seed=1)
+    tightened = Nmpc(config, P)
+    lo, hi = tightened_state_bounds(config, P, StateConstraints(z_floor_m=floor),
+                                    scenario_error_bounds(scen.friction_per_s, scen.noise_variance))
+    assert np.all(lo[:, Z] > floor)
+    tightened.set_state_bounds(lo, hi)
+    safe = run_closed_loop(tightened, floor_mission(), scen, seed=1)
+    assert plain.fine_x[:, Z].min() < floor and plain.summary()["state_bound_violations"] > 0
+    assert safe.fine_x[:, Z].min() >= floor and safe.summary()["state_bound_violations"] == 0
+    assert plain.summary()["fallbacks"] == safe.summary()["fallbacks"] == 0
+    assert safe.fine_x[-1, Z] == pytest.approx(lo[0, Z], abs=2e-3)  # it rests on the tightened floor

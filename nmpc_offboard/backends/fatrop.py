@@ -13,7 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from nmpc_offboard.backends.layout import StagewiseLayout, build_layout
+from nmpc_offboard.backends.layout import StagewiseLayout, build_layout, stage_dynamics
 from nmpc_offboard.ocp import OcpDescription
 from nmpc_offboard.ocp_backends import BackendSolution
 
@@ -31,17 +31,15 @@ def _stagewise_nlp(layout: StagewiseLayout) -> tuple[dict, ca.Function]:
     c0 = ca.substitute(d.cost, d.z, ca.DM.zeros(d.n_z))
     b_v = layout.gradient_v(ca.SX(d.n_z, d.n_z), b_z, ca.SX.zeros(d.n_z))
     cost = 0.5 * ca.mtimes([v.T, hess_v, v]) + ca.dot(b_v, v) + c0
-    omega_r = p[d.p_slices["u_prev"].start + 4]
-    mixer = ca.DM(d.params.mixer)
+    phi = stage_dynamics(d)
     x_of = [v[int(layout.v_x[i, 0]):int(layout.v_x[i, -1]) + 1] for i in range(h + 1)]
     p_of = [v[int(layout.v_p[i, 0]):int(layout.v_p[i, -1]) + 1] for i in range(h + 1)]
     s_of = [v[int(layout.v_s[i, 0]):int(layout.v_s[i, -1]) + 1] for i in range(h)]
     g = [x_of[0] - p[d.p_slices["x0"]], p_of[0]]  # stage-0 path constraints: (16e), P_0 = 0
     for i in range(h):
-        u_tilde = ca.vertcat(ca.mtimes(mixer, ws * s_of[i]), omega_r)  # (3)
         # fatrop's structure detection wants the gaps exactly as x_{k+1} - F(x_k, u_k).
         g.append(ca.vertcat(x_of[i + 1], p_of[i + 1])
-                 - ca.vertcat(d.discrete_model(x_of[i], u_tilde), s_of[i]))  # (16b)
+                 - ca.vertcat(phi(x_of[i], ws * s_of[i], p), s_of[i]))  # (16b)
     nlp = {"x": v, "p": p, "f": cost, "g": ca.vertcat(*g)}
     return nlp, ca.Function("cost_z", [d.z, d.p], [d.cost])
 

@@ -184,3 +184,40 @@ def build_layout(description: OcpDescription) -> StagewiseLayout:
     scale[v_p] = w_scale
     scale[v_s] = w_scale
     return StagewiseLayout(description, n_v, v_x, v_p, v_s, scale, w_scale)
+
+
+def stage_dynamics(description: OcpDescription) -> ca.Function:
+    """``(x[12], w[4], p) -> x_next``: the prediction step exactly as the description's g
+    states it (g_{i+1} = X_{i+1} − Φ(X_i, W_i, p)), whatever Φ holds (model, held Ω_r, the
+    offset-free bias...), so no backend re-derives the model.
+
+    Φ is read from stage 0 (g_1 with X_1 = 0) after checking that g_1 is X_1 minus a function
+    of (X_0, W_0, p), and that the last stage states the same Φ (time invariance).
+    """
+    d = description
+    x, w = ca.SX.sym("x", NX), ca.SX.sym("w", NW)
+    phi = {}
+    for i in (0, d.horizon - 1):
+        gi = d.g[[int(k) for k in d.g_index[i + 1]]]
+        xi_next = d.z[[int(k) for k in d.x_index[i + 1]]]
+        jac = ca.jacobian(gi, xi_next)
+        if not (jac.is_constant() and np.allclose(np.asarray(ca.DM(jac)), np.eye(NX))):
+            raise ValueError(f"dynamics row {i + 1} of the description is not X_{i + 1} − Φ(...)")
+        others = ca.vertcat(*[d.z[int(k)] for k in range(d.n_z)
+                              if k not in set(d.x_index[i].tolist() + d.w_index[i].tolist()
+                                              + d.x_index[i + 1].tolist())])
+        if ca.depends_on(gi, others):
+            raise ValueError(f"dynamics row {i + 1} depends on more than stage {i}")
+        expr = -ca.substitute(gi, xi_next, ca.DM.zeros(NX))
+        expr = ca.substitute(expr, ca.vertcat(d.z[[int(k) for k in d.x_index[i]]],
+                                              d.z[[int(k) for k in d.w_index[i]]]),
+                             ca.vertcat(x, w))
+        phi[i] = ca.Function(f"phi{i}", [x, w, d.p], [expr])
+    rng = np.random.default_rng(0)
+    point = (rng.normal(size=NX) * 0.3, rng.uniform(0.0, 1.0, NW) * 1e5,
+             rng.normal(size=int(d.p.numel())))
+    if not np.allclose(np.asarray(phi[0](*point)), np.asarray(phi[d.horizon - 1](*point)),
+                       rtol=1e-9, atol=1e-9):
+        raise ValueError("the description's dynamics differ between stages")
+    return ca.Function("stage_dynamics", [x, w, d.p], [phi[0](x, w, d.p)], ["x", "w", "p"],
+                       ["x_next"])

@@ -26,7 +26,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from nmpc_offboard.backends.layout import StagewiseLayout
+from nmpc_offboard.backends.layout import StagewiseLayout, stage_dynamics
 from nmpc_offboard.model import NX
 from nmpc_offboard.ocp import NW, OcpDescription
 
@@ -37,13 +37,11 @@ ERROR_ON_FAIL = True
 
 
 def _stage_function(description: OcpDescription) -> ca.Function:
-    """(x[12], w[4], Ω_r) -> (F, ∂F/∂x, ∂F/∂w) of the nominal prediction (10a) with U = M·w."""
-    x = ca.SX.sym("x", NX)
-    w = ca.SX.sym("w", NW)
-    omega_r = ca.SX.sym("omega_r")
-    u_tilde = ca.vertcat(ca.mtimes(ca.DM(description.params.mixer), w), omega_r)  # (3)
-    x_next = description.discrete_model(x, u_tilde)
-    return ca.Function("stage", [x, w, omega_r],
+    """(x[12], w[4], p) -> (Φ, ∂Φ/∂x, ∂Φ/∂w) of the description's prediction step (10a)."""
+    phi = stage_dynamics(description)
+    x, w, p = ca.SX.sym("x", NX), ca.SX.sym("w", NW), ca.SX.sym("p", int(description.p.numel()))
+    x_next = phi(x, w, p)
+    return ca.Function("stage", [x, w, p],
                        [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, w)])
 
 
@@ -66,14 +64,11 @@ def _trajectory(description: OcpDescription, z) -> tuple[ca.MX, ca.MX]:
     return ca.horzcat(head[:NX, :], z[h * stage:]), head[NX:, :]
 
 
-def _objective_and_residual(description: OcpDescription, stage_fn: ca.Function, z, p):
-    """Cost and max |dynamics gap| at z (what :class:`BackendSolution` reports)."""
-    cost_fn = ca.Function("cost", [description.z, description.p], [description.cost])
-    xs, ws = _trajectory(description, z)
-    omega_r = p[description.p_slices["u_prev"].start + 4]
-    x_next = stage_fn.map(description.horizon)(xs[:, :-1], ws, omega_r)[0]
-    gap = ca.vertcat(xs[:, 0] - p[description.p_slices["x0"]], ca.vec(x_next - xs[:, 1:]))
-    return cost_fn(z, p), ca.mmax(ca.fabs(gap))
+def _objective_and_residual(description: OcpDescription, z, p):
+    """Cost and max |g| (initial state and dynamics) at z, what :class:`BackendSolution` reports."""
+    d = description
+    fn = ca.Function("cost_and_residual", [d.z, d.p], [d.cost, ca.mmax(ca.fabs(d.g))])
+    return fn(z, p)
 
 
 def _clip_inf(v):
@@ -101,11 +96,10 @@ def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
     stage_fn = _stage_function(d)
     z_bar, p, lbz, ubz, lam_x0, lam_g0, damping = _common_symbols(d)
     hess_v, hess_z, b_z = layout.cost_terms()(p)
-    omega_r = p[d.p_slices["u_prev"].start + 4]
     x0 = p[d.p_slices["x0"]]
 
     xs, wbar = _trajectory(d, z_bar)
-    x_next, jac_x, jac_w = stage_fn.map(h)(xs[:, :-1], wbar, omega_r)
+    x_next, jac_x, jac_w = stage_fn.map(h)(xs[:, :-1], wbar, p)
     rows = []
     for i in range(h):
         a_i = jac_x[:, i * NX:(i + 1) * NX]
@@ -150,7 +144,7 @@ def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
     z_next = layout.to_z(v_bar + sol["x"])
     lam_x = layout.to_z(sol["lam_x"] / ca.DM(layout.scale**2))
     lam_g = _lam_g_from_hpipm(layout, sol["lam_a"], sol["lam_x"])
-    cost, residual = _objective_and_residual(d, stage_fn, z_next, p)
+    cost, residual = _objective_and_residual(d, z_next, p)
     return ca.Function("rti_hpipm", [z_bar, p, lbz, ubz, lam_x0, lam_g0, damping],
                        [z_next, lam_x, lam_g, cost, residual], STEP_INPUTS, STEP_OUTPUTS,
                        {"record_time": True})
@@ -197,12 +191,11 @@ def _condensing_function(d: OcpDescription, ws: float) -> ca.Function:
     z, p = d.z, d.p
     lbz, ubz = ca.SX.sym("lbz", d.n_z), ca.SX.sym("ubz", d.n_z)
     s = ca.SX.sym("s", NW * h)
-    omega_r = p[d.p_slices["u_prev"].start + 4]
+    phi = stage_dynamics(d)
     x = p[d.p_slices["x0"]]
-    mixer = ca.DM(d.params.mixer)
     xs = [x]
     for i in range(h):
-        x = d.discrete_model(x, ca.vertcat(ca.mtimes(mixer, ws * s[i * NW:(i + 1) * NW]), omega_r))
+        x = phi(x, ws * s[i * NW:(i + 1) * NW], p)
         xs.append(x)
     z_roll = _interleave(xs, [ws * s[i * NW:(i + 1) * NW] for i in range(h)])
     hess_z, grad_z = ca.hessian(d.cost, z)
@@ -246,9 +239,5 @@ def _condensed_result_function(d: OcpDescription, ws: float, gamma_sp: ca.Sparsi
     wl = [w_new[i * NW:(i + 1) * NW] for i in range(h)]
     z_next = _interleave(xs, wl)
     cost = ca.substitute(d.cost, d.z, z_next)
-    mixer = ca.DM(d.params.mixer)
-    omega_r = p[d.p_slices["u_prev"].start + 4]
-    gaps = [d.discrete_model(xs[i], ca.vertcat(ca.mtimes(mixer, wl[i]), omega_r)) - xs[i + 1]
-            for i in range(h)]
-    return ca.Function("finish", [p, x_roll, gamma, s_bar, ds],
-                       [z_next, cost, ca.mmax(ca.fabs(ca.vertcat(*gaps)))])
+    residual = ca.mmax(ca.fabs(ca.substitute(d.g, d.z, z_next)))
+    return ca.Function("finish", [p, x_roll, gamma, s_bar, ds], [z_next, cost, residual])
