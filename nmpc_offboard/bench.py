@@ -36,14 +36,15 @@ MISSIONS: dict[str, Callable[[], Reference]] = {
     "default": paper_mission,
     "aggressive": fast_figure_eight_reference,
 }
-DEFAULT_BACKENDS: tuple[str, ...] = ("ipopt", "rti", "rti-c", "rti-dense-c", "fatrop")
+DEFAULT_BACKENDS: tuple[str, ...] = ("ipopt", "rti", "rti-c", "rti-hpipm-c", "rti-dense-c",
+                                     "fatrop")
 DEFAULT_HORIZONS: tuple[int, ...] = (10, 100)
 BASELINE_BACKEND = "opti-cold"
 REFERENCE_BACKEND = "ipopt-converged"  # IPOPT to a tight tolerance: the tracking yardstick
 REFERENCE_TOL = 1e-10
 RMSE_BOUND = 0.01  # |RMSE / RMSE_converged − 1| allowed
 # Dense condensing grows with H_p² in code size (and compile time): only short horizons.
-MAX_DENSE_HORIZON = 30
+MAX_DENSE_HORIZON = 20
 
 Progress = Callable[[str], None]
 

@@ -61,10 +61,11 @@ NREF = 4  # reference columns [x, y, z, ψ]
 NU_PREV = 5  # previous applied ũ = [U1..U4, Ω_r]
 NWEIGHTS = 5  # λ_x, λ_y, λ_z, λ_ψ, λ_Δu
 NBIAS = 3  # translational acceleration bias [a_x, a_y, a_z] (m/s²) of the offset-free option
-# ipopt: reference; rti*: real-time iteration (nmpc_offboard.backends); opti-cold: the
-# paper-style baseline of the benchmark (Opti + IPOPT, cold start).
-BACKENDS: tuple[str, ...] = ("ipopt", "rti", "rti-c", "rti-dense", "rti-dense-c", "fatrop",
-                             "opti-cold")
+# ipopt: reference; rti*: real-time iteration (nmpc_offboard.backends; "-c": generated C,
+# cached, interpreted fallback without a compiler; rti-c picks the QP form by horizon);
+# fatrop; opti-cold: the paper-style baseline of the benchmark (Opti + IPOPT, cold start).
+BACKENDS: tuple[str, ...] = ("ipopt", "rti", "rti-c", "rti-hpipm-c", "rti-dense", "rti-dense-c",
+                             "fatrop", "opti-cold")
 DU_SCALINGS: tuple[str, ...] = ("range", "none")
 ANGLE_BOUND_RAD = math.pi / 2  # (1a)-(1b)
 

@@ -151,7 +151,8 @@ def _opti_cold(description: OcpDescription) -> Backend:
 BACKEND_FACTORIES: dict[str, Callable[[OcpDescription], Backend]] = {
     "ipopt": IpoptBackend,
     "rti": _rti("hpipm", compiled=False),  # HPIPM, interpreted CasADi
-    "rti-c": _rti("hpipm", compiled=True),  # HPIPM, generated C (cached)
+    "rti-c": _rti("auto", compiled=True),  # generated C: condensed for short H_p, else HPIPM
+    "rti-hpipm-c": _rti("hpipm", compiled=True),  # HPIPM, generated C (cached)
     "rti-dense": _rti("condensed", compiled=False),  # condensed + daqp, interpreted
     "rti-dense-c": _rti("condensed", compiled=True),  # condensed + daqp, generated C
     "fatrop": _fatrop,

@@ -167,8 +167,11 @@ def condensed_step(description: OcpDescription, daqp_options: dict | None = None
     ws = float(np.max(np.square(d.params.omega_max)))
     condense = _condensing_function(d, ws)
     z_bar, p, lbz, ubz, lam_x0, lam_g0, damping = _common_symbols(d)
-    hess_s, grad_s, gamma, x_roll, s_bar, w_lo, w_hi, x_lo, x_hi = condense(z_bar, p, lbz, ubz)
-    hess_s = hess_s + damping * ca.MX.eye(hess_s.size1())
+    t_k, hess_kk, grad_s, gamma, x_roll, s_bar, w_lo, w_hi, x_lo, x_hi = condense(z_bar, p, lbz,
+                                                                                   ubz)
+    # The dense product Tᵀ H T as a loop (casadi_mtimes) rather than unrolled: the generated C
+    # stays a few hundred KiB instead of megabytes, for ~20 µs more per step.
+    hess_s = ca.mtimes([t_k.T, hess_kk, t_k]) + damping * ca.MX.eye(t_k.size2())
     qp = ca.conic("gn_qp_daqp", "daqp", {"h": hess_s.sparsity(), "a": gamma.sparsity()},
                   {"error_on_fail": ERROR_ON_FAIL, "daqp": dict(daqp_options or {})})
     sol = qp(h=hess_s, g=grad_s, a=gamma, lba=x_lo - x_roll, uba=x_hi - x_roll,
@@ -181,11 +184,11 @@ def condensed_step(description: OcpDescription, daqp_options: dict | None = None
 
 
 def _condensing_function(d: OcpDescription, ws: float) -> ca.Function:
-    """SX: (z̄, p, lbz, ubz) -> the dense QP in ΔS at the rollout of z̄'s inputs from x̂.
+    """SX: (z̄, p, lbz, ubz) -> the dense QP data in ΔS at the rollout of z̄'s inputs from x̂.
 
     The Hessian is Tᵀ H_z T restricted to the z entries the cost touches (tracked states and
-    rotor variables), T = ∂z/∂S through the rollout: the same flops as a hand-written
-    condensing, unrolled by CasADi into straight-line C.
+    rotor variables), T = ∂z/∂S through the rollout; T and Γ come from CasADi's AD as
+    straight-line code, the product is left to the caller.
     """
     h = d.horizon
     z, p = d.z, d.p
@@ -201,7 +204,7 @@ def _condensing_function(d: OcpDescription, ws: float) -> ca.Function:
     hess_z, grad_z = ca.hessian(d.cost, z)
     touched = sorted(set(hess_z.sparsity().row()))
     t_k = ca.jacobian(z_roll[touched], s)
-    hess_s = ca.mtimes([t_k.T, hess_z[touched, touched], t_k])
+    hess_kk = hess_z[touched, touched]
     grad_s = ca.mtimes(ca.jacobian(z_roll, s).T, ca.substitute(grad_z, z, z_roll))
     states = ca.vertcat(*xs[1:])
     gamma = ca.jacobian(states, s)
@@ -210,10 +213,10 @@ def _condensing_function(d: OcpDescription, ws: float) -> ca.Function:
     zbar = ca.SX.sym("z_bar", d.n_z)
     s_bar = zbar[w_rows] / ws
     subst = [s], [s_bar]
-    hess_s, grad_s, gamma, states = ca.substitute([hess_s, grad_s, gamma, states], *subst)
+    t_k, grad_s, gamma, states = ca.substitute([t_k, grad_s, gamma, states], *subst)
     return ca.Function(
         "condense", [zbar, p, lbz, ubz],
-        [hess_s, grad_s, gamma, states, s_bar, lbz[w_rows] / ws, ubz[w_rows] / ws,
+        [t_k, hess_kk, grad_s, gamma, states, s_bar, lbz[w_rows] / ws, ubz[w_rows] / ws,
          ca.fmax(lbz[x_rows], -INF), ca.fmin(ubz[x_rows], INF)])
 
 

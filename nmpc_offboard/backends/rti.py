@@ -38,7 +38,10 @@ from nmpc_offboard.ocp_backends import BackendSolution
 
 LOG = logging.getLogger("nmpc_offboard.backends")
 
-QP_FORMS: tuple[str, ...] = ("hpipm", "condensed")
+QP_FORMS: tuple[str, ...] = ("hpipm", "condensed", "auto")
+# "auto": condensed (fastest) up to this horizon, HPIPM (linear in H_p) beyond. The condensed
+# C grows with H_p² (4.5 MB of C, 1-3 min of gcc at H_p = 10 on a busy 2-core machine).
+AUTO_CONDENSED_MAX_HORIZON = 12
 _LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
 
 
@@ -48,7 +51,8 @@ class RtiOptions:
 
     Attributes
     ----------
-    qp : "hpipm" (multiple shooting, linear in H_p) or "condensed" (daqp, short horizons).
+    qp : "hpipm" (multiple shooting, linear in H_p), "condensed" (daqp, short horizons) or
+        "auto" (condensed up to H_p = AUTO_CONDENSED_MAX_HORIZON, HPIPM beyond).
     compiled : evaluate the fused step as generated C (cached); falls back when no compiler.
     max_sqp_iter : cap of the full SQP at start-up and after a reference jump.
     sqp_tol : the full SQP stops when the largest change of a state (SI units) or of a scaled
@@ -78,9 +82,16 @@ class RtiOptions:
             raise ValueError(f"max_sqp_iter must be >= 1, got {self.max_sqp_iter}")
 
 
+def qp_form(description: OcpDescription, options: RtiOptions) -> str:
+    """The QP form actually used ("auto" resolved by the horizon)."""
+    if options.qp != "auto":
+        return options.qp
+    return "condensed" if description.horizon <= AUTO_CONDENSED_MAX_HORIZON else "hpipm"
+
+
 def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.Function:
     """The interpreted fused GN-QP step of :mod:`.qp` for this description."""
-    if options.qp == "hpipm":
+    if qp_form(description, options) == "hpipm":
         return hpipm_step(build_layout(description))
     return condensed_step(description)
 
@@ -98,7 +109,7 @@ class RtiBackend:
         self.build_info: codegen.BuildInfo | None = None
         if self.options.compiled:
             compiled, self.build_info = codegen.compile_cached(
-                self._step, _LIBS[self.options.qp], log=log or LOG.info,
+                self._step, _LIBS[qp_form(description, self.options)], log=log or LOG.info,
                 cflags=self.options.cflags)
             if compiled is not None:
                 self._step = compiled
