@@ -148,7 +148,7 @@ def compile_cached(
             say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
             return None, BuildInfo(None, False, 0.0, why)
         say(f"compiling {fn.name()} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
-            f"into {target} (once per model and configuration, may take up to a minute)")
+            f"into {target} (once per model and configuration; this can take minutes)")
         partial = Path(tmp) / target.name
         cmd = [compiler, *cflags, f"-I{include}", str(src), "-o", str(partial), *link]
         start = clock()
