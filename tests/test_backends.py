@@ -14,7 +14,7 @@ import pytest
 from nmpc_offboard.backends import codegen
 from nmpc_offboard.backends.fatrop import FatropBackend
 from nmpc_offboard.backends.layout import build_layout
-from nmpc_offboard.backends.rti import RtiBackend, RtiOptions
+from nmpc_offboard.backends.rti import RtiBackend, RtiOptions, _cache_key_parts
 from nmpc_offboard.model import DZ, PHI, THETA, Z, hover_state, hover_virtual_input
 from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.ocp import build_problem, default_state_bounds, rotor_square_bounds
@@ -225,6 +225,8 @@ def test_a_changed_model_or_configuration_gets_its_own_library(tmp_path):
         assert "nmpc_fix" in source.read_text()  # the HPIPM argument patch was applied
         keys[name] = codegen.library_key(source.read_text(), "gcc", FAST_CFLAGS, ())
     assert len(set(keys.values())) == 3
+    parts = {name: _cache_key_parts(d, RtiOptions(qp="auto")) for name, d in descriptions.items()}
+    assert len({tuple(v) for v in parts.values()}) == 3
     assert codegen.library_key("x", "gcc", FAST_CFLAGS, ()) != codegen.library_key(
         "x", "gcc", ("-O3",), ())
 

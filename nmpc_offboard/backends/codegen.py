@@ -4,10 +4,12 @@ CasADi's virtual machine evaluates a fused NMPC step (linearisation + QP) in abo
 the same function as generated C compiled with ``-O3`` runs several times faster
 (DESIGN.md §8). Compiling takes 5-50 s, so the shared library is cached under the user cache
 directory, keyed by a hash of the generated source (which encodes the model, the parameters and
-the configuration) plus the compiler and flags: the second build of the same controller loads
-the library in milliseconds. When no compiler works (none installed, ``CC`` pointing nowhere, a
-compile error) :func:`compile_cached` returns ``None`` and says why, and the caller keeps the
-interpreted function — slower, same numbers.
+the configuration) plus the compiler and flags — or, when the caller gives ``key_parts`` (the
+configuration, the parameters and a digest of the source files that build the function), by
+those, which spares generating megabytes of C at every start: the second build of the same
+controller loads the library in milliseconds. When no compiler works (none installed, ``CC``
+pointing nowhere, a compile error) :func:`compile_cached` returns ``None`` and says why, and
+the caller keeps the interpreted function — slower, same numbers.
 
 This module is build infrastructure, not numerics: it runs subprocesses, touches the file system
 and measures how long a compilation takes (through the injected ``clock``).
@@ -110,6 +112,14 @@ def library_key(source: str, compiler: str, cflags: Sequence[str], libs: Sequenc
     return digest.hexdigest()[:24]
 
 
+def source_digest(paths: Sequence[Path]) -> str:
+    """Hash of source files (the code that builds a function is part of its identity)."""
+    digest = hashlib.sha256()
+    for path in sorted(paths):
+        digest.update(Path(path).read_bytes())
+    return digest.hexdigest()
+
+
 def compile_cached(
     fn: ca.Function,
     libs: Sequence[str] = (),
@@ -117,6 +127,7 @@ def compile_cached(
     env: Mapping[str, str] | None = None,
     cflags: Sequence[str] = DEFAULT_CFLAGS,
     clock: Callable[[], float] = time.perf_counter,
+    key_parts: Sequence[str] | None = None,
 ) -> tuple[ca.Function | None, BuildInfo]:
     """Load ``fn`` as compiled C, compiling it on a cache miss; ``(None, info)`` on any failure.
 
@@ -134,13 +145,20 @@ def compile_cached(
     include, libdir = casadi_dirs()
     link = [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *(f"-l{lib}" for lib in libs), "-lm"]
     with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
-        src = generate_source(fn, Path(tmp))
-        key = library_key(src.read_text(), compiler, cflags, link)
+        src = None
+        if key_parts is None:
+            src = generate_source(fn, Path(tmp))
+            identity = src.read_text()
+        else:
+            identity = "\0".join([fn.name(), *key_parts])
+        key = library_key(identity, compiler, cflags, link)
         target = cache_dir(env) / f"{fn.name()}-{key}.so"
         if target.is_file():
             loaded = _load(fn.name(), target, say)
             if loaded is not None:
                 return loaded, BuildInfo(target, False, 0.0, "cache hit")
+        if src is None:
+            src = generate_source(fn, Path(tmp))
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -96,6 +97,19 @@ def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.
     return condensed_step(description)
 
 
+def _cache_key_parts(description: OcpDescription, options: RtiOptions) -> list[str]:
+    """What the generated step depends on: configuration, parameters, QP form, and the source
+    of every module that builds it (so an edited model or transcription never loads a stale
+    library)."""
+    import nmpc_offboard
+
+    root = Path(nmpc_offboard.__file__).resolve().parent
+    sources = [root / name for name in ("model.py", "ocp.py", "params.py")]
+    sources += sorted((root / "backends").glob("*.py"))
+    return [repr(description.config), repr(description.params), qp_form(description, options),
+            codegen.source_digest(sources)]
+
+
 class RtiBackend:
     """A :class:`~nmpc_offboard.ocp_backends.Backend` running the real-time iteration."""
 
@@ -110,7 +124,7 @@ class RtiBackend:
         if self.options.compiled:
             compiled, self.build_info = codegen.compile_cached(
                 self._step, _LIBS[qp_form(description, self.options)], log=log or LOG.info,
-                cflags=self.options.cflags)
+                cflags=self.options.cflags, key_parts=_cache_key_parts(description, self.options))
             if compiled is not None:
                 self._step = compiled
         self._ref_slice = description.p_slices["reference"]
