@@ -52,13 +52,14 @@ class FatropBackend:
         self.layout = build_layout(description)
         nlp, self._cost = _stagewise_nlp(self.layout)
         cfg = description.config
+        self._iter_cap = min(int(max_iter), cfg.max_iter)
         opts = {
             "structure_detection": "auto",
             "equality": [True] * int(nlp["g"].numel()),
             "print_time": False,
             "record_time": True,
             "error_on_fail": False,
-            "fatrop": {"print_level": 0, "max_iter": min(int(max_iter), cfg.max_iter),
+            "fatrop": {"print_level": 0, "max_iter": self._iter_cap,
                        "tol": cfg.tol, "mu_init": 1e-2},
         }
         self._solver = ca.nlpsol("nmpc_fatrop", "fatrop", nlp, opts)
@@ -85,12 +86,9 @@ class FatropBackend:
         iterations = int(stats.get("iter_count", 0))
         return BackendSolution(
             z=z, lam_x=np.zeros(self.description.n_z), lam_g=np.zeros(self.description.n_g),
-            success=success, hit_limit=not success and iterations >= self._max_iter(),
+            success=success, hit_limit=not success and iterations >= self._iter_cap,
             status=status, iterations=iterations,
             cost=float(self._cost(z, p)),
             max_residual=float(np.max(np.abs(g))) if g.size else 0.0,
             wall_ms=1e3 * float(stats.get("t_wall_total", 0.0)))
-
-    def _max_iter(self) -> int:
-        return min(DEFAULT_MAX_ITER, self.description.config.max_iter)
 
