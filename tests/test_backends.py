@@ -312,3 +312,10 @@ def test_backends_use_the_description_dynamics_including_the_bias_term():
         assert got.success and got.max_residual < 1e-6
         np.testing.assert_allclose(_first_input(got.z, d) / W_SCALE,
                                    _first_input(want.z, d) / W_SCALE, atol=1e-3)
+
+
+def test_fatrop_iteration_cap_is_a_status_not_an_error(problem):
+    d, p, lbz, ubz, z0 = problem
+    sol = FatropBackend(d, max_iter=2).solve(p, lbz, ubz, z0, None, None)
+    assert not sol.success and sol.hit_limit, sol.status
+    assert sol.iterations <= 3 and np.all(np.isfinite(sol.z))
