@@ -64,11 +64,15 @@ def _trajectory(description: OcpDescription, z) -> tuple[ca.MX, ca.MX]:
     return ca.horzcat(head[:NX, :], z[h * stage:]), head[NX:, :]
 
 
-def _objective_and_residual(description: OcpDescription, z, p):
-    """Cost and max |g| (initial state and dynamics) at z, what :class:`BackendSolution` reports."""
+def _objective_and_residual(description: OcpDescription, stage_fn: ca.Function, z, p):
+    """Cost and max |dynamics gap| at z, what :class:`BackendSolution` reports; the gaps come
+    from the mapped stage function, so the generated C stays linear and small in H_p."""
     d = description
-    fn = ca.Function("cost_and_residual", [d.z, d.p], [d.cost, ca.mmax(ca.fabs(d.g))])
-    return fn(z, p)
+    cost = ca.Function("cost", [d.z, d.p], [d.cost])(z, p)
+    xs, ws = _trajectory(d, z)
+    x_next = stage_fn.map(d.horizon)(xs[:, :-1], ws, p)[0]
+    gap = ca.vertcat(xs[:, 0] - p[d.p_slices["x0"]], ca.vec(x_next - xs[:, 1:]))
+    return cost, ca.mmax(ca.fabs(gap))
 
 
 def _clip_inf(v):
@@ -144,7 +148,7 @@ def hpipm_step(layout: StagewiseLayout, hpipm_options: dict | None = None,
     z_next = layout.to_z(v_bar + sol["x"])
     lam_x = layout.to_z(sol["lam_x"] / ca.DM(layout.scale**2))
     lam_g = _lam_g_from_hpipm(layout, sol["lam_a"], sol["lam_x"])
-    cost, residual = _objective_and_residual(d, z_next, p)
+    cost, residual = _objective_and_residual(d, stage_fn, z_next, p)
     return ca.Function("rti_hpipm", [z_bar, p, lbz, ubz, lam_x0, lam_g0, damping],
                        [z_next, lam_x, lam_g, cost, residual], STEP_INPUTS, STEP_OUTPUTS,
                        {"record_time": True})
