@@ -18,7 +18,6 @@ so the figure follows whichever backend is the default.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import subprocess
 import sys
@@ -27,6 +26,7 @@ import time
 from pathlib import Path
 
 POLL_S = 0.05
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the child runs this checkout's package
 
 
 def peak_rss_mb(pid: int) -> float | None:
@@ -47,7 +47,8 @@ def run_demo(duration_s: float | None) -> dict:
         if duration_s is not None:
             cmd += ["--duration", repr(duration_s)]
         start = time.perf_counter()
-        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 cwd=REPO_ROOT)
         peak = 0.0
         while child.poll() is None:
             rss = peak_rss_mb(child.pid)
@@ -68,7 +69,7 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=None, help="mission seconds")
     parser.add_argument("--repeat", type=int, default=1, help="runs (best factor kept)")
     args = parser.parse_args()
-    if importlib.util.find_spec("nmpc_offboard.cli.demo") is None:
+    if not (REPO_ROOT / "nmpc_offboard" / "cli" / "demo.py").is_file():
         print("loop: pending — the demo subcommand (branch bridge) is not in this checkout",
               file=sys.stderr)
         return 2
