@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -32,7 +33,10 @@ import casadi as ca
 Log = Callable[[str], None]
 
 CACHE_ENV = "NMPC_OFFBOARD_CACHE"
-DEFAULT_CFLAGS: tuple[str, ...] = ("-O3", "-march=native", "-fPIC", "-shared")
+# -O1, not -O3: the condensed step is megabytes of straight-line C, and measured at H_p = 10 on
+# a busy 2-core machine -O1 compiled in 9 s against 113 s for -O3 and ran 9 % slower
+# (0.175 vs 0.161 ms); the HPIPM step's time is spent in the HPIPM library, not in this code.
+DEFAULT_CFLAGS: tuple[str, ...] = ("-O1", "-march=native", "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
 # Wall clock handed to backends that report their own solve time (numeric modules take time as
 # an argument and never import ``time`` themselves).
@@ -104,9 +108,10 @@ def generate_source(fn: ca.Function, directory: Path) -> Path:
 
 def library_key(source: str, compiler: str, cflags: Sequence[str], libs: Sequence[str]) -> str:
     """Hash of everything the library depends on: source (model + configuration), compiler,
-    flags, linked libraries and the CasADi version whose runtime headers the source includes."""
+    flags, linked libraries, the CasADi version whose runtime headers the source includes, and
+    the CPU (``-march=native`` code must not be loaded on another machine sharing the cache)."""
     digest = hashlib.sha256()
-    for part in (source, compiler, " ".join(cflags), " ".join(libs), ca.__version__):
+    for part in (source, compiler, " ".join(cflags), " ".join(libs), ca.__version__, _cpu_model()):
         digest.update(part.encode())
         digest.update(b"\0")
     return digest.hexdigest()[:24]
@@ -194,6 +199,20 @@ def compile_cached(
     if loaded is None:
         return None, BuildInfo(None, True, elapsed, "compiled library failed to load")
     return loaded, BuildInfo(target, True, elapsed, "compiled")
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            flags = model = ""
+            for line in fh:
+                if line.startswith("model name") and not model:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("flags") and not flags:
+                    flags = line.split(":", 1)[1].strip()
+            return f"{platform.machine()} {model} {flags}"
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
 
 
 def _load(name: str, path: Path, say: Log) -> ca.Function | None:
