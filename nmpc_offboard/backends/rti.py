@@ -23,6 +23,7 @@ SQP that stopped at its cap reports ``hit_limit`` with status ``"sqp_capped"``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -106,7 +107,9 @@ def _cache_key_parts(description: OcpDescription, options: RtiOptions) -> list[s
     root = Path(nmpc_offboard.__file__).resolve().parent
     sources = [root / name for name in ("model.py", "ocp.py", "params.py")]
     sources += sorted((root / "backends").glob("*.py"))
-    return [repr(description.config), repr(description.params), qp_form(description, options),
+    # The backend name does not change the function (rti-c and rti-hpipm-c share a library).
+    config = dataclasses.replace(description.config, backend="ipopt")
+    return [repr(config), repr(description.params), qp_form(description, options),
             codegen.source_digest(sources)]
 
 
