@@ -40,6 +40,12 @@ from nmpc_offboard.ocp_backends import BackendSolution
 
 LOG = logging.getLogger("nmpc_offboard.backends")
 
+
+def _log_build(message: str) -> None:
+    """Build messages are warnings: a first start that compiles for minutes must say so even
+    when the application configured no logging (Python then prints warnings to stderr)."""
+    LOG.warning("%s", message)
+
 QP_FORMS: tuple[str, ...] = ("hpipm", "condensed", "auto")
 # "auto": condensed (fastest) up to this horizon, HPIPM (linear in H_p) beyond. The condensed
 # C grows with H_p² (4.5 MB of C, 1-3 min of gcc at H_p = 10 on a busy 2-core machine).
@@ -126,7 +132,7 @@ class RtiBackend:
         self.build_info: codegen.BuildInfo | None = None
         if self.options.compiled:
             compiled, self.build_info = codegen.compile_cached(
-                self._step, _LIBS[qp_form(description, self.options)], log=log or LOG.info,
+                self._step, _LIBS[qp_form(description, self.options)], log=log or _log_build,
                 cflags=self.options.cflags, key_parts=_cache_key_parts(description, self.options))
             if compiled is not None:
                 self._step = compiled
