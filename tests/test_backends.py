@@ -319,3 +319,12 @@ def test_fatrop_iteration_cap_is_a_status_not_an_error(problem):
     sol = FatropBackend(d, max_iter=2).solve(p, lbz, ubz, z0, None, None)
     assert not sol.success and sol.hit_limit, sol.status
     assert sol.iterations <= 3 and np.all(np.isfinite(sol.z))
+
+
+def test_build_messages_reach_the_log_as_warnings(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    monkeypatch.setenv(codegen.CACHE_ENV, str(tmp_path / "cache"))
+    with caplog.at_level("WARNING", logger="nmpc_offboard.backends"):
+        Nmpc(NmpcConfig(horizon=COMPILE_HORIZON, backend="rti-c"))
+    (record,) = [r for r in caplog.records if r.name == "nmpc_offboard.backends"]
+    assert record.levelname == "WARNING" and "not found" in record.getMessage()
