@@ -160,6 +160,9 @@ def handle_set_mode(v: Vehicle, m: DecodedMessage) -> list[Any]:
         return []
     main, sub = px4_mode_parts(int(msg.custom_mode))
     result, extra = _set_mode(v, [float(msg.base_mode), float(main), float(sub), 0, 0, 0, 0])
+    v.counters["commands"] += 1  # counted like MAV_CMD_DO_SET_MODE, so a refusal is visible
+    if result is not Result.ACCEPTED:
+        v.counters["commands_refused"] += 1
     ack = mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_DO_SET_MODE, MAV_RESULTS[result], 0, 0,
                                                m.sysid, m.compid)
     return [ack, *extra]
