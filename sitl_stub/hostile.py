@@ -67,10 +67,14 @@ class HostileTraffic:
     role : ``"vehicle"`` (feeds a vehicle) or ``"controller"`` (feeds an offboard controller).
     vehicle_sysid, vehicle_compid : the vehicle's ids (targets, or the impersonated source).
     kinds : restrict to these kinds (default: all of the role).
+    clock_ms : the receiver's current time in ms, to stamp frames that are not about time
+        (default: 20 ms more per datagram). Impersonated telemetry stamped ahead of the
+        vehicle's clock would be a timestamp attack of its own, i.e. the ``time_*`` kinds.
     """
 
     def __init__(self, seed: int = 0, role: str = "vehicle", vehicle_sysid: int = 1,
-                 vehicle_compid: int = 1, kinds: tuple[str, ...] | None = None):
+                 vehicle_compid: int = 1, kinds: tuple[str, ...] | None = None,
+                 clock_ms: Callable[[], int] | None = None):
         if role not in ("vehicle", "controller"):
             raise ValueError(f"role must be 'vehicle' or 'controller', got {role!r}")
         allowed = KINDS_VEHICLE if role == "vehicle" else KINDS_CONTROLLER
@@ -82,6 +86,7 @@ class HostileTraffic:
         self.rng = np.random.default_rng(seed)
         self.sysid, self.compid = vehicle_sysid, vehicle_compid
         self._encoders: dict[tuple[int, int], Any] = {}
+        self._clock_ms = clock_ms
         self._t_ms = 0
 
     def __iter__(self) -> Iterator[Hostile]:
@@ -93,7 +98,7 @@ class HostileTraffic:
 
     def next(self) -> Hostile:
         kind = self.kinds[int(self.rng.integers(len(self.kinds)))]
-        self._t_ms += 20
+        self._t_ms = int(self._clock_ms()) if self._clock_ms is not None else self._t_ms + 20
         return getattr(self, "_" + kind)()
 
     # ---- frame building --------------------------------------------------------------------------
@@ -257,7 +262,7 @@ class HostileTraffic:
             msg = self._pick((
                 lambda: mavlink2.MAVLink_local_position_ned_message(t, h, h, h, h, h, h),
                 lambda: mavlink2.MAVLink_attitude_quaternion_message(t, 1, 0, 0, 0, h, h, h),
-                lambda: mavlink2.MAVLink_attitude_quaternion_message(t, h, h, h, h, 0, 0, 0),
+                lambda: mavlink2.MAVLink_local_position_ned_message(t, 0, 0, -1, h, 0, 0),
             ))
         return Hostile("huge", self._encode(msg), True)
 

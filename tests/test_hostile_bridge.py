@@ -1,0 +1,86 @@
+"""Hostile datagrams against the controller's receive path: the real offboard loop (codec, EKF,
+NMPC) flying the stub's vehicle in-process, with hostile traffic slipped between the vehicle's
+datagrams (see ``tests/bridge_harness.py``).
+
+What is proved: no exception escapes the loop; every datagram that yields no message moves a
+codec rejection counter; traffic from other system ids is counted and ignored; non-finite or
+implausible telemetry never makes the controller send a non-finite setpoint (the vehicle
+rejects none); the mission is still flown (ground truth at the end within 5 cm of the target).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from nmpc_offboard.model import X, Y, Z
+from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic
+from tests.bridge_harness import fly_in_process
+from tests.test_hostile import rejections
+
+TARGET = np.array([0.0, 0.0, 1.0])
+KINDS_NO_FUTURE = tuple(k for k in KINDS_CONTROLLER if k != "time_forwards")
+
+
+class AccountingWire:
+    """The loop's wire, checking per datagram: messages out, or a codec rejection counted."""
+
+    def __init__(self, wire: Any):
+        self.wire = wire
+        self.undecoded = 0
+
+    def decode(self, data: bytes) -> list:
+        before = rejections(self.wire.codec)
+        out = self.wire.decode(data)
+        if data and not out:
+            assert rejections(self.wire.codec) > before, data
+            self.undecoded += 1
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.wire, name)
+
+
+def hostile(seed: int, kinds: tuple[str, ...]):
+    return lambda v: iter(HostileTraffic(seed, "controller", kinds=kinds, clock_ms=lambda: v.t_us // 1000))
+
+
+def position(flight) -> np.ndarray:
+    return flight.link.vehicle.physics.x[[X, Y, Z]]
+
+
+def test_controller_flies_its_mission_through_interleaved_hostile_traffic():
+    wires: list[AccountingWire] = []
+    f = fly_in_process(4.0, hostile=hostile(1, KINDS_NO_FUTURE), rate=0.3,
+                       wire=lambda w: wires.append(AccountingWire(w)) or wires[-1])
+    s = f.summary
+    assert s["exit_reason"] == "completed", s["message"]
+    assert s["steps"] >= 35
+    assert np.linalg.norm(position(f) - TARGET) < 0.05
+    assert f.link.hostile_sent > 500 and set(f.link.kinds) == set(KINDS_NO_FUTURE)
+    assert wires[0].undecoded > 150
+    assert f.loop.record.ignored_messages > 50  # other system ids
+    assert f.loop.estimator.counters["rejected"] > 50  # non-finite / implausible telemetry
+    vs = f.link.vehicle.stats()
+    assert vs["setpoints_rejected"] == 0 and vs["setpoints_accepted"] >= 35  # never a bad setpoint
+
+
+@settings(max_examples=2, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**31), st.floats(0.05, 0.5))
+def test_controller_survives_any_seed_and_rate_of_hostile_traffic(seed, rate):
+    f = fly_in_process(1.5, hostile=hostile(seed, KINDS_NO_FUTURE), rate=rate, seed=seed)
+    assert f.summary["exit_reason"] == "completed", f.summary["message"]
+    assert f.link.vehicle.stats()["setpoints_rejected"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="BUG (offboard.py): one SYSTEM_TIME/telemetry frame with a "
+                   "far-future time_boot_ms from the vehicle's system id moves the loop's control "
+                   "clock (lockstep marker / clock offset) ~49 days ahead: the flight ends at once")
+def test_a_far_future_vehicle_timestamp_does_not_end_the_flight():
+    f = fly_in_process(3.0, hostile=hostile(4, ("time_forwards",)), rate=0.02)
+    assert f.summary["exit_reason"] == "completed", f.summary["message"]
+    assert np.linalg.norm(position(f) - TARGET) < 0.05
