@@ -230,6 +230,15 @@ class LinkProxy:
     def is_cut(self) -> bool:
         return self._clock_s() < self._cut.until_s
 
+    def inject(self, direction: int, data: bytes) -> bool:
+        """Send ``data`` at once as if it came over the link (no faults; fuzzing, spoofing).
+
+        ``UP`` reaches the controller from the proxy's controller-side address, i.e. from the
+        vehicle's address as the controller knows it; ``DOWN`` reaches the vehicle.
+        """
+        side = self._controller_side if direction == UP else self._vehicle_side
+        return side.send(bytes(data))
+
     def stats(self) -> dict[str, dict[str, int]]:
         with self._lock:
             return {DIRECTION_NAMES[d]: asdict(self._stats[d]) for d in (UP, DOWN)}
