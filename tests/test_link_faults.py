@@ -111,3 +111,31 @@ def test_a_controller_that_rides_out_the_cut_does_not_retake_control_by_itself()
                  if t > state["cut"] and m.name == "COMMAND_LONG" and m.msg.command == MAV_CMD_DO_SET_MODE
                  and int(m.msg.param2) == 6]
     assert set_modes == []  # no OFFBOARD request after the cut
+
+
+@pytest.mark.sitl
+def test_over_real_udp_a_lossy_link_then_a_cut_ends_in_the_failsafe_without_a_retake():
+    from tests.udp_flight import fly_over_proxy
+
+    state: dict[str, float] = {}
+
+    def on_sample(s, proxy, events) -> None:
+        if s.mode is Mode.OFFBOARD and s.armed and "offboard" not in state:
+            state["offboard"] = s.t_s
+        if "offboard" in state and "cut" not in state and s.t_s - state["offboard"] >= 3.0:
+            state["cut"] = s.t_s
+            proxy.cut(2.0)
+        if "cut" in state and s.failsafe and "failsafe" not in state:
+            state["failsafe"] = s.t_s
+
+    f = fly_over_proxy(LOSSY, 12.0, trajectory="hover", on_sample=on_sample)
+    s = f.summary
+    assert s["exit_reason"] == "link_lost", (s.get("message"), s.get("stderr"))
+    assert s["returncode"] == 1
+    up = f.proxy_stats["up"]
+    assert up["received"] > 300 and 0.02 < up["lost"] / up["received"] < 0.09
+    assert up["cut"] > 20 and f.proxy_stats["down"]["cut"] > 5
+    assert "cut" in state and "failsafe" in state
+    assert 0.8 <= state["failsafe"] - state["cut"] <= 1.4  # 1 s after the last setpoint (+ load)
+    assert Mode.OFFBOARD not in {x.mode for x in f.samples if x.t_s >= state["failsafe"]}
+    assert not any(x.failsafe for x in f.samples if x.t_s < state["cut"])  # loss alone: no failsafe

@@ -1,0 +1,243 @@
+"""Fuzz both MAVLink endpoints over real loopback UDP with ≥ 100 000 hostile datagrams each.
+
+1. **stub**: ``python -m sitl_stub`` (real time) hovering in OFFBOARD on a genuine 50 Hz setpoint
+   stream from this script, while hostile datagrams (``sitl_stub.hostile``, role vehicle) are
+   sent to its port from another socket. Checked at the end: still OFFBOARD and armed, altitude
+   held, no hostile setpoint or command accepted (from the stub's own counters).
+2. **controller**: ``python -m nmpc_offboard fly --arm`` flying a hover mission against a stub
+   process through :class:`sitl_stub.linkproxy.LinkProxy`; hostile datagrams (role controller,
+   partly impersonating the vehicle's system id) are injected into the proxy, so they reach the
+   controller from the vehicle's address. Checked: the run completes, every setpoint it sent was
+   finite (the stub rejected none), the codec counters.
+
+Usage: ``python bench/fuzz.py [--count N] [--rate HZ] [--only stub|controller]
+[--with-time-forwards]``. Prints one JSON object per endpoint and a summary line each.
+``time_forwards`` is left out of the controller run by default: one far-future vehicle
+timestamp ends the controller's flight at once (a known bug, see tests/test_hostile_bridge.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from nmpc_offboard.codec import PX4_MAIN_OFFBOARD, MavlinkCodec, mavlink2, px4_custom_mode  # noqa: E402
+from nmpc_offboard.params import VehicleParams  # noqa: E402
+from nmpc_offboard.setpoints import RatesThrust, SetpointScales  # noqa: E402
+from nmpc_offboard.transport import UdpLink  # noqa: E402
+from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic  # noqa: E402
+from sitl_stub.linkproxy import UP, LinkFaults, LinkProxy  # noqa: E402
+
+P = VehicleParams()
+SCALES = SetpointScales.from_params(P)
+PERIOD_S = 0.02
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["MAVLINK20"] = "1"
+    return env
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()
+
+
+def stub_stats(stderr: str) -> dict:
+    m = re.search(r"(\{.*\})\s*$", stderr.strip())
+    return json.loads(m.group(1)) if m else {"stderr": stderr[-300:]}
+
+
+class Gcs:
+    """The genuine ground station: telemetry in, rates setpoints out (altitude loop)."""
+
+    def __init__(self, link: UdpLink):
+        self.link = link
+        self.codec = MavlinkCodec(255, 190)
+        self.latest: dict[str, object] = {}
+
+    def pump(self, timeout_s: float = 0.0) -> None:
+        data = self.link.recv(timeout_s)
+        while data is not None:
+            for m in self.codec.decode(data):
+                self.latest[m.name] = m.msg
+            data = self.link.recv(0.0)
+
+    def setpoint(self, z_target_m: float) -> None:
+        lp = self.latest.get("LOCAL_POSITION_NED")
+        z, vz = (0.0, 0.0) if lp is None else (-lp.z, -lp.vz)
+        thrust = P.hover_thrust_n * (1.0 + 0.6 * (z_target_m - z) - 0.6 * vz)
+        self.send(_rates(thrust))
+
+    def send(self, msg: object) -> None:
+        self.link.send(self.codec.encode(msg))
+
+    def command(self, command: int, *params: float) -> None:
+        self.send(self.codec.command_long(1, 1, command, params))
+
+
+def _rates(thrust_n: float) -> object:
+    import numpy as np
+
+    from nmpc_offboard.codec import rates_setpoint_msg
+
+    return rates_setpoint_msg(RatesThrust(np.zeros(3), thrust_n), SCALES)
+
+
+def paced(items: list, rate_hz: float, tick: callable) -> float:  # type: ignore[valid-type]
+    """Call ``tick(batch)`` every PERIOD_S with the next ``rate_hz × PERIOD_S`` items."""
+    per_tick = max(1, round(rate_hz * PERIOD_S))
+    t0 = time.monotonic()
+    for k, i in enumerate(range(0, len(items), per_tick)):
+        tick(items[i:i + per_tick])
+        sleep = t0 + (k + 1) * PERIOD_S - time.monotonic()
+        if sleep > 0:
+            time.sleep(sleep)
+    return time.monotonic() - t0
+
+
+def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
+    t_gen = time.monotonic()
+    hostile = [h.data for h in HostileTraffic(seed, "vehicle").take(count)]
+    gen_s = time.monotonic() - t_gen
+    with UdpLink.listen(("127.0.0.1", 0)) as link:
+        port = link.local_address[1]
+        proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{port}"],
+                                cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            gcs = Gcs(link)
+            deadline = time.monotonic() + 30
+            while "HEARTBEAT" not in gcs.latest and time.monotonic() < deadline:
+                gcs.pump(0.1)
+            gcs.command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            for k in range(round(3.0 / PERIOD_S)):  # stream, OFFBOARD, climb to 2 m
+                gcs.pump(0.0)
+                gcs.setpoint(2.0 if k > 10 else 0.0)
+                if k == 10:
+                    gcs.command(mavlink2.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN_OFFBOARD, 0)
+                time.sleep(PERIOD_S)
+            attacker = UdpLink.connect(link.peer)  # type: ignore[arg-type]
+            heights: list[float] = []
+
+            def tick(batch: list[bytes]) -> None:
+                gcs.pump(0.0)
+                gcs.setpoint(2.0)
+                for data in batch:
+                    attacker.send(data)
+                lp = gcs.latest.get("LOCAL_POSITION_NED")
+                if lp is not None:
+                    heights.append(-lp.z)
+
+            fuzz_s = paced(hostile, rate_hz, tick)
+            for _ in range(25):
+                gcs.pump(0.0)
+                gcs.setpoint(2.0)
+                time.sleep(PERIOD_S)
+            hb = gcs.latest["HEARTBEAT"]
+            attacker.close()
+        finally:
+            _, err = stop_process(proc)
+    stats = stub_stats(err)
+    tail = heights[len(heights) // 10:]
+    return {"endpoint": "stub", "datagrams": count, "generate_s": round(gen_s, 1),
+            "fuzz_s": round(fuzz_s, 1), "rate_hz": round(count / fuzz_s),
+            "offboard_at_end": int(hb.custom_mode) == px4_custom_mode(PX4_MAIN_OFFBOARD),  # type: ignore[attr-defined]
+            "armed_at_end": bool(hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),  # type: ignore[attr-defined]
+            "altitude_error_max_m": round(max(abs(h - 2.0) for h in tail), 3) if tail else None,
+            "stub_returncode": proc.returncode, "stub_stats": stats}
+
+
+def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool) -> dict:
+    kinds = KINDS_CONTROLLER if with_time_forwards else tuple(k for k in KINDS_CONTROLLER
+                                                             if k != "time_forwards")
+    ctrl_port = UdpLink.listen(("127.0.0.1", 0))
+    port = ctrl_port.local_address[1]
+    ctrl_port.close()
+    duration_s = count / rate_hz + 8.0
+    with LinkProxy(("127.0.0.1", port), faults=LinkFaults()) as proxy:
+        host, pport = proxy.listen_address
+        stub = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"{host}:{pport}"],
+                                cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        t_boot = time.monotonic()
+        ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
+                                 "--arm", "--trajectory", "hover", "--duration", repr(duration_s),
+                                 "--target-system", "1", "--json", "--quiet"],
+                                cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            gen = HostileTraffic(seed, "controller", kinds=kinds,
+                                 clock_ms=lambda: int((time.monotonic() - t_boot) * 1000))
+            deadline = time.monotonic() + 40
+            while proxy.stats()["down"]["received"] < 20 and time.monotonic() < deadline:
+                time.sleep(0.2)  # the controller is streaming: the handshake is under way
+            time.sleep(3.0)
+            t0 = time.monotonic()
+            sent = 0
+            per_tick = max(1, round(rate_hz * PERIOD_S))
+            while sent < count and ctrl.poll() is None:
+                for h in gen.take(min(per_tick, count - sent)):
+                    proxy.inject(UP, h.data)
+                sent += per_tick
+                time.sleep(max(0.0, t0 + (sent / per_tick) * PERIOD_S - time.monotonic()))
+            fuzz_s = time.monotonic() - t0
+            out, err = ctrl.communicate(timeout=duration_s + 60)
+        finally:
+            if ctrl.poll() is None:
+                ctrl.kill()
+                ctrl.communicate()
+            _, stub_err = stop_process(stub)
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    summary = json.loads(lines[-1]) if lines else {"stderr": err[-500:]}
+    keep = ("exit_reason", "message", "steps", "hover_steps", "overruns", "fallbacks", "frames_rx",
+            "frames_tx", "ignored_messages", "estimator_alarms", "codec")
+    return {"endpoint": "controller", "datagrams": min(sent, count), "kinds": list(kinds),
+            "fuzz_s": round(fuzz_s, 1), "rate_hz": round(min(sent, count) / max(fuzz_s, 1e-9)),
+            "controller_returncode": ctrl.returncode,
+            "controller": {k: summary.get(k) for k in keep},
+            "stub_stats": stub_stats(stub_err), "proxy": proxy.stats()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--count", type=int, default=100_000)
+    p.add_argument("--rate", type=float, default=2000.0, help="hostile datagrams per second")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", choices=("stub", "controller"), default=None)
+    p.add_argument("--with-time-forwards", action="store_true")
+    args = p.parse_args(argv)
+    results = []
+    if args.only in (None, "stub"):
+        r = fuzz_stub(args.count, args.rate, args.seed)
+        print(json.dumps(r), flush=True)
+        results.append(r)
+    if args.only in (None, "controller"):
+        r = fuzz_controller(args.count, args.rate, args.seed + 1, args.with_time_forwards)
+        print(json.dumps(r), flush=True)
+        results.append(r)
+    for r in results:
+        print(f"{r['endpoint']}: {r['datagrams']} hostile datagrams in {r['fuzz_s']} s "
+              f"({r['rate_hz']}/s)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
