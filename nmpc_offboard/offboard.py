@@ -176,6 +176,8 @@ class OffboardConfig:
 
 # The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
 LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
+# A vehicle timestamp further ahead of the vehicle clock as we know it is not believed.
+MAX_VEHICLE_TIME_LEAD_S = 2.0
 
 
 class OffboardLoop:
@@ -304,6 +306,9 @@ class OffboardLoop:
                 self.log.log("info", f"vehicle: {self.vehicle.last_statustext}", self._log_ns())
             return
         t_vehicle = vehicle_time_s(msg)
+        if t_vehicle is not None and not self._plausible_vehicle_time(t_vehicle, now_host_s):
+            self.record.ignored_messages += 1  # forged or corrupt: would move our clock for good
+            return
         if t_vehicle is not None:
             offset = now_host_s - t_vehicle
             if self._clock_offset_s is None or offset < self._clock_offset_s:
@@ -311,6 +316,18 @@ class OffboardLoop:
             if name in LOCKSTEP_MARKERS:
                 self._marker_t[name] = max(self._marker_t.get(name, -math.inf), t_vehicle)
         self.estimator.on_message(msg)
+
+    def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
+        """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
+        we know it (lockstep: the newest step marker or control time; else host time mapped by
+        the clock offset). One such frame would otherwise jump the control clock for good."""
+        if self.config.lockstep:
+            known = max(self._t_ctrl_s, *self._marker_t.values()) if self._marker_t else self._t_ctrl_s
+        elif self._clock_offset_s is None:
+            return True
+        else:
+            known = self._vehicle_now_s(now_host_s)
+        return t_vehicle_s <= known + MAX_VEHICLE_TIME_LEAD_S
 
     def _wait_for_vehicle(self) -> None:
         deadline = self._host_start_s + self.config.heartbeat_timeout_s

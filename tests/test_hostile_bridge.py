@@ -13,17 +13,17 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from nmpc_offboard.model import X, Y, Z
 from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic
+from sitl_stub.linkproxy import UP
 from tests.bridge_harness import fly_in_process
 from tests.test_hostile import rejections
 
 TARGET = np.array([0.0, 0.0, 1.0])
-KINDS_NO_FUTURE = tuple(k for k in KINDS_CONTROLLER if k != "time_forwards")
+KINDS_ALL = KINDS_CONTROLLER
 
 
 class AccountingWire:
@@ -55,13 +55,13 @@ def position(flight) -> np.ndarray:
 
 def test_controller_flies_its_mission_through_interleaved_hostile_traffic():
     wires: list[AccountingWire] = []
-    f = fly_in_process(4.0, hostile=hostile(1, KINDS_NO_FUTURE), rate=0.3,
+    f = fly_in_process(4.0, hostile=hostile(1, KINDS_ALL), rate=0.3,
                        wire=lambda w: wires.append(AccountingWire(w)) or wires[-1])
     s = f.summary
     assert s["exit_reason"] == "completed", s["message"]
     assert s["steps"] >= 35
     assert np.linalg.norm(position(f) - TARGET) < 0.05
-    assert f.link.hostile_sent > 500 and set(f.link.kinds) == set(KINDS_NO_FUTURE)
+    assert f.link.hostile_sent > 500 and set(f.link.kinds) == set(KINDS_ALL)
     assert wires[0].undecoded > 150
     assert f.loop.record.ignored_messages > 50  # other system ids
     assert f.loop.estimator.counters["rejected"] > 50  # non-finite / implausible telemetry
@@ -72,15 +72,35 @@ def test_controller_flies_its_mission_through_interleaved_hostile_traffic():
 @settings(max_examples=2, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31), st.floats(0.05, 0.5))
 def test_controller_survives_any_seed_and_rate_of_hostile_traffic(seed, rate):
-    f = fly_in_process(1.5, hostile=hostile(seed, KINDS_NO_FUTURE), rate=rate, seed=seed)
+    f = fly_in_process(1.5, hostile=hostile(seed, KINDS_ALL), rate=rate, seed=seed)
     assert f.summary["exit_reason"] == "completed", f.summary["message"]
     assert f.link.vehicle.stats()["setpoints_rejected"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (offboard.py): one SYSTEM_TIME/telemetry frame with a "
-                   "far-future time_boot_ms from the vehicle's system id moves the loop's control "
-                   "clock (lockstep marker / clock offset) ~49 days ahead: the flight ends at once")
-def test_a_far_future_vehicle_timestamp_does_not_end_the_flight():
-    f = fly_in_process(3.0, hostile=hostile(4, ("time_forwards",)), rate=0.02)
+def test_far_future_vehicle_timestamps_do_not_end_the_flight():
+    # Was a bug: one SYSTEM_TIME/telemetry frame with a far-future time_boot_ms from the vehicle's
+    # id moved the loop's control clock ~49 days ahead and ended the flight at once. Fixed in
+    # OffboardLoop._plausible_vehicle_time (such frames are ignored and counted).
+    f = fly_in_process(3.0, hostile=hostile(4, ("time_forwards", "time_backwards")), rate=0.05)
     assert f.summary["exit_reason"] == "completed", f.summary["message"]
     assert np.linalg.norm(position(f) - TARGET) < 0.05
+    assert f.link.kinds.get("time_forwards", 0) >= 3
+    assert f.loop.record.ignored_messages >= f.link.kinds["time_forwards"]
+
+
+def test_far_future_vehicle_timestamps_do_not_move_the_real_time_clock():
+    from nmpc_offboard.reference import hover_reference
+    from tests.virtual_link import fly_virtual
+
+    forged = [h.data for h in HostileTraffic(8, "controller", kinds=("time_forwards",)).take(6)]
+    sent: list[float] = []
+
+    def monitor(link) -> None:
+        if link.t_s >= 3.0 and not sent:
+            sent.append(link.t_s)
+            link._push(UP, forged)  # as if the vehicle had sent them
+
+    f = fly_virtual(hover_reference(duration_s=4.0), 4.0, monitor=monitor)
+    assert sent and f.summary["exit_reason"] == "completed", f.summary["message"]
+    assert f.loop.record.ignored_messages >= 6
+    assert abs(f.link.samples[-1].x[Z] - 1.0) < 0.1
