@@ -136,6 +136,7 @@ def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
                 time.sleep(PERIOD_S)
             attacker = UdpLink.connect(link.peer)  # type: ignore[arg-type]
             heights: list[float] = []
+            stamps: set[int] = set()  # telemetry kept coming (not one stale sample)
 
             def tick(batch: list[bytes]) -> None:
                 gcs.pump(0.0)
@@ -145,6 +146,7 @@ def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
                 lp = gcs.latest.get("LOCAL_POSITION_NED")
                 if lp is not None:
                     heights.append(-lp.z)
+                    stamps.add(int(lp.time_boot_ms))
 
             fuzz_s = paced(hostile, rate_hz, tick)
             for _ in range(25):
@@ -162,6 +164,7 @@ def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
             "offboard_at_end": int(hb.custom_mode) == px4_custom_mode(PX4_MAIN_OFFBOARD),  # type: ignore[attr-defined]
             "armed_at_end": bool(hb.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),  # type: ignore[attr-defined]
             "altitude_error_max_m": round(max(abs(h - 2.0) for h in tail), 3) if tail else None,
+            "position_samples_seen": len(stamps),
             "stub_returncode": proc.returncode, "stub_stats": stats}
 
 
