@@ -104,3 +104,24 @@ def test_far_future_vehicle_timestamps_do_not_move_the_real_time_clock():
     assert sent and f.summary["exit_reason"] == "completed", f.summary["message"]
     assert f.loop.record.ignored_messages >= 6
     assert abs(f.link.samples[-1].x[Z] - 1.0) < 0.1
+
+
+def test_real_time_loop_keeps_flying_under_a_500_per_second_hostile_flood():
+    """Every kind, 500 datagrams/s of virtual time from the vehicle's address, for 6 s."""
+    from nmpc_offboard.reference import hover_reference
+    from tests.virtual_link import fly_virtual
+
+    gens: list[HostileTraffic] = []
+
+    def monitor(link) -> None:
+        if not gens:
+            gens.append(HostileTraffic(1, "controller", clock_ms=lambda: int(link.t_s * 1000)))
+        if link.t_s > 2.0:
+            link._push(UP, [h.data for h in gens[0].take(10)])  # every 20 ms
+
+    f = fly_virtual(hover_reference(duration_s=6.0), 6.0, monitor=monitor)
+    assert f.summary["exit_reason"] == "completed", f.summary["message"]
+    assert np.linalg.norm(f.link.samples[-1].x[[X, Y, Z]] - TARGET) < 0.05
+    assert f.summary["hover_steps"] <= 5
+    assert f.loop.record.ignored_messages > 500
+    assert f.link.vehicle.stats()["setpoints_rejected"] == 0
