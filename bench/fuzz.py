@@ -6,14 +6,13 @@
    held, no hostile setpoint or command accepted (from the stub's own counters).
 2. **controller**: ``python -m nmpc_offboard fly --arm`` flying a hover mission against a stub
    process through :class:`sitl_stub.linkproxy.LinkProxy`; hostile datagrams (role controller,
-   partly impersonating the vehicle's system id) are injected into the proxy, so they reach the
-   controller from the vehicle's address. Checked: the run completes, every setpoint it sent was
-   finite (the stub rejected none), the codec counters.
+   partly impersonating the vehicle's system id, stamped with the vehicle's clock as seen on the
+   link) are injected into the proxy, so they reach the controller from the vehicle's address.
+   Checked: the run completes, every setpoint it sent was finite (the stub rejected none), the
+   codec counters.
 
 Usage: ``python bench/fuzz.py [--count N] [--rate HZ] [--only stub|controller]
-[--with-time-forwards]``. Prints one JSON object per endpoint and a summary line each.
-``time_forwards`` is left out of the controller run by default: one far-future vehicle
-timestamp ends the controller's flight at once (a known bug, see tests/test_hostile_bridge.py).
+[--without-time-forwards]``. Prints one JSON object per endpoint and a summary line each.
 """
 
 from __future__ import annotations
@@ -168,6 +167,27 @@ def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
             "stub_returncode": proc.returncode, "stub_stats": stats}
 
 
+class VehicleClock:
+    """The vehicle's clock as seen in its SYSTEM_TIME frames on the link (so that impersonated
+    frames carry believable timestamps; the time_* kinds do the jumping)."""
+
+    def __init__(self) -> None:
+        self.codec = MavlinkCodec(0, 0)
+        self.seen: tuple[float, int] | None = None
+
+    def tap(self, direction: int, data: bytes) -> None:
+        if direction == UP and len(data) < 40:  # SYSTEM_TIME is a short frame; skip the rest
+            for m in self.codec.decode(data):
+                if m.name == "SYSTEM_TIME":
+                    self.seen = (time.monotonic(), int(m.msg.time_boot_ms))
+
+    def now_ms(self) -> int:
+        if self.seen is None:
+            return 0
+        t, ms = self.seen
+        return ms + int((time.monotonic() - t) * 1000)
+
+
 def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool) -> dict:
     kinds = KINDS_CONTROLLER if with_time_forwards else tuple(k for k in KINDS_CONTROLLER
                                                              if k != "time_forwards")
@@ -175,20 +195,19 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
     port = ctrl_port.local_address[1]
     ctrl_port.close()
     duration_s = count / rate_hz + 8.0
-    with LinkProxy(("127.0.0.1", port), faults=LinkFaults()) as proxy:
+    clock = VehicleClock()
+    with LinkProxy(("127.0.0.1", port), faults=LinkFaults(), tap=clock.tap) as proxy:
         host, pport = proxy.listen_address
         stub = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"{host}:{pport}"],
                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
-        t_boot = time.monotonic()
         ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
                                  "--arm", "--trajectory", "hover", "--duration", repr(duration_s),
                                  "--target-system", "1", "--json", "--quiet"],
                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         try:
-            gen = HostileTraffic(seed, "controller", kinds=kinds,
-                                 clock_ms=lambda: int((time.monotonic() - t_boot) * 1000))
+            gen = HostileTraffic(seed, "controller", kinds=kinds, clock_ms=clock.now_ms)
             deadline = time.monotonic() + 40
             while proxy.stats()["down"]["received"] < 20 and time.monotonic() < deadline:
                 time.sleep(0.2)  # the controller is streaming: the handshake is under way
@@ -225,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=2000.0, help="hostile datagrams per second")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--only", choices=("stub", "controller"), default=None)
-    p.add_argument("--with-time-forwards", action="store_true")
+    p.add_argument("--without-time-forwards", action="store_true",
+                   help="leave far-future timestamps out of the controller run")
     args = p.parse_args(argv)
     results = []
     if args.only in (None, "stub"):
@@ -233,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(r), flush=True)
         results.append(r)
     if args.only in (None, "controller"):
-        r = fuzz_controller(args.count, args.rate, args.seed + 1, args.with_time_forwards)
+        r = fuzz_controller(args.count, args.rate, args.seed + 1, not args.without_time_forwards)
         print(json.dumps(r), flush=True)
         results.append(r)
     for r in results:

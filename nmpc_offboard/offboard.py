@@ -176,8 +176,10 @@ class OffboardConfig:
 
 # The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
 LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
-# A vehicle timestamp further ahead of the vehicle clock as we know it is not believed.
-MAX_VEHICLE_TIME_LEAD_S = 2.0
+# A vehicle timestamp further ahead of the vehicle clock as we know it is not believed (in
+# lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
+# few tenths of a second already push the control time past the telemetry (stale estimate).
+MAX_VEHICLE_TIME_LEAD_S = 0.25
 
 
 class OffboardLoop:
@@ -319,10 +321,12 @@ class OffboardLoop:
 
     def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
         """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
-        we know it (lockstep: the newest step marker or control time; else host time mapped by
-        the clock offset). One such frame would otherwise jump the control clock for good."""
+        we know it (lockstep: the newest step marker or control time, plus two periods; else host
+        time mapped by the clock offset). One such frame would otherwise move the control clock
+        ahead for good (the offset is a running minimum; markers a running maximum)."""
         if self.config.lockstep:
             known = max(self._t_ctrl_s, *self._marker_t.values()) if self._marker_t else self._t_ctrl_s
+            known += 2.0 * self.config.period_s
         elif self._clock_offset_s is None:
             return True
         else:

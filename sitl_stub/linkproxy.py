@@ -171,17 +171,21 @@ class LinkProxy:
     seed : of the :class:`FaultSchedule`.
     max_queue : bound of the delay line (datagrams).
     clock_s : monotonic time source (tests may inject one; the thread sleeps on real time).
+    tap : ``tap(direction, data)`` sees every datagram received (in the proxy's thread; keep it
+        cheap), e.g. to follow the vehicle's clock from its telemetry.
     """
 
     def __init__(self, target: Address, listen: Address = ("127.0.0.1", 0),
                  faults: LinkFaults = LinkFaults(), seed: int = 0, max_queue: int = 10_000,
                  faults_down: LinkFaults | None = None,
-                 clock_s: Callable[[], float] = time.monotonic):
+                 clock_s: Callable[[], float] = time.monotonic,
+                 tap: Callable[[int, bytes], None] | None = None):
         if max_queue < 1:
             raise ValueError(f"max_queue = {max_queue}: expected >= 1")
         self.target = check_loopback(target, "target")
         listen = check_loopback(listen, "listen address")
         self._clock_s = clock_s
+        self._tap = tap
         self._lock = threading.Lock()
         self._schedules = [FaultSchedule(faults, seed), FaultSchedule(faults_down or faults, seed + 1)]
         self.max_queue = int(max_queue)
@@ -294,6 +298,8 @@ class LinkProxy:
                 return
 
     def _accept(self, direction: int, data: bytes) -> None:
+        if self._tap is not None:
+            self._tap(direction, data)
         now = self._clock_s()
         with self._lock:
             st = self._stats[direction]
