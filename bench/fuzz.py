@@ -12,7 +12,9 @@
    codec counters.
 
 Usage: ``python bench/fuzz.py [--count N] [--rate HZ] [--only stub|controller]
-[--without-time-forwards]``. Prints one JSON object per endpoint and a summary line each.
+[--without-time-forwards]``; ``--only virtual`` runs the controller's receive path on the
+virtual clock of ``tests/virtual_link.py`` instead (load-independent). Prints one JSON object
+per endpoint and a summary line each.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -188,6 +191,19 @@ class VehicleClock:
         return ms + int((time.monotonic() - t) * 1000)
 
 
+def failsafe_notes(log_dir: Path) -> list[str]:
+    """The stub's STATUSTEXTs (mode changes, failsafe) from its log, with vehicle times."""
+    from flight_logs.reader import open_log
+
+    notes = []
+    for f in sorted(log_dir.glob("*.mcap")):
+        with open_log(f) as log:
+            t0 = log.start_ns
+            for m in log.messages("/mavlink/tx/STATUSTEXT"):
+                notes.append(f"{(m.log_time_ns - t0) / 1e9:.2f}s {m.payload.get('text')}")
+    return notes
+
+
 def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool) -> dict:
     kinds = KINDS_CONTROLLER if with_time_forwards else tuple(k for k in KINDS_CONTROLLER
                                                              if k != "time_forwards")
@@ -198,7 +214,9 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
     clock = VehicleClock()
     with LinkProxy(("127.0.0.1", port), faults=LinkFaults(), tap=clock.tap) as proxy:
         host, pport = proxy.listen_address
-        stub = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"{host}:{pport}"],
+        stub_log = Path(tempfile.mkdtemp(prefix="fuzz-stub-"))
+        stub = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"{host}:{pport}",
+                                 "--log", str(stub_log)],
                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
         ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
@@ -235,7 +253,57 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             "fuzz_s": round(fuzz_s, 1), "rate_hz": round(min(sent, count) / max(fuzz_s, 1e-9)),
             "controller_returncode": ctrl.returncode,
             "controller": {k: summary.get(k) for k in keep},
-            "stub_stats": stub_stats(stub_err), "proxy": proxy.stats()}
+            "stub_stats": stub_stats(stub_err), "stub_notes": failsafe_notes(stub_log),
+            "proxy": proxy.stats()}
+
+
+def fuzz_controller_virtual(count: int, rate_hz: float, seed: int) -> dict:
+    """The controller's receive path on the virtual clock (``tests/virtual_link.py``): the real
+    loop, codec, EKF and NMPC against the stub's free-running vehicle, every hostile kind at
+    ``rate_hz`` of vehicle time, impersonated frames stamped with the exact vehicle clock. No
+    dependence on the machine's load; the wall time of every receive and tick is measured."""
+    from nmpc_offboard.model import X, Y, Z
+    from nmpc_offboard.offboard import OffboardLoop
+    from nmpc_offboard.reference import hover_reference
+    from tests.virtual_link import fly_virtual
+
+    per_sample = max(1, round(rate_hz * 0.02))  # the monitor runs every 20 ms of vehicle time
+    duration_s = count / rate_hz + 4.0
+    state = {"sent": 0, "gen": None, "max_rx_s": 0.0, "max_tick_s": 0.0}
+
+    def monitor(link) -> None:
+        if state["gen"] is None:
+            state["gen"] = HostileTraffic(seed, "controller", clock_ms=lambda: int(link.t_s * 1000))
+        if link.t_s > 2.0 and state["sent"] < count:
+            n = min(per_sample, count - state["sent"])
+            link._push(UP, [h.data for h in state["gen"].take(n)])
+            state["sent"] += n
+
+    def timed(name: str, fn):
+        def wrapper(self, *a):
+            t = time.perf_counter()
+            out = fn(self, *a)
+            state[name] = max(state[name], time.perf_counter() - t)
+            return out
+        return wrapper
+
+    OffboardLoop._receive = timed("max_rx_s", OffboardLoop._receive)  # type: ignore[method-assign]
+    OffboardLoop._on_tick = timed("max_tick_s", OffboardLoop._on_tick)  # type: ignore[method-assign]
+    t0 = time.monotonic()
+    f = fly_virtual(hover_reference(duration_s=duration_s), duration_s, monitor=monitor, seed=seed)
+    wall_s = time.monotonic() - t0
+    s = f.summary
+    x = f.link.samples[-1].x
+    return {"endpoint": "controller (virtual clock)", "datagrams": state["sent"], "fuzz_s": round(wall_s, 1),
+            "rate_hz": round(state["sent"] / wall_s), "vehicle_time_s": round(f.link.t_s, 1),
+            "exit_reason": s["exit_reason"], "steps": s["steps"], "hover_steps": s["hover_steps"],
+            "end_position_m": [round(float(x[i]), 3) for i in (X, Y, Z)],
+            "ignored_messages": f.loop.record.ignored_messages,
+            "estimator_rejected": f.loop.estimator.counters.get("rejected"),
+            "codec": f.loop.wire.codec.stats.as_dict(),
+            "vehicle_setpoints_rejected": f.link.vehicle.stats()["setpoints_rejected"],
+            "max_receive_ms": round(state["max_rx_s"] * 1e3, 1),
+            "max_tick_ms": round(state["max_tick_s"] * 1e3, 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=100_000)
     p.add_argument("--rate", type=float, default=2000.0, help="hostile datagrams per second")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--only", choices=("stub", "controller"), default=None)
+    p.add_argument("--only", choices=("stub", "controller", "virtual"), default=None,
+                   help="one run; 'virtual': the controller's receive path on the virtual clock")
     p.add_argument("--without-time-forwards", action="store_true",
                    help="leave far-future timestamps out of the controller run")
     args = p.parse_args(argv)
@@ -254,6 +323,10 @@ def main(argv: list[str] | None = None) -> int:
         results.append(r)
     if args.only in (None, "controller"):
         r = fuzz_controller(args.count, args.rate, args.seed + 1, not args.without_time_forwards)
+        print(json.dumps(r), flush=True)
+        results.append(r)
+    if args.only == "virtual":
+        r = fuzz_controller_virtual(args.count, args.rate, args.seed + 2)
         print(json.dumps(r), flush=True)
         results.append(r)
     for r in results:
