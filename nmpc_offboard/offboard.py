@@ -379,7 +379,8 @@ class OffboardLoop:
             if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
                 return False
             stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
-            if now - stepped_s > self.config.telemetry_timeout_s:
+            # twice the link timeout: a vehicle that died is reported as a lost link first
+            if now - stepped_s > 2.0 * self.config.telemetry_timeout_s:
                 self._stalled = True  # heard (heartbeats) but not stepping
                 return False
             if min(have) > self._t_ctrl_s:  # the vehicle advanced, but by less than a period
@@ -394,8 +395,9 @@ class OffboardLoop:
         return True
 
     def _stalled_message(self) -> str:
+        stalled_s = 2 * self.config.telemetry_timeout_s
         return (f"the lockstep vehicle (system {self.target_system} on {self.address}) stopped "
-                f"advancing: no end-of-step SYSTEM_TIME for {self.config.telemetry_timeout_s:g} s although "
+                f"advancing: no end-of-step SYSTEM_TIME for {stalled_s:g} s although "
                 f"it is heard; are the setpoints rejected (check --signing-key on both sides) or is "
                 f"it not in lockstep?")
 
@@ -455,7 +457,8 @@ class OffboardLoop:
             if self.vehicle.armed and self.vehicle.in_offboard:
                 self._enter(Phase.FLYING)
         elif phase is Phase.FLYING:
-            if self.config.duration_s is not None and t - (self._t_flight_s or t) >= self.config.duration_s:
+            flown_s = t - (self._t_flight_s or t)
+            if self.config.duration_s is not None and flown_s >= self.config.duration_s - 1e-6:
                 self._begin_handback(ExitReason.COMPLETED, "mission complete")
         elif phase is Phase.HANDBACK:
             self._advance_handback()

@@ -278,7 +278,7 @@ def test_a_lasting_bad_estimate_hands_the_vehicle_back():
 
 def test_a_lockstep_vehicle_that_stops_stepping_is_reported_not_waited_for_forever():
     loop, vehicle, *_ = make_loop(vehicle_kw={"stall_after_s": 2.0},
-                                  config_kw={"duration_s": 10.0, "telemetry_timeout_s": 3.0})
+                                  config_kw={"duration_s": 10.0, "telemetry_timeout_s": 1.5})
     summary = loop.run()
     assert summary["exit_reason"] == "vehicle_stalled" and not summary["ok"]
     assert "stopped advancing" in summary["message"] and "--signing-key" in summary["message"]
