@@ -1,0 +1,123 @@
+"""The offboard loop's interfaces and settings: what it is given, and how a run can end.
+
+:class:`Link`, :class:`Wire` and :class:`Clock` are the injected I/O (the transport, the codec's
+builders, host time); :class:`OffboardConfig` the settings; :class:`Phase` and
+:class:`ExitReason` the states of one run of :class:`nmpc_offboard.offboard.OffboardLoop`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from nmpc_offboard.output import Command as VehicleCommand
+from nmpc_offboard.output import OutputMode
+
+
+class Link(Protocol):
+    """Datagrams to and from the vehicle (:mod:`nmpc_offboard.transport`)."""
+
+    def recv(self, timeout_s: float) -> bytes | None:
+        """One datagram, or None when ``timeout_s`` passed without one."""
+
+    def send(self, data: bytes) -> object:
+        """Send one datagram (to the vehicle's address, once known); False if it was not sent."""
+
+
+class Wire(Protocol):
+    """The MAVLink codec as the loop uses it (frames ↔ messages, builders)."""
+
+    def decode(self, data: bytes) -> list[Any]:
+        """Decoded messages (``.name``, ``.msg``, ``.sysid``, ``.compid``, ``.to_dict()``)."""
+
+    def heartbeat(self) -> tuple[bytes, Any]:
+        """Our HEARTBEAT (type ONBOARD_CONTROLLER): (frame, message)."""
+
+    def command_long(self, target_system: int, target_component: int, command: int,
+                     params: tuple[float, ...], confirmation: int) -> tuple[bytes, Any]:
+        """A COMMAND_LONG: (frame, message)."""
+
+    def setpoint(self, command: VehicleCommand, target_system: int, target_component: int,
+                 time_boot_ms: int) -> tuple[bytes, Any]:
+        """The setpoint message of the command's output mode: (frame, message)."""
+
+
+class Clock(Protocol):
+    """Host time: monotonic for deadlines, wall clock for log stamps."""
+
+    def monotonic_s(self) -> float: ...
+
+    def wall_ns(self) -> int: ...
+
+
+class Phase(enum.Enum):
+    WAIT_VEHICLE = "waiting for vehicle"
+    PREFLIGHT = "streaming"
+    REQUEST_OFFBOARD = "requesting OFFBOARD"
+    ARMING = "arming"
+    WAIT_PILOT = "waiting for OFFBOARD+armed"
+    FLYING = "flying"
+    HANDBACK = "handing back"
+    DONE = "done"
+
+
+class ExitReason(enum.Enum):
+    COMPLETED = "completed"  # the mission (or --duration) ended, control handed back
+    INTERRUPTED = "interrupted"  # SIGINT/SIGTERM, control handed back
+    LINK_LOST = "link_lost"  # no telemetry for the timeout; stopped commanding
+    HANDSHAKE_FAILED = "handshake_failed"  # OFFBOARD or arming refused / not acknowledged
+    LEFT_OFFBOARD = "left_offboard"  # the vehicle (failsafe, pilot) took control back
+    NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
+    ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
+    VEHICLE_STALLED = "vehicle_stalled"  # lockstep: heard, but it stopped advancing
+
+    @property
+    def ok(self) -> bool:
+        return self in (ExitReason.COMPLETED, ExitReason.INTERRUPTED)
+
+
+@dataclass(frozen=True)
+class OffboardConfig:
+    """Settings of the offboard loop (units in the names; times are seconds).
+
+    ``rate_hz`` None means 1/Ts. ``duration_s`` is mission time after the handshake (None: until
+    stopped). Command timeouts run on the control clock (vehicle time in lockstep); the link
+    timeouts on the host's monotonic clock.
+    """
+
+    output: OutputMode = OutputMode.ROTORS
+    ts_s: float = 0.1
+    horizon: int = 10
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    arm: bool = False
+    lockstep: bool = False
+    target_system: int | None = None
+    target_component: int = 1
+    heartbeat_timeout_s: float = 10.0
+    telemetry_timeout_s: float = 1.0
+    preflight_stream_s: float = 1.0
+    preflight_timeout_s: float = 10.0
+    command_timeout_s: float = 0.5
+    command_retries: int = 5
+    handback: str = "loiter"
+    telemetry_rate_hz: float = 50.0
+    status_interval_s: float = 0.5
+    lockstep_settle_s: float = 0.25
+    unhealthy_handback_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.handback not in ("loiter", "land"):
+            raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
+        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+
+    @property
+    def period_s(self) -> float:
+        return self.ts_s if self.rate_hz is None else 1.0 / self.rate_hz
+
+
+# The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
+LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
