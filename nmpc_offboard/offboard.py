@@ -23,8 +23,10 @@ One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 4. hand back (at the end of the mission or on :meth:`OffboardLoop.request_stop`, i.e. SIGINT
    or SIGTERM): request AUTO.LOITER (or AUTO.LAND) and stop.
 
-No telemetry for ``telemetry_timeout_s`` ends the run at once: the loop stops commanding (the
-vehicle's offboard-loss failsafe takes over) and reports ``link_lost``.
+Safety: more than ``max_overrun_fraction`` of the last ``overrun_window`` steps overrunning,
+or a position error beyond ``max_tracking_error_m``, hands the vehicle back as well (the run
+then ends as a failure). No telemetry for ``telemetry_timeout_s`` ends the run at once: the
+loop stops commanding (the vehicle's offboard-loss failsafe takes over), reports ``link_lost``.
 
 In ``lockstep`` the vehicle advances one period per setpoint (PX4 lockstep SITL): a tick
 happens when the telemetry of the next period has arrived, and the control time is the
@@ -125,6 +127,7 @@ class OffboardLoop:
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
         self._stalled = False
+        self._recent_overruns: list[bool] = []
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
@@ -486,8 +489,28 @@ class OffboardLoop:
         self._plan = (result, self._tick)
         if self.phase is Phase.FLYING:  # the hand-back's few steps are not part of the mission
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)
+            self._check_safety(overrun)
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _check_safety(self, overrun: bool) -> None:
+        """Give the vehicle back when this loop cannot fly it: deadlines or tracking lost.
+
+        Steps that keep overrunning fly stale plans; a large error means the vehicle is not where
+        the loop thinks it should be. Either way its own autopilot (AUTO.LOITER) does better.
+        """
+        cfg = self.config
+        self._recent_overruns = [*self._recent_overruns, overrun][-cfg.overrun_window:]
+        late, seen = sum(self._recent_overruns), len(self._recent_overruns)
+        if seen >= cfg.overrun_window // 2 and late > cfg.max_overrun_fraction * cfg.overrun_window:
+            median_ms = float(np.median(self.record.solve_ms[-seen:]))
+            self._begin_handback(ExitReason.DEADLINE_MISSED,
+                                 f"the control step overran {late} of the last {seen} periods of "
+                                 f"{cfg.period_s * 1e3:.0f} ms (median step {median_ms:.0f} ms)")
+        elif self.record.last_error_m > cfg.max_tracking_error_m:
+            self._begin_handback(ExitReason.TRACKING_LOST,
+                                 f"position error {self.record.last_error_m:.2f} m exceeds "
+                                 f"{cfg.max_tracking_error_m:g} m")
 
     def _input_for_estimator(self, command: VehicleCommand) -> np.ndarray:
         """The rotor speeds the process model should apply from now on.

@@ -72,6 +72,8 @@ class ExitReason(enum.Enum):
     NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
     ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
     VEHICLE_STALLED = "vehicle_stalled"  # lockstep: heard, but it stopped advancing
+    DEADLINE_MISSED = "deadline_missed"  # the step overran too many periods; handed back
+    TRACKING_LOST = "tracking_lost"  # the estimate left the reference by too much; handed back
 
     @property
     def ok(self) -> bool:
@@ -107,6 +109,9 @@ class OffboardConfig:
     status_interval_s: float = 0.5
     lockstep_settle_s: float = 0.25
     unhealthy_handback_s: float = 1.0
+    overrun_window: int = 20
+    max_overrun_fraction: float = 0.5
+    max_tracking_error_m: float = 3.0
 
     def __post_init__(self) -> None:
         if self.handback not in ("loiter", "land"):

@@ -199,12 +199,32 @@ def test_garbage_datagrams_are_survived():
 
 def test_overruns_are_counted_and_use_the_previous_plan_in_real_time():
     loop, vehicle, controller, _, _ = make_loop(
-        vehicle_kw={"lockstep": False}, config_kw={"lockstep": False, "duration_s": 2.0},
+        vehicle_kw={"lockstep": False}, config_kw={"lockstep": False, "duration_s": 2.0,
+                                                   "max_overrun_fraction": 1.0},
         controller_kw={"cost_s": 0.15, "rate_dpsi": 0.3})
     summary = loop.run()
     assert summary["overruns"] >= 1 and summary["overruns"] == summary["steps"]
     kinds = [m.command.kind for _, m in vehicle.sent("SETPOINT")]
     assert "shifted" in kinds and "control" not in kinds
+
+
+def test_a_loop_that_keeps_missing_its_deadline_hands_back():
+    loop, vehicle, *_ = make_loop(vehicle_kw={"lockstep": False},
+                                  config_kw={"lockstep": False, "duration_s": 10.0},
+                                  controller_kw={"cost_s": 0.15})
+    summary = loop.run()
+    assert summary["exit_reason"] == "deadline_missed" and not summary["ok"]
+    assert "overran" in summary["message"] and "AUTO.LOITER" in summary["message"]
+    assert summary["steps"] == 11  # more than half of a 20-step window
+    assert vehicle.custom_mode == px4_custom_mode(4, 3)
+
+
+def test_a_vehicle_far_from_its_reference_is_handed_back():
+    loop, vehicle, controller, _, _ = make_loop(config_kw={"duration_s": 10.0})
+    loop.reference.point = np.array([5.0, 0.0, 1.0, 0.0])  # the fake vehicle does not move
+    summary = loop.run()
+    assert summary["exit_reason"] == "tracking_lost" and "exceeds 3 m" in summary["message"]
+    assert summary["steps"] == 1
 
 
 def test_real_time_loop_without_overruns_holds_its_rate():

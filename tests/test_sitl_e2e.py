@@ -344,9 +344,12 @@ def test_killed_controller_makes_the_stub_failsafe_land(flights):
 def test_real_time_flight_counts_and_reports_overruns(flights):
     f = flights["real-time"]
     s = f.summary
-    # On a starved machine the stub's real-time telemetry can go stale: the loop then hovers and
-    # hands back (estimator_unhealthy). Either way the timing path must count and report.
-    assert s["exit_reason"] in ("completed", "estimator_unhealthy"), f.ctl_err[-800:]
+    # On a starved machine the stub's real-time telemetry can go stale (the loop hovers and hands
+    # back: estimator_unhealthy) or the steps overrun (hand-back: deadline_missed). Either way
+    # the timing path must count and report.
+    assert s["exit_reason"] in ("completed", "estimator_unhealthy", "deadline_missed"), f.ctl_err[-800:]
+    if s["exit_reason"] == "deadline_missed":
+        assert s["overruns"] > 0
     assert not s["lockstep"] and f.ctl.returncode == (0 if s["ok"] else 1)
     # 2 s at 10 Hz: every tick either stepped the NMPC or, when the starved stub's telemetry went
     # stale on a loaded machine, sent the hover fallback; skipped ticks are the overrun path
