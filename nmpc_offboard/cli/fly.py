@@ -279,6 +279,9 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
         if not args.quiet and sys.stderr.isatty():
             sys.stderr.write("\n")
         summary["codec"] = codec.stats.as_dict()
+        counters = getattr(estimator, "counters", None)
+        if isinstance(counters, dict):
+            summary["estimator"] = {k: int(v) for k, v in counters.items()}
         summary["log"] = str(getattr(recorder, "path", None) or "") or None
         summary["reference"] = getattr(reference, "name", None)
         return summary, loop
