@@ -331,7 +331,11 @@ class OffboardLoop:
                                         round(t * 1000.0))
         self._send(frame, msg)
         self._last_command = command
-        self.estimator.set_input(t, self._input_for_estimator(command))
+        # The vehicle applies the setpoint when it arrives: in real time that is after this
+        # step's computation, not at the tick (a 10-30 ms error shows in the attitude
+        # innovations); in lockstep it is exactly the tick.
+        t_applied = t if self.config.lockstep else max(t, self._vehicle_now_s(self.clock.monotonic_s()))
+        self.estimator.set_input(t_applied, self._input_for_estimator(command))
         self._send_due_commands()
         self._status()
 
