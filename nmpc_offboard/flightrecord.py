@@ -57,6 +57,7 @@ class FlightRecord:
         self.overruns = 0
         self.fallbacks = 0
         self.hover_steps = 0
+        self.skipped_ticks = 0  # real time: periods missed entirely (the loop was too late)
         self.estimator_alarms = 0
         self.rotor_bound_violations = 0
         self.state_bound_violations = 0
@@ -119,6 +120,7 @@ class FlightRecord:
             "overruns": self.overruns,
             "overrun_fraction": self.overruns / self.steps if self.steps else 0.0,
             "hover_steps": self.hover_steps,
+            "skipped_ticks": self.skipped_ticks,
             "estimator_alarms": self.estimator_alarms,
             "frames_rx": self.frames_rx,
             "frames_tx": self.frames_tx,

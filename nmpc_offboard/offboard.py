@@ -127,7 +127,7 @@ class OffboardLoop:
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
         self._stalled = False
-        self._recent_overruns: list[bool] = []
+        self._recent: list[str] = []  # last ticks in flight: "ok", "overrun", "skipped", "hover"
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
@@ -256,7 +256,11 @@ class OffboardLoop:
         due = self._host_start_s + (self._tick + 1) * period
         now = self.clock.monotonic_s()
         if now > due + period:  # more than a whole period late: skip the missed ticks
-            self._tick = int((now - self._host_start_s) / period)
+            missed = int((now - self._host_start_s) / period) - self._tick
+            self._tick += missed
+            if self.phase is Phase.FLYING:
+                self.record.skipped_ticks += missed
+                self._recent.extend(["skipped"] * missed)
             due = self._host_start_s + (self._tick + 1) * period
         while True:
             now = self.clock.monotonic_s()
@@ -477,8 +481,11 @@ class OffboardLoop:
         mode = self.config.output
         if self.phase not in (Phase.FLYING, Phase.HANDBACK):
             return idle_command(mode, self.params)
-        t_mission = self._t_ctrl_s - (self._t_flight_s or 0.0)
-        estimate = self.estimator.estimate(self._t_ctrl_s)
+        # Real time: the command reaches the vehicle one step computation after the tick, so plan
+        # from where the vehicle will be then (median of the recent step times, at most a period).
+        lead_s = 0.0 if self.config.lockstep else self._expected_step_s()
+        t_mission = self._t_ctrl_s + lead_s - (self._t_flight_s or 0.0)
+        estimate = self.estimator.estimate(self._t_ctrl_s + lead_s)
         if estimate is None or not estimate.healthy:
             return self._hover(estimate)
         if self._unhealthy:
@@ -493,25 +500,38 @@ class OffboardLoop:
         self._plan = (result, self._tick)
         if self.phase is Phase.FLYING:  # the hand-back's few steps are not part of the mission
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)
-            self._check_safety(overrun)
+            self._check_safety("overrun" if overrun else "ok")
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
 
-    def _check_safety(self, overrun: bool) -> None:
-        """Give the vehicle back when this loop cannot fly it: deadlines or tracking lost.
+    def _expected_step_s(self) -> float:
+        recent = self.record.solve_ms[-10:]
+        if not recent:
+            return 0.0
+        return min(float(np.median(recent)) * 1e-3, self.config.period_s)
 
-        Steps that keep overrunning fly stale plans; a large error means the vehicle is not where
-        the loop thinks it should be. Either way its own autopilot (AUTO.LOITER) does better.
+    def _check_safety(self, kind: str) -> None:
+        """Give the vehicle back when this loop cannot fly it: late, blind, or off track.
+
+        Every flying tick is "ok", "overrun", "skipped" (a period missed entirely) or "hover" (a
+        bad estimate). More than ``max_overrun_fraction`` bad ticks in the last
+        ``overrun_window`` means the vehicle flies stale or open-loop commands; a position error
+        beyond ``max_tracking_error_m`` means it is not where it should be. Either way its own
+        autopilot (AUTO.LOITER) does better, so the loop hands back.
         """
         cfg = self.config
-        self._recent_overruns = [*self._recent_overruns, overrun][-cfg.overrun_window:]
-        late, seen = sum(self._recent_overruns), len(self._recent_overruns)
-        if seen >= cfg.overrun_window // 2 and late > cfg.max_overrun_fraction * cfg.overrun_window:
-            median_ms = float(np.median(self.record.solve_ms[-seen:]))
-            self._begin_handback(ExitReason.DEADLINE_MISSED,
-                                 f"the control step overran {late} of the last {seen} periods of "
-                                 f"{cfg.period_s * 1e3:.0f} ms (median step {median_ms:.0f} ms)")
-        elif self.record.last_error_m > cfg.max_tracking_error_m:
+        self._recent = [*self._recent, kind][-cfg.overrun_window:]
+        bad = [k for k in self._recent if k != "ok"]
+        seen = len(self._recent)
+        if seen >= cfg.overrun_window // 2 and len(bad) > cfg.max_overrun_fraction * cfg.overrun_window:
+            hover = bad.count("hover")
+            late = len(bad) - hover
+            steps = self.record.solve_ms[-seen:]
+            median = f", median step {float(np.median(steps)):.0f} ms" if steps else ""
+            reason = ExitReason.ESTIMATOR_UNHEALTHY if hover > late else ExitReason.DEADLINE_MISSED
+            self._begin_handback(reason, f"{late} of the last {seen} periods of {cfg.period_s * 1e3:.0f} ms "
+                                 f"were late and {hover} flew on a bad estimate{median}")
+        elif kind != "hover" and self.record.last_error_m > cfg.max_tracking_error_m:
             self._begin_handback(ExitReason.TRACKING_LOST,
                                  f"position error {self.record.last_error_m:.2f} m exceeds "
                                  f"{cfg.max_tracking_error_m:g} m")
@@ -559,6 +579,8 @@ class OffboardLoop:
             self._begin_handback(ExitReason.ESTIMATOR_UNHEALTHY,
                                  f"estimator unhealthy for {self._t_ctrl_s - self._unhealthy_since_s:.1f} s "
                                  f"({why})")
+        if self.phase is Phase.FLYING:
+            self._check_safety("hover")
         return hover_command(self.config.output, self.params)
 
     # ---- reporting ---------------------------------------------------------------------------------

@@ -214,8 +214,9 @@ def test_a_loop_that_keeps_missing_its_deadline_hands_back():
                                   controller_kw={"cost_s": 0.15})
     summary = loop.run()
     assert summary["exit_reason"] == "deadline_missed" and not summary["ok"]
-    assert "overran" in summary["message"] and "AUTO.LOITER" in summary["message"]
-    assert summary["steps"] == 11  # more than half of a 20-step window
+    assert "were late" in summary["message"] and "AUTO.LOITER" in summary["message"]
+    # more than half of a 20-tick window late: overrun steps plus the periods skipped meanwhile
+    assert summary["overruns"] + summary["skipped_ticks"] == 13 and summary["steps"] <= 11
     assert vehicle.custom_mode == px4_custom_mode(4, 3)
 
 
@@ -302,3 +303,25 @@ def test_a_lockstep_vehicle_that_stops_stepping_is_reported_not_waited_for_forev
     summary = loop.run()
     assert summary["exit_reason"] == "vehicle_stalled" and not summary["ok"]
     assert "stopped advancing" in summary["message"] and "--signing-key" in summary["message"]
+
+
+class FlakyEstimator(TelemetryEstimator):
+    """Unhealthy every other call: never 1 s in a row, but half of the flight is blind."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def estimate(self, t_s):
+        e = super().estimate(t_s)
+        self.calls += 1
+        if e is not None and self.calls % 3 != 0:
+            return type(e)(e.t_s, e.x, e.p_diag, False, "flaky")
+        return e
+
+
+def test_an_intermittently_bad_estimate_also_hands_back():
+    loop, vehicle, *_ = make_loop(estimator=FlakyEstimator(), config_kw={"duration_s": 10.0})
+    summary = loop.run()
+    assert summary["exit_reason"] == "estimator_unhealthy"
+    assert "flew on a bad estimate" in summary["message"]
