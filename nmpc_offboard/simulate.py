@@ -64,12 +64,14 @@ class Scenario:
     friction_per_s : K_a = (K_a^x, K_a^y, K_a^z), 1/s.
     noise_variance : variance of each ω_i of (19a-c), (rad/s²)².
     impulses : (k, Δż m/s) velocity kicks applied before the controller's step k.
+    wind_enu_m_s : steady air velocity; with friction it is a constant force (not in §5).
     """
 
     name: str
     friction_per_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     noise_variance: float = 0.0
     impulses: tuple[tuple[int, float], ...] = ()
+    wind_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if len(self.friction_per_s) != 3 or not all(
@@ -77,6 +79,8 @@ class Scenario:
             raise ParamsError("friction_per_s", self.friction_per_s, "three finite numbers >= 0")
         if not (math.isfinite(self.noise_variance) and self.noise_variance >= 0.0):
             raise ParamsError("noise_variance", self.noise_variance, "a finite number >= 0")
+        if len(self.wind_enu_m_s) != 3 or not all(math.isfinite(v) for v in self.wind_enu_m_s):
+            raise ParamsError("wind_enu_m_s", self.wind_enu_m_s, "three finite numbers (m/s)")
         for k, dv in self.impulses:
             if not (isinstance(k, int) and k >= 0 and math.isfinite(dv)):
                 raise ParamsError("impulses", self.impulses, "pairs (step k >= 0, finite Δż)")
@@ -100,20 +104,21 @@ SCENARIOS: tuple[str, ...] = ("deterministic", "resistant", "noisy", "disturbanc
 
 @functools.lru_cache(maxsize=8)
 def plant_function(params: VehicleParams, ts_s: float, substeps: int) -> ca.Function:
-    """``P(x, ũ, ka, ω) -> (x_next, trajectory 12×substeps)``: (19) over one control step."""
+    """``P(x, ũ, ka, ω, wind) -> (x_next, trajectory 12×substeps)``: (19) over one control
+    step, inputs and disturbances held."""
     f = uncertain_dynamics_function(params)
     x0 = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", 5)
     ka = ca.SX.sym("ka", 3)
     w = ca.SX.sym("w", 3)
-    zero = ca.DM.zeros(3)
+    wind = ca.SX.sym("wind", 3)
     h = ts_s / substeps
     x = x0
     samples = []
     for _ in range(substeps):
-        x = rk4_step(lambda xx, uu: f(xx, uu, ka, w, zero), x, u, h)
+        x = rk4_step(lambda xx, uu: f(xx, uu, ka, w, wind), x, u, h)
         samples.append(x)
-    return ca.Function("plant", [x0, u, ka, w], [x, ca.horzcat(*samples)])
+    return ca.Function("plant", [x0, u, ka, w, wind], [x, ca.horzcat(*samples)])
 
 
 @dataclass
@@ -122,7 +127,10 @@ class SimulationResult:
 
     x holds the true state the controller saw at step k (after any impulse); omega the rotor
     speeds applied (clipped to what the motors can do); omega_min/omega_max the true limits.
-    fine_t/fine_x are the plant's sub-step samples (for bound checks and plots).
+    fine_t/fine_x are the plant's sub-step samples (for bound checks and plots). solve_ms is
+    the wall time of each ``controller.step`` call measured by the loop (solver plus Python
+    overhead); reported_ms is what the controller itself reported (e.g. IPOPT's wall time);
+    solver_cpu_ms the solver's CPU time where the controller reports ``info["solver_cpu_ms"]``.
     """
 
     scenario: str
@@ -143,10 +151,12 @@ class SimulationResult:
     fine_x: np.ndarray
     state_lo: np.ndarray
     state_hi: np.ndarray
+    reported_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    solver_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     impulses: tuple[tuple[int, float], ...] = ()
     faults: tuple[TimedFault, ...] = ()
     diverged: bool = False
-    extra: dict = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -204,6 +214,11 @@ class SimulationResult:
                 "p99": _num(np.percentile(ms, 99)) if ms.size else None,
                 "max": _num(np.max(ms)) if ms.size else None,
             },
+            "controller_reported_ms_median": _num(np.median(self.reported_ms))
+            if self.reported_ms.size else None,
+            "solver_cpu_ms_median": _num(np.median(self.solver_cpu_ms))
+            if self.solver_cpu_ms.size else None,
+            "iterations_mean": _num(np.mean(self.iterations)) if self.iterations.size else None,
             "min_z_m": _num(np.min(self.fine_x[:, Z])) if self.fine_x.size else None,
             "max_tilt_rad": _num(np.max(np.abs(self.fine_x[:, [PHI, THETA]])))
             if self.fine_x.size else None,
@@ -262,6 +277,7 @@ def run_closed_loop(
     rng = np.random.default_rng(seed)
     sigma = math.sqrt(scen.noise_variance)
     ka = np.asarray(scen.friction_per_s, dtype=float)
+    wind = np.asarray(scen.wind_enu_m_s, dtype=float)
     impulses = dict(scen.impulses)
 
     if initial_state is None:
@@ -290,8 +306,9 @@ def run_closed_loop(
         applied = np.clip(np.nan_to_num(commanded, nan=0.0), plant.omega_min, plant.omega_max)
         u = virtual_inputs(applied, plant)
         noise = sigma * rng.standard_normal(3) if sigma > 0.0 else np.zeros(3)
-        x_next, traj = step_plant(x, u, ka, noise)
-        rec.add(k, t, x, window[0], applied, commanded, plant, u, wall_ms, res.status.value,
+        x_next, traj = step_plant(x, u, ka, noise, wind)
+        timing = (wall_ms, res.solve_ms, res.iterations, float(res.info.get("solver_cpu_ms", 0.0)))
+        rec.add(k, t, x, window[0], applied, commanded, plant, u, timing, res.status.value,
                 np.asarray(traj).T)
         x = np.asarray(x_next).reshape(NX)
         if progress is not None:
@@ -318,14 +335,18 @@ class _Recorder:
         self.hi = np.zeros((steps, 4))
         self.u = np.zeros((steps, 5))
         self.ms = np.zeros(steps)
+        self.reported = np.zeros(steps)
+        self.iterations = np.zeros(steps, dtype=int)
+        self.cpu = np.zeros(steps)
         self.status: list[str] = []
         self.fine = np.zeros((steps * substeps, NX))
 
     def add(self, k: int, t: float, x: np.ndarray, ref: np.ndarray, omega: np.ndarray,
-            cmd: np.ndarray, plant: VehicleParams, u: np.ndarray, ms: float, status: str,
-            traj: np.ndarray) -> None:
+            cmd: np.ndarray, plant: VehicleParams, u: np.ndarray,
+            timing: tuple[float, float, int, float], status: str, traj: np.ndarray) -> None:
         self.t[k], self.x[k], self.ref[k], self.omega[k], self.cmd[k] = t, x, ref, omega, cmd
-        self.lo[k], self.hi[k], self.u[k], self.ms[k] = plant.omega_min, plant.omega_max, u, ms
+        self.lo[k], self.hi[k], self.u[k] = plant.omega_min, plant.omega_max, u
+        self.ms[k], self.reported[k], self.iterations[k], self.cpu[k] = timing
         self.status.append(status)
         self.fine[k * self.substeps:(k + 1) * self.substeps] = traj
         self.n = k + 1
@@ -340,6 +361,8 @@ class _Recorder:
             x=self.x[:n], reference=self.ref[:n], omega=self.omega[:n],
             omega_commanded=self.cmd[:n], omega_min=self.lo[:n], omega_max=self.hi[:n],
             u_tilde=self.u[:n], solve_ms=self.ms[:n], status=self.status[:n],
+            reported_ms=self.reported[:n], iterations=self.iterations[:n],
+            solver_cpu_ms=self.cpu[:n],
             fine_t=(np.arange(fine_n) + 1) * (ts_s / substeps), fine_x=self.fine[:fine_n],
             state_lo=lo, state_hi=hi, impulses=scen.impulses, faults=faults, diverged=diverged,
         )

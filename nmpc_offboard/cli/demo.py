@@ -22,11 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_offboard.cli import UsageError
+from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4
 from nmpc_offboard.output import OUTPUT_MODES
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
 # Figure 5: ±0.5 m/s impulses in ż at k = 80 and k = 120 of the mission (Ts = 0.1 s).
 DISTURBANCE_IMPULSES = ((8.0, 0.5), (12.0, -0.5))
+IMPULSE_LEAD_S = 0.005
 STUB_STOP_TIMEOUT_S = 5.0
 
 
@@ -45,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", metavar="N", type=int, default=0, help="stub noise seed (default 0)")
     p.add_argument("--compare", action="store_true",
                    help="also run `simulate` on the same scenario and report the RMSE ratio")
+    p.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
+                   help=f"EKF translational acceleration noise, m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress and status lines")
     p.add_argument("--json", action="store_true", help="print summary.json's object on stdout")
@@ -62,6 +66,7 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         heartbeat_timeout=20.0, link_timeout=5.0, reference=None, trajectory=args.trajectory,
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
         lockstep=True, horizon=10, ts=0.1, max_tilt=None, estimator="ekf", measurements="full",
+        accel_noise=args.accel_noise,
         params=None, log=str(out_dir), quiet=args.quiet, json=False)
 
 
@@ -71,8 +76,10 @@ def stub_command(port: int, scenario: str, log_dir: Path, seed: int, flight_star
     cmd = [sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{port}", "--lockstep",
            "--lockstep-period", repr(period_s), "--log", str(log_dir), "--seed", str(seed)]
     if scenario == "disturbance":
+        # A few ms before the control instant, so the step k telemetry already carries the kick,
+        # as in `simulate` (the impulse is applied "before the controller's step k").
         for t_s, dv in DISTURBANCE_IMPULSES:
-            cmd += ["--disturb", f"{flight_start_s + t_s:.3f}:dz:{dv}"]
+            cmd += ["--disturb", f"{flight_start_s + t_s - IMPULSE_LEAD_S:.3f}:dz:{dv}"]
     else:
         cmd += ["--scenario", scenario]
     return cmd
