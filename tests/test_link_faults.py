@@ -22,7 +22,6 @@ from nmpc_offboard.model import X, Y, Z
 from nmpc_offboard.reference import hover_reference, step_reference
 from sitl_stub.autopilot import Mode
 from sitl_stub.linkproxy import LinkFaults
-from tests.fake_vehicle import FakeClock  # noqa: F401  (re-exported for readers of the harness)
 from tests.virtual_link import VirtualLink, fly_virtual, make_loop
 
 LOSSY = LinkFaults(loss=0.05, latency_s=0.02, jitter_s=0.01)
