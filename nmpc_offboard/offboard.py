@@ -23,8 +23,10 @@ One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 4. hand back (at the end of the mission or on :meth:`OffboardLoop.request_stop`, i.e. SIGINT
    or SIGTERM): request AUTO.LOITER (or AUTO.LAND) and stop.
 
-No telemetry for ``telemetry_timeout_s`` ends the run at once: the loop stops commanding (the
-vehicle's offboard-loss failsafe takes over) and reports ``link_lost``.
+Safety: more than ``max_overrun_fraction`` of the last ``overrun_window`` steps overrunning,
+or a position error beyond ``max_tracking_error_m``, hands the vehicle back as well (the run
+then ends as a failure). No telemetry for ``telemetry_timeout_s`` ends the run at once: the
+loop stops commanding (the vehicle's offboard-loss failsafe takes over), reports ``link_lost``.
 
 In ``lockstep`` the vehicle advances one period per setpoint (PX4 lockstep SITL): a tick
 happens when the telemetry of the next period has arrived, and the control time is the
@@ -33,11 +35,9 @@ vehicle's clock. Otherwise ticks follow the host's monotonic clock.
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +52,15 @@ from nmpc_offboard.commands import (
 from nmpc_offboard.control import Controller, ControlResult
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.flightrecord import FlightRecord, TickRecorder
+from nmpc_offboard.offboard_config import (
+    LOCKSTEP_MARKERS,
+    Clock,
+    ExitReason,
+    Link,
+    OffboardConfig,
+    Phase,
+    Wire,
+)
 from nmpc_offboard.output import Command as VehicleCommand
 from nmpc_offboard.output import (
     OutputMode,
@@ -73,112 +82,10 @@ from nmpc_offboard.vehicle import (
     is_vehicle_heartbeat,
 )
 
-
-class Link(Protocol):
-    """Datagrams to and from the vehicle (:mod:`nmpc_offboard.transport`)."""
-
-    def recv(self, timeout_s: float) -> bytes | None:
-        """One datagram, or None when ``timeout_s`` passed without one."""
-
-    def send(self, data: bytes) -> object:
-        """Send one datagram (to the vehicle's address, once known); False if it was not sent."""
-
-
-class Wire(Protocol):
-    """The MAVLink codec as the loop uses it (frames ↔ messages, builders)."""
-
-    def decode(self, data: bytes) -> list[Any]:
-        """Decoded messages (``.name``, ``.msg``, ``.sysid``, ``.compid``, ``.to_dict()``)."""
-
-    def heartbeat(self) -> tuple[bytes, Any]:
-        """Our HEARTBEAT (type ONBOARD_CONTROLLER): (frame, message)."""
-
-    def command_long(self, target_system: int, target_component: int, command: int,
-                     params: tuple[float, ...], confirmation: int) -> tuple[bytes, Any]:
-        """A COMMAND_LONG: (frame, message)."""
-
-    def setpoint(self, command: VehicleCommand, target_system: int, target_component: int,
-                 time_boot_ms: int) -> tuple[bytes, Any]:
-        """The setpoint message of the command's output mode: (frame, message)."""
-
-
-class Clock(Protocol):
-    """Host time: monotonic for deadlines, wall clock for log stamps."""
-
-    def monotonic_s(self) -> float: ...
-
-    def wall_ns(self) -> int: ...
-
-
-class Phase(enum.Enum):
-    WAIT_VEHICLE = "waiting for vehicle"
-    PREFLIGHT = "streaming"
-    REQUEST_OFFBOARD = "requesting OFFBOARD"
-    ARMING = "arming"
-    WAIT_PILOT = "waiting for OFFBOARD+armed"
-    FLYING = "flying"
-    HANDBACK = "handing back"
-    DONE = "done"
-
-
-class ExitReason(enum.Enum):
-    COMPLETED = "completed"  # the mission (or --duration) ended, control handed back
-    INTERRUPTED = "interrupted"  # SIGINT/SIGTERM, control handed back
-    LINK_LOST = "link_lost"  # no telemetry for the timeout; stopped commanding
-    HANDSHAKE_FAILED = "handshake_failed"  # OFFBOARD or arming refused / not acknowledged
-    LEFT_OFFBOARD = "left_offboard"  # the vehicle (failsafe, pilot) took control back
-    NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
-    ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
-    VEHICLE_STALLED = "vehicle_stalled"  # lockstep: heard, but it stopped advancing
-
-    @property
-    def ok(self) -> bool:
-        return self in (ExitReason.COMPLETED, ExitReason.INTERRUPTED)
-
-
-@dataclass(frozen=True)
-class OffboardConfig:
-    """Settings of the offboard loop (units in the names; times are seconds).
-
-    ``rate_hz`` None means 1/Ts. ``duration_s`` is mission time after the handshake (None: until
-    stopped). Command timeouts run on the control clock (vehicle time in lockstep); the link
-    timeouts on the host's monotonic clock.
-    """
-
-    output: OutputMode = OutputMode.ROTORS
-    ts_s: float = 0.1
-    horizon: int = 10
-    rate_hz: float | None = None
-    duration_s: float | None = None
-    arm: bool = False
-    lockstep: bool = False
-    target_system: int | None = None
-    target_component: int = 1
-    heartbeat_timeout_s: float = 10.0
-    telemetry_timeout_s: float = 1.0
-    preflight_stream_s: float = 1.0
-    preflight_timeout_s: float = 10.0
-    command_timeout_s: float = 0.5
-    command_retries: int = 5
-    handback: str = "loiter"
-    telemetry_rate_hz: float = 50.0
-    status_interval_s: float = 0.5
-    lockstep_settle_s: float = 0.25
-    unhealthy_handback_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.handback not in ("loiter", "land"):
-            raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
-        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
-
-    @property
-    def period_s(self) -> float:
-        return self.ts_s if self.rate_hz is None else 1.0 / self.rate_hz
-
-
-# The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
-LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
+# A vehicle timestamp further ahead of the vehicle clock as we know it is not believed (in
+# lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
+# few tenths of a second already push the control time past the telemetry (stale estimate).
+MAX_VEHICLE_TIME_LEAD_S = 0.25
 
 
 class OffboardLoop:
@@ -225,6 +132,7 @@ class OffboardLoop:
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
         self._stalled = False
+        self._recent: list[str] = []  # last ticks in flight: "ok", "overrun", "skipped", "hover"
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
@@ -316,6 +224,9 @@ class OffboardLoop:
                 self.log.log("info", f"vehicle: {self.vehicle.last_statustext}", self._log_ns())
             return
         t_vehicle = vehicle_time_s(msg)
+        if t_vehicle is not None and not self._plausible_vehicle_time(t_vehicle, now_host_s):
+            self.record.ignored_messages += 1  # forged or corrupt: would move our clock for good
+            return
         if t_vehicle is not None:
             offset = now_host_s - t_vehicle
             if self._clock_offset_s is None and not self.config.lockstep:
@@ -330,6 +241,20 @@ class OffboardLoop:
                     self._last_progress_host_s = now_host_s
                 self._marker_t[name] = max(self._marker_t.get(name, -math.inf), t_vehicle)
         self.estimator.on_message(msg)
+
+    def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
+        """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
+        we know it (lockstep: the newest step marker or control time, plus two periods; else host
+        time mapped by the clock offset). One such frame would otherwise move the control clock
+        ahead for good (the offset is a running minimum; markers a running maximum)."""
+        if self.config.lockstep:
+            known = max(self._t_ctrl_s, *self._marker_t.values()) if self._marker_t else self._t_ctrl_s
+            known += 2.0 * self.config.period_s
+        elif self._clock_offset_s is None:
+            return True
+        else:
+            known = self._vehicle_now_s(now_host_s)
+        return t_vehicle_s <= known + MAX_VEHICLE_TIME_LEAD_S
 
     def _wait_for_vehicle(self) -> None:
         deadline = self._host_start_s + self.config.heartbeat_timeout_s
@@ -353,7 +278,11 @@ class OffboardLoop:
         due = self._host_start_s + (self._tick + 1) * period
         now = self.clock.monotonic_s()
         if now > due + period:  # more than a whole period late: skip the missed ticks
-            self._tick = int((now - self._host_start_s) / period)
+            missed = int((now - self._host_start_s) / period) - self._tick
+            self._tick += missed
+            if self.phase is Phase.FLYING:
+                self.record.skipped_ticks += missed
+                self._recent.extend(["skipped"] * missed)
             due = self._host_start_s + (self._tick + 1) * period
         while True:
             now = self.clock.monotonic_s()
@@ -379,7 +308,8 @@ class OffboardLoop:
             if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
                 return False
             stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
-            if now - stepped_s > self.config.telemetry_timeout_s:
+            # twice the link timeout: a vehicle that died is reported as a lost link first
+            if now - stepped_s > 2.0 * self.config.telemetry_timeout_s:
                 self._stalled = True  # heard (heartbeats) but not stepping
                 return False
             if min(have) > self._t_ctrl_s:  # the vehicle advanced, but by less than a period
@@ -394,8 +324,9 @@ class OffboardLoop:
         return True
 
     def _stalled_message(self) -> str:
+        stalled_s = 2 * self.config.telemetry_timeout_s
         return (f"the lockstep vehicle (system {self.target_system} on {self.address}) stopped "
-                f"advancing: no end-of-step SYSTEM_TIME for {self.config.telemetry_timeout_s:g} s although "
+                f"advancing: no end-of-step SYSTEM_TIME for {stalled_s:g} s although "
                 f"it is heard; are the setpoints rejected (check --signing-key on both sides) or is "
                 f"it not in lockstep?")
 
@@ -426,7 +357,11 @@ class OffboardLoop:
                                         round(t * 1000.0))
         self._send(frame, msg)
         self._last_command = command
-        self.estimator.set_input(t, self._input_for_estimator(command))
+        # The vehicle applies the setpoint when it arrives: in real time that is after this
+        # step's computation, not at the tick (a 10-30 ms error shows in the attitude
+        # innovations); in lockstep it is exactly the tick.
+        t_applied = t if self.config.lockstep else max(t, self._vehicle_now_s(self.clock.monotonic_s()))
+        self.estimator.set_input(t_applied, self._input_for_estimator(command))
         self._send_due_commands()
         self._status()
 
@@ -455,7 +390,8 @@ class OffboardLoop:
             if self.vehicle.armed and self.vehicle.in_offboard:
                 self._enter(Phase.FLYING)
         elif phase is Phase.FLYING:
-            if self.config.duration_s is not None and t - (self._t_flight_s or t) >= self.config.duration_s:
+            flown_s = t - (self._t_flight_s or t)
+            if self.config.duration_s is not None and flown_s >= self.config.duration_s - 1e-6:
                 self._begin_handback(ExitReason.COMPLETED, "mission complete")
         elif phase is Phase.HANDBACK:
             self._advance_handback()
@@ -567,8 +503,11 @@ class OffboardLoop:
         mode = self.config.output
         if self.phase not in (Phase.FLYING, Phase.HANDBACK):
             return idle_command(mode, self.params)
-        t_mission = self._t_ctrl_s - (self._t_flight_s or 0.0)
-        estimate = self.estimator.estimate(self._t_ctrl_s)
+        # Real time: the command reaches the vehicle one step computation after the tick, so plan
+        # from where the vehicle will be then (median of the recent step times, at most a period).
+        lead_s = 0.0 if self.config.lockstep else self._expected_step_s()
+        t_mission = self._t_ctrl_s + lead_s - (self._t_flight_s or 0.0)
+        estimate = self.estimator.estimate(self._t_ctrl_s + lead_s)
         if estimate is None or not estimate.healthy:
             return self._hover(estimate)
         if self._unhealthy:
@@ -583,8 +522,41 @@ class OffboardLoop:
         self._plan = (result, self._tick)
         if self.phase is Phase.FLYING:  # the hand-back's few steps are not part of the mission
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)
+            self._check_safety("overrun" if overrun else "ok")
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _expected_step_s(self) -> float:
+        recent = self.record.solve_ms[-10:]
+        if not recent:
+            return 0.0
+        return min(float(np.median(recent)) * 1e-3, self.config.period_s)
+
+    def _check_safety(self, kind: str) -> None:
+        """Give the vehicle back when this loop cannot fly it: late, blind, or off track.
+
+        Every flying tick is "ok", "overrun", "skipped" (a period missed entirely) or "hover" (a
+        bad estimate). More than ``max_overrun_fraction`` bad ticks in the last
+        ``overrun_window`` means the vehicle flies stale or open-loop commands; a position error
+        beyond ``max_tracking_error_m`` means it is not where it should be. Either way its own
+        autopilot (AUTO.LOITER) does better, so the loop hands back.
+        """
+        cfg = self.config
+        self._recent = [*self._recent, kind][-cfg.overrun_window:]
+        bad = [k for k in self._recent if k != "ok"]
+        seen = len(self._recent)
+        if seen >= cfg.overrun_window // 2 and len(bad) > cfg.max_overrun_fraction * cfg.overrun_window:
+            hover = bad.count("hover")
+            late = len(bad) - hover
+            steps = self.record.solve_ms[-seen:]
+            median = f", median step {float(np.median(steps)):.0f} ms" if steps else ""
+            reason = ExitReason.ESTIMATOR_UNHEALTHY if hover > late else ExitReason.DEADLINE_MISSED
+            self._begin_handback(reason, f"{late} of the last {seen} periods of {cfg.period_s * 1e3:.0f} ms "
+                                 f"were late and {hover} flew on a bad estimate{median}")
+        elif kind != "hover" and self.record.last_error_m > cfg.max_tracking_error_m:
+            self._begin_handback(ExitReason.TRACKING_LOST,
+                                 f"position error {self.record.last_error_m:.2f} m exceeds "
+                                 f"{cfg.max_tracking_error_m:g} m")
 
     def _input_for_estimator(self, command: VehicleCommand) -> np.ndarray:
         """The rotor speeds the process model should apply from now on.
@@ -629,6 +601,8 @@ class OffboardLoop:
             self._begin_handback(ExitReason.ESTIMATOR_UNHEALTHY,
                                  f"estimator unhealthy for {self._t_ctrl_s - self._unhealthy_since_s:.1f} s "
                                  f"({why})")
+        if self.phase is Phase.FLYING:
+            self._check_safety("hover")
         return hover_command(self.config.output, self.params)
 
     # ---- reporting ---------------------------------------------------------------------------------
@@ -653,3 +627,7 @@ class OffboardLoop:
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
                 f"overruns={r.overruns} fallbacks={r.fallbacks}{flags}")
         self.on_status(text)
+
+
+__all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",
+           "Wire"]

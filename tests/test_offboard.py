@@ -199,12 +199,33 @@ def test_garbage_datagrams_are_survived():
 
 def test_overruns_are_counted_and_use_the_previous_plan_in_real_time():
     loop, vehicle, controller, _, _ = make_loop(
-        vehicle_kw={"lockstep": False}, config_kw={"lockstep": False, "duration_s": 2.0},
+        vehicle_kw={"lockstep": False}, config_kw={"lockstep": False, "duration_s": 2.0,
+                                                   "max_overrun_fraction": 1.0},
         controller_kw={"cost_s": 0.15, "rate_dpsi": 0.3})
     summary = loop.run()
     assert summary["overruns"] >= 1 and summary["overruns"] == summary["steps"]
     kinds = [m.command.kind for _, m in vehicle.sent("SETPOINT")]
     assert "shifted" in kinds and "control" not in kinds
+
+
+def test_a_loop_that_keeps_missing_its_deadline_hands_back():
+    loop, vehicle, *_ = make_loop(vehicle_kw={"lockstep": False},
+                                  config_kw={"lockstep": False, "duration_s": 10.0},
+                                  controller_kw={"cost_s": 0.15})
+    summary = loop.run()
+    assert summary["exit_reason"] == "deadline_missed" and not summary["ok"]
+    assert "were late" in summary["message"] and "AUTO.LOITER" in summary["message"]
+    # more than half of a 20-tick window late: overrun steps plus the periods skipped meanwhile
+    assert summary["overruns"] + summary["skipped_ticks"] == 13 and summary["steps"] <= 11
+    assert vehicle.custom_mode == px4_custom_mode(4, 3)
+
+
+def test_a_vehicle_far_from_its_reference_is_handed_back():
+    loop, vehicle, controller, _, _ = make_loop(config_kw={"duration_s": 10.0})
+    loop.reference.point = np.array([5.0, 0.0, 1.0, 0.0])  # the fake vehicle does not move
+    summary = loop.run()
+    assert summary["exit_reason"] == "tracking_lost" and "exceeds 3 m" in summary["message"]
+    assert summary["steps"] == 1
 
 
 def test_real_time_loop_without_overruns_holds_its_rate():
@@ -278,7 +299,29 @@ def test_a_lasting_bad_estimate_hands_the_vehicle_back():
 
 def test_a_lockstep_vehicle_that_stops_stepping_is_reported_not_waited_for_forever():
     loop, vehicle, *_ = make_loop(vehicle_kw={"stall_after_s": 2.0},
-                                  config_kw={"duration_s": 10.0, "telemetry_timeout_s": 3.0})
+                                  config_kw={"duration_s": 10.0, "telemetry_timeout_s": 1.5})
     summary = loop.run()
     assert summary["exit_reason"] == "vehicle_stalled" and not summary["ok"]
     assert "stopped advancing" in summary["message"] and "--signing-key" in summary["message"]
+
+
+class FlakyEstimator(TelemetryEstimator):
+    """Unhealthy every other call: never 1 s in a row, but half of the flight is blind."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+
+    def estimate(self, t_s):
+        e = super().estimate(t_s)
+        self.calls += 1
+        if e is not None and self.calls % 3 != 0:
+            return type(e)(e.t_s, e.x, e.p_diag, False, "flaky")
+        return e
+
+
+def test_an_intermittently_bad_estimate_also_hands_back():
+    loop, vehicle, *_ = make_loop(estimator=FlakyEstimator(), config_kw={"duration_s": 10.0})
+    summary = loop.run()
+    assert summary["exit_reason"] == "estimator_unhealthy"
+    assert "flew on a bad estimate" in summary["message"]
