@@ -378,9 +378,13 @@ class Estimator:
         last = self._last_seen.get(kind)
         if last is not None and abs(t_s - last) <= TIME_EPS_S:
             return self._finish(kind, t_s, UpdateStatus.DUPLICATE)
+        return None
+
+    def _accept_time(self, kind: str, t_s: float) -> None:
+        """Record a measurement's time only once it passed every check: an implausible sample
+        stamped ahead must not advance the clock (it would make the real ones look late)."""
         self._last_seen[kind] = t_s
         self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
-        return None
 
     def _late_ok(self, kind: str, t_s: float) -> bool:
         """A slightly late measurement may be carried forward (``late_tolerance_s``), if its own
@@ -414,6 +418,7 @@ class Estimator:
         return UpdateResult(kind, float(t_s) if _finite(t_s) else math.nan, status, nis, dof, detail)
 
     def _ingest(self, m: _Measurement) -> UpdateResult:
+        self._accept_time(m.kind, m.t_s)
         if self._initialised and self._t_s is not None and m.t_s - self._t_s > self._config.max_gap_s:
             self._counters["gap_reinitialisations"] += 1
             self._begin_initialisation(keep_prior=True)

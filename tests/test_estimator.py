@@ -228,6 +228,16 @@ def test_bad_values_are_rejected_per_reason_without_changing_the_state(call, sta
     assert est.counters[f"rejected.{status.value}"] == 1 and est.counters["rejected"] == 1
 
 
+def test_an_implausible_sample_stamped_ahead_does_not_advance_the_clock():
+    est, x, t = _converged_flight(1.0)
+    assert est.update_position(t + 0.8, [1e6, 0.0, 0.0]).status is UpdateStatus.IMPLAUSIBLE
+    assert est.update_attitude(t + 0.8, [4.0, 0.0, 0.0]).status is UpdateStatus.IMPLAUSIBLE
+    # the genuine samples that follow are fused, and the estimate is judged at their time
+    assert est.update_position(t + 0.02, x[POS]).accepted
+    assert est.update_attitude(t + 0.02, x[ANG]).accepted
+    assert est.healthy, est.health_reason
+
+
 def test_a_position_jump_and_an_outlier_are_gated():
     est, x, t = _converged_flight()
     before = (est.state, est.covariance, est.time_s)
