@@ -97,6 +97,9 @@ def px4_mode_parts(custom_mode: int) -> tuple[int, int]:
     return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
 
 
+_UNVERIFIED = object()  # a frame of an unknown id: counted, its length not trusted
+
+
 @dataclass(frozen=True)
 class DecodedMessage:
     """One received frame: the pymavlink message, its exact bytes and where it came from."""
@@ -270,12 +273,17 @@ class MavlinkCodec:
                 self.stats.garbage_bytes += 1
                 i += 1  # resynchronise inside the bad frame
                 continue
+            if decoded is _UNVERIFIED:
+                # An unknown id has no CRC extra, so its claimed length is unchecked: a forged
+                # header must not swallow the real frames behind it. Resynchronise byte-wise.
+                i += 1
+                continue
             if decoded is not None:
                 out.append(decoded)
             i += total
         return out, n
 
-    def _decode_frame(self, frame: bytes) -> DecodedMessage | bool | None:
+    def _decode_frame(self, frame: bytes) -> DecodedMessage | bool | object | None:
         """The message of one complete frame; None if dropped (counted); False if not a frame."""
         if frame[0] == MAGIC_V2 and frame[2] & ~IFLAG_SIGNED:  # unknown incompat flag: must drop
             self.stats.bad_crc += 1
@@ -291,7 +299,7 @@ class MavlinkCodec:
         hdr = msg.get_header()
         if isinstance(msg, mavlink2.MAVLink_unknown):
             self.stats.unknown_ids += 1
-            return None
+            return _UNVERIFIED
         signed = frame[0] == MAGIC_V2 and bool(frame[2] & IFLAG_SIGNED)
         if self._key is not None and not self._authenticate(frame, signed, hdr):
             return None

@@ -96,6 +96,17 @@ def test_unknown_message_id_is_counted():
     assert rx.stats.unknown_ids == 1 and rx.stats.frames_ok == 0
 
 
+def test_an_unknown_id_header_does_not_swallow_the_frames_behind_it():
+    tx, rx = MavlinkCodec(1, 1), MavlinkCodec(255, 190)
+    good = [tx.encode(heartbeat()) for _ in range(2)]
+    # A v2 header claiming 4 payload bytes of unknown id 0xEEEE: its CRC cannot be checked,
+    # so its length must not be trusted (it would cover the start of the first real frame).
+    fake = bytes([MAGIC_V2, 4, 0, 0, 0, 1, 1, 0xEE, 0xEE, 0x00])
+    assert [m.frame for m in rx.decode(fake + b"".join(good))] == good
+    assert rx.stats.unknown_ids == 1
+    assert [m.frame for m in rx.feed(fake + good[0])] == [good[0]]
+
+
 def test_stream_feed_reassembles_split_frames():
     tx, rx = MavlinkCodec(1, 1), MavlinkCodec(255, 190)
     data = tx.encode(heartbeat()) + tx.encode(heartbeat())
