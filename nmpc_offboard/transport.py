@@ -6,7 +6,10 @@ A link moves whole datagrams (or stream chunks) and knows nothing about MAVLink;
 * ``UdpLink.connect(("127.0.0.1", 14550))`` — the vehicle's role: bind an (ephemeral) local
   port and send to a fixed peer, receiving whatever comes back to the local port;
 * ``UdpLink.listen(("127.0.0.1", 14550))`` — the ground station's role: bind a known port and
-  learn the peer from the first datagram received (and follow it if it moves).
+  learn the peer from the first datagram received. It moves to another sender only when the
+  caller vouches for that sender (:meth:`UdpLink.confirm_sender`, after its datagram decoded into
+  a valid message from the expected system): following the latest sender blindly would let any
+  datagram from anywhere — garbage included — redirect every setpoint.
 
 Every link has ``recv(timeout_s) -> bytes | None`` (one whole datagram, ``None`` on timeout),
 ``send(data) -> bool`` (False when no peer is known yet or the send failed; failures are
@@ -66,16 +69,18 @@ class UdpLink:
     bind : local (host, port); port 0 picks a free one (see :attr:`local_address`).
     peer : where to send; ``None`` to learn it from the first datagram received.
     follow_peer : with ``peer=None``, keep updating the peer to the sender of the latest
-        datagram (a GCS follows a vehicle that restarts on another port).
+        datagram without asking (only for trusted setups such as a test relay); by default a
+        learned peer moves only through :meth:`confirm_sender`.
     """
 
     is_stream = False
 
     def __init__(self, bind: Address = ("127.0.0.1", 0), peer: Address | None = None,
-                 follow_peer: bool = True):
+                 follow_peer: bool = False):
         self._learn = peer is None
         self._follow = follow_peer
         self._peer: Address | None = peer
+        self.last_sender: Address | None = None
         self.sent = 0
         self.received = 0
         self.send_errors = 0
@@ -134,9 +139,20 @@ class UdpLink:
                 return None
             raise LinkError(f"UDP receive failed: {exc}") from None
         self.received += 1
+        self.last_sender = (str(addr[0]), int(addr[1]))
         if self._learn and (self._peer is None or self._follow):
-            self._peer = (str(addr[0]), int(addr[1]))
+            self._peer = self.last_sender
         return data
+
+    def confirm_sender(self) -> None:
+        """Make the sender of the last datagram the peer (a learning link only).
+
+        Call it once that datagram proved to come from the vehicle (a valid, possibly signed
+        message from the target system): a vehicle restarting on another port is followed, a
+        stranger's datagram is not.
+        """
+        if self._learn and self.last_sender is not None:
+            self._peer = self.last_sender
 
     def send(self, data: bytes) -> bool:
         """Send one datagram to the peer; False (counted) if there is none or it failed."""

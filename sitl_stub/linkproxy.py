@@ -195,7 +195,8 @@ class LinkProxy:
         self._cut = _Cut()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._vehicle_side = UdpLink.listen(listen)  # learns (and follows) the vehicle
+        # learns (and follows) the vehicle: the relay is part of the test rig, trusted
+        self._vehicle_side = UdpLink(bind=listen, peer=None, follow_peer=True)
         try:
             self._controller_side = UdpLink.connect(self.target)
         except LinkError:

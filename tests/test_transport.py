@@ -61,3 +61,19 @@ def test_open_link_roles():
     with open_link(f"udpin:127.0.0.1:{port}") as gcs, open_link(f"udpout:127.0.0.1:{port}") as veh:
         veh.send(b"a")
         assert gcs.recv(1.0) == b"a"
+
+
+def test_a_strangers_datagram_does_not_redirect_the_peer_until_confirmed():
+    with UdpLink.listen(("127.0.0.1", 0)) as gcs, \
+            UdpLink.connect(gcs.local_address) as vehicle, \
+            UdpLink.connect(gcs.local_address) as stranger:
+        vehicle.send(b"heartbeat")
+        assert gcs.recv(1.0) == b"heartbeat"
+        stranger.send(b"\x00garbage")
+        assert gcs.recv(1.0) == b"\x00garbage"
+        assert gcs.last_sender == stranger.local_address
+        assert gcs.send(b"setpoint")
+        assert vehicle.recv(1.0) == b"setpoint"  # still the vehicle
+        assert stranger.recv(0.05) is None
+        gcs.confirm_sender()  # e.g. the vehicle restarted on this port and proved it
+        assert gcs.peer == stranger.local_address
