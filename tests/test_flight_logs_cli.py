@@ -160,11 +160,10 @@ def test_recover_cli_rewrites_a_truncated_log(flight: Flight, tmp_path: Path) ->
     assert info["metadata"]["run"]["role"] == "controller"
 
 
-def test_replay_without_the_controller_module_is_a_clear_error(capsys: CapSys) -> None:
-    import importlib.util
-
-    if importlib.util.find_spec("nmpc_offboard.replay") is not None:
-        pytest.skip("nmpc_offboard.replay exists: the hook forwards to it")
+def test_replay_without_the_controller_module_is_a_clear_error(
+        capsys: CapSys, monkeypatch: pytest.MonkeyPatch) -> None:
+    # flight_logs can be installed without the controller: hide the module to see that case.
+    monkeypatch.setitem(sys.modules, "nmpc_offboard.replay", None)
     assert main(["replay", "some.mcap", "--json"]) == 2
     err = capsys.readouterr().err
     assert err == "flight-log: error: replay needs nmpc_offboard.replay, which is not available in " \
