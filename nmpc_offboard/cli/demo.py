@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_offboard.cli import UsageError
-from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4
+from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4, EKF_ANGULAR_VAR_RAD2_S4
 from nmpc_offboard.output import OUTPUT_MODES
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
 # Figure 5: ±0.5 m/s impulses in ż at k = 80 and k = 120 of the mission (Ts = 0.1 s).
 DISTURBANCE_IMPULSES = ((8.0, 0.5), (12.0, -0.5))
-IMPULSE_LEAD_S = 0.005
+IMPULSE_LEAD_S = 0.003
 STUB_STOP_TIMEOUT_S = 5.0
 
 
@@ -66,7 +66,7 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         heartbeat_timeout=20.0, link_timeout=5.0, reference=None, trajectory=args.trajectory,
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
         lockstep=True, horizon=10, ts=0.1, max_tilt=None, estimator="ekf", measurements="full",
-        accel_noise=args.accel_noise,
+        accel_noise=args.accel_noise, angular_noise=EKF_ANGULAR_VAR_RAD2_S4,
         params=None, log=str(out_dir), quiet=args.quiet, json=False)
 
 
@@ -76,10 +76,11 @@ def stub_command(port: int, scenario: str, log_dir: Path, seed: int, flight_star
     cmd = [sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{port}", "--lockstep",
            "--lockstep-period", repr(period_s), "--log", str(log_dir), "--seed", str(seed)]
     if scenario == "disturbance":
-        # A few ms before the control instant, so the step k telemetry already carries the kick,
-        # as in `simulate` (the impulse is applied "before the controller's step k").
+        # In the last physics step (2 ms at the stub's 500 Hz) before the control instant, so the
+        # step k telemetry already carries the kick, as in `simulate` ("before step k"); 1 ms
+        # before is too late (the kick lands after that telemetry: 3x simulate's RMSE).
         for t_s, dv in DISTURBANCE_IMPULSES:
-            cmd += ["--disturb", f"{flight_start_s + t_s - IMPULSE_LEAD_S:.3f}:dz:{dv}"]
+            cmd += ["--disturb", f"{flight_start_s + t_s - IMPULSE_LEAD_S:.4f}:dz:{dv}"]
     else:
         cmd += ["--scenario", scenario]
     return cmd

@@ -24,9 +24,14 @@ from nmpc_offboard.cli import UsageError, add_params_option
 from nmpc_offboard.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
-# The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s,
-# so the EKF must allow accelerations of that size or it gates the telemetry out (measured).
-EKF_ACCEL_VAR_M2_S4 = 25.0
+# The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s
+# and an impulse in ż is a velocity step, so the EKF must allow large unmodelled accelerations or
+# it lags (1.0: gated the telemetry out; 25: 1.29x simulate's RMSE on "disturbance"; 100: 1.07x).
+EKF_ACCEL_VAR_M2_S4 = 100.0
+# The §5 "noisy" angular-acceleration noise is held for a control period, not white: as white
+# process noise of the paper's variance (0.05) the EKF lags the attitude; 0.5 measured 1.15x the
+# RMSE of `simulate` on that scenario instead of 1.4x, and changes nothing on the others.
+EKF_ANGULAR_VAR_RAD2_S4 = 0.5
 EXIT_FAILED = 1
 
 
@@ -87,6 +92,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
                      help="EKF measurement set: full telemetry, or the paper's (20)")
+    ctl.add_argument("--angular-noise", metavar="VAR", type=float, default=EKF_ANGULAR_VAR_RAD2_S4,
+                     help="EKF process noise: variance of the unmodelled angular acceleration, "
+                     f"rad²/s⁴ (default {EKF_ANGULAR_VAR_RAD2_S4:g})")
     ctl.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
                      help="EKF process noise: variance of the unmodelled translational "
                      f"acceleration (friction, wind), m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
@@ -120,6 +128,7 @@ def _check(args: argparse.Namespace) -> None:
     positive("--heartbeat-timeout", args.heartbeat_timeout)
     positive("--link-timeout", args.link_timeout)
     positive("--accel-noise", args.accel_noise)
+    positive("--angular-noise", args.angular_noise)
     if args.horizon < 1:
         raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
     if args.target_system is not None and not 1 <= args.target_system <= 255:
@@ -157,7 +166,8 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
     from nmpc_offboard.estimator import Estimator
     from nmpc_offboard.estimator_config import EstimatorConfig
 
-    config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise)
+    config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise,
+                             angular_accel_var_rad2_s4=args.angular_noise)
     return EkfEstimator(Estimator(params, config), params)
 
 
