@@ -194,12 +194,20 @@ class OffboardLoop:
         messages = self.wire.decode(data)
         self.record.frames_rx += 1
         self.log.rx(data, messages, self._log_ns())
+        vouched = False
         for dm in messages:
             if self.target_system is not None and dm.sysid != self.target_system:
                 self.record.ignored_messages += 1
                 continue
             self._last_rx_host_s = now
             self._dispatch(dm, now)
+            vouched = vouched or dm.sysid == self.target_system
+        if vouched:
+            # Only a datagram that decoded into a valid (and, if keyed, signed) message of the
+            # vehicle may move a listening link's peer; a stranger's datagram must not.
+            confirm = getattr(self.link, "confirm_sender", None)
+            if confirm is not None:
+                confirm()
         return True
 
     def _dispatch(self, dm: Any, now_host_s: float) -> None:

@@ -192,6 +192,27 @@ def test_other_systems_are_ignored():
     assert loop.target_system == 1
 
 
+def test_only_the_vehicles_own_datagrams_may_move_a_listening_links_peer():
+    intruder = [FakeMsg("HEARTBEAT", 7, 1, type=2, autopilot=12, base_mode=129,
+                        custom_mode=px4_custom_mode(6)), b"\x00garbage"]
+    loop, *_ = make_loop(extra=intruder, config_kw={"target_system": 1})
+    vouched: list[object] = []
+
+    def confirm_sender() -> None:
+        vouched.append(loop.link.last)
+
+    original_recv = loop.link.recv
+
+    def recv(timeout_s):
+        loop.link.last = data = original_recv(timeout_s)
+        return data
+
+    loop.link.recv, loop.link.confirm_sender = recv, confirm_sender
+    assert loop.run()["ok"]
+    assert vouched, "the vehicle's datagrams confirm the sender"
+    assert all(d not in intruder for d in vouched), "an intruder's datagram never does"
+
+
 def test_garbage_datagrams_are_survived():
     loop, *_ = make_loop(extra=[b"\x00garbage", b""])
     assert loop.run()["ok"]
