@@ -273,7 +273,7 @@ def run_closed_loop(
     steps = max(1, round(duration / ts_s))
     substeps = max(1, math.ceil(ts_s / MAX_SUBSTEP_S - 1e-9))
     step_plant = plant_function(plant, ts_s, substeps)
-    state_lo, state_hi = _check_bounds(controller)
+    state_lo, state_hi = controller_state_bounds(controller)
     rng = np.random.default_rng(seed)
     sigma = math.sqrt(scen.noise_variance)
     ka = np.asarray(scen.friction_per_s, dtype=float)
@@ -379,7 +379,9 @@ def _check_faults(faults: Sequence[TimedFault]) -> list[TimedFault]:
     return sorted(out, key=lambda f: f[0])
 
 
-def _check_bounds(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
+def controller_state_bounds(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
+    """The state bounds (12,) lo/hi a controller flies with, to count violations against:
+    its own ``state_bounds()`` if it has one, else (1a)-(1b) on roll and pitch."""
     getter = getattr(controller, "state_bounds", None)
     if callable(getter):
         lo, hi = getter()

@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 
 from nmpc_offboard.errors import ConfigFileError
-from nmpc_offboard.model import NX, PHI, THETA, virtual_inputs
+from nmpc_offboard.model import NX, virtual_inputs
 from nmpc_offboard.params import VehicleParams
-from nmpc_offboard.simulate import SimulationResult
+from nmpc_offboard.simulate import SimulationResult, controller_state_bounds
 
 GROUND_TRUTH_TOPIC = "/sim/ground_truth"
 
@@ -60,7 +60,7 @@ def result_from_ground_truth(stub_log: str | Path, record: Any, scenario: str, c
     start = float(record.flight_start_vehicle_s if record.flight_start_vehicle_s is not None else times[0])
     in_flight = (t_gt >= start) & (t_gt <= times[-1] + ts_s)
     omega = w_gt[idx]
-    lo, hi = _state_bounds(controller)
+    lo, hi = controller_state_bounds(controller)
     n = times.size
     return SimulationResult(
         scenario=scenario, controller=controller_name, ts_s=ts_s, seed=seed,
@@ -73,13 +73,3 @@ def result_from_ground_truth(stub_log: str | Path, record: Any, scenario: str, c
         fine_t=t_gt[in_flight] - start, fine_x=x_gt[in_flight], state_lo=lo, state_hi=hi,
         impulses=impulses,
     )
-
-
-def _state_bounds(controller: Any) -> tuple[np.ndarray, np.ndarray]:
-    getter = getattr(controller, "state_bounds", None)
-    if callable(getter):
-        lo, hi = getter()
-        return np.asarray(lo, dtype=float).reshape(NX), np.asarray(hi, dtype=float).reshape(NX)
-    lo, hi = np.full(NX, -np.inf), np.full(NX, np.inf)
-    lo[[PHI, THETA]], hi[[PHI, THETA]] = -math.pi / 2, math.pi / 2
-    return lo, hi
