@@ -63,6 +63,7 @@ class FlightRecord:
         self.state_bound_violations = 0
         self.frames_rx = 0
         self.frames_tx = 0
+        self.setpoint_resends = 0  # real time: copies of the period's setpoint (loss tolerance)
         self.ignored_messages = 0
         self.send_errors = 0
         self.last_send_error = ""
@@ -124,6 +125,7 @@ class FlightRecord:
             "estimator_alarms": self.estimator_alarms,
             "frames_rx": self.frames_rx,
             "frames_tx": self.frames_tx,
+            "setpoint_resends": self.setpoint_resends,
             "ignored_messages": self.ignored_messages,
             "send_errors": self.send_errors,
             "flight_start_vehicle_s": self.flight_start_vehicle_s,

@@ -52,6 +52,7 @@ from nmpc_offboard.commands import (
 from nmpc_offboard.control import Controller, ControlResult
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.flightrecord import FlightRecord, TickRecorder
+from nmpc_offboard.model import Z
 from nmpc_offboard.offboard_config import (
     LOCKSTEP_MARKERS,
     Clock,
@@ -86,6 +87,9 @@ from nmpc_offboard.vehicle import (
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
+# Estimated height above the ground (as estimated while disarmed) from which the vehicle is in
+# the air, whatever its 1 Hz landed state still says.
+LIFTOFF_HEIGHT_M = 0.05
 
 
 class OffboardLoop:
@@ -136,6 +140,11 @@ class OffboardLoop:
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
+        self._last_estimate: Estimate | None = None
+        self._ground_z_m: float | None = None  # estimated z while disarmed: the ground
+        self._resend: tuple[VehicleCommand, int] | None = None  # (setpoint, its time_boot_ms)
+        self._resends_left = 0
+        self._next_resend_host_s = math.inf
 
     # ---- public --------------------------------------------------------------------------------
     def request_stop(self, reason: ExitReason = ExitReason.INTERRUPTED) -> None:
@@ -298,7 +307,8 @@ class OffboardLoop:
                 return False
             if now >= due:
                 break
-            self._receive(min(due - now, 0.05))
+            self._resend_setpoint(now)
+            self._receive(min(due - now, self._next_resend_host_s - now, 0.05))
         self._tick += 1
         self._t_ctrl_s = self._vehicle_now_s(self.clock.monotonic_s())
         return True
@@ -361,9 +371,7 @@ class OffboardLoop:
         if self.phase is Phase.DONE:
             return
         command = self._command_for_tick()
-        frame, msg = self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
-                                        round(t * 1000.0))
-        self._send(frame, msg)
+        self._send_setpoint(command, round(t * 1000.0))
         self._last_command = command
         # The vehicle applies the setpoint when it arrives: in real time that is after this
         # step's computation, not at the tick (a 10-30 ms error shows in the attitude
@@ -377,7 +385,10 @@ class OffboardLoop:
         t = self._t_ctrl_s
         phase = self.phase
         if phase is Phase.PREFLIGHT:
-            ready = self.estimator.estimate(t) is not None
+            estimate = self.estimator.estimate(t)
+            ready = estimate is not None
+            if ready and not self.vehicle.armed and estimate.healthy and math.isfinite(estimate.x[Z]):
+                self._ground_z_m = float(estimate.x[Z])
             if ready and t - self._phase_t_s >= self.config.preflight_stream_s:
                 if self.config.arm:
                     self._submit_mode(PX4_MAIN_OFFBOARD, 0, "set mode OFFBOARD")
@@ -495,6 +506,36 @@ class OffboardLoop:
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                cmd.command, cmd.params, cmd.attempts - 1))
 
+    def _send_setpoint(self, command: VehicleCommand, time_boot_ms: int) -> None:
+        """Send the period's setpoint; in real time schedule its copies (:meth:`_resend_setpoint`)."""
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        copies = 1 if self.config.lockstep else self.config.setpoint_copies
+        self._resend = (command, time_boot_ms)
+        self._resends_left = copies - 1
+        self._next_resend_host_s = (self.clock.monotonic_s() + self.config.period_s / copies
+                                    if copies > 1 else math.inf)
+
+    def _resend_setpoint(self, now_host_s: float) -> None:
+        """Send the current setpoint again, ``setpoint_copies`` times a period in all.
+
+        The vehicle holds the last setpoint it got: a lost datagram would keep the previous
+        period's rotor speeds for a whole extra period (a torque held twice as long), and the
+        estimator would believe the new ones. With copies, a loss delays the new setpoint by a
+        fraction of the period only. Each copy is encoded afresh (new sequence number and, when
+        signing, a new signature timestamp: a repeated frame would be rejected as a replay).
+        """
+        if self._resend is None or now_host_s < self._next_resend_host_s:
+            return
+        command, time_boot_ms = self._resend
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        self.record.setpoint_resends += 1
+        self._resends_left -= 1
+        copies = self.config.setpoint_copies
+        self._next_resend_host_s = (self._next_resend_host_s + self.config.period_s / copies
+                                    if self._resends_left > 0 else math.inf)
+
     def _send(self, frame: bytes, msg: Any) -> None:
         try:
             sent = self.link.send(frame)
@@ -516,6 +557,7 @@ class OffboardLoop:
         lead_s = 0.0 if self.config.lockstep else self._expected_step_s()
         t_mission = self._t_ctrl_s + lead_s - (self._t_flight_s or 0.0)
         estimate = self.estimator.estimate(self._t_ctrl_s + lead_s)
+        self._last_estimate = estimate
         if estimate is None or not estimate.healthy:
             return self._hover(estimate)
         if self._unhealthy:
@@ -571,11 +613,22 @@ class OffboardLoop:
 
         On the ground (disarmed or reported landed) the ground carries whatever the rotors do not:
         the EKF's model has no ground contact, so less than hover thrust there is fed as hover.
+        The landed state comes at 1 Hz and lags the take-off by up to a second: once the estimate
+        is ``LIFTOFF_HEIGHT_M`` above the ground (its height while disarmed) the vehicle is in
+        the air and gets the real input (feeding hover thrust there while the controller brakes
+        the climb made the EKF gate every attitude sample).
         """
-        on_ground = not self.vehicle.armed or bool(self.vehicle.landed)
+        on_ground = not self.vehicle.armed or (bool(self.vehicle.landed) and not self._airborne())
         if on_ground and command.thrust_n < self.params.hover_thrust_n:
             return np.full(4, self.params.hover_omega_rad_s)
         return command.omega_rad_s
+
+    def _airborne(self) -> bool:
+        """The latest healthy estimate is clearly above the ground (unknown ground: False)."""
+        est, ground = self._last_estimate, self._ground_z_m
+        if est is None or ground is None or not est.healthy:
+            return False
+        return bool(est.x[Z] > ground + LIFTOFF_HEIGHT_M)
 
     def _shifted_command(self, mode: OutputMode) -> VehicleCommand:
         """After an overrun: the previous plan's input for this tick (held when it has none)."""

@@ -112,12 +112,16 @@ class OffboardConfig:
     overrun_window: int = 20
     max_overrun_fraction: float = 0.5
     max_tracking_error_m: float = 3.0
+    setpoint_copies: int = 3  # real time: each setpoint is sent this many times a period
+
 
     def __post_init__(self) -> None:
         if self.handback not in ("loiter", "land"):
             raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+        if not isinstance(self.setpoint_copies, int) or not 1 <= self.setpoint_copies <= 10:
+            raise ValueError(f"setpoint_copies must be an integer 1..10, got {self.setpoint_copies!r}")
 
     @property
     def period_s(self) -> float:

@@ -57,10 +57,6 @@ def test_clean_link_flies_the_hover_mission_within_bounds():
     assert f.summary["hover_steps"] <= 5 and f.link.counts["lost"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (bridge/estimator, since the bridge merge of 14:05): on a "
-                   "clean real-time link the 1 m x step makes the EKF gate the attitude ('no angles "
-                   "measurement fused for 0.50 s'), the loop hovers and hands back "
-                   "(estimator_unhealthy); the same mission flew to (1, 0, 1) before that merge")
 def test_clean_link_flies_the_step_mission_within_bounds():
     f = fly_virtual(step_reference(duration_s=5.0), 5.0)
     assert f.summary["exit_reason"] == "completed", f.summary["message"]
