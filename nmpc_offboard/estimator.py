@@ -167,20 +167,26 @@ class Estimator:
         return self.health_at(self._now_s).reason
 
     # ---- inputs and resets ------------------------------------------------------------------
-    def set_input(self, u_tilde: Sequence[float], t_s: float | None = None) -> None:
+    def set_input(self, u_tilde: Sequence[float], t_s: float | None = None,
+                  timing_std_s: float = 0.0) -> None:
         """Record the applied virtual input ũ (9), held from ``t_s`` (default: the latest time
         the estimator knows, i.e. the control instant of the last :meth:`predict_to`).
 
         Times before the filter time are clamped to it: the past is not re-filtered.
+        ``timing_std_s`` is the uncertainty of ``t_s`` (a command over a link with jitter): when
+        the prediction crosses the change, the covariance grows by that of the state error an
+        error δt in the switching time causes, (f(x, ũ_new) − f(x, ũ_old))·δt.
         """
         u = _finite_vector("u_tilde", u_tilde, NU_VIRTUAL)
         if t_s is not None and not _finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
+        if not _finite(timing_std_s) or timing_std_s < 0.0:
+            raise ParamsError("timing_std_s", timing_std_s, "a finite number >= 0 (s)")
         t_from = t_s if t_s is not None else self._now_s
         t_from = -math.inf if t_from is None else float(t_from)
         if self._t_s is not None:
             t_from = max(t_from, self._t_s)
-        self._inputs.set(u, t_from)
+        self._inputs.set(u, t_from, timing_std_s)
         self._prune_inputs()
 
     def reset(self, x0: Sequence[float] | None = None, P0: np.ndarray | None = None,
@@ -495,6 +501,8 @@ class Estimator:
             self._t_s = t_to
             return
         t = self._t_s
+        if t < t_to - TIME_EPS_S:
+            self._switching_uncertainty(t)  # a change right at the filter time has not acted yet
         while t < t_to - TIME_EPS_S:
             u, t_change = self._inputs.at(t)
             seg_end = min(t_to, t_change)
@@ -503,7 +511,23 @@ class Estimator:
             for _ in range(n):
                 self._ekf.predict_over(h, u, self._process_noise(h))
             t = seg_end
+            if t_change < t_to - TIME_EPS_S:
+                self._switching_uncertainty(t_change)
         self._t_s = max(self._t_s, t_to)
+
+    def _switching_uncertainty(self, t_change: float) -> None:
+        """P += σ_t²·ΔfΔfᵀ where an input whose start time is uncertain by σ_t begins (see
+        set_input); applied once, when the prediction leaves ``t_change``."""
+        std = self._inputs.timing_std_at(t_change)
+        if std <= 0.0:
+            return
+        x = self._ekf.x
+        u_new = self._inputs.at(t_change)[0]
+        u_old = self._inputs.at(t_change - 2.0 * TIME_EPS_S)[0]
+        df = (np.asarray(continuous_dynamics(x, u_new, self._params), dtype=float)
+              - np.asarray(continuous_dynamics(x, u_old, self._params), dtype=float))
+        if np.all(np.isfinite(df)):
+            self._ekf.P = self._ekf.P + (std * std) * np.outer(df, df)
 
     def _prune_inputs(self) -> None:
         if self._t_s is not None:

@@ -115,34 +115,47 @@ class ProcessNoise:
 
 
 class InputHistory:
-    """The virtual inputs ũ applied, each held from its start time (vehicle clock) on."""
+    """The virtual inputs ũ applied, each held from its start time (vehicle clock) on, with the
+    uncertainty (standard deviation, s) of that start time: 0 when it is known."""
 
     def __init__(self, u_initial: np.ndarray) -> None:
-        self._entries: list[tuple[float, np.ndarray]] = [(-math.inf, np.array(u_initial, float))]
+        self._entries: list[tuple[float, np.ndarray, float]] = [
+            (-math.inf, np.array(u_initial, float), 0.0)]
 
     def __len__(self) -> int:
         return len(self._entries)
 
-    def set(self, u: np.ndarray, t_from: float) -> None:
+    def set(self, u: np.ndarray, t_from: float, timing_std_s: float = 0.0) -> None:
         """Apply ``u`` from ``t_from``; a later schedule is superseded."""
-        self._entries = [e for e in self._entries if e[0] < t_from] + [(t_from, u.copy())]
+        self._entries = [e for e in self._entries if e[0] < t_from] + [(t_from, u.copy(),
+                                                                         float(timing_std_s))]
         del self._entries[:-MAX_INPUT_HISTORY]
 
     def at(self, t: float) -> tuple[np.ndarray, float]:
         """The input held at ``t`` and the time it next changes (inf if none is scheduled)."""
         current, change = self._entries[0][1], math.inf
-        for k, (t_from, u) in enumerate(self._entries):
+        for k, (t_from, u, _std) in enumerate(self._entries):
             if t_from <= t + TIME_EPS_S:
                 current = u
                 change = self._entries[k + 1][0] if k + 1 < len(self._entries) else math.inf
         return current, change
 
+    def timing_std_at(self, t_change: float) -> float:
+        """The start-time uncertainty of the input that begins at ``t_change`` (0 if none does)."""
+        for t_from, _u, std in self._entries:
+            if abs(t_from - t_change) <= TIME_EPS_S:
+                return std
+        return 0.0
+
     def prune(self, t_s: float) -> None:
         """Forget inputs superseded before ``t_s`` (the filter never predicts from before it)."""
-        keep = [k for k, (t_from, _u) in enumerate(self._entries) if t_from <= t_s + TIME_EPS_S]
+        keep = [k for k, e in enumerate(self._entries) if e[0] <= t_s + TIME_EPS_S]
         if keep:
-            self._entries = self._entries[keep[-1]:]
+            first = keep[-1]
+            if first > 0 and self._entries[first][0] >= t_s - TIME_EPS_S:
+                first -= 1  # an input starting right at t_s: its predecessor gives the change
+            self._entries = self._entries[first:]
 
     def restart(self) -> None:
         """The clock restarted: keep only the last input, held from the beginning of time."""
-        self._entries = [(-math.inf, self._entries[-1][1])]
+        self._entries = [(-math.inf, self._entries[-1][1], 0.0)]

@@ -27,6 +27,7 @@ NMPC_REFERENCE = "/nmpc/reference"
 NMPC_PREDICTION = "/nmpc/prediction"
 NMPC_PREDICTED_PATH = "/nmpc/predicted_path"
 NMPC_SOLVER_STATS = "/nmpc/solver_stats"
+LINK_STATS = "/link/stats"  # once a second: rejected frames and ignored messages (counters)
 FRAME_WORLD = "world"
 
 _BOUND_TOL_RAD_S = 1e-6
@@ -178,6 +179,9 @@ class TickRecorder:
         if decoded is not None:
             decoded.pop("mavpackettype", None)
         self._guard(self.recorder.write_mavlink, "tx", frame, log_ns, decoded, name)
+
+    def link_stats(self, counters: dict[str, int], log_ns: int) -> None:
+        self._guard(self.recorder.write_json, LINK_STATS, {"stamp": _stamp(log_ns), **counters}, log_ns)
 
     def log(self, level: str, message: str, log_ns: int) -> None:
         self._guard(self.recorder.write_log, level, message, "nmpc_offboard", log_ns)

@@ -90,6 +90,15 @@ MAX_VEHICLE_TIME_LEAD_S = 0.25
 # Estimated height above the ground (as estimated while disarmed) from which the vehicle is in
 # the air, whatever its 1 Hz landed state still says.
 LIFTOFF_HEIGHT_M = 0.05
+# The codec counters of frames refused on the way in (nmpc_offboard.codec.CodecStats).
+REJECTED_FRAME_COUNTERS = ("bad_crc", "truncated", "unknown_ids", "rejected_unsigned",
+                           "rejected_bad_signature", "rejected_replay")
+
+
+def quoted(text: str, limit: int = 80) -> str:
+    """Text from the wire, shown so it cannot pass for our own output: quoted, with control
+    characters, backslashes and non-ASCII escaped (``ascii``), and cut to ``limit`` characters."""
+    return ascii(str(text)[:limit])
 
 
 class OffboardLoop:
@@ -238,7 +247,7 @@ class OffboardLoop:
         if name in ("EXTENDED_SYS_STATE", "STATUSTEXT"):
             self.vehicle.update(msg)
             if name == "STATUSTEXT":
-                self.log.log("info", f"vehicle: {self.vehicle.last_statustext}", self._log_ns())
+                self.log.log("info", f"vehicle: {quoted(self.vehicle.last_statustext)}", self._log_ns())
             return
         t_vehicle = vehicle_time_s(msg)
         if t_vehicle is not None and not self._plausible_vehicle_time(t_vehicle, now_host_s):
@@ -365,6 +374,7 @@ class OffboardLoop:
         if t - self._last_heartbeat_s >= 1.0:
             self._send(*self.wire.heartbeat())
             self._last_heartbeat_s = t
+            self.log.link_stats(self._link_counters(), self._log_ns())
         if self._stop_reason is not None and self.phase not in (Phase.HANDBACK, Phase.DONE):
             self._begin_handback(self._stop_reason, "stop requested")
         self._advance_phase()
@@ -477,7 +487,8 @@ class OffboardLoop:
         self._non_offboard_beats += 1
         if self._offboard_seen or self._non_offboard_beats >= 2:
             state = "disarmed" if not self.vehicle.armed else f"mode {self.vehicle.mode_name}"
-            text = f"; vehicle says: {self.vehicle.last_statustext}" if self.vehicle.last_statustext else ""
+            said = self.vehicle.last_statustext
+            text = f"; vehicle says: {quoted(said)}" if said else ""
             self._finish(ExitReason.LEFT_OFFBOARD,
                          f"vehicle left OFFBOARD ({state}); stopped commanding{text}")
 
@@ -493,7 +504,7 @@ class OffboardLoop:
 
     def _request_telemetry(self) -> None:
         interval_us = 1e6 / self.config.telemetry_rate_hz
-        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS"):
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                MAV_CMD_SET_MESSAGE_INTERVAL,
                                                (float(MSG_ID[name]), interval_us), 0))
@@ -552,9 +563,10 @@ class OffboardLoop:
         mode = self.config.output
         if self.phase not in (Phase.FLYING, Phase.HANDBACK):
             return idle_command(mode, self.params)
-        # Real time: the command reaches the vehicle one step computation after the tick, so plan
-        # from where the vehicle will be then (median of the recent step times, at most a period).
-        lead_s = 0.0 if self.config.lockstep else self._expected_step_s()
+        # Real time: the command reaches the vehicle one step computation plus the link's latency
+        # after the tick, so plan from where the vehicle will be then (median of the recent step
+        # times, at most a period; the latency the estimator learned from the vehicle's reports).
+        lead_s = 0.0 if self.config.lockstep else self._expected_step_s() + self._command_latency_s()
         t_mission = self._t_ctrl_s + lead_s - (self._t_flight_s or 0.0)
         estimate = self.estimator.estimate(self._t_ctrl_s + lead_s)
         self._last_estimate = estimate
@@ -575,6 +587,11 @@ class OffboardLoop:
             self._check_safety("overrun" if overrun else "ok")
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _command_latency_s(self) -> float:
+        """Sent → applied on the vehicle, as the estimator learned it (0 if it does not know)."""
+        latency = getattr(self.estimator, "command_latency_s", 0.0)
+        return min(max(float(latency), 0.0), self.config.period_s) if math.isfinite(latency) else 0.0
 
     def _expected_step_s(self) -> float:
         recent = self.record.solve_ms[-10:]
@@ -619,7 +636,11 @@ class OffboardLoop:
         the climb made the EKF gate every attitude sample).
         """
         on_ground = not self.vehicle.armed or (bool(self.vehicle.landed) and not self._airborne())
-        if on_ground and command.thrust_n < self.params.hover_thrust_n:
+        substitute = on_ground and command.thrust_n < self.params.hover_thrust_n
+        declare = getattr(self.estimator, "set_ground_contact", None)
+        if declare is not None:  # the vehicle's reported rotor speeds are not the input then
+            declare(substitute)
+        if substitute:
             return np.full(4, self.params.hover_omega_rad_s)
         return command.omega_rad_s
 
@@ -684,10 +705,23 @@ class OffboardLoop:
         err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
         solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
         flags = " EST-UNHEALTHY" if self._unhealthy else ""
+        link = self._link_counters()
         text = (f"{self.phase.value}: t={t_mission:6.1f}s  err={err}  solve={solve}  "
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
-                f"overruns={r.overruns} fallbacks={r.fallbacks}{flags}")
+                f"overruns={r.overruns} fallbacks={r.fallbacks}  "
+                f"rejected={link['rejected_frames']} ignored={link['ignored_messages']}{flags}")
         self.on_status(text)
+
+    def _link_counters(self) -> dict[str, int]:
+        """What was refused on the way in: the codec's counters (bad CRC, truncated, unknown ids,
+        signatures), their total, messages ignored by the loop (other systems, implausible
+        timestamps) and telemetry the estimator refused; for the status line and ``/link/stats``."""
+        stats = getattr(self.wire, "stats", None)
+        codec = {k: int(v) for k, v in stats.items()} if isinstance(stats, dict) else {}
+        rejected = sum(codec.get(k, 0) for k in REJECTED_FRAME_COUNTERS)
+        return {**codec, "rejected_frames": rejected, "ignored_messages": self.record.ignored_messages,
+                "estimator_rejected": int(getattr(self.estimator, "rejected", 0)),
+                "frames_rx": self.record.frames_rx, "frames_tx": self.record.frames_tx}
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",

@@ -15,13 +15,18 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nmpc_offboard.applied_inputs import AppliedInputs, InputChange
 from nmpc_offboard.frames import NedTelemetry, attitude_from_ned, ned_to_enu, state_from_ned
 from nmpc_offboard.model import NX, PSI, virtual_inputs
 from nmpc_offboard.params import VehicleParams
 
 # Messages the estimators use, and the rates the loop asks for (MAV_CMD_SET_MESSAGE_INTERVAL).
 MSG_ID = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "ODOMETRY": 331,
-          "EXTENDED_SYS_STATE": 245, "HIGHRES_IMU": 105, "ATTITUDE": 30}
+          "EXTENDED_SYS_STATE": 245, "HIGHRES_IMU": 105, "ATTITUDE": 30,
+          "ACTUATOR_OUTPUT_STATUS": 375}
+# A measurement waits at most this long (vehicle time, behind the newest telemetry) for the
+# actuator report that covers its time, then it is fused with the inputs as predicted.
+MAX_HOLD_S = 0.06
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,23 @@ def sample_from_message(msg: Any) -> AttitudeSample | PositionSample | None:
             return None
         return PositionSample(msg.time_boot_ms * 1e-3, np.array(pos), np.array(vel))
     return None
+
+
+def applied_rotor_speeds(msg: Any, params: VehicleParams) -> tuple[float, np.ndarray] | None:
+    """(vehicle time s, Ω1..Ω4 rad/s) of an ACTUATOR_OUTPUT_STATUS, or None if it is not one with
+    four finite, plausible rotor speeds (the stub's convention: ``actuator[0..3]`` in rad/s)."""
+    if msg.get_type() != "ACTUATOR_OUTPUT_STATUS":
+        return None
+    try:
+        omega = np.array([float(v) for v in list(msg.actuator)[:4]])
+        t_s = float(msg.time_usec) * 1e-6
+    except (TypeError, ValueError):
+        return None
+    limit = 2.0 * float(np.max(params.omega_max))
+    if (omega.shape != (4,) or not np.all(np.isfinite(omega)) or not math.isfinite(t_s)
+            or np.any(omega < 0.0) or np.any(omega > limit) or int(msg.active) & 0b1111 != 0b1111):
+        return None
+    return t_s, omega
 
 
 def vehicle_time_s(msg: Any) -> float | None:
@@ -146,6 +168,15 @@ class EkfEstimator:
     velocity in ENU. Yaw is unwrapped against the estimate (erratum 9). With the paper's reduced
     set (20) the same messages feed ``update_reduced``-equivalent updates through the filter's own
     measurement-set switch.
+
+    The process model's input: once the vehicle reports the rotor speeds it applies
+    (ACTUATOR_OUTPUT_STATUS), the schedule of :class:`~nmpc_offboard.applied_inputs.AppliedInputs`
+    (reported speeds up to the newest report, the commands in flight after it, placed by the
+    learned latency), and each measurement waits (at most ``MAX_HOLD_S``) for the report that
+    covers its time, so it is predicted to with the input really applied. Without reports, the
+    commanded speeds from their sent time. While the loop declares ground contact
+    (:meth:`set_ground_contact`; assumed until it says otherwise) its substitute input stands
+    and the reports are not used.
     """
 
     def __init__(self, ekf: Any, params: VehicleParams):
@@ -153,15 +184,57 @@ class EkfEstimator:
         self.params = params
         self.rejected = 0
         self._yaw_rad = 0.0
+        self.applied = AppliedInputs(match_tol_rad_s=1e-3 * float(np.max(params.omega_max)))
+        self.ground_contact = True  # until the loop says otherwise: a vehicle at rest reports 0
+        self._held: list[tuple[float, int, AttitudeSample | PositionSample]] = []
+        self._order = 0
+        self._newest_s = -math.inf
 
     def on_message(self, msg: Any) -> None:
         kind = msg.get_type()
+        if kind == "ACTUATOR_OUTPUT_STATUS":
+            self._on_report(msg)
+            return
         if kind not in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
             return
         sample = sample_from_message(msg)
         if sample is None:
             self.rejected += 1
             return
+        if self.applied.reported_until_s is None:
+            self._fuse(sample)  # no reports from this vehicle: nothing to wait for
+            return
+        self._order += 1
+        self._held.append((sample.t_s, self._order, sample))
+        self._newest_s = max(self._newest_s, sample.t_s)
+        self._release(self.applied.reported_until_s)
+
+    def _on_report(self, msg: Any) -> None:
+        report = applied_rotor_speeds(msg, self.params)
+        if report is None:
+            self.rejected += 1
+            return
+        changes = self.applied.report(*report)
+        if changes is None:
+            return
+        if not self.ground_contact:
+            for change in changes:
+                self._set(change)
+        self._release(report[0])
+
+    def _release(self, covered_until_s: float) -> None:
+        """Fuse, in time order, the held measurements the reports cover or that waited enough."""
+        if not self._held:
+            return
+        limit = max(covered_until_s, self._newest_s - MAX_HOLD_S)
+        due = sorted(h for h in self._held if h[0] <= limit + 1e-9)
+        if not due:
+            return
+        self._held = [h for h in self._held if h[0] > limit + 1e-9]
+        for _t, _n, sample in due:
+            self._fuse(sample)
+
+    def _fuse(self, sample: AttitudeSample | PositionSample) -> None:
         if isinstance(sample, AttitudeSample):
             try:
                 angles, rates = attitude_from_ned(sample.q_wxyz, sample.body_rates_frd_rad_s,
@@ -180,12 +253,34 @@ class EkfEstimator:
             self._yaw_rad = float(x[PSI])
         return self._yaw_rad
 
+    @property
+    def command_latency_s(self) -> float:
+        """Sent → applied on the vehicle (vehicle clock), learned from its reports (0 without)."""
+        return self.applied.latency_s
+
+    def set_ground_contact(self, on_ground: bool) -> None:
+        """The loop feeds a ground substitute (hover thrust) rather than the real input."""
+        self.ground_contact = bool(on_ground)
+        if self.ground_contact:
+            self.applied.clear_commands()
+
     def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
-        u = virtual_inputs(np.asarray(omega_rad_s, dtype=float), self.params)
-        if np.all(np.isfinite(u)):
-            self.ekf.set_input(u, t_s)
+        omega = np.asarray(omega_rad_s, dtype=float)
+        if self.ground_contact or self.applied.reported_until_s is None:
+            self._set(InputChange(t_s, omega))
+            return
+        change = self.applied.command(t_s, omega)
+        self._set(InputChange(max(change.t_s, self.applied.reported_until_s + 1e-6), omega,
+                              change.timing_std_s))
+
+    def _set(self, change: InputChange) -> None:
+        u = virtual_inputs(np.asarray(change.omega_rad_s, dtype=float), self.params)
+        if np.all(np.isfinite(u)) and math.isfinite(change.t_s):
+            self.ekf.set_input(u, change.t_s, change.timing_std_s)
 
     def estimate(self, t_s: float) -> Estimate | None:
+        if self._held:
+            self._release(self.applied.reported_until_s or -math.inf)
         if not self.ekf.initialised:
             return None
         e = self.ekf.predict_to(t_s)
@@ -197,4 +292,7 @@ class EkfEstimator:
     def counters(self) -> dict[str, int]:
         out = dict(self.ekf.counters)
         out["bridge.rejected"] = self.rejected
+        out["bridge.actuator_reports"] = self.applied.reports
+        out["bridge.actuator_matched"] = self.applied.matched
+        out["bridge.held"] = len(self._held)
         return out

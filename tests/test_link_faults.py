@@ -9,8 +9,11 @@ Proved: the harness flies the mission within bounds on a clean link; a 2 s cut m
 triggers the stub's failsafe (hold, then land) about ``offboard_timeout_s`` after the last
 setpoint; the controller stops commanding (link lost) or, if it rode out the cut, sees the
 vehicle out of OFFBOARD and stops; nothing puts the vehicle back in OFFBOARD except a new
-handshake (setpoint stream, DO_SET_MODE acknowledged). Known failure, kept as a strict xfail:
-with 5 % loss and 20 ± 10 ms latency the mission is NOT flown within bounds (see the reason).
+handshake (setpoint stream, DO_SET_MODE acknowledged); with 5 % loss and 20 ± 10 ms latency the
+step mission is flown within bounds (the EKF takes the rotor speeds the vehicle reports, with
+the switching-time uncertainty; setpoints go out three times a period). Limit: with the paper's
+±π/2 angle bounds the NMPC pitches to ~90° on the 1 m step; of seeds 0-2 of this schedule,
+seed 1 still loses the vehicle there (with a 0.5 rad tilt limit all three fly within bounds).
 """
 
 from __future__ import annotations
@@ -65,10 +68,6 @@ def test_clean_link_flies_the_step_mission_within_bounds():
 
 
 @pytest.mark.sitl
-@pytest.mark.xfail(strict=True, reason="BUG (bridge/estimator): with 5 % loss and 20±10 ms latency the "
-                   "EKF fed with the COMMANDED rotor speeds at control time disagrees with the "
-                   "vehicle (setpoints arrive late or are lost and the old one is held): innovation "
-                   "gate rejections, recoveries, hover fallbacks; the vehicle leaves the mission")
 def test_lossy_laggy_link_still_flies_the_step_mission_within_bounds():
     f = fly_virtual(step_reference(duration_s=5.0), 5.0, LOSSY)
     assert f.summary["exit_reason"] == "completed", f.summary["message"]
