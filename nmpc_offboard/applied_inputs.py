@@ -82,6 +82,8 @@ class AppliedInputs:
             return None
         self._last = (t, w)
         self.reports += 1
+        while self._sent and self._sent[0][0] < t - MAX_LATENCY_S:
+            self._sent.popleft()  # never seen applied (lost, or the vehicle's own loop sets Ω)
         k = self._match(w)
         std = 0.0
         if prev is not None:

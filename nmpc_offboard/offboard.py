@@ -154,6 +154,8 @@ class OffboardLoop:
         self._resend: tuple[VehicleCommand, int] | None = None  # (setpoint, its time_boot_ms)
         self._resends_left = 0
         self._next_resend_host_s = math.inf
+        if config.lockstep and hasattr(estimator, "use_reports"):
+            estimator.use_reports = False  # each setpoint applies exactly at its step
 
     # ---- public --------------------------------------------------------------------------------
     def request_stop(self, reason: ExitReason = ExitReason.INTERRUPTED) -> None:

@@ -186,6 +186,7 @@ class EkfEstimator:
         self._yaw_rad = 0.0
         self.applied = AppliedInputs(match_tol_rad_s=1e-3 * float(np.max(params.omega_max)))
         self.ground_contact = True  # until the loop says otherwise: a vehicle at rest reports 0
+        self.use_reports = True  # False: the commanded inputs' times are exact (lockstep)
         self._held: list[tuple[float, int, AttitudeSample | PositionSample]] = []
         self._order = 0
         self._newest_s = -math.inf
@@ -210,6 +211,8 @@ class EkfEstimator:
         self._release(self.applied.reported_until_s)
 
     def _on_report(self, msg: Any) -> None:
+        if not self.use_reports:
+            return
         report = applied_rotor_speeds(msg, self.params)
         if report is None:
             self.rejected += 1
