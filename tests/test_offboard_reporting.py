@@ -53,3 +53,17 @@ def test_forged_text_is_quoted_and_rejected_frames_are_counted_in_status_and_log
     stats = [p for t, p, _ in recorder.json if t == LINK_STATS]
     assert stats and stats[-1]["bad_crc"] >= 1 and stats[-1]["rejected_frames"] >= 2
     assert {"truncated", "unknown_ids", "rejected_replay", "ignored_messages"} <= set(stats[-1])
+
+
+def test_real_time_setpoints_go_out_three_times_a_period_and_lockstep_ones_once():
+    from tests.test_offboard import make_loop as fake_loop
+
+    for lockstep, copies in ((False, 3), (True, 1)):
+        loop, vehicle, _, _, _ = fake_loop(vehicle_kw={"lockstep": lockstep})
+        summary = loop.run()
+        assert summary["exit_reason"] == "completed", summary["message"]
+        stamps = [m.time_usec if hasattr(m, "time_usec") else m.time_boot_ms
+                  for _, m in vehicle.sent("SETPOINT")]
+        per_stamp = {s: stamps.count(s) for s in set(stamps)}
+        assert max(per_stamp.values()) == copies and summary["setpoint_resends"] == (
+            sum(per_stamp.values()) - len(per_stamp))
