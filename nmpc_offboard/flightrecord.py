@@ -27,6 +27,7 @@ NMPC_REFERENCE = "/nmpc/reference"
 NMPC_PREDICTION = "/nmpc/prediction"
 NMPC_PREDICTED_PATH = "/nmpc/predicted_path"
 NMPC_SOLVER_STATS = "/nmpc/solver_stats"
+LINK_STATS = "/link/stats"  # once a second: rejected frames and ignored messages (counters)
 FRAME_WORLD = "world"
 
 _BOUND_TOL_RAD_S = 1e-6
@@ -63,6 +64,7 @@ class FlightRecord:
         self.state_bound_violations = 0
         self.frames_rx = 0
         self.frames_tx = 0
+        self.setpoint_resends = 0  # real time: copies of the period's setpoint (loss tolerance)
         self.ignored_messages = 0
         self.send_errors = 0
         self.last_send_error = ""
@@ -124,6 +126,7 @@ class FlightRecord:
             "estimator_alarms": self.estimator_alarms,
             "frames_rx": self.frames_rx,
             "frames_tx": self.frames_tx,
+            "setpoint_resends": self.setpoint_resends,
             "ignored_messages": self.ignored_messages,
             "send_errors": self.send_errors,
             "flight_start_vehicle_s": self.flight_start_vehicle_s,
@@ -176,6 +179,9 @@ class TickRecorder:
         if decoded is not None:
             decoded.pop("mavpackettype", None)
         self._guard(self.recorder.write_mavlink, "tx", frame, log_ns, decoded, name)
+
+    def link_stats(self, counters: dict[str, int], log_ns: int) -> None:
+        self._guard(self.recorder.write_json, LINK_STATS, {"stamp": _stamp(log_ns), **counters}, log_ns)
 
     def log(self, level: str, message: str, log_ns: int) -> None:
         self._guard(self.recorder.write_log, level, message, "nmpc_offboard", log_ns)

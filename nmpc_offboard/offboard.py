@@ -52,6 +52,7 @@ from nmpc_offboard.commands import (
 from nmpc_offboard.control import Controller, ControlResult
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.flightrecord import FlightRecord, TickRecorder
+from nmpc_offboard.model import Z
 from nmpc_offboard.offboard_config import (
     LOCKSTEP_MARKERS,
     Clock,
@@ -86,6 +87,18 @@ from nmpc_offboard.vehicle import (
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
+# Estimated height above the ground (as estimated while disarmed) from which the vehicle is in
+# the air, whatever its 1 Hz landed state still says.
+LIFTOFF_HEIGHT_M = 0.05
+# The codec counters of frames refused on the way in (nmpc_offboard.codec.CodecStats).
+REJECTED_FRAME_COUNTERS = ("bad_crc", "truncated", "unknown_ids", "rejected_unsigned",
+                           "rejected_bad_signature", "rejected_replay")
+
+
+def quoted(text: str, limit: int = 80) -> str:
+    """Text from the wire, shown so it cannot pass for our own output: quoted, with control
+    characters, backslashes and non-ASCII escaped (``ascii``), and cut to ``limit`` characters."""
+    return ascii(str(text)[:limit])
 
 
 class OffboardLoop:
@@ -136,6 +149,13 @@ class OffboardLoop:
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
+        self._last_estimate: Estimate | None = None
+        self._ground_z_m: float | None = None  # estimated z while disarmed: the ground
+        self._resend: tuple[VehicleCommand, int] | None = None  # (setpoint, its time_boot_ms)
+        self._resends_left = 0
+        self._next_resend_host_s = math.inf
+        if config.lockstep and hasattr(estimator, "use_reports"):
+            estimator.use_reports = False  # each setpoint applies exactly at its step
 
     # ---- public --------------------------------------------------------------------------------
     def request_stop(self, reason: ExitReason = ExitReason.INTERRUPTED) -> None:
@@ -229,7 +249,7 @@ class OffboardLoop:
         if name in ("EXTENDED_SYS_STATE", "STATUSTEXT"):
             self.vehicle.update(msg)
             if name == "STATUSTEXT":
-                self.log.log("info", f"vehicle: {self.vehicle.last_statustext}", self._log_ns())
+                self.log.log("info", f"vehicle: {quoted(self.vehicle.last_statustext)}", self._log_ns())
             return
         t_vehicle = vehicle_time_s(msg)
         if t_vehicle is not None and not self._plausible_vehicle_time(t_vehicle, now_host_s):
@@ -298,7 +318,8 @@ class OffboardLoop:
                 return False
             if now >= due:
                 break
-            self._receive(min(due - now, 0.05))
+            self._resend_setpoint(now)
+            self._receive(min(due - now, self._next_resend_host_s - now, 0.05))
         self._tick += 1
         self._t_ctrl_s = self._vehicle_now_s(self.clock.monotonic_s())
         return True
@@ -355,15 +376,14 @@ class OffboardLoop:
         if t - self._last_heartbeat_s >= 1.0:
             self._send(*self.wire.heartbeat())
             self._last_heartbeat_s = t
+            self.log.link_stats(self._link_counters(), self._log_ns())
         if self._stop_reason is not None and self.phase not in (Phase.HANDBACK, Phase.DONE):
             self._begin_handback(self._stop_reason, "stop requested")
         self._advance_phase()
         if self.phase is Phase.DONE:
             return
         command = self._command_for_tick()
-        frame, msg = self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
-                                        round(t * 1000.0))
-        self._send(frame, msg)
+        self._send_setpoint(command, round(t * 1000.0))
         self._last_command = command
         # The vehicle applies the setpoint when it arrives: in real time that is after this
         # step's computation, not at the tick (a 10-30 ms error shows in the attitude
@@ -377,7 +397,10 @@ class OffboardLoop:
         t = self._t_ctrl_s
         phase = self.phase
         if phase is Phase.PREFLIGHT:
-            ready = self.estimator.estimate(t) is not None
+            estimate = self.estimator.estimate(t)
+            ready = estimate is not None
+            if ready and not self.vehicle.armed and estimate.healthy and math.isfinite(estimate.x[Z]):
+                self._ground_z_m = float(estimate.x[Z])
             if ready and t - self._phase_t_s >= self.config.preflight_stream_s:
                 if self.config.arm:
                     self._submit_mode(PX4_MAIN_OFFBOARD, 0, "set mode OFFBOARD")
@@ -466,7 +489,8 @@ class OffboardLoop:
         self._non_offboard_beats += 1
         if self._offboard_seen or self._non_offboard_beats >= 2:
             state = "disarmed" if not self.vehicle.armed else f"mode {self.vehicle.mode_name}"
-            text = f"; vehicle says: {self.vehicle.last_statustext}" if self.vehicle.last_statustext else ""
+            said = self.vehicle.last_statustext
+            text = f"; vehicle says: {quoted(said)}" if said else ""
             self._finish(ExitReason.LEFT_OFFBOARD,
                          f"vehicle left OFFBOARD ({state}); stopped commanding{text}")
 
@@ -482,7 +506,7 @@ class OffboardLoop:
 
     def _request_telemetry(self) -> None:
         interval_us = 1e6 / self.config.telemetry_rate_hz
-        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"):
+        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS"):
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                MAV_CMD_SET_MESSAGE_INTERVAL,
                                                (float(MSG_ID[name]), interval_us), 0))
@@ -494,6 +518,36 @@ class OffboardLoop:
         for cmd in self.commands.due(self._t_ctrl_s):
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                cmd.command, cmd.params, cmd.attempts - 1))
+
+    def _send_setpoint(self, command: VehicleCommand, time_boot_ms: int) -> None:
+        """Send the period's setpoint; in real time schedule its copies (:meth:`_resend_setpoint`)."""
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        copies = 1 if self.config.lockstep else self.config.setpoint_copies
+        self._resend = (command, time_boot_ms)
+        self._resends_left = copies - 1
+        self._next_resend_host_s = (self.clock.monotonic_s() + self.config.period_s / copies
+                                    if copies > 1 else math.inf)
+
+    def _resend_setpoint(self, now_host_s: float) -> None:
+        """Send the current setpoint again, ``setpoint_copies`` times a period in all.
+
+        The vehicle holds the last setpoint it got: a lost datagram would keep the previous
+        period's rotor speeds for a whole extra period (a torque held twice as long), and the
+        estimator would believe the new ones. With copies, a loss delays the new setpoint by a
+        fraction of the period only. Each copy is encoded afresh (new sequence number and, when
+        signing, a new signature timestamp: a repeated frame would be rejected as a replay).
+        """
+        if self._resend is None or now_host_s < self._next_resend_host_s:
+            return
+        command, time_boot_ms = self._resend
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        self.record.setpoint_resends += 1
+        self._resends_left -= 1
+        copies = self.config.setpoint_copies
+        self._next_resend_host_s = (self._next_resend_host_s + self.config.period_s / copies
+                                    if self._resends_left > 0 else math.inf)
 
     def _send(self, frame: bytes, msg: Any) -> None:
         try:
@@ -511,11 +565,13 @@ class OffboardLoop:
         mode = self.config.output
         if self.phase not in (Phase.FLYING, Phase.HANDBACK):
             return idle_command(mode, self.params)
-        # Real time: the command reaches the vehicle one step computation after the tick, so plan
-        # from where the vehicle will be then (median of the recent step times, at most a period).
-        lead_s = 0.0 if self.config.lockstep else self._expected_step_s()
+        # Real time: the command reaches the vehicle one step computation plus the link's latency
+        # after the tick, so plan from where the vehicle will be then (median of the recent step
+        # times, at most a period; the latency the estimator learned from the vehicle's reports).
+        lead_s = 0.0 if self.config.lockstep else self._expected_step_s() + self._command_latency_s()
         t_mission = self._t_ctrl_s + lead_s - (self._t_flight_s or 0.0)
         estimate = self.estimator.estimate(self._t_ctrl_s + lead_s)
+        self._last_estimate = estimate
         if estimate is None or not estimate.healthy:
             return self._hover(estimate)
         if self._unhealthy:
@@ -533,6 +589,11 @@ class OffboardLoop:
             self._check_safety("overrun" if overrun else "ok")
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _command_latency_s(self) -> float:
+        """Sent → applied on the vehicle, as the estimator learned it (0 if it does not know)."""
+        latency = getattr(self.estimator, "command_latency_s", 0.0)
+        return min(max(float(latency), 0.0), self.config.period_s) if math.isfinite(latency) else 0.0
 
     def _expected_step_s(self) -> float:
         recent = self.record.solve_ms[-10:]
@@ -571,11 +632,26 @@ class OffboardLoop:
 
         On the ground (disarmed or reported landed) the ground carries whatever the rotors do not:
         the EKF's model has no ground contact, so less than hover thrust there is fed as hover.
+        The landed state comes at 1 Hz and lags the take-off by up to a second: once the estimate
+        is ``LIFTOFF_HEIGHT_M`` above the ground (its height while disarmed) the vehicle is in
+        the air and gets the real input (feeding hover thrust there while the controller brakes
+        the climb made the EKF gate every attitude sample).
         """
-        on_ground = not self.vehicle.armed or bool(self.vehicle.landed)
-        if on_ground and command.thrust_n < self.params.hover_thrust_n:
+        on_ground = not self.vehicle.armed or (bool(self.vehicle.landed) and not self._airborne())
+        substitute = on_ground and command.thrust_n < self.params.hover_thrust_n
+        declare = getattr(self.estimator, "set_ground_contact", None)
+        if declare is not None:  # the vehicle's reported rotor speeds are not the input then
+            declare(substitute)
+        if substitute:
             return np.full(4, self.params.hover_omega_rad_s)
         return command.omega_rad_s
+
+    def _airborne(self) -> bool:
+        """The latest healthy estimate is clearly above the ground (unknown ground: False)."""
+        est, ground = self._last_estimate, self._ground_z_m
+        if est is None or ground is None or not est.healthy:
+            return False
+        return bool(est.x[Z] > ground + LIFTOFF_HEIGHT_M)
 
     def _shifted_command(self, mode: OutputMode) -> VehicleCommand:
         """After an overrun: the previous plan's input for this tick (held when it has none)."""
@@ -631,10 +707,23 @@ class OffboardLoop:
         err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
         solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
         flags = " EST-UNHEALTHY" if self._unhealthy else ""
+        link = self._link_counters()
         text = (f"{self.phase.value}: t={t_mission:6.1f}s  err={err}  solve={solve}  "
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
-                f"overruns={r.overruns} fallbacks={r.fallbacks}{flags}")
+                f"overruns={r.overruns} fallbacks={r.fallbacks}  "
+                f"rejected={link['rejected_frames']} ignored={link['ignored_messages']}{flags}")
         self.on_status(text)
+
+    def _link_counters(self) -> dict[str, int]:
+        """What was refused on the way in: the codec's counters (bad CRC, truncated, unknown ids,
+        signatures), their total, messages ignored by the loop (other systems, implausible
+        timestamps) and telemetry the estimator refused; for the status line and ``/link/stats``."""
+        stats = getattr(self.wire, "stats", None)
+        codec = {k: int(v) for k, v in stats.items()} if isinstance(stats, dict) else {}
+        rejected = sum(codec.get(k, 0) for k in REJECTED_FRAME_COUNTERS)
+        return {**codec, "rejected_frames": rejected, "ignored_messages": self.record.ignored_messages,
+                "estimator_rejected": int(getattr(self.estimator, "rejected", 0)),
+                "frames_rx": self.record.frames_rx, "frames_tx": self.record.frames_tx}
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",
