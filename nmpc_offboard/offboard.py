@@ -206,14 +206,22 @@ class OffboardLoop:
 
     # ---- receiving -----------------------------------------------------------------------------
     def _receive(self, timeout_s: float) -> bool:
-        """Take one datagram (or time out); False on timeout."""
+        """Take one datagram or stream chunk (or time out); False on timeout."""
         data = self.link.recv(max(0.0, timeout_s))
         if data is None:
             return False
         now = self.clock.monotonic_s()
         messages = self.wire.decode(data)
-        self.record.frames_rx += 1
-        self.log.rx(data, messages, self._log_ns())
+        if getattr(self.wire, "stream", False):
+            # A stream chunk is not a frame: count and log each complete frame on its own, so
+            # the log keeps one frame per /mavlink/rx record (as replay reads it).
+            log_ns = self._log_ns()
+            self.record.frames_rx += len(messages)
+            for dm in messages:
+                self.log.rx(dm.frame, [dm], log_ns)
+        else:
+            self.record.frames_rx += 1
+            self.log.rx(data, messages, self._log_ns())
         vouched = False
         for dm in messages:
             if self.target_system is not None and dm.sysid != self.target_system:

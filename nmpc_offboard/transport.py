@@ -14,13 +14,20 @@ A link moves whole datagrams (or stream chunks) and knows nothing about MAVLink;
 Every link has ``recv(timeout_s) -> bytes | None`` (one whole datagram, ``None`` on timeout),
 ``send(data) -> bool`` (False when no peer is known yet or the send failed; failures are
 counted, not raised), ``close()`` and context-manager use. ``open_link("udpin:HOST:PORT" |
-"udpout:HOST:PORT")`` builds one from a text spec. Extension point: a TCP or serial link only
-needs the :class:`Link` protocol (a stream link should be decoded with ``MavlinkCodec.feed``
-instead of ``decode``); add its scheme to :func:`open_link`.
+"udpout:HOST:PORT" | "tcp:HOST:PORT" | "serial:DEV[:BAUD]")`` builds one from a text spec.
+
+Two stream links (``is_stream = True``: ``recv`` returns the next chunk of bytes, which may end
+inside a frame, so they are decoded with ``MavlinkCodec.feed`` instead of ``decode``):
+
+* :class:`TcpLink` — the client role of a ground station on PX4's TCP port (5760): connect to
+  HOST:PORT within a timeout, or a :class:`LinkError` naming the address;
+* :class:`SerialLink` — a serial device (telemetry radio, USB) through pyserial, imported only
+  when one is opened so the rest of the project does not need it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import select
 import socket
@@ -30,6 +37,7 @@ from nmpc_offboard.errors import LinkError
 
 Address = tuple[str, int]
 MAX_DATAGRAM = 65535
+STREAM_CHUNK = 4096
 
 
 class Link(Protocol):
@@ -176,15 +184,186 @@ class UdpLink:
         self.close()
 
 
+class TcpLink:
+    """A TCP client connected to one peer (a GCS on PX4's TCP port 5760), carrying a byte stream.
+
+    ``recv`` returns whatever bytes arrived (a chunk, not a frame); ``send`` writes all of
+    ``data`` or returns False (counted). Once the peer closes or resets the connection the link
+    is :attr:`broken`: ``recv`` returns None and ``send`` False, so the loop's telemetry timeout
+    reports the loss instead of a traceback.
+    """
+
+    is_stream = True
+
+    def __init__(self, peer: Address, connect_timeout_s: float = 5.0):
+        self._peer: Address = (str(peer[0]), int(peer[1]))
+        self.address = f"tcp {self._peer[0]}:{self._peer[1]}"
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+        self.broken = False
+        try:
+            self._sock = socket.create_connection(self._peer, timeout=max(0.01, float(connect_timeout_s)))
+        except (OSError, OverflowError, ValueError) as exc:
+            raise LinkError(f"cannot connect to {self.address} within {connect_timeout_s:g} s: "
+                            f"{exc}") from None
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # setpoints go out now
+        self._sock.setblocking(False)
+
+    @property
+    def peer(self) -> Address:
+        return self._peer
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def recv(self, timeout_s: float = 0.0) -> bytes | None:
+        """The next chunk of bytes, waiting at most ``timeout_s``; None on timeout or if broken."""
+        if self.broken or self._sock.fileno() < 0:
+            return None
+        try:
+            ready, _, _ = select.select([self._sock], [], [], max(0.0, float(timeout_s)))
+        except (OSError, ValueError):
+            return None
+        if not ready:
+            return None
+        try:
+            data = self._sock.recv(STREAM_CHUNK)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError:
+            self.broken = True
+            return None
+        if not data:  # orderly close by the peer
+            self.broken = True
+            return None
+        self.received += 1
+        return data
+
+    def send(self, data: bytes) -> bool:
+        """Write all of ``data``; False (counted) when the connection is broken or the write fails."""
+        if self.broken or self._sock.fileno() < 0:
+            self.send_errors += 1
+            return False
+        try:
+            self._sock.setblocking(True)
+            self._sock.settimeout(1.0)  # a stalled peer must not hang the loop
+            self._sock.sendall(data)
+        except OSError:
+            self.send_errors += 1
+            self.broken = True
+            return False
+        finally:
+            with contextlib.suppress(OSError):
+                self._sock.setblocking(False)
+        self.sent += 1
+        return True
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self._sock.shutdown(socket.SHUT_RDWR)
+        self._sock.close()
+
+    def __enter__(self) -> TcpLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SerialLink:
+    """A serial device (``/dev/ttyUSB0``, a telemetry radio, a pty) through pyserial: a byte stream.
+
+    pyserial is imported here, when a serial link is opened: without it the error says what to
+    install instead of the whole CLI failing to import.
+    """
+
+    is_stream = True
+
+    def __init__(self, device: str, baud: int = 57600):
+        self.address = f"serial {device} at {baud} baud"
+        self.sent = 0
+        self.received = 0
+        self.send_errors = 0
+        self.broken = False
+        try:
+            import serial  # pyserial
+        except ImportError:
+            raise LinkError(f"cannot open {self.address}: pyserial is not installed "
+                            "(pip install 'pyserial>=3.5')") from None
+        self._serial_exception = serial.SerialException
+        if int(baud) <= 0:
+            raise LinkError(f"cannot open {self.address}: the baud rate must be > 0")
+        try:
+            self._port = serial.Serial(device, int(baud), timeout=0, write_timeout=1.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise LinkError(f"cannot open {self.address}: {exc}") from None
+
+    def fileno(self) -> int:
+        return int(self._port.fileno())
+
+    def recv(self, timeout_s: float = 0.0) -> bytes | None:
+        """The bytes waiting on the device (at most a chunk), waiting at most ``timeout_s``."""
+        if self.broken or not self._port.is_open:
+            return None
+        try:
+            ready, _, _ = select.select([self._port.fileno()], [], [], max(0.0, float(timeout_s)))
+            if not ready:
+                return None
+            data = self._port.read(max(1, min(STREAM_CHUNK, self._port.in_waiting)))
+        except (self._serial_exception, OSError, ValueError):
+            self.broken = True  # device unplugged (pyserial reports it as "ready but no data")
+            return None
+        if not data:
+            return None
+        self.received += 1
+        return bytes(data)
+
+    def send(self, data: bytes) -> bool:
+        """Write ``data``; False (counted) when the device is gone or the write times out."""
+        if self.broken or not self._port.is_open:
+            self.send_errors += 1
+            return False
+        try:
+            written = self._port.write(data)
+        except (self._serial_exception, OSError, ValueError):
+            self.send_errors += 1
+            self.broken = True
+            return False
+        if written != len(data):
+            self.send_errors += 1
+            return False
+        self.sent += 1
+        return True
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._port.close()
+
+    def __enter__(self) -> SerialLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def open_link(spec: str, bind: Address | None = None) -> Link:
-    """A link from ``udpin:HOST:PORT`` (listen there) or ``udpout:HOST:PORT`` (send there).
+    """A link from a text spec: ``udpin:HOST:PORT`` (listen there), ``udpout:HOST:PORT`` (send
+    there), ``tcp:HOST:PORT`` (connect there) or ``serial:DEV[:BAUD]`` (default 57600 baud).
 
     ``bind`` sets the local address of ``udpout`` (default an ephemeral port on 127.0.0.1).
-    TCP and serial links would be added here.
     """
     scheme, sep, rest = spec.partition(":")
     if sep and scheme == "udpin":
         return UdpLink.listen(parse_address(rest))
     if sep and scheme == "udpout":
         return UdpLink.connect(parse_address(rest), bind=bind or ("127.0.0.1", 0))
-    raise LinkError(f"unknown link {spec!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+    if sep and scheme == "tcp":
+        return TcpLink(parse_address(rest))
+    if sep and scheme == "serial" and rest:
+        device, colon, baud_text = rest.rpartition(":")
+        if colon and baud_text.isdigit():
+            return SerialLink(device, int(baud_text))
+        return SerialLink(rest)
+    raise LinkError(f"unknown link {spec!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                    "tcp:HOST:PORT or serial:DEV[:BAUD]")

@@ -25,14 +25,22 @@ CONTROLLER_COMPONENT_ID = 191
 
 
 class OffboardWire:
-    """Frames ↔ messages for the offboard loop (one codec, nominal setpoint scales)."""
+    """Frames ↔ messages for the offboard loop (one codec, nominal setpoint scales).
 
-    def __init__(self, codec: MavlinkCodec, nominal_params: VehicleParams):
+    ``stream=True`` for a stream link (TCP, serial: ``link.is_stream``): received bytes are
+    chunks that may split a frame, so they go through ``MavlinkCodec.feed``, which keeps the
+    partial tail for the next chunk; datagrams (UDP) go through ``decode``.
+    """
+
+    def __init__(self, codec: MavlinkCodec, nominal_params: VehicleParams, stream: bool = False):
         self.codec = codec
         self.scales = SetpointScales.from_params(nominal_params)
         self.params = nominal_params
+        self.stream = bool(stream)
 
     def decode(self, data: bytes) -> list[Any]:
+        if self.stream:
+            return self.codec.feed(data)
         return self.codec.decode(data)
 
     def _pack(self, msg: Any) -> tuple[bytes, Any]:

@@ -374,8 +374,8 @@ def test_no_vehicle_gives_a_clear_error_naming_the_address():
 
 
 @pytest.mark.parametrize("args, text", [
-    (["--tcp", "127.0.0.1:5760"], "--tcp is not supported yet"),
-    (["--serial", "/dev/ttyUSB0"], "--serial is not supported yet"),
+    (["--tcp", "nonsense"], "bad address"),
+    (["--serial", "/dev/ttyUSB0", "--baud", "0"], "--baud 0"),
     (["--udp", "nonsense"], "bad address"),
     (["--udp", "127.0.0.1:14550", "--rate", "-3"], "--rate -3"),
     (["--udp", "127.0.0.1:14550", "--output", "warp"], "invalid choice"),

@@ -1,4 +1,6 @@
-"""``nmpc-offboard [fly] --udp HOST:PORT``: the offboard bridge (telemetry → EKF → NMPC → setpoints).
+"""``nmpc-offboard [fly] --udp|--tcp HOST:PORT | --serial DEV``: the offboard bridge.
+
+Telemetry → EKF → NMPC → setpoints.
 
 The default subcommand. Builds the pieces (link, codec, estimator, NMPC, reference, recorder)
 and hands them to :class:`~nmpc_offboard.offboard.OffboardLoop`; SIGINT/SIGTERM ask the loop
@@ -52,8 +54,10 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     where.add_argument("--udp", metavar="HOST:PORT", default=None,
                        help="listen here for the vehicle, like a ground station (PX4 SITL sends to "
                        "127.0.0.1:14550)")
-    where.add_argument("--tcp", metavar="HOST:PORT", default=None, help="connect over TCP")
-    where.add_argument("--serial", metavar="DEV", default=None, help="serial device, with --baud")
+    where.add_argument("--tcp", metavar="HOST:PORT", default=None,
+                       help="connect to the vehicle over TCP, like a ground station (PX4: port 5760)")
+    where.add_argument("--serial", metavar="DEV", default=None,
+                       help="serial device (e.g. /dev/ttyUSB0), with --baud")
     link.add_argument("--baud", metavar="N", type=int, default=57600, help="serial baud rate")
     link.add_argument("--signing-key", metavar="FILE", default=None,
                       help="MAVLink 2 signing key (32 raw bytes or 64 hex digits)")
@@ -137,11 +141,8 @@ def _check(args: argparse.Namespace) -> None:
         raise UsageError(f"--target-system {args.target_system}: expected 1..255")
     if args.max_tilt is not None and not (math.isfinite(args.max_tilt) and 0 < args.max_tilt <= math.pi / 2):
         raise UsageError(f"--max-tilt {args.max_tilt}: expected radians in (0, π/2]")
-    if args.tcp is not None:
-        raise UsageError("--tcp is not supported yet (the transport has UDP only); use --udp HOST:PORT")
-    if args.serial is not None:
-        raise UsageError("--serial is not supported yet (the transport has UDP only); use --udp "
-                         "HOST:PORT, e.g. through mavlink-router")
+    if args.baud is not None and args.baud <= 0:
+        raise UsageError(f"--baud {args.baud}: expected a baud rate > 0, e.g. 57600")
 
 
 def load_reference(args: argparse.Namespace) -> Any:
@@ -265,13 +266,21 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     from nmpc_offboard.codec import MavlinkCodec, load_signing_key
     from nmpc_offboard.offboard import OffboardLoop
     from nmpc_offboard.params import load_params
-    from nmpc_offboard.transport import UdpLink, parse_address
+    from nmpc_offboard.transport import SerialLink, TcpLink, UdpLink, parse_address
     from nmpc_offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 
     _check(args)
-    if link is None and args.udp is None:
-        raise UsageError("where is the vehicle? give --udp HOST:PORT (e.g. --udp 127.0.0.1:14550)")
-    bind = parse_address(args.udp) if link is None else None
+    tcp_peer = serial_device = bind = None
+    if link is None:
+        if args.udp is not None:
+            bind = parse_address(args.udp)
+        elif args.tcp is not None:
+            tcp_peer = parse_address(args.tcp)
+        elif args.serial:
+            serial_device = args.serial
+        else:
+            raise UsageError("where is the vehicle? give --udp HOST:PORT (e.g. --udp 127.0.0.1:14550), "
+                             "--tcp HOST:PORT or --serial DEV --baud N")
     params = load_params(args.params)
     reference = load_reference(args)
     key = load_signing_key(args.signing_key) if args.signing_key else None
@@ -281,10 +290,17 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     if bind is not None:
         link = UdpLink.listen(bind)
         address = f"udp {bind[0]}:{bind[1]}"
+    elif tcp_peer is not None:  # connect once the NMPC is built: the vehicle is already up
+        link = TcpLink(tcp_peer, connect_timeout_s=min(float(args.heartbeat_timeout), 10.0))
+        address = link.address
+    elif serial_device is not None:
+        link = SerialLink(serial_device, int(args.baud))
+        address = link.address
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID, signing_key=key)
     recorder = open_recorder(args.log, args, params)
     try:
-        loop = OffboardLoop(config, link, OffboardWire(codec, params), estimator, controller, reference,
+        wire = OffboardWire(codec, params, stream=bool(getattr(link, "is_stream", False)))
+        loop = OffboardLoop(config, link, wire, estimator, controller, reference,
                             params, recorder, SystemClock(), on_status=status_printer(args.quiet),
                             address=address or "the link")
         if on_ready is not None:
