@@ -36,6 +36,7 @@ vehicle's clock. Otherwise ticks follow the host's monotonic clock.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -129,6 +130,7 @@ class OffboardLoop:
         self._message = ""
         self._host_start_s = clock.monotonic_s()
         self._last_rx_host_s = self._host_start_s
+        self._pending_rx: deque[tuple[bytes, list[Any]]] = deque()  # decoded stream frames not yet taken
         self._clock_offset_s: float | None = None  # min(host − vehicle) over telemetry
         self._marker_t: dict[str, float] = {}
         self._t_ctrl_s = 0.0
@@ -206,22 +208,29 @@ class OffboardLoop:
 
     # ---- receiving -----------------------------------------------------------------------------
     def _receive(self, timeout_s: float) -> bool:
-        """Take one datagram or stream chunk (or time out); False on timeout."""
-        data = self.link.recv(max(0.0, timeout_s))
-        if data is None:
-            return False
-        now = self.clock.monotonic_s()
-        messages = self.wire.decode(data)
-        if getattr(self.wire, "stream", False):
-            # A stream chunk is not a frame: count and log each complete frame on its own, so
-            # the log keeps one frame per /mavlink/rx record (as replay reads it).
-            log_ns = self._log_ns()
-            self.record.frames_rx += len(messages)
-            for dm in messages:
-                self.log.rx(dm.frame, [dm], log_ns)
+        """Take one datagram, or one frame of a stream (or time out); False on timeout.
+
+        A stream chunk (TCP, serial) may hold several frames or part of one: its frames are
+        queued and handed over one per call, each counted and logged as one ``/mavlink/rx``
+        record. The loop then sees a stream exactly as a datagram link of one frame per
+        datagram (what the stub sends), which is also how ``flight-log replay`` feeds the log
+        back: a lockstep tick falls between the same two frames in both.
+        """
+        if self._pending_rx:
+            data, messages = self._pending_rx.popleft()
         else:
-            self.record.frames_rx += 1
-            self.log.rx(data, messages, self._log_ns())
+            data = self.link.recv(max(0.0, timeout_s))
+            if data is None:
+                return False
+            messages = self.wire.decode(data)
+            if getattr(self.wire, "stream", False):
+                if not messages:
+                    return True  # bytes came, no whole frame yet
+                self._pending_rx.extend((dm.frame, [dm]) for dm in messages[1:])
+                data, messages = messages[0].frame, messages[:1]
+        now = self.clock.monotonic_s()
+        self.record.frames_rx += 1
+        self.log.rx(data, messages, self._log_ns())
         vouched = False
         for dm in messages:
             if self.target_system is not None and dm.sysid != self.target_system:

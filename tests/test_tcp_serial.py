@@ -246,7 +246,7 @@ class TcpUdpRelay(threading.Thread):
         self.udp.close()
 
 
-def test_fly_over_tcp_completes_a_hover_and_logs_one_frame_per_record(tmp_path):
+def test_fly_over_tcp_completes_a_hover_logs_one_frame_per_record_and_replays(tmp_path):
     from flight_logs.reader import open_log
 
     udp_port = free_udp_port()
@@ -280,3 +280,10 @@ def test_fly_over_tcp_completes_a_hover_and_logs_one_frame_per_record(tmp_path):
         data = bytes(rec.data)
         decoded = codec.decode(data)
         assert len(decoded) == 1 and decoded[0].frame == data
+    # the loop takes a stream one frame at a time, as replay feeds the log: bit-identical replay
+    replay = subprocess.run([sys.executable, "-m", "flight_logs", "replay", str(logs[-1]), "--json"],
+                            cwd=REPO_ROOT, env=child_env(), capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0, replay.stdout[-500:] + replay.stderr[-500:]
+    result = json.loads(replay.stdout.strip().splitlines()[-1])
+    assert result["identical"] and result["exit_reason"] == "completed"
+    assert result["rx_frames_used"] == summary["frames_rx"]
