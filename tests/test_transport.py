@@ -51,7 +51,7 @@ def test_bad_addresses_and_specs_raise_link_error():
         with pytest.raises(LinkError):
             parse_address(text)
     with pytest.raises(LinkError):
-        open_link("carrier-pigeon:1.2.3.4:5")  # no such scheme (tcp: tests/test_tcp_serial.py)
+        open_link("carrier-pigeon:127.0.0.1:5")  # no such scheme (tcp: tests/test_tcp_serial.py)
     with pytest.raises(LinkError):
         UdpLink(bind=("256.0.0.1", 0))  # not an address
 
