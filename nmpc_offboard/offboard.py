@@ -130,6 +130,7 @@ class OffboardLoop:
         self._message = ""
         self._host_start_s = clock.monotonic_s()
         self._last_rx_host_s = self._host_start_s
+        self._faults_reported: list[dict[str, Any]] = []
         self._pending_rx: deque[tuple[bytes, list[Any]]] = deque()  # decoded stream frames not yet taken
         self._clock_offset_s: float | None = None  # min(host − vehicle) over telemetry
         self._marker_t: dict[str, float] = {}
@@ -199,6 +200,7 @@ class OffboardLoop:
             "lockstep": self.config.lockstep,
             "rate_hz": 1.0 / self.config.period_s,
             "vehicle_mode": self.vehicle.mode_name,
+            "motor_faults": list(self._faults_reported),
         })
         return out
 
@@ -286,6 +288,27 @@ class OffboardLoop:
                     self._last_progress_host_s = now_host_s
                 self._marker_t[name] = max(self._marker_t.get(name, -math.inf), t_vehicle)
         self.estimator.on_message(msg)
+
+    def _rotor_limits_at(self, t_mission_s: float) -> VehicleParams | None:
+        """The vehicle parameters with every declared motor fault due by ``t_mission_s``
+        (None while there is none: the controller keeps its own). A newly active fault is
+        reported once, with what the contractor says has to be given up at hover."""
+        due = [f for f in self.config.motor_faults if f[0] <= t_mission_s]
+        if not due:
+            return None
+        params = self.params
+        for _, rotor, fraction in due:
+            params = params.with_fault(rotor, fraction)
+        for fault in due[len(self._faults_reported):]:
+            from nmpc_offboard.intervals import check_hover  # codac only when a fault is declared
+
+            given_up = check_hover(params).given_up
+            self._faults_reported.append({"t_s": fault[0], "rotor": fault[1], "fraction": fault[2],
+                                          "given_up": list(given_up)})
+            self.log.log("warning", f"motor fault declared: rotor {fault[1]} at {fault[2]:.0%} of "
+                         f"Ω_max; given up at hover: {', '.join(given_up) or 'nothing'}",
+                         self._log_ns())
+        return params
 
     def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
         """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
@@ -596,7 +619,7 @@ class OffboardLoop:
             self.log.log("info", "estimator healthy again: resuming control", self._log_ns())
         ref = np.asarray(self.reference.window(t_mission, self.config.ts_s, self.config.horizon))
         host_before = self.clock.monotonic_s()
-        result = self.controller.step(t_mission, estimate.x, ref)
+        result = self.controller.step(t_mission, estimate.x, ref, self._rotor_limits_at(t_mission))
         step_s = self.clock.monotonic_s() - host_before
         overrun = not self.config.lockstep and step_s > self.config.period_s
         command = self._shifted_command(mode) if overrun else command_from_result(mode, result, self.params)

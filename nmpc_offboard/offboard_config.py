@@ -12,8 +12,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.output import Command as VehicleCommand
 from nmpc_offboard.output import OutputMode
+from nmpc_offboard.params import check_fault
 
 
 class Link(Protocol):
@@ -113,13 +115,19 @@ class OffboardConfig:
     max_overrun_fraction: float = 0.5
     max_tracking_error_m: float = 3.0
     setpoint_copies: int = 3  # real time: each setpoint is sent this many times a period
-
+    # Declared motor faults (mission time s, rotor 1..4, remaining share of Ω_max), applied to
+    # the controller's rotor limits from that time on (issue 8: a degraded motor, declared).
+    motor_faults: tuple[tuple[float, int, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.handback not in ("loiter", "land"):
             raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+        for fault in self.motor_faults:
+            if len(fault) != 3 or not (math.isfinite(fault[0]) and fault[0] >= 0.0):
+                raise ParamsError("motor_faults", fault, "(time s >= 0, rotor 1..4, fraction 0..1)")
+            check_fault(fault[1], fault[2])
         if not isinstance(self.setpoint_copies, int) or not 1 <= self.setpoint_copies <= 10:
             raise ValueError(f"setpoint_copies must be an integer 1..10, got {self.setpoint_copies!r}")
 

@@ -346,3 +346,40 @@ def test_an_intermittently_bad_estimate_also_hands_back():
     summary = loop.run()
     assert summary["exit_reason"] == "estimator_unhealthy"
     assert "flew on a bad estimate" in summary["message"]
+
+
+class _ParamsRecordingController(FakeController):
+    """Records the rotor limits the loop hands over at each step."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.limits: list[tuple[float, tuple[float, ...] | None]] = []
+
+    def step(self, t_s, x_hat, reference, params=None):
+        self.limits.append((t_s, None if params is None else params.omega_max_rad_s))
+        return super().step(t_s, x_hat, reference, params)
+
+
+def test_a_declared_motor_fault_reaches_the_controller_and_is_reported():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, lockstep=True)
+    config = OffboardConfig(arm=True, lockstep=True, duration_s=2.0, motor_faults=((1.0, 3, 0.0),))
+    controller = _ParamsRecordingController(PARAMS, clock)
+    recorder = ListRecorder()
+    loop = OffboardLoop(config, FakeLink(vehicle, clock), FakeWire(), TelemetryEstimator(),
+                        controller, HoldReference(), PARAMS, recorder, clock,
+                        address=FakeLink.description)
+    summary = loop.run()
+    assert summary["ok"]
+    # (the step at t = 1.0 itself may fall either side: mission time is a float difference)
+    before = [lim for t, lim in controller.limits if t < 0.95]
+    after = [lim for t, lim in controller.limits if t > 1.05]
+    assert before and all(lim is None for lim in before)
+    assert after and all(lim == (400.0, 400.0, 0.0, 400.0) for lim in after)
+    # a failed rotor makes zero yaw torque at hover impossible: the report says yaw is given up
+    assert summary["motor_faults"] == [{"t_s": 1.0, "rotor": 3, "fraction": 0.0, "given_up": ["yaw"]}]
+
+
+def test_a_bad_motor_fault_declaration_is_rejected():
+    with pytest.raises(ValueError, match="rotor"):
+        OffboardConfig(motor_faults=((1.0, 5, 0.5),))

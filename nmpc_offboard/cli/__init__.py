@@ -96,26 +96,26 @@ def add_params_option(parser: argparse.ArgumentParser) -> None:
                         "default: the OS4 quadrotor of DESIGN.md §3")
 
 
-def parse_fault(text: str) -> tuple[int, float]:
+def parse_fault(text: str, option: str = "--fault") -> tuple[int, float]:
     """``ROTOR:FRACTION`` → (rotor 1..4, remaining share 0..1)."""
     from nmpc_offboard.params import check_fault
 
     parts = text.split(":")
     if len(parts) != 2:
-        raise UsageError(f"--fault {text!r}: expected ROTOR:FRACTION, e.g. 3:0.75")
+        raise UsageError(f"{option} {text!r}: expected ROTOR:FRACTION, e.g. 3:0.75")
     try:
         rotor, fraction = int(parts[0]), float(parts[1])
     except ValueError:
-        raise UsageError(f"--fault {text!r}: ROTOR must be an integer 1..4 and FRACTION a "
+        raise UsageError(f"{option} {text!r}: ROTOR must be an integer 1..4 and FRACTION a "
                          "number 0..1") from None
     try:
         check_fault(rotor, fraction)
     except NmpcError as exc:
-        raise UsageError(f"--fault {text!r}: {exc}") from None
+        raise UsageError(f"{option} {text!r}: {exc}") from None
     return rotor, fraction
 
 
-def parse_timed_fault(text: str) -> tuple[float, int, float]:
+def parse_timed_fault(text: str, option: str = "--fault") -> tuple[float, int, float]:
     """``T:ROTOR:FRACTION`` → (time s ≥ 0, rotor 1..4, remaining share 0..1)."""
     head, sep, rest = text.partition(":")
     try:
@@ -123,6 +123,10 @@ def parse_timed_fault(text: str) -> tuple[float, int, float]:
     except ValueError:
         t = float("nan")
     if not sep or not (t >= 0.0):
-        raise UsageError(f"--fault {text!r}: expected T:ROTOR:FRACTION with T >= 0 s, e.g. 8:3:0.75")
-    rotor, fraction = parse_fault(rest)
+        raise UsageError(f"{option} {text!r}: expected T:ROTOR:FRACTION with T >= 0 s, e.g. 8:3:0.75")
+    try:
+        rotor, fraction = parse_fault(rest, option)
+    except UsageError:
+        raise UsageError(f"{option} {text!r}: expected T:ROTOR:FRACTION with ROTOR 1..4 and "
+                         "FRACTION 0..1, e.g. 8:3:0.75") from None
     return t, rotor, fraction

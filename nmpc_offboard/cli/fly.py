@@ -24,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from nmpc_offboard.cli import UsageError, add_params_option
+from nmpc_offboard.cli import UsageError, add_params_option, parse_timed_fault
 from nmpc_offboard.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
@@ -94,6 +94,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
     ctl.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
                      help="NMPC limit on |roll| and |pitch| in rad")
+    ctl.add_argument("--motor-fault", metavar="T:ROTOR:FRACTION", action="append", default=[],
+                     help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
+                     "time T s: the NMPC flies with the reduced limits (repeatable)")
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
@@ -182,7 +185,8 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
     return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
-                          telemetry_timeout_s=link_timeout_s(args), handback=args.handback)
+                          telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
+                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault))
 
 
 def link_timeout_s(args: argparse.Namespace) -> float:
