@@ -30,6 +30,7 @@ SUBCOMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "fly": "fly",
     "demo": "demo",
+    "bench": "bench",
 }
 DEFAULT_SUBCOMMAND = "fly"
 

@@ -1,0 +1,207 @@
+"""Real-time iteration (RTI): one Gauss-Newton QP per control step, for Problem 1.
+
+The controller (:class:`~nmpc_offboard.nmpc.Nmpc`) hands every backend the shifted previous
+plan as the initial guess, with the estimate embedded in X_0, and the shifted multipliers. An
+RTI backend linearises the prediction at that guess and solves one QP (:mod:`.qp`): the plan
+improves by one SQP iteration per control period while the problem moves on, which is enough
+once the plan has been converged (Diehl's real-time iteration). From a cold guess one QP per
+step tracks 70-190 % worse (DESIGN.md §8), so the backend iterates the QP until the step is
+small (a full SQP, capped at ``max_sqp_iter``) when
+
+- there is no previous plan (start-up, after a fallback, or ``warm_start=False``: the
+  controller then passes no multipliers), or
+- the reference jumped: the new window differs from the previous one shifted by a step by more
+  than ``jump_threshold`` (m for x, y, z; rad for ψ).
+
+The fused step is a CasADi Function, evaluated interpreted or — ``compiled=True`` — as
+generated C built once and cached (:mod:`.codegen`), falling back to the interpreted function
+when no compiler works. Both give the same numbers.
+
+Each iterate is applied (that is the method), so a QP that solved reports ``success``; a full
+SQP that stopped at its cap reports ``hit_limit`` with status ``"sqp_capped"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from nmpc_offboard.backends import codegen
+from nmpc_offboard.backends.layout import build_layout
+from nmpc_offboard.backends.qp import condensed_step, hpipm_step
+from nmpc_offboard.ocp import NREF, OcpDescription
+from nmpc_offboard.ocp_backends import BackendSolution
+
+LOG = logging.getLogger("nmpc_offboard.backends")
+
+QP_FORMS: tuple[str, ...] = ("hpipm", "condensed", "auto")
+# "auto": condensed (fastest) up to this horizon, HPIPM (linear in H_p) beyond. The condensed
+# C grows with H_p² (4.5 MB of C, 1-3 min of gcc at H_p = 10 on a busy 2-core machine).
+AUTO_CONDENSED_MAX_HORIZON = 12
+_LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
+
+
+@dataclass(frozen=True)
+class RtiOptions:
+    """Settings of the real-time iteration.
+
+    Attributes
+    ----------
+    qp : "hpipm" (multiple shooting, linear in H_p), "condensed" (daqp, short horizons) or
+        "auto" (condensed up to H_p = AUTO_CONDENSED_MAX_HORIZON, HPIPM beyond).
+    compiled : evaluate the fused step as generated C (cached); falls back when no compiler.
+    max_sqp_iter : cap of the full SQP at start-up and after a reference jump.
+    sqp_tol : the full SQP stops when the largest change of a state (SI units) or of a scaled
+        rotor variable Ω²/Ω_max² is below this.
+    jump_threshold : reference change (m, rad) beyond the shifted previous window that counts
+        as a jump.
+    damping : Levenberg-Marquardt μ on the scaled rotor variables in a real-time step (see
+        :mod:`.qp`); the full SQP adapts it, μ = clip(last change, damping, max_damping), so
+        large steps are damped and the end game converges at the Gauss-Newton rate.
+    max_damping : the largest μ of the full SQP.
+    cflags : compiler flags of the generated C (part of the cache key).
+    """
+
+    qp: str = "hpipm"
+    compiled: bool = False
+    max_sqp_iter: int = 60
+    sqp_tol: float = 1e-6
+    jump_threshold: float = 0.25
+    damping: float = 1e-3
+    max_damping: float = 0.1
+    cflags: tuple[str, ...] = codegen.DEFAULT_CFLAGS
+
+    def __post_init__(self) -> None:
+        if self.qp not in QP_FORMS:
+            raise ValueError(f"qp must be one of {QP_FORMS}, got {self.qp!r}")
+        if self.max_sqp_iter < 1:
+            raise ValueError(f"max_sqp_iter must be >= 1, got {self.max_sqp_iter}")
+
+
+def qp_form(description: OcpDescription, options: RtiOptions) -> str:
+    """The QP form actually used ("auto" resolved by the horizon)."""
+    if options.qp != "auto":
+        return options.qp
+    return "condensed" if description.horizon <= AUTO_CONDENSED_MAX_HORIZON else "hpipm"
+
+
+def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.Function:
+    """The interpreted fused GN-QP step of :mod:`.qp` for this description."""
+    if qp_form(description, options) == "hpipm":
+        return hpipm_step(build_layout(description))
+    return condensed_step(description)
+
+
+def _cache_key_parts(description: OcpDescription, options: RtiOptions) -> list[str]:
+    """What the generated step depends on: configuration, parameters, QP form, and the source
+    of every module that builds it (so an edited model or transcription never loads a stale
+    library)."""
+    import nmpc_offboard
+
+    root = Path(nmpc_offboard.__file__).resolve().parent
+    sources = [root / name for name in ("model.py", "ocp.py", "params.py")]
+    sources += sorted((root / "backends").glob("*.py"))
+    # The backend name does not change the function (rti-c and rti-hpipm-c share a library).
+    config = dataclasses.replace(description.config, backend="ipopt")
+    return [repr(config), repr(description.params), qp_form(description, options),
+            codegen.source_digest(sources)]
+
+
+class RtiBackend:
+    """A :class:`~nmpc_offboard.ocp_backends.Backend` running the real-time iteration."""
+
+    def __init__(self, description: OcpDescription, options: RtiOptions | None = None,
+                 log: codegen.Log | None = None,
+                 clock: Callable[[], float] | None = codegen.DEFAULT_CLOCK):
+        self.description = description
+        self._clock = clock
+        self.options = RtiOptions() if options is None else options
+        self._step = build_step_function(description, self.options)
+        self.build_info: codegen.BuildInfo | None = None
+        if self.options.compiled:
+            compiled, self.build_info = codegen.compile_cached(
+                self._step, _LIBS[qp_form(description, self.options)], log=log or LOG.info,
+                cflags=self.options.cflags, key_parts=_cache_key_parts(description, self.options))
+            if compiled is not None:
+                self._step = compiled
+        self._ref_slice = description.p_slices["reference"]
+        self._last_ref: np.ndarray | None = None
+        self._w_scale = float(np.max(np.square(description.params.omega_max)))
+        self._change_scale = np.ones(description.n_z)
+        self._change_scale[description.w_index] = self._w_scale
+        self._zeros_x = np.zeros(description.n_z)
+        self._zeros_g = np.zeros(description.n_g)
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """Zero-copy evaluation: a plain call converts six arrays to DM and back (~70 µs);
+        CasADi's buffer API reads and writes these NumPy arrays in place (~1 µs)."""
+        f = self._step
+        self._buf, self._trigger = f.buffer()
+        self._args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+
+    def _evaluate(self, *args: np.ndarray | float) -> bool:
+        """One fused step on the bound buffers; False when the QP failed."""
+        for dst, src in zip(self._args, args, strict=True):
+            dst[:] = src
+        try:
+            self._trigger()
+        except RuntimeError:
+            return False
+        return self._buf.ret() == 0 and bool(np.all(np.isfinite(self._res[0])))
+
+    @property
+    def compiled(self) -> bool:
+        """True when the step runs as generated C."""
+        return self.build_info is not None and self.build_info.library is not None
+
+    def solve(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, z0: np.ndarray,
+              lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> BackendSolution:
+        ref = p[self._ref_slice].reshape(-1, NREF)
+        full = lam_x0 is None or self._jumped(ref)
+        self._last_ref = ref.copy()
+        lam_x = self._zeros_x if lam_x0 is None else lam_x0
+        lam_g = self._zeros_g if lam_g0 is None else lam_g0
+        z = np.asarray(z0, dtype=float)
+        cap = self.options.max_sqp_iter if full else 1
+        change = np.inf
+        iterations = 0
+        start = self._clock() if self._clock is not None else 0.0
+        for iterations in range(1, cap + 1):
+            mu = (min(self.options.max_damping, max(self.options.damping, change)) if full
+                  else self.options.damping)
+            if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g, mu):
+                self._last_ref = None  # re-converge from the next guess
+                return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False,
+                                       hit_limit=False, status="qp_failed",
+                                       iterations=iterations, cost=float("nan"),
+                                       max_residual=float("inf"), wall_ms=self._ms(start))
+            z_next, lam_x, lam_g = (r.copy() for r in self._res[:3])
+            change = float(np.max(np.abs(z_next - z) / self._change_scale))
+            z = z_next
+            if change < self.options.sqp_tol:
+                break
+        capped = full and change >= self.options.sqp_tol
+        status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
+        return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=True, hit_limit=capped,
+                               status=status, iterations=iterations, cost=float(self._res[3][0]),
+                               max_residual=float(self._res[4][0]), wall_ms=self._ms(start))
+
+    def _ms(self, start: float) -> float:
+        return 0.0 if self._clock is None else 1e3 * (self._clock() - start)
+
+    def _jumped(self, ref: np.ndarray) -> bool:
+        if self._last_ref is None or self._last_ref.shape != ref.shape:
+            return True
+        return bool(np.max(np.abs(ref[:-1] - self._last_ref[1:])) > self.options.jump_threshold)
