@@ -23,8 +23,10 @@ One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 4. hand back (at the end of the mission or on :meth:`OffboardLoop.request_stop`, i.e. SIGINT
    or SIGTERM): request AUTO.LOITER (or AUTO.LAND) and stop.
 
-No telemetry for ``telemetry_timeout_s`` ends the run at once: the loop stops commanding (the
-vehicle's offboard-loss failsafe takes over) and reports ``link_lost``.
+Safety: more than ``max_overrun_fraction`` of the last ``overrun_window`` steps overrunning,
+or a position error beyond ``max_tracking_error_m``, hands the vehicle back as well (the run
+then ends as a failure). No telemetry for ``telemetry_timeout_s`` ends the run at once: the
+loop stops commanding (the vehicle's offboard-loss failsafe takes over), reports ``link_lost``.
 
 In ``lockstep`` the vehicle advances one period per setpoint (PX4 lockstep SITL): a tick
 happens when the telemetry of the next period has arrived, and the control time is the
@@ -33,11 +35,9 @@ vehicle's clock. Otherwise ticks follow the host's monotonic clock.
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +52,15 @@ from nmpc_offboard.commands import (
 from nmpc_offboard.control import Controller, ControlResult
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.flightrecord import FlightRecord, TickRecorder
+from nmpc_offboard.offboard_config import (
+    LOCKSTEP_MARKERS,
+    Clock,
+    ExitReason,
+    Link,
+    OffboardConfig,
+    Phase,
+    Wire,
+)
 from nmpc_offboard.output import Command as VehicleCommand
 from nmpc_offboard.output import (
     OutputMode,
@@ -72,113 +81,6 @@ from nmpc_offboard.vehicle import (
     VehicleStatus,
     is_vehicle_heartbeat,
 )
-
-
-class Link(Protocol):
-    """Datagrams to and from the vehicle (:mod:`nmpc_offboard.transport`)."""
-
-    def recv(self, timeout_s: float) -> bytes | None:
-        """One datagram, or None when ``timeout_s`` passed without one."""
-
-    def send(self, data: bytes) -> object:
-        """Send one datagram (to the vehicle's address, once known); False if it was not sent."""
-
-
-class Wire(Protocol):
-    """The MAVLink codec as the loop uses it (frames ↔ messages, builders)."""
-
-    def decode(self, data: bytes) -> list[Any]:
-        """Decoded messages (``.name``, ``.msg``, ``.sysid``, ``.compid``, ``.to_dict()``)."""
-
-    def heartbeat(self) -> tuple[bytes, Any]:
-        """Our HEARTBEAT (type ONBOARD_CONTROLLER): (frame, message)."""
-
-    def command_long(self, target_system: int, target_component: int, command: int,
-                     params: tuple[float, ...], confirmation: int) -> tuple[bytes, Any]:
-        """A COMMAND_LONG: (frame, message)."""
-
-    def setpoint(self, command: VehicleCommand, target_system: int, target_component: int,
-                 time_boot_ms: int) -> tuple[bytes, Any]:
-        """The setpoint message of the command's output mode: (frame, message)."""
-
-
-class Clock(Protocol):
-    """Host time: monotonic for deadlines, wall clock for log stamps."""
-
-    def monotonic_s(self) -> float: ...
-
-    def wall_ns(self) -> int: ...
-
-
-class Phase(enum.Enum):
-    WAIT_VEHICLE = "waiting for vehicle"
-    PREFLIGHT = "streaming"
-    REQUEST_OFFBOARD = "requesting OFFBOARD"
-    ARMING = "arming"
-    WAIT_PILOT = "waiting for OFFBOARD+armed"
-    FLYING = "flying"
-    HANDBACK = "handing back"
-    DONE = "done"
-
-
-class ExitReason(enum.Enum):
-    COMPLETED = "completed"  # the mission (or --duration) ended, control handed back
-    INTERRUPTED = "interrupted"  # SIGINT/SIGTERM, control handed back
-    LINK_LOST = "link_lost"  # no telemetry for the timeout; stopped commanding
-    HANDSHAKE_FAILED = "handshake_failed"  # OFFBOARD or arming refused / not acknowledged
-    LEFT_OFFBOARD = "left_offboard"  # the vehicle (failsafe, pilot) took control back
-    NO_TELEMETRY = "no_telemetry"  # heartbeats but no usable attitude/position
-    ESTIMATOR_UNHEALTHY = "estimator_unhealthy"  # hovered too long on a bad estimate; handed back
-    VEHICLE_STALLED = "vehicle_stalled"  # lockstep: heard, but it stopped advancing
-
-    @property
-    def ok(self) -> bool:
-        return self in (ExitReason.COMPLETED, ExitReason.INTERRUPTED)
-
-
-@dataclass(frozen=True)
-class OffboardConfig:
-    """Settings of the offboard loop (units in the names; times are seconds).
-
-    ``rate_hz`` None means 1/Ts. ``duration_s`` is mission time after the handshake (None: until
-    stopped). Command timeouts run on the control clock (vehicle time in lockstep); the link
-    timeouts on the host's monotonic clock.
-    """
-
-    output: OutputMode = OutputMode.ROTORS
-    ts_s: float = 0.1
-    horizon: int = 10
-    rate_hz: float | None = None
-    duration_s: float | None = None
-    arm: bool = False
-    lockstep: bool = False
-    target_system: int | None = None
-    target_component: int = 1
-    heartbeat_timeout_s: float = 10.0
-    telemetry_timeout_s: float = 1.0
-    preflight_stream_s: float = 1.0
-    preflight_timeout_s: float = 10.0
-    command_timeout_s: float = 0.5
-    command_retries: int = 5
-    handback: str = "loiter"
-    telemetry_rate_hz: float = 50.0
-    status_interval_s: float = 0.5
-    lockstep_settle_s: float = 0.25
-    unhealthy_handback_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.handback not in ("loiter", "land"):
-            raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
-        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
-            raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
-
-    @property
-    def period_s(self) -> float:
-        return self.ts_s if self.rate_hz is None else 1.0 / self.rate_hz
-
-
-# The end-of-step marker of a lockstep vehicle (sitl_stub.clock): SYSTEM_TIME at the new sim time.
-LOCKSTEP_MARKERS = ("SYSTEM_TIME",)
 
 
 class OffboardLoop:
@@ -225,6 +127,7 @@ class OffboardLoop:
         self._last_command: VehicleCommand | None = None
         self._submitted: dict[int, Command] = {}
         self._stalled = False
+        self._recent_overruns: list[bool] = []
         self._last_progress_host_s = -math.inf  # lockstep: host time the vehicle last stepped
         self._last_tick_host_s = -math.inf
         self._handback_cmd: Command | None = None
@@ -379,7 +282,8 @@ class OffboardLoop:
             if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
                 return False
             stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
-            if now - stepped_s > self.config.telemetry_timeout_s:
+            # twice the link timeout: a vehicle that died is reported as a lost link first
+            if now - stepped_s > 2.0 * self.config.telemetry_timeout_s:
                 self._stalled = True  # heard (heartbeats) but not stepping
                 return False
             if min(have) > self._t_ctrl_s:  # the vehicle advanced, but by less than a period
@@ -394,8 +298,9 @@ class OffboardLoop:
         return True
 
     def _stalled_message(self) -> str:
+        stalled_s = 2 * self.config.telemetry_timeout_s
         return (f"the lockstep vehicle (system {self.target_system} on {self.address}) stopped "
-                f"advancing: no end-of-step SYSTEM_TIME for {self.config.telemetry_timeout_s:g} s although "
+                f"advancing: no end-of-step SYSTEM_TIME for {stalled_s:g} s although "
                 f"it is heard; are the setpoints rejected (check --signing-key on both sides) or is "
                 f"it not in lockstep?")
 
@@ -426,7 +331,11 @@ class OffboardLoop:
                                         round(t * 1000.0))
         self._send(frame, msg)
         self._last_command = command
-        self.estimator.set_input(t, self._input_for_estimator(command))
+        # The vehicle applies the setpoint when it arrives: in real time that is after this
+        # step's computation, not at the tick (a 10-30 ms error shows in the attitude
+        # innovations); in lockstep it is exactly the tick.
+        t_applied = t if self.config.lockstep else max(t, self._vehicle_now_s(self.clock.monotonic_s()))
+        self.estimator.set_input(t_applied, self._input_for_estimator(command))
         self._send_due_commands()
         self._status()
 
@@ -455,7 +364,8 @@ class OffboardLoop:
             if self.vehicle.armed and self.vehicle.in_offboard:
                 self._enter(Phase.FLYING)
         elif phase is Phase.FLYING:
-            if self.config.duration_s is not None and t - (self._t_flight_s or t) >= self.config.duration_s:
+            flown_s = t - (self._t_flight_s or t)
+            if self.config.duration_s is not None and flown_s >= self.config.duration_s - 1e-6:
                 self._begin_handback(ExitReason.COMPLETED, "mission complete")
         elif phase is Phase.HANDBACK:
             self._advance_handback()
@@ -583,8 +493,28 @@ class OffboardLoop:
         self._plan = (result, self._tick)
         if self.phase is Phase.FLYING:  # the hand-back's few steps are not part of the mission
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)
+            self._check_safety(overrun)
         self.log.step(self._log_ns(), estimate, ref, result, self.config.ts_s, command)
         return command
+
+    def _check_safety(self, overrun: bool) -> None:
+        """Give the vehicle back when this loop cannot fly it: deadlines or tracking lost.
+
+        Steps that keep overrunning fly stale plans; a large error means the vehicle is not where
+        the loop thinks it should be. Either way its own autopilot (AUTO.LOITER) does better.
+        """
+        cfg = self.config
+        self._recent_overruns = [*self._recent_overruns, overrun][-cfg.overrun_window:]
+        late, seen = sum(self._recent_overruns), len(self._recent_overruns)
+        if seen >= cfg.overrun_window // 2 and late > cfg.max_overrun_fraction * cfg.overrun_window:
+            median_ms = float(np.median(self.record.solve_ms[-seen:]))
+            self._begin_handback(ExitReason.DEADLINE_MISSED,
+                                 f"the control step overran {late} of the last {seen} periods of "
+                                 f"{cfg.period_s * 1e3:.0f} ms (median step {median_ms:.0f} ms)")
+        elif self.record.last_error_m > cfg.max_tracking_error_m:
+            self._begin_handback(ExitReason.TRACKING_LOST,
+                                 f"position error {self.record.last_error_m:.2f} m exceeds "
+                                 f"{cfg.max_tracking_error_m:g} m")
 
     def _input_for_estimator(self, command: VehicleCommand) -> np.ndarray:
         """The rotor speeds the process model should apply from now on.
@@ -653,3 +583,7 @@ class OffboardLoop:
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
                 f"overruns={r.overruns} fallbacks={r.fallbacks}{flags}")
         self.on_status(text)
+
+
+__all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",
+           "Wire"]
