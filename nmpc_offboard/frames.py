@@ -15,7 +15,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
 
@@ -48,22 +47,54 @@ def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
     return flu_to_frd(v_frd)
 
 
+# The four conversions below are written out instead of going through scipy's Rotation: they run
+# for every telemetry sample on both sides of the link (≈ 20 µs each with Rotation, ≈ 2 µs here,
+# issue 7). tests/test_frames.py checks them against Rotation on random attitudes.
+GIMBAL_LOCK_EPS = 1e-7  # cos θ below this (θ within 1e-7 rad of ±π/2): roll is not observable, 0
+
+
 def rotation_from_euler_zyx(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
     """R (world ← body) for ZYX Euler angles: R = Rz(ψ) · Ry(θ) · Rx(φ)."""
-    return Rotation.from_euler("ZYX", [yaw_rad, pitch_rad, roll_rad]).as_matrix()
+    sphi, cphi = math.sin(roll_rad), math.cos(roll_rad)
+    sth, cth = math.sin(pitch_rad), math.cos(pitch_rad)
+    spsi, cpsi = math.sin(yaw_rad), math.cos(yaw_rad)
+    return np.array([
+        [cpsi * cth, cpsi * sth * sphi - spsi * cphi, cpsi * sth * cphi + spsi * sphi],
+        [spsi * cth, spsi * sth * sphi + cpsi * cphi, spsi * sth * cphi - cpsi * sphi],
+        [-sth, cth * sphi, cth * cphi],
+    ])
 
 
 def euler_zyx_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) of R (world ← body), yaw in (−π, π]."""
-    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX")
-    return float(roll), float(pitch), float(yaw)
+    (m00, m01, _), (m10, m11, _), (m20, m21, m22) = np.asarray(R, dtype=float).tolist()
+    cth = math.hypot(m00, m10)
+    pitch = math.atan2(-m20, cth)
+    if cth < GIMBAL_LOCK_EPS:  # gimbal lock: only ψ ∓ φ is defined; take φ = 0
+        return 0.0, pitch, math.atan2(-m01, m11)
+    return math.atan2(m21, m22), pitch, math.atan2(m10, m00)
 
 
 def quaternion_wxyz_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion [w, x, y, z] of R, with w ≥ 0 (MAVLink's ordering)."""
-    x, y, z, w = Rotation.from_matrix(R).as_quat()
-    q = np.array([w, x, y, z])
-    return -q if q[0] < 0 else q
+    """Unit quaternion [w, x, y, z] of R, with w ≥ 0 (MAVLink's ordering).
+
+    Shepperd's method: start from the largest of w², x², y², z² (numerically safe everywhere).
+    """
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=float).tolist()
+    trace = m00 + m11 + m22
+    k = max(range(4), key=(trace, m00, m11, m22).__getitem__)
+    if k == 0:
+        q = (1.0 + trace, m21 - m12, m02 - m20, m10 - m01)
+    elif k == 1:
+        q = (m21 - m12, 1.0 + 2.0 * m00 - trace, m01 + m10, m02 + m20)
+    elif k == 2:
+        q = (m02 - m20, m01 + m10, 1.0 + 2.0 * m11 - trace, m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, 1.0 + 2.0 * m22 - trace)
+    scale = 1.0 / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0.0:
+        scale = -scale
+    return np.array([q[0] * scale, q[1] * scale, q[2] * scale, q[3] * scale])
 
 
 def rotation_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> np.ndarray:
@@ -72,7 +103,12 @@ def rotation_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> np.ndarray:
     norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
     if not math.isfinite(norm) or norm < 1e-9:
         raise ValueError(f"not a usable quaternion: {list(q_wxyz)!r}")
-    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    w, x, y, z = (float(v) / norm for v in q)
+    return np.array([
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+        [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+        [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+    ])
 
 
 def rotation_enu_flu_to_ned_frd(R_enu_flu: np.ndarray) -> np.ndarray:

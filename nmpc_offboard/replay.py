@@ -99,6 +99,9 @@ class ReplayResult:
         return out
 
 
+LEGACY_BACKEND = "ipopt"
+
+
 def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
                 ) -> tuple[argparse.Namespace, tuple[str, ...]]:
     """``fly``'s options of the recorded run: its parser's defaults, then the recorded values.
@@ -111,6 +114,9 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     parser = argparse.ArgumentParser(add_help=False)
     add_fly_arguments(parser)
     ns = parser.parse_args([])
+    # A log recorded before `fly --backend` existed flew NmpcConfig's default, IPOPT; the
+    # option's default (rti-c) would not reproduce it.
+    ns.backend = LEGACY_BACKEND
     known = vars(ns)
     ignored = tuple(sorted(k for k in run.config if k not in known and k != "command"))
     unknown = sorted(set(overrides or {}) - set(known))

@@ -68,9 +68,14 @@ def run_realtime(vehicle: Vehicle, link: Link, speed: float = 1.0, duration_s: f
 def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
                  should_stop: Callable[[], bool] = lambda: False,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
-    """Sim time advances one period per received setpoint (see the module docstring)."""
+    """Sim time advances one period per received setpoint (see the module docstring).
+
+    Frames go out as they are built (``Vehicle.on_frame``), not when the step is over: the same
+    frames in the same order, but the client works on the first ones while the rest are computed.
+    """
     end_us = None if duration_s is None else round(duration_s * US_PER_S)
-    _send_all(link, vehicle.start())
+    vehicle.on_frame = link.send
+    vehicle.start()
     last_activity = monotonic()
     while not should_stop():
         if end_us is not None and vehicle.t_us >= end_us:
@@ -78,9 +83,9 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
         data = link.recv(LOCKSTEP_POLL_S)
         if data is not None:
             t_before = vehicle.t_us
-            _send_all(link, vehicle.receive(data))
+            vehicle.receive(data)  # its frames are already sent
             if vehicle.t_us != t_before:
                 last_activity = monotonic()
         elif monotonic() - last_activity >= IDLE_BEACON_S:
-            _send_all(link, vehicle.beacon())
+            vehicle.beacon()
             last_activity = monotonic()

@@ -67,6 +67,10 @@ class Vehicle:
         self._gt_interval_us = max(1, round(US_PER_S / config.sensors.telemetry_rate_hz))
         self._gt_next_us = 0
         self._started = False
+        # Called with each frame the moment it is encoded (before the step that produces it is
+        # over), in the same order as the returned lists: a lockstep runner streams the step's
+        # telemetry so the client decodes it while the physics still runs (issue 7).
+        self.on_frame: Callable[[bytes], Any] | None = None
 
     # ---- time ----------------------------------------------------------------------------------
     @property
@@ -186,6 +190,8 @@ class Vehicle:
 
     def _send(self, msg: Any) -> bytes:
         frame = self.codec.encode(msg)
+        if self.on_frame is not None:
+            self.on_frame(frame)
         if self._recording:
             self.recorder.write_mavlink("tx", frame, self._log_clock_ns(), msg.to_dict(), msg.get_type())
         return frame

@@ -10,7 +10,11 @@ from nmpc_offboard.frames import (
     body_rates_from_euler_rates,
     enu_to_ned,
     euler_rates_from_body_rates,
+    euler_zyx_from_rotation,
     flu_to_frd,
+    quaternion_wxyz_from_rotation,
+    rotation_from_euler_zyx,
+    rotation_from_quaternion_wxyz,
     state_from_ned,
     state_to_ned,
     unwrap_to,
@@ -73,3 +77,42 @@ def test_unwrap_keeps_heading_continuous():
 def test_zero_quaternion_is_rejected():
     with pytest.raises(ValueError, match="quaternion"):
         attitude_from_ned([0, 0, 0, 0], None)
+
+
+def _random_attitudes(n: int, seed: int = 0) -> np.ndarray:
+    """(roll, pitch, yaw) rows, uniform, with some pitches at and near ±π/2."""
+    rng = np.random.default_rng(seed)
+    e = rng.uniform([-math.pi, -math.pi / 2, -math.pi], [math.pi, math.pi / 2, math.pi], size=(n, 3))
+    e[::25, 1] = rng.choice([-1.0, 1.0], size=len(e[::25])) * (math.pi / 2 - rng.choice(
+        [0.0, 1e-12, 1e-8, 1e-5, 1e-3], size=len(e[::25])))
+    return e
+
+
+def test_hand_written_rotations_match_scipy_rotation():
+    """Twin check: the written-out conversions (no scipy on the hot path) against Rotation."""
+    from scipy.spatial.transform import Rotation
+
+    for roll, pitch, yaw in _random_attitudes(2000):
+        R = rotation_from_euler_zyx(roll, pitch, yaw)
+        ref = Rotation.from_euler("ZYX", [yaw, pitch, roll])
+        np.testing.assert_allclose(R, ref.as_matrix(), atol=1e-14)
+        q = quaternion_wxyz_from_rotation(R)
+        x, y, z, w = ref.as_quat()
+        q_ref = np.array([w, x, y, z]) * (1.0 if w >= 0 else -1.0)
+        assert q[0] >= 0.0 and abs(np.linalg.norm(q) - 1.0) < 1e-14
+        if q[0] > 1e-9:  # at w = 0, q and −q are both valid
+            np.testing.assert_allclose(q, q_ref, atol=1e-14)
+        np.testing.assert_allclose(rotation_from_quaternion_wxyz(q), R, atol=1e-14)
+        back = euler_zyx_from_rotation(R)
+        # Near ±π/2 only ψ ∓ φ is defined: compare the attitudes, not the angles.
+        np.testing.assert_allclose(rotation_from_euler_zyx(*back), R, atol=1e-7)
+        if abs(abs(pitch) - math.pi / 2) > 1e-4:
+            ys, ps, rs = ref.as_euler("ZYX")
+            np.testing.assert_allclose(back, [rs, ps, ys], atol=1e-9)
+            np.testing.assert_allclose(back, [roll, pitch, yaw], atol=1e-9)
+
+
+def test_euler_of_a_gimbal_locked_attitude_puts_the_heading_in_yaw():
+    R = rotation_from_euler_zyx(0.0, math.pi / 2, 0.7)
+    roll, pitch, yaw = euler_zyx_from_rotation(R)
+    assert roll == 0.0 and pitch == pytest.approx(math.pi / 2) and yaw == pytest.approx(0.7)

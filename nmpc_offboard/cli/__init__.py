@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -64,7 +65,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def single_threaded_blas() -> None:
+    """One OpenBLAS thread, unless the user chose otherwise; before NumPy/SciPy load it.
+
+    The controller's matrices are tiny (≤ 12×12): a BLAS thread pool only adds hand-offs, and on
+    a busy 2-core machine SciPy's ``linalg.inv`` of the EKF's 6×6 innovation covariance took
+    5-10 ms with the default pool instead of 9 µs (measured, issue 7). Child processes (the
+    demo's stub) inherit the setting. No effect when NumPy was imported earlier (in-process use).
+    """
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    single_threaded_blas()
     args_list = list(sys.argv[1:] if argv is None else argv)
     if (
         args_list
@@ -94,6 +107,35 @@ def add_params_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", metavar="FILE", default=None,
                         help="vehicle parameters as TOML (keys as VehicleParams fields); "
                         "default: the OS4 quadrotor of DESIGN.md §3")
+
+
+# The backend flying uses unless --backend says otherwise: the fastest that meets the tracking
+# bound of issue 7 (`nmpc-offboard bench`: RMSE within 0.02 % of converged IPOPT, no violations).
+# The library default (NmpcConfig.backend) stays "ipopt", the reference, for the tests.
+DEFAULT_FLY_BACKEND = "rti-c"
+
+
+def add_backend_option(parser: argparse.ArgumentParser, default: str = DEFAULT_FLY_BACKEND) -> None:
+    """``--backend NAME``: the NMPC solver backend (one of ``nmpc_offboard.ocp.BACKENDS``)."""
+    from nmpc_offboard.ocp import BACKENDS
+
+    parser.add_argument("--backend", metavar="NAME", choices=BACKENDS, default=default,
+                        help=f"NMPC solver backend: {', '.join(BACKENDS)} (default {default}; "
+                        "-c backends compile C once and cache it)")
+
+
+def show_build_log() -> None:
+    """Code generation's messages (what it compiles, how long it took) go to stderr, once."""
+    import logging
+
+    log = logging.getLogger("nmpc_offboard.backends")
+    if log.handlers:
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
 
 
 def parse_fault(text: str) -> tuple[int, float]:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from nmpc_offboard.cli import UsageError
+from nmpc_offboard.cli import UsageError, add_backend_option
 from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4
 from nmpc_offboard.output import OUTPUT_MODES
 
@@ -49,6 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also run `simulate` on the same scenario and report the RMSE ratio")
     p.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
                    help=f"EKF translational acceleration noise, m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
+    add_backend_option(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress and status lines")
     p.add_argument("--json", action="store_true", help="print summary.json's object on stdout")
@@ -65,7 +66,8 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         udp=None, tcp=None, serial=None, baud=57600, signing_key=None, target_system=1,
         heartbeat_timeout=20.0, link_timeout=5.0, reference=None, trajectory=args.trajectory,
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
-        lockstep=True, horizon=10, ts=0.1, max_tilt=None, estimator="ekf", measurements="full",
+        lockstep=True, horizon=10, ts=0.1, max_tilt=None, backend=args.backend, estimator="ekf",
+        measurements="full",
         accel_noise=args.accel_noise,
         params=None, log=str(out_dir), quiet=args.quiet, json=False)
 
@@ -135,10 +137,13 @@ def run_demo(args: argparse.Namespace, out: Path) -> dict:
         _say(args, f"starting sitl-stub ({args.scenario}, lockstep) -> 127.0.0.1:{port}")
         stub["proc"] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
-    _say(args, "building the NMPC and the EKF ...")
     try:
-        offboard, loop = fly_loop(fly_namespace(args, out), link=link, address=f"udp 127.0.0.1:{port}",
-                                  on_ready=start_stub)
+        # The stub starts now, not once the controller is built: its start-up (a second of
+        # imports) runs beside the controller's. In lockstep it waits for the first setpoint
+        # (beaconing), and its first frames wait in the bound socket, so nothing times out.
+        start_stub()
+        _say(args, "building the NMPC and the EKF ...")
+        offboard, loop = fly_loop(fly_namespace(args, out), link=link, address=f"udp 127.0.0.1:{port}")
     finally:
         stub_output = stop_stub(stub.get("proc"))
     _say(args, f"flight {offboard['exit_reason']}: {offboard['message']}")

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from nmpc_offboard.cli import UsageError, add_params_option
+from nmpc_offboard.cli import UsageError, add_backend_option, add_params_option, show_build_log
 from nmpc_offboard.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
@@ -85,6 +85,7 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
     ctl.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
                      help="NMPC limit on |roll| and |pitch| in rad")
+    add_backend_option(ctl)
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
@@ -148,7 +149,10 @@ def load_reference(args: argparse.Namespace) -> Any:
 def build_controller(args: argparse.Namespace, params: Any) -> Any:
     from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 
-    return Nmpc(NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt), params)
+    show_build_log()  # a first run that compiles says what and how long, on stderr
+    config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
+                        backend=args.backend)
+    return Nmpc(config, params)
 
 
 def build_estimator(args: argparse.Namespace, params: Any) -> Any:

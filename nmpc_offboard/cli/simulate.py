@@ -13,7 +13,13 @@ import math
 import os
 import sys
 
-from nmpc_offboard.cli import UsageError, add_params_option, parse_timed_fault
+from nmpc_offboard.cli import (
+    UsageError,
+    add_backend_option,
+    add_params_option,
+    parse_timed_fault,
+    show_build_log,
+)
 from nmpc_offboard.model import DISCRETISATIONS
 
 CONTROLLERS = ("nmpc", "lmpc", "pid")
@@ -57,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "model error (friction, 4σ of the noise), so the TRUE state keeps them")
     p.add_argument("--offset-free", action="store_true", default=None,
                    help="NMPC estimates a constant acceleration bias (drag, wind) online")
+    add_backend_option(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -124,7 +131,9 @@ def _make_controller(args: argparse.Namespace, params):  # -> Controller
         config = NmpcConfig(ts_s=args.ts, horizon=args.horizon,
                             discretisation=args.discretisation or "rk4",
                             z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt,
-                            offset_free=bool(args.offset_free))
+                            offset_free=bool(args.offset_free), backend=args.backend)
+        if not args.json:
+            show_build_log()
         controller = Nmpc(config, params)
         if args.tighten:
             from nmpc_offboard.nmpc_bounds import scenario_error_bounds, tightened_state_bounds
