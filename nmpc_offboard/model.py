@@ -11,6 +11,7 @@ ENU world / FLU body frame (DESIGN.md §2). Virtual inputs (9): ``ũ = [U1, U2, 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
@@ -84,11 +85,19 @@ def continuous_dynamics(
     Returns a NumPy array for numeric inputs, a CasADi column for symbolic ones.
     """
     symbolic = _is_symbolic(x, u_tilde, friction_per_s, disturbance_rad_s2, wind_enu_m_s)
-    sin, cos = (ca.sin, ca.cos) if symbolic else (np.sin, np.cos)
     p = params
     ka = (0.0, 0.0, 0.0) if friction_per_s is None else friction_per_s
     w = (0.0, 0.0, 0.0) if disturbance_rad_s2 is None else disturbance_rad_s2
     v_air = (0.0, 0.0, 0.0) if wind_enu_m_s is None else wind_enu_m_s
+    if symbolic:
+        sin, cos = ca.sin, ca.cos
+    else:
+        # Numeric: the same expressions on Python floats (IEEE doubles like NumPy scalars, but
+        # without a NumPy scalar per operation: ~3× faster; the stub calls this 2000× per
+        # simulated second). math.sin/cos give NumPy's values bit for bit here.
+        sin, cos = math.sin, math.cos
+        x, u_tilde, ka, w, v_air = (np.asarray(v, dtype=float).tolist()
+                                    for v in (x, u_tilde, ka, w, v_air))
 
     phi, dphi, theta, dtheta, psi, dpsi = (x[i] for i in range(6))
     dz, dx, dy = x[DZ], x[DX], x[DY]

@@ -328,3 +328,16 @@ def test_build_messages_reach_the_log_as_warnings(monkeypatch, tmp_path, caplog)
         Nmpc(NmpcConfig(horizon=COMPILE_HORIZON, backend="rti-c"))
     (record,) = [r for r in caplog.records if r.name == "nmpc_offboard.backends"]
     assert record.levelname == "WARNING" and "not found" in record.getMessage()
+
+
+def test_rti_reconverges_when_a_rotor_fault_changes_the_bounds():
+    """A rotor at 40 % (below hover speed) changes the rotor bounds and relaxes λ_ψ: one QP from
+    the old solution flew 3.8 m away; the iteration must re-converge as after a reference jump."""
+    from nmpc_offboard.reference import hover_reference
+
+    nmpc = Nmpc(NmpcConfig(backend="rti-dense"), VehicleParams())  # rti-c's QP form, interpreted
+    r = run_closed_loop(nmpc, hover_reference((0.0, 0.0, 1.0), duration_s=3.0), "deterministic",
+                        faults=[(0.5, 3, 0.4)])
+    s = r.summary()
+    assert s["fallbacks"] == 0 and s["rotor_bound_violations"] == 0
+    assert s["rmse_pos"] < 0.01

@@ -137,7 +137,9 @@ class RtiBackend:
             if compiled is not None:
                 self._step = compiled
         self._ref_slice = description.p_slices["reference"]
+        self._weights_slice = description.p_slices["weights"]
         self._last_ref: np.ndarray | None = None
+        self._last_problem: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._w_scale = float(np.max(np.square(description.params.omega_max)))
         self._change_scale = np.ones(description.n_z)
         self._change_scale[description.w_index] = self._w_scale
@@ -175,7 +177,7 @@ class RtiBackend:
     def solve(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, z0: np.ndarray,
               lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> BackendSolution:
         ref = p[self._ref_slice].reshape(-1, NREF)
-        full = lam_x0 is None or self._jumped(ref)
+        full = lam_x0 is None or self._jumped(ref) | self._problem_changed(p, lbz, ubz)
         self._last_ref = ref.copy()
         lam_x = self._zeros_x if lam_x0 is None else lam_x0
         lam_g = self._zeros_g if lam_g0 is None else lam_g0
@@ -206,6 +208,18 @@ class RtiBackend:
 
     def _ms(self, start: float) -> float:
         return 0.0 if self._clock is None else 1e3 * (self._clock() - start)
+
+    def _problem_changed(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray) -> bool:
+        """New bounds (a rotor fault, tightened states) or weights (λ_ψ relaxed): the previous
+        solution may be far from the new optimum or infeasible, and one QP from it can diverge
+        (a rotor at 40 % flew 3.8 m away): re-converge, as after a reference jump."""
+        weights = p[self._weights_slice]
+        last = self._last_problem
+        changed = last is not None and not (np.array_equal(last[0], lbz)
+                                            and np.array_equal(last[1], ubz)
+                                            and np.array_equal(last[2], weights))
+        self._last_problem = (np.array(lbz, dtype=float), np.array(ubz, dtype=float), weights.copy())
+        return changed
 
     def _jumped(self, ref: np.ndarray) -> bool:
         if self._last_ref is None or self._last_ref.shape != ref.shape:

@@ -63,7 +63,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "model error (friction, 4σ of the noise), so the TRUE state keeps them")
     p.add_argument("--offset-free", action="store_true", default=None,
                    help="NMPC estimates a constant acceleration bias (drag, wind) online")
-    add_backend_option(p)
+    # IPOPT by default here: with a rotor fault near the actuator limits (--fault) the real-time
+    # iteration can lose the QP (measured: 75 % rotor 3 on a climb, two failed QPs, a crash),
+    # and simulate is where faults are flown. `fly`/`demo` default to rti-c.
+    add_backend_option(p, default="ipopt")
 
 
 def run(args: argparse.Namespace) -> int:

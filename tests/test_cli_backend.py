@@ -1,0 +1,42 @@
+"""``--backend`` on fly, demo and simulate: defaults, choices, and what a replay rebuilds."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from nmpc_offboard.cli import DEFAULT_FLY_BACKEND, build_parser, main
+from nmpc_offboard.ocp import BACKENDS
+from nmpc_offboard.replay import LEGACY_BACKEND, fly_options
+
+
+def test_flying_defaults_to_rti_c_and_simulate_to_ipopt():
+    parser = build_parser()
+    assert DEFAULT_FLY_BACKEND == "rti-c" and DEFAULT_FLY_BACKEND in BACKENDS
+    assert parser.parse_args(["fly", "--udp", "127.0.0.1:14550"]).backend == "rti-c"
+    assert parser.parse_args(["demo"]).backend == "rti-c"
+    assert parser.parse_args(["simulate"]).backend == "ipopt"
+    for name in BACKENDS:
+        assert parser.parse_args(["demo", "--backend", name]).backend == name
+
+
+def test_unknown_backend_is_one_line_and_exit_2(capsys):
+    assert main(["simulate", "--backend", "nope"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--backend" in err and "rti-c" in err
+
+
+def test_simulate_flies_the_chosen_backend(capsys):
+    assert main(["simulate", "--backend", "rti", "--duration", "0.5", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["steps"] == 5 and s["fallbacks"] == 0
+
+
+@pytest.mark.parametrize(("recorded", "expected"), [({}, LEGACY_BACKEND), ({"backend": "rti"}, "rti")])
+def test_replay_rebuilds_the_recorded_backend_and_ipopt_for_older_logs(recorded, expected):
+    # Logs from before --backend flew NmpcConfig's default (IPOPT): the option's default
+    # (rti-c) would not reproduce them.
+    ns, _ignored = fly_options(SimpleNamespace(config={"horizon": 10, **recorded}))
+    assert ns.backend == expected
