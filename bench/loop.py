@@ -7,18 +7,22 @@ SITL stub in lockstep, MCAP logging on) as a child process and reports
 - the real-time factor: simulated mission seconds / wall seconds of the whole demo process
   (process start to exit, so start-up and any code generation are included), issue 7 target
   ≥ 20×;
+- the same for the offboard loop alone (``loop_real_time_factor``: the demo's ``offboard.sim_s``
+  over ``offboard.wall_s``, loop start to hand-back), and what lies outside it
+  (``outside_loop_s``: interpreter and imports, NMPC/EKF build, the stub's start, reading the
+  stub's log for the ground-truth summary);
 - the controller process's peak resident memory (VmHWM of the demo process, which runs the
   controller; the stub is a separate process), target ≤ 300 MB.
 
-Status: the ``demo`` subcommand lives on branch ``bridge``; until it is merged this script
-says so and exits with status 2 (pending). The demo flies with the NmpcConfig default backend,
-so the figure follows whichever backend is the default.
+The demo flies with its default backend (``rti-c``, see ``nmpc-offboard demo --help``); the
+first run after a model change compiles it (logged on stderr, counted in the wall time).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -60,8 +64,14 @@ def run_demo(duration_s: float | None) -> dict:
         raise SystemExit(f"loop: demo failed ({child.returncode}): {stderr.strip()[-300:]}")
     summary = json.loads(stdout)
     flown_s = float(summary.get("duration_s") or summary["steps"] * summary["ts_s"])
+    offboard = summary.get("offboard") or {}
+    loop_s = offboard.get("wall_s")  # the offboard loop alone: vehicle heard to hand-back done
+    sim_s = offboard.get("sim_s") or flown_s
     return {"flown_s": flown_s, "wall_s": wall_s, "real_time_factor": flown_s / wall_s,
-            "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos")}
+            "loop_wall_s": loop_s, "loop_real_time_factor": sim_s / loop_s if loop_s else None,
+            "outside_loop_s": wall_s - loop_s if loop_s else None,
+            "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos"),
+            "load_avg_1m": os.getloadavg()[0]}
 
 
 def main() -> int:
