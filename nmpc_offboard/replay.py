@@ -102,6 +102,14 @@ class ReplayResult:
 LEGACY_BACKEND = "ipopt"
 
 
+def legacy_fly_defaults() -> dict[str, Any]:
+    """``fly`` options newer than some logs, with the values those logs were flown with."""
+    from nmpc_offboard.estimator_config import EstimatorConfig
+
+    return {"backend": LEGACY_BACKEND,
+            "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4}
+
+
 def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
                 ) -> tuple[argparse.Namespace, tuple[str, ...]]:
     """``fly``'s options of the recorded run: its parser's defaults, then the recorded values.
@@ -114,9 +122,11 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     parser = argparse.ArgumentParser(add_help=False)
     add_fly_arguments(parser)
     ns = parser.parse_args([])
-    # A log recorded before `fly --backend` existed flew NmpcConfig's default, IPOPT; the
-    # option's default (rti-c) would not reproduce it.
-    ns.backend = LEGACY_BACKEND
+    # A log recorded before an option existed flew what the code did then, not the option's
+    # default of today: `--backend` (NmpcConfig's IPOPT then; rti-c now), `--angular-noise`
+    # (EstimatorConfig's default then; 0.5 now).
+    for key, value in legacy_fly_defaults().items():
+        setattr(ns, key, value)
     known = vars(ns)
     ignored = tuple(sorted(k for k in run.config if k not in known and k != "command"))
     unknown = sorted(set(overrides or {}) - set(known))

@@ -40,3 +40,12 @@ def test_replay_rebuilds_the_recorded_backend_and_ipopt_for_older_logs(recorded,
     # (rti-c) would not reproduce them.
     ns, _ignored = fly_options(SimpleNamespace(config={"horizon": 10, **recorded}))
     assert ns.backend == expected
+
+
+def test_replay_of_a_log_without_angular_noise_uses_the_estimator_default_of_then():
+    from nmpc_offboard.estimator_config import EstimatorConfig
+
+    ns, _ = fly_options(SimpleNamespace(config={"horizon": 10}))
+    assert ns.angular_noise == EstimatorConfig().angular_accel_var_rad2_s4
+    ns, _ = fly_options(SimpleNamespace(config={"horizon": 10, "angular_noise": 0.5}))
+    assert ns.angular_noise == 0.5
