@@ -28,7 +28,7 @@ import casadi as ca
 import numpy as np
 
 from nmpc_offboard.errors import ParamsError
-from nmpc_offboard.ocp import BACKENDS, NmpcConfig
+from nmpc_offboard.ocp import BACKENDS, FLY_BACKEND, NmpcConfig
 from nmpc_offboard.reference import Reference, fast_figure_eight_reference, paper_mission
 from nmpc_offboard.simulate import SimulationResult, run_closed_loop
 
@@ -97,7 +97,7 @@ class BenchReport:
 
     def to_json(self) -> dict:
         """The ``--json`` object of ``nmpc-offboard bench``."""
-        default = NmpcConfig().backend
+        default = FLY_BACKEND  # what flying uses by default
         base = self.baseline
         results = []
         for row in self.rows:

@@ -276,7 +276,7 @@ def test_bench_json_prints_one_object_with_the_fields():
             "rmse_pos_rel_diff", "violations", "speedup_vs_baseline", "default"} <= set(row)
     assert row["backend"] == "rti" and row["horizon"] == 4 and row["violations"] == 0
     assert row["median_ms"] <= row["p90_ms"] <= row["p99_ms"] <= row["max_ms"]
-    assert row["default"] is (NmpcConfig().backend == "rti")
+    assert row["default"] is False  # flying's default is rti-c (ocp.FLY_BACKEND), not rti
     assert done.stderr == ""
 
 

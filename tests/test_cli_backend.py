@@ -7,14 +7,14 @@ from types import SimpleNamespace
 
 import pytest
 
-from nmpc_offboard.cli import DEFAULT_FLY_BACKEND, build_parser, main
-from nmpc_offboard.ocp import BACKENDS
+from nmpc_offboard.cli import build_parser, main
+from nmpc_offboard.ocp import BACKENDS, FLY_BACKEND
 from nmpc_offboard.replay import LEGACY_BACKEND, fly_options
 
 
 def test_flying_defaults_to_rti_c_and_simulate_to_ipopt():
     parser = build_parser()
-    assert DEFAULT_FLY_BACKEND == "rti-c" and DEFAULT_FLY_BACKEND in BACKENDS
+    assert FLY_BACKEND == "rti-c" and FLY_BACKEND in BACKENDS
     assert parser.parse_args(["fly", "--udp", "127.0.0.1:14550"]).backend == "rti-c"
     assert parser.parse_args(["demo"]).backend == "rti-c"
     assert parser.parse_args(["simulate"]).backend == "ipopt"

@@ -109,16 +109,12 @@ def add_params_option(parser: argparse.ArgumentParser) -> None:
                         "default: the OS4 quadrotor of DESIGN.md §3")
 
 
-# The backend flying uses unless --backend says otherwise: the fastest that meets the tracking
-# bound of issue 7 (`nmpc-offboard bench`: RMSE within 0.02 % of converged IPOPT, no violations).
-# The library default (NmpcConfig.backend) stays "ipopt", the reference, for the tests.
-DEFAULT_FLY_BACKEND = "rti-c"
+def add_backend_option(parser: argparse.ArgumentParser, default: str | None = None) -> None:
+    """``--backend NAME``: the NMPC solver backend (one of ``nmpc_offboard.ocp.BACKENDS``);
+    ``default`` None means what flying uses (``ocp.FLY_BACKEND``, rti-c)."""
+    from nmpc_offboard.ocp import BACKENDS, FLY_BACKEND
 
-
-def add_backend_option(parser: argparse.ArgumentParser, default: str = DEFAULT_FLY_BACKEND) -> None:
-    """``--backend NAME``: the NMPC solver backend (one of ``nmpc_offboard.ocp.BACKENDS``)."""
-    from nmpc_offboard.ocp import BACKENDS
-
+    default = FLY_BACKEND if default is None else default
     parser.add_argument("--backend", metavar="NAME", choices=BACKENDS, default=default,
                         help=f"NMPC solver backend: {', '.join(BACKENDS)} (default {default}; "
                         "-c backends compile C once and cache it)")
