@@ -49,3 +49,24 @@ def test_replay_of_a_log_without_angular_noise_uses_the_estimator_default_of_the
     assert ns.angular_noise == EstimatorConfig().angular_accel_var_rad2_s4
     ns, _ = fly_options(SimpleNamespace(config={"horizon": 10, "angular_noise": 0.5}))
     assert ns.angular_noise == 0.5
+
+
+def test_build_log_goes_to_stderr_and_still_propagates(capsys):
+    """The CLI shows code generation's messages; pytest's caplog (the root logger) still sees them."""
+    import logging
+
+    from nmpc_offboard.cli import show_build_log
+
+    log = logging.getLogger("nmpc_offboard.backends")
+    before = list(log.handlers)
+    try:
+        show_build_log()
+        added = [h for h in log.handlers if h not in before]
+        log.warning("compiling test_step")
+        assert log.propagate
+        assert added or before  # a handler is there (ours, or one set up earlier)
+        if added:
+            assert "nmpc-offboard: compiling test_step" in capsys.readouterr().err
+    finally:
+        for h in [h for h in log.handlers if h not in before]:
+            log.removeHandler(h)

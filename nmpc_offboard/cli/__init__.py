@@ -131,7 +131,6 @@ def show_build_log() -> None:
     handler.setFormatter(logging.Formatter(f"{PROG}: %(message)s"))
     log.addHandler(handler)
     log.setLevel(logging.INFO)
-    log.propagate = False
 
 
 def parse_fault(text: str) -> tuple[int, float]:
