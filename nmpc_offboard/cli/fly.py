@@ -24,7 +24,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from nmpc_offboard.cli import UsageError, add_params_option, parse_timed_fault
+from nmpc_offboard.cli import (
+    UsageError,
+    add_backend_option,
+    add_params_option,
+    parse_timed_fault,
+    show_build_log,
+)
 from nmpc_offboard.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
@@ -96,7 +102,10 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="NMPC limit on |roll| and |pitch| in rad")
     ctl.add_argument("--motor-fault", metavar="T:ROTOR:FRACTION", action="append", default=[],
                      help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
-                     "time T s: the NMPC flies with the reduced limits (repeatable)")
+                     "time T s: the NMPC flies with the reduced limits (repeatable); the "
+                     "default backend is then ipopt (rti-c failed a 75 %% climb case)")
+    add_backend_option(ctl)
+    ctl.set_defaults(backend=None)  # resolved by fly_backend(): it depends on --motor-fault
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
@@ -161,7 +170,21 @@ def load_reference(args: argparse.Namespace) -> Any:
 def build_controller(args: argparse.Namespace, params: Any) -> Any:
     from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 
-    return Nmpc(NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt), params)
+    show_build_log()  # a first run that compiles says what and how long, on stderr
+    config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
+                        backend=fly_backend(args))
+    return Nmpc(config, params)
+
+
+def fly_backend(args: argparse.Namespace) -> str:
+    """The backend asked for, else the fastest (rti-c) — but ipopt when a motor fault is
+    declared: the real-time iteration lost the vehicle on a climb with a rotor at 75 %, which
+    IPOPT flies through."""
+    from nmpc_offboard.ocp import FLY_BACKEND
+
+    if args.backend is not None:
+        return str(args.backend)
+    return "ipopt" if getattr(args, "motor_fault", None) else FLY_BACKEND
 
 
 def build_estimator(args: argparse.Namespace, params: Any) -> Any:
