@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from nmpc_offboard.cli import build_parser, main
+from nmpc_offboard.cli.fly import fly_backend
 from nmpc_offboard.ocp import BACKENDS, FLY_BACKEND
 from nmpc_offboard.replay import LEGACY_BACKEND, fly_options
 
@@ -15,7 +16,14 @@ from nmpc_offboard.replay import LEGACY_BACKEND, fly_options
 def test_flying_defaults_to_rti_c_and_simulate_to_ipopt():
     parser = build_parser()
     assert FLY_BACKEND == "rti-c" and FLY_BACKEND in BACKENDS
-    assert parser.parse_args(["fly", "--udp", "127.0.0.1:14550"]).backend == "rti-c"
+    fly_args = parser.parse_args(["fly", "--udp", "127.0.0.1:14550"])
+    assert fly_backend(fly_args) == "rti-c"
+    # a declared motor fault flies with IPOPT unless a backend is asked for
+    faulted = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75"])
+    assert fly_backend(faulted) == "ipopt"
+    asked = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75",
+                               "--backend", "rti-c"])
+    assert fly_backend(asked) == "rti-c"
     assert parser.parse_args(["demo"]).backend == "rti-c"
     assert parser.parse_args(["simulate"]).backend == "ipopt"
     for name in BACKENDS:

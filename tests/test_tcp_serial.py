@@ -156,7 +156,9 @@ def test_fly_tcp_without_a_vehicle_gives_one_line_and_exit_2():
                           cwd=REPO_ROOT, env=child_env(), capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert f"cannot connect to tcp 127.0.0.1:{port}" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+    # one error line; with a cold cache the NMPC build announces its compilation before it
+    lines = [ln for ln in proc.stderr.strip().splitlines() if " compil" not in ln]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
 
 
 # ---- serial ------------------------------------------------------------------------------------
