@@ -31,7 +31,7 @@ import contextlib
 import errno
 import select
 import socket
-from typing import Protocol
+from typing import Protocol, TypeVar
 
 from nmpc_offboard.errors import LinkError
 
@@ -69,7 +69,23 @@ def parse_address(text: str) -> Address:
     return host, port
 
 
-class UdpLink:
+_L = TypeVar("_L", bound="_ClosingContext")
+
+
+class _ClosingContext:
+    """``with link: ...`` closes the link at the end (every link has ``close()``)."""
+
+    def close(self) -> None:  # pragma: no cover - every link overrides it
+        raise NotImplementedError
+
+    def __enter__(self: _L) -> _L:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class UdpLink(_ClosingContext):
     """A UDP endpoint bound to a local address, sending to one peer.
 
     Parameters
@@ -177,14 +193,9 @@ class UdpLink:
     def close(self) -> None:
         self._sock.close()
 
-    def __enter__(self) -> UdpLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
-class TcpLink:
+class TcpLink(_ClosingContext):
     """A TCP client connected to one peer (a GCS on PX4's TCP port 5760), carrying a byte stream.
 
     ``recv`` returns whatever bytes arrived (a chunk, not a frame); ``send`` writes all of
@@ -264,14 +275,9 @@ class TcpLink:
             self._sock.shutdown(socket.SHUT_RDWR)
         self._sock.close()
 
-    def __enter__(self) -> TcpLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
-class SerialLink:
+class SerialLink(_ClosingContext):
     """A serial device (``/dev/ttyUSB0``, a telemetry radio, a pty) through pyserial: a byte stream.
 
     pyserial is imported here, when a serial link is opened: without it the error says what to
@@ -340,11 +346,6 @@ class SerialLink:
         with contextlib.suppress(Exception):
             self._port.close()
 
-    def __enter__(self) -> SerialLink:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def open_link(spec: str, bind: Address | None = None) -> Link:
