@@ -69,6 +69,17 @@ def parse_address(text: str) -> Address:
     return host, port
 
 
+def _readable(sock: socket.socket, timeout_s: float) -> bool:
+    """Wait at most ``timeout_s`` (0: poll) for ``sock`` to have data; False if closed or idle."""
+    if sock.fileno() < 0:
+        return False
+    try:
+        ready, _, _ = select.select([sock], [], [], max(0.0, float(timeout_s)))
+    except (OSError, ValueError):
+        return False
+    return bool(ready)
+
+
 _L = TypeVar("_L", bound="_ClosingContext")
 
 
@@ -144,13 +155,7 @@ class UdpLink(_ClosingContext):
 
     def recv(self, timeout_s: float = 0.0) -> bytes | None:
         """One whole datagram, waiting at most ``timeout_s`` (0: poll); None if none came."""
-        if self._sock.fileno() < 0:
-            return None
-        try:
-            ready, _, _ = select.select([self._sock], [], [], max(0.0, float(timeout_s)))
-        except (OSError, ValueError):
-            return None
-        if not ready:
+        if not _readable(self._sock, timeout_s):
             return None
         try:
             data, addr = self._sock.recvfrom(MAX_DATAGRAM)
@@ -230,13 +235,7 @@ class TcpLink(_ClosingContext):
 
     def recv(self, timeout_s: float = 0.0) -> bytes | None:
         """The next chunk of bytes, waiting at most ``timeout_s``; None on timeout or if broken."""
-        if self.broken or self._sock.fileno() < 0:
-            return None
-        try:
-            ready, _, _ = select.select([self._sock], [], [], max(0.0, float(timeout_s)))
-        except (OSError, ValueError):
-            return None
-        if not ready:
+        if self.broken or not _readable(self._sock, timeout_s):
             return None
         try:
             data = self._sock.recv(STREAM_CHUNK)
