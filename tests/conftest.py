@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
+import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -32,3 +35,20 @@ def free_udp_port() -> int:
 @pytest.fixture
 def python_exe() -> str:
     return sys.executable
+
+
+@contextlib.contextmanager
+def stub(*args: str) -> Iterator[subprocess.Popen]:
+    """``python -m sitl_stub ARGS`` as a child process, always ended (SIGTERM, then SIGKILL)."""
+    proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", *args], cwd=REPO_ROOT, env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+        try:
+            proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()

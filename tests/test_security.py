@@ -13,10 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import subprocess
-import sys
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +34,7 @@ from sitl_stub.config import StubConfig
 from sitl_stub.hostile import PATHS, HostileTraffic
 from sitl_stub.recording import open_recorder
 from sitl_stub.vehicle import Vehicle
-from tests.conftest import REPO_ROOT, child_env, free_udp_port
+from tests.conftest import free_udp_port, stub
 from tests.sitl_helpers import GCS_COMPID, GCS_SYSID, UdpClient
 
 KEY = bytes(range(1, 33))
@@ -224,20 +221,6 @@ def test_strings_from_the_wire_never_become_file_names(tmp_path, monkeypatch):
 
 
 # ---- over UDP, against the stub process ----------------------------------------------------------
-@contextlib.contextmanager
-def stub(*args: str) -> Iterator[subprocess.Popen]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", *args], cwd=REPO_ROOT, env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
 
 
 @pytest.mark.sitl

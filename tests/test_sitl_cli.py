@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import subprocess
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +17,7 @@ from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.setpoints import RatesThrust, SetpointScales
 from nmpc_offboard.transport import UdpLink
 from sitl_stub.cli import build_parser, config_from_args, main
-from tests.conftest import REPO_ROOT, child_env, free_udp_port
+from tests.conftest import REPO_ROOT, child_env, free_udp_port, stub
 from tests.sitl_helpers import UdpClient
 
 pytestmark = pytest.mark.sitl
@@ -28,16 +26,6 @@ SCALES = SetpointScales.from_params(P)
 KEY = bytes(range(100, 132))
 
 
-@contextlib.contextmanager
-def stub(*args: str) -> Iterator[subprocess.Popen]:
-    proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", *args], cwd=REPO_ROOT, env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.communicate(timeout=10)
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
