@@ -20,6 +20,7 @@ per endpoint and a summary line each.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -204,7 +205,59 @@ def failsafe_notes(log_dir: Path) -> list[str]:
     return notes
 
 
-def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool) -> dict:
+class Starver:
+    """Emulates a loaded machine for one process, reproducibly: SIGSTOP it for a random time
+    (exponential, mean ``mean_s``, at most ``max_s``) after every random run of 50–250 ms."""
+
+    def __init__(self, pid: int, mean_s: float, max_s: float, seed: int):
+        import threading
+
+        import numpy as np
+
+        self.pid, self.mean_s, self.max_s = pid, mean_s, max_s
+        self.rng = np.random.default_rng(seed)
+        self.stalls: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Starver:
+        if self.mean_s > 0:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
+
+    def _run(self) -> None:
+        while not self._stop.wait(float(self.rng.uniform(0.05, 0.25))):
+            stall = min(float(self.rng.exponential(self.mean_s)), self.max_s)
+            try:
+                os.kill(self.pid, signal.SIGSTOP)
+                time.sleep(stall)
+            except OSError:
+                return
+            finally:
+                with contextlib.suppress(OSError):
+                    os.kill(self.pid, signal.SIGCONT)
+            self.stalls.append(stall)
+
+    def stats(self) -> dict:
+        s = self.stalls
+        return {"stalls": len(s), "stalled_s": round(sum(s), 1),
+                "max_stall_ms": round(max(s) * 1e3) if s else 0}
+
+
+def _children_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool,
+                    stall_mean_s: float = 0.0, stall_max_s: float = 0.6) -> dict:
     kinds = KINDS_CONTROLLER if with_time_forwards else tuple(k for k in KINDS_CONTROLLER
                                                              if k != "time_forwards")
     ctrl_port = UdpLink.listen(("127.0.0.1", 0))
@@ -219,6 +272,7 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
                                  "--log", str(stub_log)],
                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
+        cpu0 = _children_cpu_s()  # nothing is reaped before the controller
         ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
                                  "--arm", "--trajectory", "hover", "--duration", repr(duration_s),
                                  "--target-system", "1", "--json", "--quiet"],
@@ -233,13 +287,15 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             t0 = time.monotonic()
             sent = 0
             per_tick = max(1, round(rate_hz * PERIOD_S))
-            while sent < count and ctrl.poll() is None:
-                for h in gen.take(min(per_tick, count - sent)):
-                    proxy.inject(UP, h.data)
-                sent += per_tick
-                time.sleep(max(0.0, t0 + (sent / per_tick) * PERIOD_S - time.monotonic()))
+            with Starver(ctrl.pid, stall_mean_s, stall_max_s, seed) as starver:
+                while sent < count and ctrl.poll() is None:
+                    for h in gen.take(min(per_tick, count - sent)):
+                        proxy.inject(UP, h.data)
+                    sent += per_tick
+                    time.sleep(max(0.0, t0 + (sent / per_tick) * PERIOD_S - time.monotonic()))
             fuzz_s = time.monotonic() - t0
             out, err = ctrl.communicate(timeout=duration_s + 60)
+            ctrl_cpu_s = _children_cpu_s() - cpu0  # the controller is the first child reaped
         finally:
             if ctrl.poll() is None:
                 ctrl.kill()
@@ -251,7 +307,8 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             "frames_tx", "ignored_messages", "estimator_alarms", "codec")
     return {"endpoint": "controller", "datagrams": min(sent, count), "kinds": list(kinds),
             "fuzz_s": round(fuzz_s, 1), "rate_hz": round(min(sent, count) / max(fuzz_s, 1e-9)),
-            "controller_returncode": ctrl.returncode,
+            "controller_returncode": ctrl.returncode, "starved": starver.stats(),
+            "controller_cpu_s": round(ctrl_cpu_s, 1), "load_average": [round(x, 1) for x in os.getloadavg()],
             "controller": {k: summary.get(k) for k in keep},
             "stub_stats": stub_stats(stub_err), "stub_notes": failsafe_notes(stub_log),
             "proxy": proxy.stats()}
@@ -315,6 +372,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="one run; 'virtual': the controller's receive path on the virtual clock")
     p.add_argument("--without-time-forwards", action="store_true",
                    help="leave far-future timestamps out of the controller run")
+    p.add_argument("--stall-ms", type=float, default=0.0,
+                   help="emulate a loaded machine: SIGSTOP the controller for random stalls of this "
+                   "mean (exponential, at most --stall-max-ms) every 50-250 ms")
+    p.add_argument("--stall-max-ms", type=float, default=600.0)
     args = p.parse_args(argv)
     results = []
     if args.only in (None, "stub"):
@@ -322,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(r), flush=True)
         results.append(r)
     if args.only in (None, "controller"):
-        r = fuzz_controller(args.count, args.rate, args.seed + 1, not args.without_time_forwards)
+        r = fuzz_controller(args.count, args.rate, args.seed + 1, not args.without_time_forwards,
+                            args.stall_ms / 1e3, args.stall_max_ms / 1e3)
         print(json.dumps(r), flush=True)
         results.append(r)
     if args.only == "virtual":

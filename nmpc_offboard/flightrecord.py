@@ -160,6 +160,17 @@ class TickRecorder:
         self.recorder = recorder
         self.errors = 0
 
+    @property
+    def failure(self) -> str | None:
+        """Why the recorder stopped writing (disk full, file deleted, ...), None while it works.
+
+        ``FlightLogWriter.error``; a recorder without it (none, a test double) never fails."""
+        try:
+            error = getattr(self.recorder, "error", None)
+        except Exception:  # asking must not stop the control loop either
+            return None
+        return None if error is None else str(error)
+
     def _guard(self, fn: Any, *args: Any, **kwargs: Any) -> None:
         try:
             fn(*args, **kwargs)

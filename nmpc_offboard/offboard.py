@@ -88,6 +88,9 @@ from nmpc_offboard.vehicle import (
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
+# Datagrams taken at most from the socket before the link is called lost (see _catch_up): more
+# than a second of the vehicle's telemetry and a 500/s flood together.
+CATCH_UP_DATAGRAMS = 2000
 # Estimated height above the ground (as estimated while disarmed) from which the vehicle is in
 # the air, whatever its 1 Hz landed state still says.
 LIFTOFF_HEIGHT_M = 0.05
@@ -108,7 +111,7 @@ class OffboardLoop:
     def __init__(self, config: OffboardConfig, link: Link, wire: Wire, estimator: StateEstimator,
                  controller: Controller, reference: Any, params: VehicleParams, recorder: Any,
                  clock: Clock, on_status: Callable[[str], None] | None = None,
-                 address: str = "the link"):
+                 address: str = "the link", on_warning: Callable[[str], None] | None = None):
         self.config = config
         self.address = address
         self.link = link
@@ -119,6 +122,8 @@ class OffboardLoop:
         self.params = params
         self.clock = clock
         self.on_status = on_status
+        self.on_warning = on_warning  # once per problem that does not stop the flight (the log)
+        self._log_error: str | None = None
         self.vehicle = VehicleStatus()
         self.commands = CommandTracker(config.command_timeout_s, config.command_retries)
         self.record = FlightRecord(params)
@@ -182,6 +187,7 @@ class OffboardLoop:
                     self._finish(ExitReason.LINK_LOST, self._link_lost_message())
                 break
             self._on_tick()
+        self._check_log()
         self._status(final=True)
         self.log.log("info" if self._exit and self._exit.ok else "error",
                      f"offboard run ended: {self._exit.value if self._exit else '?'}: {self._message}",
@@ -201,6 +207,7 @@ class OffboardLoop:
             "rate_hz": 1.0 / self.config.period_s,
             "vehicle_mode": self.vehicle.mode_name,
             "motor_faults": list(self._faults_reported),
+            "log_error": self._log_error,
         })
         return out
 
@@ -354,7 +361,7 @@ class OffboardLoop:
             due = self._host_start_s + (self._tick + 1) * period
         while True:
             now = self.clock.monotonic_s()
-            if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
+            if now - self._last_rx_host_s > self.config.telemetry_timeout_s and not self._catch_up():
                 return False
             if now >= due:
                 break
@@ -374,7 +381,7 @@ class OffboardLoop:
             now = self.clock.monotonic_s()
             if first or min(have) >= target:
                 break
-            if now - self._last_rx_host_s > self.config.telemetry_timeout_s:
+            if now - self._last_rx_host_s > self.config.telemetry_timeout_s and not self._catch_up():
                 return False
             stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
             # twice the link timeout: a vehicle that died is reported as a lost link first
@@ -391,6 +398,22 @@ class OffboardLoop:
         self._t_ctrl_s = max(self._t_ctrl_s, have_t) if math.isfinite(have_t) else self._t_ctrl_s
         self._tick += 1
         return True
+
+    def _catch_up(self) -> bool:
+        """Before calling the link lost, take what is waiting in the socket; True if the vehicle
+        was heard in it.
+
+        A process descheduled for most of a second (a loaded machine) wakes up with the silence
+        over the timeout and the vehicle's telemetry of that second queued behind hostile or
+        foreign datagrams: that is a late loop, not a lost link. At most ``CATCH_UP_DATAGRAMS``
+        are taken (a flood must not hold the loop here)."""
+        heard_s = self._last_rx_host_s
+        for _ in range(CATCH_UP_DATAGRAMS):
+            if not self._receive(0.0):
+                return False
+            if self._last_rx_host_s != heard_s:
+                return True
+        return False
 
     def _stalled_message(self) -> str:
         stalled_s = 2 * self.config.telemetry_timeout_s
@@ -417,6 +440,7 @@ class OffboardLoop:
             self._send(*self.wire.heartbeat())
             self._last_heartbeat_s = t
             self.log.link_stats(self._link_counters(), self._log_ns())
+            self._check_log()
         if self._stop_reason is not None and self.phase not in (Phase.HANDBACK, Phase.DONE):
             self._begin_handback(self._stop_reason, "stop requested")
         self._advance_phase()
@@ -730,6 +754,20 @@ class OffboardLoop:
         return hover_command(self.config.output, self.params)
 
     # ---- reporting ---------------------------------------------------------------------------------
+    def _check_log(self) -> None:
+        """A flight log that stopped writing (disk full, file deleted) is an error status, not a
+        reason to stop flying: said once (``on_warning``), flagged on the status line, kept in
+        the summary. Control goes on; the rest of the log is lost."""
+        if self._log_error is not None:
+            return
+        failure = self.log.failure
+        if failure is None:
+            return
+        self._log_error = failure
+        if self.on_warning is not None:
+            self.on_warning(f"flight log failed, control continues without it: {failure}")
+        self._status(final=True)
+
     def _log_ns(self) -> int:
         if self.config.lockstep:
             return max(0, round(self._t_ctrl_s * 1e9))
@@ -746,7 +784,7 @@ class OffboardLoop:
         r = self.record
         err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
         solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
-        flags = " EST-UNHEALTHY" if self._unhealthy else ""
+        flags = (" EST-UNHEALTHY" if self._unhealthy else "") + (" LOG-ERROR" if self._log_error else "")
         link = self._link_counters()
         text = (f"{self.phase.value}: t={t_mission:6.1f}s  err={err}  solve={solve}  "
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "

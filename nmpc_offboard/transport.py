@@ -38,6 +38,11 @@ from nmpc_offboard.errors import LinkError
 Address = tuple[str, int]
 MAX_DATAGRAM = 65535
 STREAM_CHUNK = 4096
+# Receive buffer asked for (the kernel doubles it and caps it at net.core.rmem_max). Linux's default
+# (212 992 B, about 256 small datagrams: 0.3 s of telemetry plus a 500/s flood) overflowed while a
+# loaded machine descheduled the controller, dropping the vehicle's newest telemetry; 512 KiB
+# holds over a second of that traffic (~1 250 datagrams) -- more would only queue stale data.
+RECV_BUFFER_BYTES = 512 * 1024
 
 
 class Link(Protocol):
@@ -123,6 +128,8 @@ class UdpLink(_ClosingContext):
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         except OSError as exc:
             raise LinkError(f"cannot create a UDP socket: {exc}") from None
+        with contextlib.suppress(OSError):  # best effort: the default buffer still works
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
         try:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._sock.bind((bind[0], int(bind[1])))
@@ -149,6 +156,11 @@ class UdpLink(_ClosingContext):
     @property
     def peer(self) -> Address | None:
         return self._peer
+
+    @property
+    def receive_buffer_bytes(self) -> int:
+        """The kernel's receive buffer of this socket (bytes, its own accounting)."""
+        return int(self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
     def fileno(self) -> int:
         return self._sock.fileno()

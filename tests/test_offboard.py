@@ -383,3 +383,32 @@ def test_a_declared_motor_fault_reaches_the_controller_and_is_reported():
 def test_a_bad_motor_fault_declaration_is_rejected():
     with pytest.raises(ValueError, match="rotor"):
         OffboardConfig(motor_faults=((1.0, 5, 0.5),))
+
+
+class _DeschededController(FakeController):
+    """One step during which the process was not scheduled for ``stall_s`` (a loaded machine)."""
+
+    def __init__(self, params, clock, at_call: int, stall_s: float):
+        super().__init__(params, clock)
+        self.at_call, self.stall_s = at_call, stall_s
+
+    def step(self, t_s, x_hat, reference, params=None):
+        if len(self.calls) == self.at_call:
+            self.clock.t_s += self.stall_s
+        return super().step(t_s, x_hat, reference, params)
+
+
+def test_a_loop_descheduled_past_the_link_timeout_reads_the_waiting_telemetry_before_calling_the_link_lost():
+    loop, vehicle, *_ = make_loop(vehicle_kw={"lockstep": False},
+                                  config_kw={"duration_s": 4.0, "overrun_window": 40})
+    loop.controller = _DeschededController(PARAMS, loop.clock, at_call=10, stall_s=1.1)
+    summary = loop.run()
+    assert summary["exit_reason"] == "completed", summary["message"]
+    assert summary["overruns"] == 1 and summary["skipped_ticks"] >= 10
+
+
+def test_a_vehicle_that_really_went_silent_is_still_a_lost_link_in_real_time():
+    loop, *_ = make_loop(vehicle_kw={"lockstep": False, "silent_after_s": 2.5},
+                         config_kw={"duration_s": 10.0})
+    summary = loop.run()
+    assert summary["exit_reason"] == "link_lost"

@@ -77,3 +77,30 @@ def test_a_strangers_datagram_does_not_redirect_the_peer_until_confirmed():
         assert stranger.recv(0.05) is None
         gcs.confirm_sender()  # e.g. the vehicle restarted on this port and proved it
         assert gcs.peer == stranger.local_address
+
+
+def _rmem_max_bytes() -> int:
+    try:
+        with open("/proc/sys/net/core/rmem_max") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 0
+
+
+def test_a_descheduled_receiver_keeps_a_second_of_flooded_telemetry():
+    # Linux's default buffer holds ~256 small datagrams (0.3 s of telemetry plus a 500/s flood);
+    # the link asks for enough to hold 1 000 of them while the controller is not scheduled.
+    from nmpc_offboard.transport import RECV_BUFFER_BYTES
+
+    if _rmem_max_bytes() < RECV_BUFFER_BYTES:
+        pytest.skip("net.core.rmem_max caps the receive buffer below what the link asks for")
+    with UdpLink() as rx, UdpLink.connect(rx.local_address) as tx:
+        assert rx.receive_buffer_bytes >= RECV_BUFFER_BYTES
+        for i in range(1000):
+            assert tx.send(i.to_bytes(2, "big") + bytes(58))  # a 60-byte frame, like ATTITUDE
+        got = []
+        data = rx.recv(1.0)
+        while data is not None:
+            got.append(int.from_bytes(data[:2], "big"))
+            data = rx.recv(0.05)
+        assert got == list(range(1000))
