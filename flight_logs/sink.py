@@ -9,8 +9,11 @@ killed process loses at most that much.
 from __future__ import annotations
 
 import collections
+import contextlib
+import os
 import threading
 import time
+from collections.abc import Callable
 from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
@@ -32,9 +35,11 @@ class LogSink(threading.Thread):
     """Drains ``queue`` into an MCAP ``Writer`` on ``stream`` until :meth:`stop` is called."""
 
     def __init__(self, stream: IO[bytes], queue: collections.deque[tuple[Any, ...]], chunk_size: int,
-                 flush_interval_s: float, library: str) -> None:
+                 flush_interval_s: float, library: str,
+                 on_error: Callable[[str], None] | None = None) -> None:
         super().__init__(name="flight-log-writer", daemon=True)
         self._stream = stream
+        self._on_error = on_error
         self._queue = queue
         self._flush_interval_s = flush_interval_s
         self._stop_requested = threading.Event()
@@ -62,6 +67,7 @@ class LogSink(threading.Thread):
                 if self._unflushed:
                     self._guarded(self._writer.flush)
                     self._unflushed = 0
+                self._check_file()
                 last_flush_s = now_s
             if stopping and not self._queue:
                 break
@@ -90,7 +96,29 @@ class LogSink(threading.Thread):
         try:
             fn(*args)
         except Exception as exc:  # the thread must never die silently: record and report at close
-            self.error = f"{type(exc).__name__}: {exc}"
+            self._fail(exc.strerror if isinstance(exc, OSError) and exc.strerror else
+                       f"{type(exc).__name__}: {exc}")
+
+    def _fail(self, reason: str) -> None:
+        """Keep the first failure, drop what follows, and tell the owner once (``on_error``)."""
+        if self.error is not None:
+            return
+        self.error = reason
+        if self._on_error is not None:
+            with contextlib.suppress(Exception):  # a broken callback must not kill the thread
+                self._on_error(reason)
+
+    def _check_file(self) -> None:
+        """A log file deleted under us (its directory removed) takes every write without an error
+        and keeps none of it: a link count of 0 is reported as a failure like a full disk."""
+        if self.error is not None:
+            return
+        try:
+            links = os.fstat(self._stream.fileno()).st_nlink
+        except (AttributeError, OSError, ValueError):  # not a file (tests), or already closed
+            return
+        if links == 0:
+            self._fail("the log file was deleted (its directory removed?)")
 
     def _write_item(self, item: tuple[Any, ...]) -> None:
         kind = item[0]

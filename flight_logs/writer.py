@@ -15,7 +15,7 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -70,7 +70,7 @@ class FlightLogWriter:
     """
 
     def __init__(self, path: Path, stream: IO[bytes], chunk_size: int, flush_interval_s: float,
-                 max_queued: int) -> None:
+                 max_queued: int, on_error: Callable[[str], None] | None = None) -> None:
         self.path = path
         self._stream = stream
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
@@ -85,7 +85,8 @@ class FlightLogWriter:
         self._calls = 0
         library = f"flight_logs; {LIBRARY_IDENTIFIER}"
         try:
-            self._sink = sink.LogSink(stream, self._queue, chunk_size, flush_interval_s, library)
+            self._sink = sink.LogSink(stream, self._queue, chunk_size, flush_interval_s, library,
+                                      on_error=None if on_error is None else self._reporter(on_error))
         except OSError as exc:
             stream.close()
             raise LogWriteError(path, exc.strerror or str(exc)) from None
@@ -96,12 +97,17 @@ class FlightLogWriter:
     def create(cls, out_dir: str | os.PathLike[str], role: str = topics.ROLE_CONTROLLER,
                metadata: Mapping[str, Any] | None = None, attachments: Mapping[str, bytes] | None = None,
                chunk_size: int = 1 << 20, flush_interval_s: float = 1.0,
-               max_queued: int = DEFAULT_MAX_QUEUED) -> FlightLogWriter:
+               max_queued: int = DEFAULT_MAX_QUEUED,
+               on_error: Callable[[str], None] | None = None) -> FlightLogWriter:
         """Create ``out_dir`` (parents too) and start ``role-YYYYmmdd-HHMMSS-pid.mcap`` in it.
 
         ``metadata`` joins the ``run`` record (non-string values JSON-encoded); ``attachments``
         (name → bytes, e.g. the configuration and parameter files) are stored with a media type
         guessed from the name. Raises :class:`LogWriteError` if the directory is not writable.
+
+        A failure later on (disk full, I/O error, the file deleted) never reaches the producers:
+        later messages are dropped, :attr:`error` says why, ``on_error(message)`` is called once
+        (from the writer thread, so it must be quick) and :meth:`close` raises it.
         """
         if not isinstance(role, str) or not _ROLE.match(role):
             raise UsageError(f"role must be letters, digits or '_', e.g. 'controller', got {role!r}")
@@ -114,7 +120,7 @@ class FlightLogWriter:
             if not isinstance(data, bytes | bytearray | memoryview):
                 raise PayloadError(f"attachment {name!r}: data must be bytes, got {type(data).__name__}")
         path, stream = _open_new_file(Path(out_dir), role, start_time_ns)
-        log = cls(path, stream, chunk_size, flush_interval_s, max_queued)
+        log = cls(path, stream, chunk_size, flush_interval_s, max_queued, on_error)
         log.add_metadata(topics.RUN_METADATA, run)
         for name, data in (attachments or {}).items():
             log.add_attachment(name, data, media_type_for(name))
@@ -251,6 +257,15 @@ class FlightLogWriter:
             "queue_depth": len(self._queue),
             "error": self._sink.error,
         }
+
+    @property
+    def error(self) -> str | None:
+        """Why writing failed (``"cannot write PATH: REASON"``), or None while the log is fine."""
+        reason = self._sink.error
+        return None if reason is None else str(LogWriteError(self.path, reason))
+
+    def _reporter(self, on_error: Callable[[str], None]) -> Callable[[str], None]:
+        return lambda reason: on_error(str(LogWriteError(self.path, reason)))
 
     def close(self) -> None:
         """Write what is queued, finish the file (summary, indexes) and close it. Idempotent.

@@ -38,7 +38,7 @@ from sitl_stub.config import (
     SensorConfig,
     StubConfig,
 )
-from sitl_stub.recording import NullRecorder, Recorder, open_recorder
+from sitl_stub.recording import NullRecorder, Recorder, close_recorder, open_recorder
 from sitl_stub.vehicle import Vehicle
 
 PROG = "sitl-stub"
@@ -249,9 +249,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_error(exc)
         return EXIT_USAGE
     recorder: Recorder = NullRecorder()
+    log_error: list[str] = []
+
+    def on_log_error(message: str) -> None:  # from the writer thread, once
+        log_error.append(message)
+        print(f"{PROG}: warning: flight log failed, the vehicle continues without it: {message}",
+              file=sys.stderr, flush=True)
+
     try:
         if args.log is not None:
-            recorder = open_recorder(args.log, *run_metadata(args, config))
+            recorder = open_recorder(args.log, *run_metadata(args, config), on_error=on_log_error)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
         ph = config.physics
@@ -271,8 +278,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_lockstep(vehicle, link, args.duration, lambda: stop["flag"])
         else:
             run_realtime(vehicle, link, args.speed, args.duration, lambda: stop["flag"])
-        print(f"{PROG}: stopped at t = {vehicle.t_s:.3f} s; {json.dumps(vehicle.stats())}",
-              file=sys.stderr)
+        closed = close_recorder(recorder)
+        stats = {**vehicle.stats(), "log_error": log_error[0] if log_error else closed}
+        print(f"{PROG}: stopped at t = {vehicle.t_s:.3f} s; {json.dumps(stats)}", file=sys.stderr)
         return EXIT_OK
     except NmpcError as exc:
         _print_error(exc)
@@ -280,5 +288,5 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         return EXIT_OK
     finally:
-        recorder.close()
+        close_recorder(recorder)  # again after an error: closing twice is a no-op
         link.close()

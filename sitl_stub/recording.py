@@ -11,6 +11,7 @@ module only shapes what the stub hands it. Topic ``/sim/ground_truth``::
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -47,17 +48,28 @@ class NullRecorder:
         return None
 
 
-def open_recorder(out_dir: str | Path, metadata: dict[str, Any],
-                  attachments: dict[str, bytes]) -> Recorder:
-    """A ``flight_logs.FlightLogWriter`` for role ``stub`` in ``out_dir``."""
+def open_recorder(out_dir: str | Path, metadata: dict[str, Any], attachments: dict[str, bytes],
+                  on_error: Callable[[str], None] | None = None) -> Recorder:
+    """A ``flight_logs.FlightLogWriter`` for role ``stub`` in ``out_dir``; ``on_error(message)``
+    is called once if writing fails later (disk full, file deleted): the vehicle flies on."""
     try:
         from flight_logs import FlightLogWriter
     except ImportError as exc:
         raise ConfigFileError(str(out_dir), f"--log needs the flight_logs package ({exc})") from None
     try:
-        return FlightLogWriter.create(out_dir, role="stub", metadata=metadata, attachments=attachments)
+        return FlightLogWriter.create(out_dir, role="stub", metadata=metadata, attachments=attachments,
+                                      on_error=on_error)
     except OSError as exc:
         raise ConfigFileError(str(out_dir), f"cannot create the flight log ({exc})") from None
+
+
+def close_recorder(recorder: Recorder) -> str | None:
+    """Close the log; why it failed, or None. Never raises (the run is over, its report is due)."""
+    try:
+        recorder.close()
+    except OSError as exc:  # flight_logs.LogWriteError is one
+        return str(exc)
+    return None
 
 
 def stamp(t_ns: int) -> dict[str, int]:

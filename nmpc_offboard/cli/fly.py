@@ -275,7 +275,28 @@ def open_recorder(log_dir: str | None, args: argparse.Namespace, params: Any) ->
     if getattr(args, "reference", None) is not None:  # replay needs the file, not just its path
         with contextlib.suppress(OSError):  # unreadable: load_reference has already said so
             attachments["reference.csv"] = Path(args.reference).read_bytes()
-    return FlightLogWriter.create(log_dir, role="controller", metadata=metadata, attachments=attachments)
+    from flight_logs.errors import FlightLogError
+
+    try:
+        return FlightLogWriter.create(log_dir, role="controller", metadata=metadata, attachments=attachments)
+    except FlightLogError as exc:  # unwritable directory: said before anything flies
+        raise UsageError(f"--log {log_dir}: {exc}") from None
+
+
+def warn(text: str) -> None:
+    """One line on stderr for a problem that does not stop the flight (even with --quiet)."""
+    lead = "\n" if sys.stderr.isatty() else ""  # after the live status line
+    print(f"{lead}nmpc-offboard: warning: {text}", file=sys.stderr, flush=True)
+
+
+def close_recorder(recorder: Any) -> str | None:
+    """Close the flight log; why it failed (disk full, file deleted, ...) or None. Never raises:
+    the flight is over and its summary must still come out."""
+    try:
+        recorder.close()
+    except OSError as exc:  # flight_logs.LogWriteError is one
+        return str(exc)
+    return None
 
 
 def fly(args: argparse.Namespace, link: Any = None, address: str | None = None) -> dict:
@@ -329,7 +350,7 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
         wire = OffboardWire(codec, params, stream=bool(getattr(link, "is_stream", False)))
         loop = OffboardLoop(config, link, wire, estimator, controller, reference,
                             params, recorder, SystemClock(), on_status=status_printer(args.quiet),
-                            address=address or "the link")
+                            address=address or "the link", on_warning=warn)
         if on_ready is not None:
             on_ready()
         with stop_on_signals(loop.request_stop):
@@ -342,10 +363,13 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
             summary["estimator"] = {k: int(v) for k, v in counters.items()}
         summary["log"] = str(getattr(recorder, "path", None) or "") or None
         summary["reference"] = getattr(reference, "name", None)
-        return summary, loop
     finally:
-        recorder.close()
+        close_error = close_recorder(recorder)
         link.close()
+    if close_error is not None and summary.get("log_error") is None:
+        summary["log_error"] = close_error  # failed while finishing the file
+        warn(f"flight log incomplete: {close_error}")
+    return summary, loop
 
 
 def print_summary(s: dict, stream: Any) -> None:
