@@ -14,29 +14,18 @@ from typing import Any
 
 import numpy as np
 
+from bench.virtual_link import P, shared_nmpc
 from nmpc_offboard.codec import MavlinkCodec
 from nmpc_offboard.estimator import Estimator
 from nmpc_offboard.estimator_config import EstimatorConfig
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.offboard import OffboardConfig, OffboardLoop
 from nmpc_offboard.output import OutputMode
-from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.telemetry import EkfEstimator
 from nmpc_offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 from sitl_stub.config import StubConfig
 from sitl_stub.hostile import Hostile
 from sitl_stub.vehicle import Vehicle
 from tests.fake_vehicle import FakeClock, HoldReference, ListRecorder
-
-P = VehicleParams()
-_NMPC: dict[str, Nmpc] = {}
-
-
-def shared_nmpc() -> Nmpc:
-    """One NMPC for every run of a test session (building it costs ~1 s); reset per flight."""
-    if "nmpc" not in _NMPC:
-        _NMPC["nmpc"] = Nmpc(NmpcConfig(ts_s=0.1, horizon=10), P)
-    return _NMPC["nmpc"]
 
 
 @dataclass
