@@ -249,6 +249,20 @@ class Starver:
                 "max_stall_ms": round(max(s) * 1e3) if s else 0}
 
 
+def udp_drops(port: int) -> int | None:
+    """The kernel's count of datagrams dropped at the socket bound to 127.0.0.1:``port`` (its
+    receive buffer was full), from /proc/net/udp; None if there is no such socket."""
+    try:
+        lines = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return None
+    for line in lines:
+        fields = line.split()
+        if len(fields) >= 13 and fields[1] == f"0100007F:{port:04X}":
+            return int(fields[12])
+    return None
+
+
 def _children_cpu_s() -> float:
     import resource
 
@@ -287,12 +301,16 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             t0 = time.monotonic()
             sent = 0
             per_tick = max(1, round(rate_hz * PERIOD_S))
+            drops = 0
             with Starver(ctrl.pid, stall_mean_s, stall_max_s, seed) as starver:
                 while sent < count and ctrl.poll() is None:
                     for h in gen.take(min(per_tick, count - sent)):
                         proxy.inject(UP, h.data)
                     sent += per_tick
+                    if sent % (50 * per_tick) == 0:  # every second: the controller socket's drops
+                        drops = max(drops, udp_drops(port) or 0)
                     time.sleep(max(0.0, t0 + (sent / per_tick) * PERIOD_S - time.monotonic()))
+            drops = max(drops, udp_drops(port) or 0)
             fuzz_s = time.monotonic() - t0
             out, err = ctrl.communicate(timeout=duration_s + 60)
             ctrl_cpu_s = _children_cpu_s() - cpu0  # the controller is the first child reaped
@@ -303,12 +321,13 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             _, stub_err = stop_process(stub)
     lines = [ln for ln in out.splitlines() if ln.startswith("{")]
     summary = json.loads(lines[-1]) if lines else {"stderr": err[-500:]}
-    keep = ("exit_reason", "message", "steps", "hover_steps", "overruns", "fallbacks", "frames_rx",
-            "frames_tx", "ignored_messages", "estimator_alarms", "codec")
+    keep = ("exit_reason", "message", "steps", "hover_steps", "overruns", "skipped_ticks", "fallbacks",
+            "frames_rx", "frames_tx", "ignored_messages", "estimator_alarms", "codec")
     return {"endpoint": "controller", "datagrams": min(sent, count), "kinds": list(kinds),
             "fuzz_s": round(fuzz_s, 1), "rate_hz": round(min(sent, count) / max(fuzz_s, 1e-9)),
             "controller_returncode": ctrl.returncode, "starved": starver.stats(),
-            "controller_cpu_s": round(ctrl_cpu_s, 1), "load_average": [round(x, 1) for x in os.getloadavg()],
+            "controller_cpu_s": round(ctrl_cpu_s, 1), "controller_socket_drops": drops,
+            "load_average": [round(x, 1) for x in os.getloadavg()],
             "controller": {k: summary.get(k) for k in keep},
             "stub_stats": stub_stats(stub_err), "stub_notes": failsafe_notes(stub_log),
             "proxy": proxy.stats()}
