@@ -185,19 +185,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="keep the logs here (default: a temporary directory)")
     p.add_argument("--report", default=None, help="also write the result as Markdown to this file")
+    p.add_argument("--nice", type=int, default=0,
+                   help="niceness of the stub and the controller (negative: more CPU than the other "
+                   "jobs of a shared machine, as a real-time priority would give them; needs root)")
     return p.parse_args(argv)
 
 
 def start_processes(args: argparse.Namespace, proxy: LinkProxy, port: int, out: Path):
     host, pport = proxy.listen_address
+    nice = (lambda: os.nice(args.nice)) if args.nice else None
     stub = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"{host}:{pport}", "--log",
                              str(out / "stub"), "--seed", str(args.seed)], cwd=ROOT, env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=nice)
     ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
                              "--arm", "--trajectory", args.trajectory, "--duration", repr(args.duration),
                              "--output", args.output, "--target-system", "1", "--log",
                              str(out / "controller"), "--json", "--quiet"], cwd=ROOT, env=child_env(),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=nice)
     return stub, ctrl
 
 
@@ -287,7 +291,7 @@ def analyse(args: argparse.Namespace, run: dict[str, Any], out: Path) -> dict[st
                                 logs["stub"][0]["span_s"]))
     loads = [v for _, v in run["mem"]["load"]]
     return {
-        "duration_s": args.duration, "trajectory": args.trajectory, "output": args.output,
+        "duration_s": args.duration, "trajectory": args.trajectory, "output": args.output, "nice": args.nice,
         "wall_s": round(run["wall_s"], 1), "flight_s": round(flight_s, 1), "faults": vars(run["faults"]),
         "exit_reason": s.get("exit_reason"), "ok": s.get("ok"),
         "message": s.get("message") or run["ctrl_err"][-300:], "log_error": s.get("log_error"),
@@ -327,7 +331,8 @@ def markdown(r: dict[str, Any], line: str) -> str:
     lines = [f"# Soak: {r['duration_s']:g} s, {r['trajectory']}, {r['faults']['loss']:.0%} loss both ways",
              "", f"`{line}`", "",
              f"- machine: {r['machine']['nproc']} cores, Python {r['machine']['python']}, load average "
-             f"(1 min) min {la.get('min')} / mean {la.get('mean')} / max {la.get('max')} during the run",
+             f"(1 min) min {la.get('min')} / mean {la.get('mean')} / max {la.get('max')} during the run; "
+             f"stub and controller at niceness {r['nice']}",
              f"- exit: {r['exit_reason']} ({r['message']}); flown {r['flight_s']} s in {r['wall_s']} s wall",
              f"- steps {r['steps']}, overruns {r['overruns']} ({r['overrun_fraction']}), skipped periods "
              f"{r['skipped_ticks']}, hover steps {r['hover_steps']}, fallbacks {r['fallbacks']}; "
