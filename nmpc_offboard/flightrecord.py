@@ -10,6 +10,8 @@ raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7).
 from __future__ import annotations
 
 import math
+from array import array
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,7 @@ FRAME_WORLD = "world"
 _BOUND_TOL_RAD_S = 1e-6
 
 
-def _stats_ms(values: list[float]) -> dict[str, float | None]:
+def _stats_ms(values: Sequence[float]) -> dict[str, float | None]:
     if not values:
         return {"median": None, "p90": None, "p99": None, "max": None}
     a = np.asarray(values, dtype=float)
@@ -42,18 +44,24 @@ def _stats_ms(values: list[float]) -> dict[str, float | None]:
 
 
 class FlightRecord:
-    """Per-step tracking data and link counters of one flight."""
+    """Per-step tracking data and link counters of one flight.
+
+    The per-step series grow with the flight, so they are packed C doubles (``array('d')``, 8
+    bytes a value; the 4-vectors flattened, 4 values a step): a list of small NumPy arrays took
+    about 540 bytes a step, 0.3 MB a minute at 10 Hz, the bulk of the controller's memory growth
+    in the soak. Read them with ``np.asarray(...).reshape(-1, 4)``.
+    """
 
     def __init__(self, params: VehicleParams):
         self.params = params
-        self.times_s: list[float] = []  # mission time of each step
-        self.vehicle_times_s: list[float] = []  # control instant on the vehicle's clock
-        self.references: list[np.ndarray] = []  # ref row 0 [x, y, z, ψ]
-        self.commanded: list[np.ndarray] = []  # the controller's rotor speeds Ω1..Ω4
-        self.statuses: list[str] = []
+        self.times_s = array("d")  # mission time of each step
+        self.vehicle_times_s = array("d")  # control instant on the vehicle's clock
+        self.references = array("d")  # ref row 0 [x, y, z, ψ], 4 values a step
+        self.commanded = array("d")  # the controller's rotor speeds Ω1..Ω4, 4 values a step
+        self.statuses: list[str] = []  # SolveStatus values (shared strings: 8 bytes a step)
         self.flight_start_vehicle_s: float | None = None
-        self.errors: list[np.ndarray] = []  # [ex, ey, ez, eψ] estimate − reference
-        self.solve_ms: list[float] = []
+        self.errors = array("d")  # [ex, ey, ez, eψ] estimate − reference, 4 values a step
+        self.solve_ms = array("d")
         self.steps = 0
         self.overruns = 0
         self.fallbacks = 0
@@ -75,14 +83,14 @@ class FlightRecord:
                  step_ms: float, overrun: bool) -> None:
         x = estimate.x
         self.vehicle_times_s.append(float(estimate.t_s))
-        self.references.append(np.array(ref_now, dtype=float))
-        self.commanded.append(np.array(result.omega_rad_s, dtype=float))
+        self.references.extend(np.asarray(ref_now, dtype=float).reshape(4).tolist())
+        self.commanded.extend(np.asarray(result.omega_rad_s, dtype=float).reshape(4).tolist())
         self.statuses.append(result.status.value)
         err = np.array([x[X] - ref_now[0], x[Y] - ref_now[1], x[Z] - ref_now[2],
-                        wrap_to_pi(float(x[PSI] - ref_now[3]))])
-        self.times_s.append(t_s)
-        self.errors.append(err)
-        self.solve_ms.append(step_ms)
+                        wrap_to_pi(float(x[PSI] - ref_now[3]))], dtype=float)
+        self.times_s.append(float(t_s))
+        self.errors.extend(err.tolist())
+        self.solve_ms.append(float(step_ms))
         self.steps += 1
         self.overruns += int(overrun)
         self.fallbacks += int(result.status.is_fallback)
