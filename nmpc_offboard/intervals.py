@@ -356,6 +356,21 @@ def check_hover(params: VehicleParams, omega_lo: Sequence[float] | None = None,
     return check_demand([params.hover_thrust_n, 0.0, 0.0, 0.0], params, omega_lo, omega_hi)
 
 
+
+def max_torque_free_thrust_n(params: VehicleParams, hold_yaw: bool = True) -> float:
+    """The largest collective thrust U1 the rotor bounds allow with zero roll and pitch torque
+    (and zero yaw torque with ``hold_yaw``): the climb authority a degraded rotor leaves.
+
+    The contractor's backward projection is exact (``_sharpen``), so this is the true maximum
+    (0 when not even zero torque is feasible). With a rotor at 70 % of 400 rad/s: 1.54 × the
+    weight holding yaw, 2.34 × giving yaw up (3.14 × healthy).
+    """
+    inf = math.inf
+    u_lo = [0.0, 0.0, 0.0, 0.0 if hold_yaw else -inf, -inf]
+    u_hi = [inf, 0.0, 0.0, 0.0 if hold_yaw else inf, inf]
+    res = contractor_for(params).contract_step(params.omega_min, params.omega_max, u_lo, u_hi)
+    return 0.0 if res is None else max(0.0, float(res[1][NUM_ROTORS]))
+
 # ---- exact backward projection -------------------------------------------------------------
 
 def _per_step(a: Any, horizon: int, n: int) -> np.ndarray:

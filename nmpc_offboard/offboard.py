@@ -54,6 +54,7 @@ from nmpc_offboard.control import Controller, ControlResult
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.flightrecord import FlightRecord, TickRecorder
 from nmpc_offboard.model import Z
+from nmpc_offboard.motor_health import MotorHealth, RotorDetection
 from nmpc_offboard.offboard_config import (
     LOCKSTEP_MARKERS,
     Clock,
@@ -72,7 +73,7 @@ from nmpc_offboard.output import (
     idle_command,
 )
 from nmpc_offboard.params import VehicleParams
-from nmpc_offboard.telemetry import MSG_ID, Estimate, StateEstimator, vehicle_time_s
+from nmpc_offboard.telemetry import MSG_ID, Estimate, StateEstimator, applied_rotor_speeds, vehicle_time_s
 from nmpc_offboard.vehicle import (
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
     MAV_MODE_FLAG_SAFETY_ARMED,
@@ -130,7 +131,11 @@ class OffboardLoop:
         self._message = ""
         self._host_start_s = clock.monotonic_s()
         self._last_rx_host_s = self._host_start_s
-        self._faults_reported: list[dict[str, Any]] = []
+        self._faults_reported: list[dict[str, Any]] = []  # declared faults, once active
+        self._detected_reported: list[dict[str, Any]] = []  # faults detected from telemetry
+        self._detected_rad_s: dict[int, float] = {}  # rotor → the maximum speed it was seen to keep
+        detect = config.detect_motor_faults and config.output is OutputMode.ROTORS
+        self.motor_health = MotorHealth(params.omega_max) if detect else None
         self._pending_rx: deque[tuple[bytes, list[Any]]] = deque()  # decoded stream frames not yet taken
         self._clock_offset_s: float | None = None  # min(host − vehicle) over telemetry
         self._marker_t: dict[str, float] = {}
@@ -157,8 +162,12 @@ class OffboardLoop:
         self._resend: tuple[VehicleCommand, int] | None = None  # (setpoint, its time_boot_ms)
         self._resends_left = 0
         self._next_resend_host_s = math.inf
-        if config.lockstep and hasattr(estimator, "use_reports"):
-            estimator.use_reports = False  # each setpoint applies exactly at its step
+        if config.lockstep and config.output is not OutputMode.ROTORS and hasattr(estimator, "use_reports"):
+            # Each setpoint applies exactly at its step. In the rotors mode the vehicle's reports
+            # are still used: they equal the commands exactly while every rotor follows, and they
+            # are the truth when one saturates below its command (a degraded motor): fed the
+            # command instead, the EKF gates the attitude out for half a second (measured).
+            estimator.use_reports = False
 
     # ---- public --------------------------------------------------------------------------------
     def request_stop(self, reason: ExitReason = ExitReason.INTERRUPTED) -> None:
@@ -200,9 +209,19 @@ class OffboardLoop:
             "lockstep": self.config.lockstep,
             "rate_hz": 1.0 / self.config.period_s,
             "vehicle_mode": self.vehicle.mode_name,
-            "motor_faults": list(self._faults_reported),
+            "motor_faults": sorted(self._faults_reported + self._detected_reported, key=lambda f: f["t_s"]),
+            "fault_detection": self._fault_detection_summary(),
         })
         return out
+
+    def _fault_detection_summary(self) -> dict[str, Any]:
+        mh = self.motor_health
+        if mh is None:
+            why = ("off (--no-fault-detection)" if not self.config.detect_motor_faults else
+                   f"off (output {self.config.output.value}: the vehicle's own loops set the rotor speeds)")
+            return {"enabled": False, "status": why}
+        return {"enabled": True, "status": "on", "reports": mh.reports,
+                "evidence_reports": mh.evidence_reports, "detections": len(mh.detections)}
 
     @property
     def controller_name(self) -> str:
@@ -287,28 +306,62 @@ class OffboardLoop:
                 if t_vehicle > self._marker_t.get(name, -math.inf):
                     self._last_progress_host_s = now_host_s
                 self._marker_t[name] = max(self._marker_t.get(name, -math.inf), t_vehicle)
+        if name == "ACTUATOR_OUTPUT_STATUS":
+            self._check_rotors(msg)
         self.estimator.on_message(msg)
 
     def _rotor_limits_at(self, t_mission_s: float) -> VehicleParams | None:
-        """The vehicle parameters with every declared motor fault due by ``t_mission_s``
-        (None while there is none: the controller keeps its own). A newly active fault is
-        reported once, with what the contractor says has to be given up at hover."""
+        """The vehicle parameters with every declared motor fault due by ``t_mission_s`` and
+        every detected one (None while there is none: the controller keeps its own). A newly
+        active declared fault is reported once, with what has to be given up."""
         due = [f for f in self.config.motor_faults if f[0] <= t_mission_s]
-        if not due:
+        if not due and not self._detected_rad_s:
             return None
         params = self.params
         for _, rotor, fraction in due:
             params = params.with_fault(rotor, fraction)
+        params = _with_rotor_ceilings(params, self._detected_rad_s)
         for fault in due[len(self._faults_reported):]:
-            from nmpc_offboard.intervals import check_hover  # codac only when a fault is declared
-
-            given_up = check_hover(params).given_up
+            consequences = fault_consequences(params)
             self._faults_reported.append({"t_s": fault[0], "rotor": fault[1], "fraction": fault[2],
-                                          "given_up": list(given_up)})
+                                          "source": "declared", **consequences})
             self.log.log("warning", f"motor fault declared: rotor {fault[1]} at {fault[2]:.0%} of "
-                         f"Ω_max; given up at hover: {', '.join(given_up) or 'nothing'}",
-                         self._log_ns())
+                         f"Ω_max; {describe_consequences(consequences)}", self._log_ns())
         return params
+
+    def _check_rotors(self, msg: Any) -> None:
+        """Feed a rotor-speed report to the fault detector (flying, armed, rotors mode only)."""
+        mh = self.motor_health
+        if mh is None or self.phase is not Phase.FLYING or not self.vehicle.armed:
+            return
+        report = applied_rotor_speeds(msg, self.params)
+        if report is None:
+            return
+        # Which command is in force is uncertain by the link latency (none in lockstep).
+        lookback_s = 0.0 if self.config.lockstep else self._command_latency_s() + self.config.period_s
+        for detection in mh.report(*report, lookback_s=lookback_s):
+            self._on_rotor_detection(detection)
+
+    def _on_rotor_detection(self, d: RotorDetection) -> None:
+        """A rotor was found saturating below its maximum: from the next step on the controller
+        gets the contracted bounds; the summary, the log and the status line say so."""
+        self._detected_rad_s[d.rotor] = d.ceiling_rad_s
+        t_mission = self._t_ctrl_s - (self._t_flight_s or 0.0)
+        due = [f for f in self.config.motor_faults if f[0] <= t_mission]
+        params = self.params
+        for _, rotor, fraction in due:
+            params = params.with_fault(rotor, fraction)
+        consequences = fault_consequences(_with_rotor_ceilings(params, self._detected_rad_s))
+        t0 = self._t_flight_s or 0.0
+        entry = {"t_s": d.t_s - t0, "rotor": d.rotor, "fraction": d.fraction, "source": "detected",
+                 **d.as_dict(), "first_evidence_t_s": d.first_evidence_t_s - t0,
+                 "delay_s": d.t_s - d.first_evidence_t_s, **consequences}
+        self._detected_reported.append(entry)
+        self.log.log("warning", f"motor fault detected: rotor {d.rotor} keeps {d.fraction:.1%} of Ω_max "
+                     f"({d.ceiling_rad_s:.1f} rad/s) at t={entry['t_s']:.2f}s, after "
+                     f"{entry['delay_s']:.2f} s of evidence; bounds re-contracted; "
+                     f"{describe_consequences(consequences)}", self._log_ns())
+        self._status(final=True)
 
     def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
         """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
@@ -430,6 +483,11 @@ class OffboardLoop:
         # innovations); in lockstep it is exactly the tick.
         t_applied = t if self.config.lockstep else max(t, self._vehicle_now_s(self.clock.monotonic_s()))
         self.estimator.set_input(t_applied, self._input_for_estimator(command))
+        if self.motor_health is not None:
+            if self.phase is Phase.FLYING and self.vehicle.armed:
+                self.motor_health.command(t_applied, command.omega_rad_s)
+            else:
+                self.motor_health.pause()
         self._send_due_commands()
         self._status()
 
@@ -747,6 +805,8 @@ class OffboardLoop:
         err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
         solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
         flags = " EST-UNHEALTHY" if self._unhealthy else ""
+        for f in sorted(self._faults_reported + self._detected_reported, key=lambda f: f["t_s"]):
+            flags += f" ROTOR{f['rotor']}={f['fraction']:.0%}({f['source']})"
         link = self._link_counters()
         text = (f"{self.phase.value}: t={t_mission:6.1f}s  err={err}  solve={solve}  "
                 f"{self.vehicle.mode_name}{' armed' if self.vehicle.armed else ''}  "
@@ -764,6 +824,35 @@ class OffboardLoop:
         return {**codec, "rejected_frames": rejected, "ignored_messages": self.record.ignored_messages,
                 "estimator_rejected": int(getattr(self.estimator, "rejected", 0)),
                 "frames_rx": self.record.frames_rx, "frames_tx": self.record.frames_tx}
+
+
+def _with_rotor_ceilings(params: VehicleParams, ceilings_rad_s: dict[int, float]) -> VehicleParams:
+    """``params`` with each rotor's Ω_max lowered to its detected ceiling (never raised)."""
+    if not ceilings_rad_s:
+        return params
+    hi, lo = list(params.omega_max_rad_s), list(params.omega_min_rad_s)
+    for rotor, ceiling in ceilings_rad_s.items():
+        hi[rotor - 1] = min(hi[rotor - 1], ceiling)
+        lo[rotor - 1] = min(lo[rotor - 1], hi[rotor - 1])
+    return params.replace(omega_max_rad_s=tuple(hi), omega_min_rad_s=tuple(lo))
+
+
+def fault_consequences(params: VehicleParams) -> dict[str, Any]:
+    """What degraded rotor bounds cost, from the contractor: the components given up at hover
+    (``check_demand``) and the torque-free thrust left, as multiples of the weight, with and
+    without holding yaw (the climb authority)."""
+    from nmpc_offboard.intervals import check_hover, max_torque_free_thrust_n  # codac only on a fault
+
+    weight_n = params.mass_kg * params.gravity_m_s2
+    held, free = (max_torque_free_thrust_n(params, hold_yaw=h) / weight_n for h in (True, False))
+    return {"given_up": list(check_hover(params).given_up), "thrust_to_weight": round(held, 3),
+            "thrust_to_weight_yaw_free": round(free, 3)}
+
+
+def describe_consequences(c: dict[str, Any]) -> str:
+    given_up = ", ".join(c["given_up"]) or "nothing"
+    return (f"given up at hover: {given_up}; climb authority {c['thrust_to_weight']:.2f} × weight "
+            f"holding yaw, {c['thrust_to_weight_yaw_free']:.2f} × giving yaw up")
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",

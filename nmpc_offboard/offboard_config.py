@@ -118,6 +118,10 @@ class OffboardConfig:
     # Declared motor faults (mission time s, rotor 1..4, remaining share of Ω_max), applied to
     # the controller's rotor limits from that time on (issue 8: a degraded motor, declared).
     motor_faults: tuple[tuple[float, int, float], ...] = ()
+    # Detect a degraded rotor from the vehicle's rotor-speed reports (nmpc_offboard.motor_health)
+    # and re-contract its bounds as for a declared fault; rotors output mode only (in the other
+    # modes the vehicle's own loops set the rotor speeds, so reports and commands differ anyway).
+    detect_motor_faults: bool = True
 
     def __post_init__(self) -> None:
         if self.handback not in ("loiter", "land"):

@@ -107,7 +107,8 @@ def legacy_fly_defaults() -> dict[str, Any]:
     from nmpc_offboard.estimator_config import EstimatorConfig
 
     return {"backend": LEGACY_BACKEND,
-            "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4}
+            "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4,
+            "fault_detection": False}  # rotor-fault detection came later: those logs flew without
 
 
 def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None

@@ -377,7 +377,10 @@ def test_a_declared_motor_fault_reaches_the_controller_and_is_reported():
     assert before and all(lim is None for lim in before)
     assert after and all(lim == (400.0, 400.0, 0.0, 400.0) for lim in after)
     # a failed rotor makes zero yaw torque at hover impossible: the report says yaw is given up
-    assert summary["motor_faults"] == [{"t_s": 1.0, "rotor": 3, "fraction": 0.0, "given_up": ["yaw"]}]
+    # (and the climb authority left: none holding yaw, 1.57 × the weight without)
+    assert summary["motor_faults"] == [{"t_s": 1.0, "rotor": 3, "fraction": 0.0, "source": "declared",
+                                        "given_up": ["yaw"], "thrust_to_weight": 0.0,
+                                        "thrust_to_weight_yaw_free": 1.571}]
 
 
 def test_a_bad_motor_fault_declaration_is_rejected():

@@ -104,6 +104,10 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
                      "time T s: the NMPC flies with the reduced limits (repeatable); the "
                      "default backend is then ipopt (rti-c failed a 75 %% climb case)")
+    ctl.add_argument("--no-fault-detection", dest="fault_detection", action="store_false",
+                     help="do not detect degraded rotors from the vehicle's rotor-speed reports "
+                     "(on by default with --output rotors: a rotor that stays flat below its "
+                     "command gets its bounds re-contracted, as a declared fault)")
     add_backend_option(ctl)
     ctl.set_defaults(backend=None)  # resolved by fly_backend(): it depends on --motor-fault
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
@@ -209,7 +213,8 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
                           telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
-                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault))
+                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault),
+                          detect_motor_faults=bool(getattr(args, "fault_detection", True)))
 
 
 def link_timeout_s(args: argparse.Namespace) -> float:
