@@ -12,7 +12,8 @@ The rule, per rotor i and per report at vehicle time τ (thresholds in :class:`M
 
 * *candidates*: the commands that may be in force at τ — those sent in [τ − lookback, τ) and the
   newest one sent before that window (``lookback`` covers the link latency; 0 in lockstep,
-  where a setpoint applies exactly at its step);
+  where a setpoint applies exactly at its step); no evidence before a command older than the
+  window exists (until then the vehicle may still apply what was in force before);
 * *evidence*: every candidate's Ω_i exceeds the reported Ω_i by more than the margin, and the
   report matches none of the recent commands on all four rotors (a report equal to an older
   command is a lost or late setpoint, not a saturated rotor);
@@ -198,14 +199,14 @@ class MotorHealth:
 
     # ---- internals -------------------------------------------------------------------------
     def _candidates(self, t_s: float, lookback_s: float) -> np.ndarray | None:
-        """The commands that may be in force at ``t_s`` (k, 4), or None without any."""
-        before = [omega for t_sent, omega in self._sent if t_sent < t_s - 1e-9]
-        if not before:
+        """The commands that may be in force at ``t_s`` (k, 4), or None when that is not known:
+        without a command sent before the window, whatever was in force before the first one
+        (the idle stream, another controller) may still be."""
+        older = [omega for t_sent, omega in self._sent if t_sent < t_s - max(lookback_s, 1e-9)]
+        if not older:
             return None
         inside = [omega for t_sent, omega in self._sent if t_s - lookback_s <= t_sent < t_s - 1e-9]
-        older = [omega for t_sent, omega in self._sent if t_sent < t_s - lookback_s]
-        rows = inside + (older[-1:] if older else [])
-        return np.asarray(rows if rows else before[-1:])
+        return np.asarray([*inside, older[-1]])
 
     def _matches_a_command(self, w: np.ndarray) -> bool:
         tol = self.config.match_tol_rad_s
