@@ -10,6 +10,7 @@ The same mission without a fault is the false-positive check (aggressive, lossy 
 
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import sys
@@ -19,13 +20,16 @@ import numpy as np
 import pytest
 
 from flight_logs.reader import open_log
+from nmpc_offboard.cli.fly import print_summary
 from nmpc_offboard.model import PHI, THETA, X, Y, Z
 from nmpc_offboard.reference import Reference
 from nmpc_offboard.truth import read_ground_truth
 from sitl_stub.config import MotorFault, PhysicsConfig, StubConfig
 from sitl_stub.linkproxy import LinkFaults
+from sitl_stub.vehicle import Vehicle
 from tests.conftest import REPO_ROOT, child_env, free_udp_port
-from tests.virtual_link import fly_virtual
+from tests.fake_vehicle import FakeClock
+from tests.virtual_link import VirtualFlight, VirtualLink, fly_virtual, make_loop
 
 MISSION_S = 6.5
 CLIMB_AT_S, CLIMB_M, CLIMB_S = 2.5, 1.5, 1.0
@@ -66,8 +70,12 @@ def faulted(rotor: int = 1, fraction: float = 0.7, seed: int = 0) -> StubConfig:
 
 # ---- real time (virtual clock), lossy link ---------------------------------------------------------
 def test_real_time_over_a_lossy_link_a_70_percent_rotor_is_detected_and_the_mission_flown():
-    f = fly_virtual(climb_mission(), MISSION_S, faults=LOSSY, seed=1, stub_config=faulted(rotor=2))
-    s = f.summary
+    status: list[str] = []
+    link = VirtualLink(Vehicle(faulted(rotor=2, seed=1)), FakeClock(), LOSSY, 1)
+    loop, _ = make_loop(link, climb_mission(), MISSION_S)
+    loop.on_status = status.append
+    s = loop.run()
+    f = VirtualFlight(loop, link, s, None)
     assert s["exit_reason"] == "completed", s["message"]
     [fault] = s["motor_faults"]
     assert (fault["source"], fault["rotor"], fault["fraction"]) == ("detected", 2, 0.7)
@@ -79,6 +87,12 @@ def test_real_time_over_a_lossy_link_a_70_percent_rotor_is_detected_and_the_miss
            for smp in f.samples_between(start + 1.0, start + MISSION_S)]
     assert max(err) < 0.5
     assert s["fault_detection"]["detections"] == 1
+    # the live status line and the printed summary say it too
+    assert any("ROTOR2=70%(detected)" in line for line in status)
+    out = io.StringIO()
+    print_summary(s, out)
+    assert ("motor fault (detected): rotor 2 at 70% of Ω_max" in out.getvalue()
+            and "given up at hover: nothing; climb authority 1.539 × weight" in out.getvalue())
 
 
 def test_real_time_the_same_hard_climb_without_a_fault_detects_nothing_over_a_lossy_link():

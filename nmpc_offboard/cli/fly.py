@@ -367,3 +367,9 @@ def print_summary(s: dict, stream: Any) -> None:
           f"rotor-bound violations {s['rotor_bound_violations']}", file=stream)
     print(f"  step time median {f(ms['median'], ' ms')}, p99 {f(ms['p99'], ' ms')}, "
           f"max {f(ms['max'], ' ms')}; frames rx {s['frames_rx']}, tx {s['frames_tx']}", file=stream)
+    for fault in s.get("motor_faults", []):
+        given_up = ", ".join(fault.get("given_up", [])) or "nothing"
+        print(f"  motor fault ({fault.get('source', 'declared')}): rotor {fault['rotor']} at "
+              f"{fault['fraction']:.0%} of Ω_max from t={fault['t_s']:.2f} s; given up at hover: {given_up}; "
+              f"climb authority {f(fault.get('thrust_to_weight'))} × weight holding yaw, "
+              f"{f(fault.get('thrust_to_weight_yaw_free'))} × giving yaw up", file=stream)
