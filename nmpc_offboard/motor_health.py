@@ -25,9 +25,10 @@ The rule, per rotor i and per report at vehicle time τ (thresholds in :class:`M
 Why this never fires on a healthy rotor: without lag a healthy rotor reports its command
 exactly (no deficit at all). With a first-order motor lag τ_m, a deficit above the margin m
 makes the reported speed rise at m/τ_m at least, i.e. by m·persist/τ_m over the run; that
-exceeds ``flat`` for every τ_m < m·persist/flat (0.4 s with the defaults, ten times a slow
-motor's). Latency and lost setpoints cannot make one either: the candidates include every
-command that may be in force, and a report equal to a command sent is not evidence. Lost
+exceeds ``flat`` for every τ_m < m·persist/flat (0.36 s with the defaults, five times a slow
+motor's; the tests fly lags up to 0.2 s and see it fire from 0.5 s on, as the bound says).
+Latency and lost setpoints cannot make one either: the candidates include every command that
+may be in force, and a report equal to a command sent is not evidence. Lost
 reports only thin the run out (a gap above ``max_gap_s`` restarts it).
 
 Faults are latched: a detected maximum is only ever lowered (a further loss), never raised again
@@ -55,12 +56,14 @@ MAX_HISTORY = 256  # a second of commands at up to 250 Hz
 class MotorHealthConfig:
     """Thresholds of the detection rule (fractions are of the nominal Ω_max of the rotor).
 
-    ``margin_fraction``: a deficit above this share of Ω_max (8 rad/s at 400) counts as evidence;
-    a smaller one costs at most 4 % of that rotor's thrust, not worth a bound change.
+    ``margin_fraction``: a deficit above this share of Ω_max (12 rad/s at 400) counts as
+    evidence; a smaller one costs at most 6 % of that rotor's thrust, not worth a bound change.
     ``flat_fraction``: the reported speed stays within this share (2 rad/s) over the run; the
-    no-lag-false-positive bound is τ_m < margin·persist/flat (module docstring).
-    ``persist_s`` / ``min_reports``: how long and on how many reports (0.1 s: one control period,
-    five reports at 50 Hz; with ``min_reports`` 4 one report in five may be lost).
+    no-lag-false-positive bound is τ_m < margin·persist/flat = 0.36 s (module docstring).
+    ``persist_s`` / ``min_reports``: how long and on how many reports. 60 ms is four reports at
+    50 Hz, so a rotor saturating from a setpoint on is found before the next 0.1 s step (a 70 %
+    rotor on a climb pitches the vehicle by ~0.1 rad per period it goes unnoticed); with
+    ``min_reports`` 3 one of them may be lost.
     ``max_gap_s``: a longer silence between two evidence reports restarts the run.
     ``match_tol_rad_s``: a report within this of a command (all rotors) is that command.
     """

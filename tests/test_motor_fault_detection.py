@@ -23,6 +23,8 @@ from flight_logs.reader import open_log
 from nmpc_offboard.cli.fly import print_summary
 from nmpc_offboard.model import PHI, THETA, X, Y, Z
 from nmpc_offboard.reference import Reference
+from nmpc_offboard.replay import replay_controller
+from nmpc_offboard.replay_source import load_recorded_run
 from nmpc_offboard.truth import read_ground_truth
 from sitl_stub.config import MotorFault, PhysicsConfig, StubConfig
 from sitl_stub.linkproxy import LinkFaults
@@ -96,11 +98,11 @@ def test_real_time_over_a_lossy_link_a_70_percent_rotor_is_detected_and_the_miss
 
 
 def test_real_time_the_same_hard_climb_without_a_fault_detects_nothing_over_a_lossy_link():
-    f = fly_virtual(climb_mission(), MISSION_S, faults=LOSSY, seed=2)
+    f = fly_virtual(climb_mission(), CLIMB_AT_S + CLIMB_S + 0.7, faults=LOSSY, seed=2)  # to past the climb
     s = f.summary
     assert s["exit_reason"] == "completed", s["message"]
     assert s["motor_faults"] == [] and s["fault_detection"]["detections"] == 0
-    assert s["fault_detection"]["reports"] > 200
+    assert s["fault_detection"]["reports"] > 150
 
 
 # ---- lockstep, stub and controller as processes -------------------------------------------------------
@@ -164,6 +166,9 @@ def test_lockstep_a_rotor_at_70_percent_is_detected_and_the_mission_continues_wi
     assert later and max(later) <= 280.0 + 1e-3
     assert any("motor fault detected: rotor 1 keeps 70.0% of Ω_max" in e and "given up at hover" in e
                for e in events)
+    # the detection is a function of the recorded traffic: a replay reproduces every setpoint
+    replay = replay_controller(load_recorded_run(ctl_log))
+    assert replay.comparison.identical and replay.comparison.steps > 60
 
 
 def test_the_no_fault_detection_flag_turns_it_off():
