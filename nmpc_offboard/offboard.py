@@ -73,6 +73,7 @@ from nmpc_offboard.output import (
     idle_command,
 )
 from nmpc_offboard.params import VehicleParams
+from nmpc_offboard.rotor_faults import describe_consequences, fault_consequences, faulted_params
 from nmpc_offboard.telemetry import MSG_ID, Estimate, StateEstimator, applied_rotor_speeds, vehicle_time_s
 from nmpc_offboard.vehicle import (
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -317,10 +318,7 @@ class OffboardLoop:
         due = [f for f in self.config.motor_faults if f[0] <= t_mission_s]
         if not due and not self._detected_rad_s:
             return None
-        params = self.params
-        for _, rotor, fraction in due:
-            params = params.with_fault(rotor, fraction)
-        params = _with_rotor_ceilings(params, self._detected_rad_s)
+        params = faulted_params(self.params, due, self._detected_rad_s)
         for fault in due[len(self._faults_reported):]:
             consequences = fault_consequences(params)
             self._faults_reported.append({"t_s": fault[0], "rotor": fault[1], "fraction": fault[2],
@@ -346,13 +344,9 @@ class OffboardLoop:
         """A rotor was found saturating below its maximum: from the next step on the controller
         gets the contracted bounds; the summary, the log and the status line say so."""
         self._detected_rad_s[d.rotor] = d.ceiling_rad_s
-        t_mission = self._t_ctrl_s - (self._t_flight_s or 0.0)
-        due = [f for f in self.config.motor_faults if f[0] <= t_mission]
-        params = self.params
-        for _, rotor, fraction in due:
-            params = params.with_fault(rotor, fraction)
-        consequences = fault_consequences(_with_rotor_ceilings(params, self._detected_rad_s))
         t0 = self._t_flight_s or 0.0
+        due = [f for f in self.config.motor_faults if f[0] <= self._t_ctrl_s - t0]
+        consequences = fault_consequences(faulted_params(self.params, due, self._detected_rad_s))
         entry = {"t_s": d.t_s - t0, "rotor": d.rotor, "fraction": d.fraction, "source": "detected",
                  **d.as_dict(), "first_evidence_t_s": d.first_evidence_t_s - t0,
                  "delay_s": d.t_s - d.first_evidence_t_s, **consequences}
@@ -824,35 +818,6 @@ class OffboardLoop:
         return {**codec, "rejected_frames": rejected, "ignored_messages": self.record.ignored_messages,
                 "estimator_rejected": int(getattr(self.estimator, "rejected", 0)),
                 "frames_rx": self.record.frames_rx, "frames_tx": self.record.frames_tx}
-
-
-def _with_rotor_ceilings(params: VehicleParams, ceilings_rad_s: dict[int, float]) -> VehicleParams:
-    """``params`` with each rotor's Ω_max lowered to its detected ceiling (never raised)."""
-    if not ceilings_rad_s:
-        return params
-    hi, lo = list(params.omega_max_rad_s), list(params.omega_min_rad_s)
-    for rotor, ceiling in ceilings_rad_s.items():
-        hi[rotor - 1] = min(hi[rotor - 1], ceiling)
-        lo[rotor - 1] = min(lo[rotor - 1], hi[rotor - 1])
-    return params.replace(omega_max_rad_s=tuple(hi), omega_min_rad_s=tuple(lo))
-
-
-def fault_consequences(params: VehicleParams) -> dict[str, Any]:
-    """What degraded rotor bounds cost, from the contractor: the components given up at hover
-    (``check_demand``) and the torque-free thrust left, as multiples of the weight, with and
-    without holding yaw (the climb authority)."""
-    from nmpc_offboard.intervals import check_hover, max_torque_free_thrust_n  # codac only on a fault
-
-    weight_n = params.mass_kg * params.gravity_m_s2
-    held, free = (max_torque_free_thrust_n(params, hold_yaw=h) / weight_n for h in (True, False))
-    return {"given_up": list(check_hover(params).given_up), "thrust_to_weight": round(held, 3),
-            "thrust_to_weight_yaw_free": round(free, 3)}
-
-
-def describe_consequences(c: dict[str, Any]) -> str:
-    given_up = ", ".join(c["given_up"]) or "nothing"
-    return (f"given up at hover: {given_up}; climb authority {c['thrust_to_weight']:.2f} × weight "
-            f"holding yaw, {c['thrust_to_weight_yaw_free']:.2f} × giving yaw up")
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",
