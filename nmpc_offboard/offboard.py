@@ -335,8 +335,10 @@ class OffboardLoop:
         report = applied_rotor_speeds(msg, self.params)
         if report is None:
             return
-        # Which command is in force is uncertain by the link latency (none in lockstep).
-        lookback_s = 0.0 if self.config.lockstep else self._command_latency_s() + self.config.period_s
+        # Which command is in force is uncertain by the link latency (none in lockstep): the
+        # learned latency plus half a period (jitter, a lost first copy of the setpoint). A
+        # command still in force beyond that is no evidence either: the report equals it.
+        lookback_s = 0.0 if self.config.lockstep else self._command_latency_s() + 0.5 * self.config.period_s
         for detection in mh.report(*report, lookback_s=lookback_s):
             self._on_rotor_detection(detection)
 

@@ -97,12 +97,16 @@ def test_real_time_over_a_lossy_link_a_70_percent_rotor_is_detected_and_the_miss
             and "given up at hover: nothing; climb authority 1.539 × weight" in out.getvalue())
 
 
-def test_real_time_the_same_hard_climb_without_a_fault_detects_nothing_over_a_lossy_link():
-    f = fly_virtual(climb_mission(), CLIMB_AT_S + CLIMB_S + 0.7, faults=LOSSY, seed=2)  # to past the climb
+def test_real_time_the_same_hard_climb_without_a_fault_detects_nothing_over_a_lossy_link_with_lag():
+    # a 30 ms motor lag: the reports fall behind the commands by more than the margin (evidence),
+    # on a lossy link with jitter, and still no rotor is declared degraded
+    lagged = StubConfig(physics=PhysicsConfig(motor_time_constant_s=0.03), seed=0)
+    f = fly_virtual(climb_mission(), CLIMB_AT_S + CLIMB_S + 0.7, faults=LOSSY, seed=0,  # to past the climb
+                    stub_config=lagged)
     s = f.summary
     assert s["exit_reason"] == "completed", s["message"]
     assert s["motor_faults"] == [] and s["fault_detection"]["detections"] == 0
-    assert s["fault_detection"]["reports"] > 150
+    assert s["fault_detection"]["reports"] > 150 and s["fault_detection"]["evidence_reports"] > 10
 
 
 # ---- lockstep, stub and controller as processes -------------------------------------------------------
