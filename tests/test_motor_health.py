@@ -50,7 +50,7 @@ def fly(commands: np.ndarray, *, ceiling: np.ndarray | None = None, tau_s: float
     rng = np.random.default_rng(seed)
     mh = detector or MotorHealth(NOMINAL)
     hi = np.full(4, OMEGA_MAX) if ceiling is None else np.asarray(ceiling, dtype=float)
-    lookback = latency_s + COMMAND_S if lookback_s is None else lookback_s
+    lookback = latency_s + 0.5 * COMMAND_S if lookback_s is None else lookback_s  # as the loop
     found = []
     omega = np.zeros(4)
     target = np.zeros(4)
