@@ -341,3 +341,26 @@ def test_rti_reconverges_when_a_rotor_fault_changes_the_bounds():
     s = r.summary()
     assert s["fallbacks"] == 0 and s["rotor_bound_violations"] == 0
     assert s["rmse_pos"] < 0.01
+
+
+CLIMB_EVENTS = ((1.0, 2, 2.5), (1.0, 0, 1.0))  # (t, column, value): z 1 → 2.5 m and x 0 → 1 m
+
+
+@pytest.mark.parametrize("backend", ["rti-dense", "rti"])  # rti-c's QP forms, interpreted
+@pytest.mark.parametrize("faults", [[], [(0.5, 3, 0.75)]], ids=["healthy", "rotor3-75pct"])
+def test_rti_tracks_like_ipopt_on_a_climb_that_rides_the_tilt_bound(backend, faults):
+    """With the paper's ±π/2 the climb brakes at 90° pitch, where one Gauss-Newton QP per step
+    stopped converging (the plan's dynamics gap grew to 1-6, the vehicle was lost; two failed
+    QPs with rotor 3 at 75 %). The step's own gap now triggers a full SQP for that step."""
+    from nmpc_offboard.reference import StepEvent, step_sequence
+
+    climb = step_sequence("climb", (0.0, 0.0, 1.0, 0.0),
+                          [StepEvent(*e) for e in CLIMB_EVENTS], 4.0, 0.8)
+    ipopt = run_closed_loop(Nmpc(NmpcConfig(), PARAMS), climb, "deterministic", faults=faults)
+    r = run_closed_loop(Nmpc(NmpcConfig(backend=backend), PARAMS), climb, "deterministic",
+                        faults=faults)
+    s, ref = r.summary(), ipopt.summary()
+    assert np.max(np.abs(ipopt.x[:, THETA])) > 1.5  # the case really rides the bound
+    assert s["fallbacks"] == 0 and s["rotor_bound_violations"] == 0
+    assert s["rmse_pos"] == pytest.approx(ref["rmse_pos"], rel=0.02)
+    assert max(r.iterations) > 1  # the re-convergence ran

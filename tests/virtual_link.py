@@ -169,13 +169,15 @@ class VirtualFlight:
 
 def make_loop(link: VirtualLink, reference: Reference, duration_s: float,
               output: OutputMode = OutputMode.ROTORS, telemetry_timeout_s: float = 1.0,
-              arm: bool = True) -> tuple[OffboardLoop, ListRecorder]:
+              arm: bool = True, controller: Any = None) -> tuple[OffboardLoop, ListRecorder]:
+    """The loop on the virtual link; ``controller`` default: the session's shared NMPC."""
     config = OffboardConfig(output=output, lockstep=False, arm=arm, duration_s=duration_s,
                             target_system=1, telemetry_timeout_s=telemetry_timeout_s)
     recorder = ListRecorder()
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID)
     estimator = EkfEstimator(Estimator(P, EstimatorConfig()), P)
-    loop = OffboardLoop(config, link, OffboardWire(codec, P), estimator, shared_nmpc(), reference, P,
+    controller = shared_nmpc() if controller is None else controller
+    loop = OffboardLoop(config, link, OffboardWire(codec, P), estimator, controller, reference, P,
                         recorder, link.clock, address="virtual link")
     return loop, recorder
 
@@ -183,10 +185,12 @@ def make_loop(link: VirtualLink, reference: Reference, duration_s: float,
 def fly_virtual(reference: Reference, duration_s: float, faults: LinkFaults = NO_FAULTS,
                 seed: int = 0, monitor: Callable[[VirtualLink], None] | None = None,
                 stub_config: StubConfig | None = None, output: OutputMode = OutputMode.ROTORS,
-                telemetry_timeout_s: float = 1.0, faults_down: LinkFaults | None = None) -> VirtualFlight:
+                telemetry_timeout_s: float = 1.0, faults_down: LinkFaults | None = None,
+                controller: Any = None) -> VirtualFlight:
     clock = FakeClock()
     link = VirtualLink(Vehicle(stub_config or StubConfig(seed=seed)), clock, faults, seed, monitor,
                        faults_down)
-    loop, recorder = make_loop(link, reference, duration_s, output, telemetry_timeout_s)
+    loop, recorder = make_loop(link, reference, duration_s, output, telemetry_timeout_s,
+                               controller=controller)
     summary = loop.run()
     return VirtualFlight(loop, link, summary, recorder)

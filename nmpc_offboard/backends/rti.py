@@ -11,7 +11,15 @@ small (a full SQP, capped at ``max_sqp_iter``) when
 - there is no previous plan (start-up, after a fallback, or ``warm_start=False``: the
   controller then passes no multipliers), or
 - the reference jumped: the new window differs from the previous one shifted by a step by more
-  than ``jump_threshold`` (m for x, y, z; rad for ψ).
+  than ``jump_threshold`` (m for x, y, z; rad for ψ), or
+- the bounds or weights changed (a rotor fault, λ_ψ relaxed), or
+- the real-time step itself says its linearisation was wrong: the plan it returns misses the
+  nonlinear prediction by more than ``reconverge_residual`` (the largest dynamics gap, SI units).
+  Riding a large tilt (the paper's ±π/2 allows 90°, where the vertical thrust cos φ cos θ·U1
+  is as nonlinear as it gets) with a rotor at its limit, one Gauss-Newton QP per step stopped
+  converging: the gap grew from 0.05 to 1-6 over ten steps and the vehicle was lost (a 75 %
+  rotor on a climb; the condensed form lost the healthy climb too), where IPOPT and a full SQP
+  fly it. The gap is computed by the step anyway, so the check is free.
 
 The fused step is a CasADi Function, evaluated interpreted or — ``compiled=True`` — as
 generated C built once and cached (:mod:`.codegen`), falling back to the interpreted function
@@ -67,6 +75,8 @@ class RtiOptions:
         rotor variable Ω²/Ω_max² is below this.
     jump_threshold : reference change (m, rad) beyond the shifted previous window that counts
         as a jump.
+    reconverge_residual : a real-time step whose plan misses the nonlinear prediction by more
+        than this (largest dynamics gap, SI units: m, m/s, rad, rad/s) continues as a full SQP.
     damping : Levenberg-Marquardt μ on the scaled rotor variables in a real-time step (see
         :mod:`.qp`); the full SQP adapts it, μ = clip(last change, damping, max_damping), so
         large steps are damped and the end game converges at the Gauss-Newton rate.
@@ -79,6 +89,7 @@ class RtiOptions:
     max_sqp_iter: int = 60
     sqp_tol: float = 1e-6
     jump_threshold: float = 0.25
+    reconverge_residual: float = 1.0
     damping: float = 1e-3
     max_damping: float = 0.1
     cflags: tuple[str, ...] = codegen.DEFAULT_CFLAGS
@@ -182,11 +193,11 @@ class RtiBackend:
         lam_x = self._zeros_x if lam_x0 is None else lam_x0
         lam_g = self._zeros_g if lam_g0 is None else lam_g0
         z = np.asarray(z0, dtype=float)
-        cap = self.options.max_sqp_iter if full else 1
         change = np.inf
         iterations = 0
         start = self._clock() if self._clock is not None else 0.0
-        for iterations in range(1, cap + 1):
+        while True:
+            iterations += 1
             mu = (min(self.options.max_damping, max(self.options.damping, change)) if full
                   else self.options.damping)
             if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g, mu):
@@ -198,7 +209,10 @@ class RtiBackend:
             z_next, lam_x, lam_g = (r.copy() for r in self._res[:3])
             change = float(np.max(np.abs(z_next - z) / self._change_scale))
             z = z_next
-            if change < self.options.sqp_tol:
+            if not full and float(self._res[4][0]) > self.options.reconverge_residual:
+                full = True  # the linearisation was wrong: converge this step instead
+                continue
+            if not full or change < self.options.sqp_tol or iterations >= self.options.max_sqp_iter:
                 break
         capped = full and change >= self.options.sqp_tol
         status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
