@@ -26,10 +26,14 @@ class SolveStatus(enum.Enum):
     FAILED = "failed"  # numerical failure or non-finite result
     FALLBACK_SHIFTED = "fallback_shifted"  # solve failed; the previous plan's next input is used
     FALLBACK_HOVER = "fallback_hover"  # solve failed and no plan was left; hover command
+    # infeasible with the state bounds (e.g. the estimate beyond a tilt limit): solved again
+    # with the rotor limits alone
+    FALLBACK_RELAXED = "fallback_relaxed"
 
     @property
     def is_fallback(self) -> bool:
-        return self in (SolveStatus.FALLBACK_SHIFTED, SolveStatus.FALLBACK_HOVER)
+        return self in (SolveStatus.FALLBACK_SHIFTED, SolveStatus.FALLBACK_HOVER,
+                        SolveStatus.FALLBACK_RELAXED)
 
 
 @dataclass(frozen=True)

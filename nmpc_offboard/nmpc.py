@@ -9,6 +9,10 @@ online) and the per-step state bounds (e.g. interval-tightened ones).
 Lower level (§4.3, erratum 3): the optimiser's variables are W = Ω² inside the rotor box, so
 the allocation (18) of ũ = M·W is Ω = √W, exact and never saturated.
 
+State bounds are hard constraints of the NLP; when they make it infeasible (the estimate is
+already beyond a tilt limit), the step is solved again without them (the rotor box alone is
+always feasible), reported as :attr:`SolveStatus.FALLBACK_RELAXED` (counted as a fallback).
+
 Failures never leave the vehicle without a command: a failed or non-finite solve applies the
 next input of the last good plan (:attr:`SolveStatus.FALLBACK_SHIFTED`), and once that plan is
 used up (or there is none) a hover command (:attr:`SolveStatus.FALLBACK_HOVER`); both are
@@ -171,15 +175,30 @@ class Nmpc:
         z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
         sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
         wall_ms = sol.wall_ms
-        if not self._acceptable(sol):
-            return self._fallback(f"solver: {sol.status}", wall_ms, sol.iterations)
+        relaxed = ""
+        if not self._acceptable(sol) and self._has_state_bounds():
+            # Hard state bounds (a tilt limit, a floor) are infeasible from an estimate already
+            # beyond them (a gust, a late or lost setpoint): X_1 is nearly fixed by x̂. Solve
+            # once more with the rotor box alone (always feasible) — the tracking cost brings
+            # the vehicle back — rather than replaying a plan made for another state.
+            first = sol
+            lbz, ubz = desc.bounds(self._w_lo, self._w_hi, *_free_state_bounds(self._x_lo))
+            sol = self._backend.solve(p, lbz, ubz, z0, None, None)
+            wall_ms += sol.wall_ms
+            if not self._acceptable(sol):
+                return self._fallback(f"solver: {first.status}", wall_ms, first.iterations)
+            relaxed = f"solver: {first.status} with the state bounds; solved without them"
+            self.fallback_count += 1
         states, w = desc.unpack(sol.z)
         w = np.clip(w, self._w_lo, self._w_hi)  # interior-point iterates may touch bounds by ~1e-8
         self._plan = _Plan(states=states, w=w)
         self._lam_x, self._lam_g = sol.lam_x, sol.lam_g
         status = SolveStatus.OK if sol.success else SolveStatus.MAX_ITER
+        info = {"fallback_reason": relaxed} if relaxed else {}
+        if relaxed:
+            status = SolveStatus.FALLBACK_RELAXED
         return self._command(w[0], status, wall_ms, sol.iterations, states,
-                             {"solver_status": sol.status, "cost": sol.cost,
+                             {**info, "solver_status": sol.status, "cost": sol.cost,
                               "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed,
                               "solver_cpu_ms": sol.cpu_ms})
 
@@ -218,6 +237,9 @@ class Nmpc:
         if self.yaw_relaxed:
             weights[3] = 0.0
         return weights
+
+    def _has_state_bounds(self) -> bool:
+        return bool(np.any(np.isfinite(self._x_lo)) or np.any(np.isfinite(self._x_hi)))
 
     def _acceptable(self, sol: BackendSolution) -> bool:
         if not (np.all(np.isfinite(sol.z)) and math.isfinite(sol.cost)):
@@ -287,6 +309,11 @@ class Nmpc:
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
                              iterations=iterations, predicted_states=states,
                              saturated=alloc.saturated, info=info)
+
+
+def _free_state_bounds(like: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """No bounds on the predicted states (the relaxed retry of :meth:`Nmpc.step`)."""
+    return np.full_like(like, -np.inf), np.full_like(like, np.inf)
 
 
 def _shift_rows(a: np.ndarray, shift: int) -> np.ndarray:

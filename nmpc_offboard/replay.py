@@ -107,7 +107,8 @@ def legacy_fly_defaults() -> dict[str, Any]:
     from nmpc_offboard.estimator_config import EstimatorConfig
 
     return {"backend": LEGACY_BACKEND,
-            "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4}
+            "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4,
+            "max_tilt": None}  # the paper's ±π/2 (fly's default is a tilt limit now)
 
 
 def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
@@ -124,7 +125,7 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     ns = parser.parse_args([])
     # A log recorded before an option existed flew what the code did then, not the option's
     # default of today: `--backend` (NmpcConfig's IPOPT then; rti-c now), `--angular-noise`
-    # (EstimatorConfig's default then; 0.5 now).
+    # (EstimatorConfig's default then; 0.5 now), `--max-tilt` (±π/2 then; 0.5 rad now).
     for key, value in legacy_fly_defaults().items():
         setattr(ns, key, value)
     known = vars(ns)

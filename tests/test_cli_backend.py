@@ -18,12 +18,13 @@ def test_flying_defaults_to_rti_c_and_simulate_to_ipopt():
     assert FLY_BACKEND == "rti-c" and FLY_BACKEND in BACKENDS
     fly_args = parser.parse_args(["fly", "--udp", "127.0.0.1:14550"])
     assert fly_backend(fly_args) == "rti-c"
-    # a declared motor fault flies with IPOPT unless a backend is asked for
+    # a declared motor fault flies rti-c too (it used to fall back to IPOPT), unless asked
     faulted = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75"])
-    assert fly_backend(faulted) == "ipopt"
+    assert fly_backend(faulted) == "rti-c"
     asked = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75",
-                               "--backend", "rti-c"])
-    assert fly_backend(asked) == "rti-c"
+                               "--backend", "ipopt"])
+    assert fly_backend(asked) == "ipopt"
+    assert fly_backend(SimpleNamespace(backend=None)) == "rti-c"  # a replayed log without one
     assert parser.parse_args(["demo"]).backend == "rti-c"
     assert parser.parse_args(["simulate"]).backend == "ipopt"
     for name in BACKENDS:
@@ -78,3 +79,34 @@ def test_build_log_goes_to_stderr_and_still_propagates(capsys):
     finally:
         for h in [h for h in log.handlers if h not in before]:
             log.removeHandler(h)
+
+
+def test_flying_has_a_tilt_limit_by_default_and_none_restores_the_papers_bounds():
+    from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, build_controller
+
+    parser = build_parser()
+    assert 0.4 <= FLY_MAX_TILT_RAD <= 0.6
+    assert parser.parse_args(["fly", "--udp", "127.0.0.1:14550"]).max_tilt == FLY_MAX_TILT_RAD
+    assert parser.parse_args(["demo"]).max_tilt == FLY_MAX_TILT_RAD
+    assert parser.parse_args(["demo", "--max-tilt", "none"]).max_tilt is None
+    assert parser.parse_args(["fly", "--max-tilt", "NONE"]).max_tilt is None
+    assert parser.parse_args(["fly", "--max-tilt", "0.3"]).max_tilt == 0.3
+    assert parser.parse_args(["simulate"]).max_tilt is None  # simulate reproduces the paper
+    args = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--backend", "ipopt"])
+    assert build_controller(args, None).config.tilt_bound_rad == FLY_MAX_TILT_RAD
+    args.max_tilt = None
+    assert build_controller(args, None).config.tilt_bound_rad == pytest.approx(1.5707963)
+
+
+@pytest.mark.parametrize("bad", ["0", "-0.2", "2", "nan", "abc"])
+def test_a_bad_max_tilt_is_one_line_and_exit_2(bad, capsys):
+    assert main(["fly", "--udp", "127.0.0.1:14550", "--max-tilt", bad]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--max-tilt" in err
+
+
+def test_replay_of_a_log_without_max_tilt_flies_the_papers_bounds():
+    ns, _ = fly_options(SimpleNamespace(config={"horizon": 10}))
+    assert ns.max_tilt is None
+    ns, _ = fly_options(SimpleNamespace(config={"horizon": 10, "max_tilt": 0.5}))
+    assert ns.max_tilt == 0.5

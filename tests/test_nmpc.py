@@ -200,9 +200,12 @@ def test_infeasible_state_bound_is_a_fallback_not_an_exception():
     lo[:, Z] = 50.0  # unreachable within 0.3 s
     c.set_state_bounds(lo, hi)
     res = c.step(0.1, hover_state((0, 0, 1)), window([0, 0, 1, 0], 3))
-    assert res.status is SolveStatus.FALLBACK_SHIFTED
-    assert "solver" in res.info["fallback_reason"]
+    # solved again with the rotor limits alone: a command for this state, not an old plan's
+    assert res.status is SolveStatus.FALLBACK_RELAXED and res.status.is_fallback
+    assert "solver" in res.info["fallback_reason"] and "state bounds" in res.info["fallback_reason"]
     assert np.all(np.isfinite(res.omega_rad_s)) and np.all(res.omega_rad_s <= P.omega_max)
+    assert res.omega_rad_s == pytest.approx(np.full(4, P.hover_omega_rad_s), rel=0.02)  # holds z = 1
+    assert c.fallback_count == 1
     c.set_state_bounds(None, None)
     assert c.step(0.2, hover_state((0, 0, 1)), window([0, 0, 1, 0], 3)).status is SolveStatus.OK
 

@@ -43,6 +43,33 @@ EKF_ACCEL_VAR_M2_S4 = 100.0
 # RMSE of `simulate` on that scenario instead of 1.4x, and changes nothing on the others.
 EKF_ANGULAR_VAR_RAD2_S4 = 0.5
 EXIT_FAILED = 1
+# Flying's default limit on |roll| and |pitch| (rad, ≈ 29°). The paper's ±π/2 (1a)-(1b) lets the
+# NMPC pitch to 90° on a 1 m step (`simulate`, which reproduces the paper, keeps them): there
+# the vertical thrust vanishes, one late or lost setpoint holds a full differential torque for a
+# period, and through a lossy, laggy link the vehicle was lost (bench/lossy_seeds.py, README).
+# 0.5 rad costs little tracking on the paper mission (RMSE 1.0 mm against 0.9 mm).
+FLY_MAX_TILT_RAD = 0.5
+
+
+def parse_max_tilt(text: str) -> float | None:
+    """``--max-tilt RAD`` or ``none`` (the paper's ±π/2; None in NmpcConfig)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected radians in (0, π/2] or 'none'") from None
+    if not (math.isfinite(value) and 0 < value <= math.pi / 2):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected radians in (0, π/2] or 'none'")
+    return value
+
+
+def add_max_tilt_option(group: Any) -> None:
+    """``--max-tilt RAD|none`` with flying's default (fly and demo)."""
+    group.add_argument("--max-tilt", metavar="RAD|none", type=parse_max_tilt, default=FLY_MAX_TILT_RAD,
+                       help="NMPC limit on |roll| and |pitch| in rad (default "
+                       f"{FLY_MAX_TILT_RAD:g}; 'none' or 1.5708 restores the paper's ±π/2, which "
+                       "pitches to 90° on a 1 m step)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -98,14 +125,11 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="the vehicle advances one period per setpoint (sitl-stub --lockstep)")
     ctl.add_argument("--horizon", metavar="N", type=int, default=10, help="H_p (default 10)")
     ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
-    ctl.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
-                     help="NMPC limit on |roll| and |pitch| in rad")
+    add_max_tilt_option(ctl)
     ctl.add_argument("--motor-fault", metavar="T:ROTOR:FRACTION", action="append", default=[],
                      help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
-                     "time T s: the NMPC flies with the reduced limits (repeatable); the "
-                     "default backend is then ipopt (rti-c failed a 75 %% climb case)")
+                     "time T s: the NMPC flies with the reduced limits (repeatable)")
     add_backend_option(ctl)
-    ctl.set_defaults(backend=None)  # resolved by fly_backend(): it depends on --motor-fault
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
@@ -177,14 +201,13 @@ def build_controller(args: argparse.Namespace, params: Any) -> Any:
 
 
 def fly_backend(args: argparse.Namespace) -> str:
-    """The backend asked for, else the fastest (rti-c) — but ipopt when a motor fault is
-    declared: the real-time iteration lost the vehicle on a climb with a rotor at 75 %, which
-    IPOPT flies through."""
+    """The backend asked for, else the fastest (rti-c), with or without a declared motor fault.
+
+    (Declared faults used to fly IPOPT: the real-time iteration lost a climb with a rotor at
+    75 %. It now converges the steps whose linearisation was wrong, see backends/rti.py.)"""
     from nmpc_offboard.ocp import FLY_BACKEND
 
-    if args.backend is not None:
-        return str(args.backend)
-    return "ipopt" if getattr(args, "motor_fault", None) else FLY_BACKEND
+    return FLY_BACKEND if args.backend is None else str(args.backend)
 
 
 def build_estimator(args: argparse.Namespace, params: Any) -> Any:

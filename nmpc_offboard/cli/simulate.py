@@ -63,9 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "model error (friction, 4σ of the noise), so the TRUE state keeps them")
     p.add_argument("--offset-free", action="store_true", default=None,
                    help="NMPC estimates a constant acceleration bias (drag, wind) online")
-    # IPOPT by default here: with a rotor fault near the actuator limits (--fault) the real-time
-    # iteration can lose the QP (measured: 75 % rotor 3 on a climb, two failed QPs, a crash),
-    # and simulate is where faults are flown. `fly`/`demo` default to rti-c.
+    # IPOPT by default here: simulate reproduces the paper (its ±π/2 angle bounds too) with the
+    # reference solver. `fly`/`demo` default to rti-c (and a 0.5 rad tilt limit).
     add_backend_option(p, default="ipopt")
 
 
