@@ -220,6 +220,11 @@ class RtiBackend:
                                status=status, iterations=iterations, cost=float(self._res[3][0]),
                                max_residual=float(self._res[4][0]), wall_ms=self._ms(start))
 
+    def reset(self) -> None:
+        """Forget the previous window and problem (a new flight starts like the first)."""
+        self._last_ref = None
+        self._last_problem = None
+
     def _ms(self, start: float) -> float:
         return 0.0 if self._clock is None else 1e3 * (self._clock() - start)
 
