@@ -9,12 +9,13 @@ criterion) — with the largest true tilt, the position RMSE against the referen
 and the controller's fallback and hover counts.
 
 Usage: ``python bench/lossy_seeds.py [--seeds 0-5] [--backend ipopt --backend rti-c]
-[--tilt none --tilt 0.5] [--json]``.
+[--tilt none --tilt 0.5] [--slew-weight 0.1 --slew-weight 1] [--json]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -75,19 +76,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", action="append", default=None, help="NMPC backend (repeatable)")
     ap.add_argument("--tilt", action="append", default=None,
                     help="tilt limit in rad, or 'none' for the paper's ±π/2 (repeatable)")
+    ap.add_argument("--slew-weight", action="append", type=float, default=None,
+                    help="λ_Δu of (12)/(14) (repeatable; default: 0.1, the paper's, and 1.0)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
     backends = args.backend or ["ipopt", "rti-c"]
     tilts = [None if t == "none" else float(t) for t in (args.tilt or ["none", "0.5"])]
     rows = []
     for backend in backends:
-        for tilt in tilts:
-            controller = Nmpc(NmpcConfig(backend=backend, max_tilt_rad=tilt), P)
+        for tilt, slew in itertools.product(tilts, args.slew_weight or [0.1, 1.0]):
+            config = NmpcConfig(backend=backend, max_tilt_rad=tilt, lambda_du=slew)
+            controller = Nmpc(config, P)
             for seed in parse_seeds(args.seeds):
-                row = {"backend": backend, "max_tilt": tilt, **fly_seed(controller, seed)}
+                row = {"backend": backend, "max_tilt": tilt, "slew_weight": slew,
+                       **fly_seed(controller, seed)}
                 rows.append(row)
                 if not args.json:
-                    print(f"{backend:8s} tilt={'π/2' if tilt is None else tilt!s:4s} seed {seed}: "
+                    print(f"{backend:8s} tilt={'π/2' if tilt is None else tilt!s:4s} "
+                          f"λ_Δu={slew:<4g} seed {seed}: "
                           f"within bounds {'yes' if row['within_bounds'] else 'NO '}  "
                           f"max tilt {row['max_tilt_rad']:.2f} rad  RMSE {row['rmse_pos_true_m']:.3f} m  "
                           f"end {row['end_error_m']:.3f} m  {row['exit_reason']}, "

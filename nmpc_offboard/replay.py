@@ -105,10 +105,12 @@ LEGACY_BACKEND = "ipopt"
 def legacy_fly_defaults() -> dict[str, Any]:
     """``fly`` options newer than some logs, with the values those logs were flown with."""
     from nmpc_offboard.estimator_config import EstimatorConfig
+    from nmpc_offboard.ocp import NmpcConfig
 
     return {"backend": LEGACY_BACKEND,
             "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4,
-            "max_tilt": None}  # the paper's ±π/2 (fly's default is a tilt limit now)
+            "max_tilt": None,  # the paper's ±π/2 (fly's default is a tilt limit now)
+            "slew_weight": NmpcConfig().lambda_du}  # the paper's λ_Δu (fly's default is larger)
 
 
 def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
@@ -125,7 +127,8 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     ns = parser.parse_args([])
     # A log recorded before an option existed flew what the code did then, not the option's
     # default of today: `--backend` (NmpcConfig's IPOPT then; rti-c now), `--angular-noise`
-    # (EstimatorConfig's default then; 0.5 now), `--max-tilt` (±π/2 then; 0.5 rad now).
+    # (EstimatorConfig's default then; 0.5 now), `--max-tilt` (±π/2 then; 0.5 rad now),
+    # `--slew-weight` (the paper's 0.1 then; 1.0 now).
     for key, value in legacy_fly_defaults().items():
         setattr(ns, key, value)
     known = vars(ns)

@@ -81,8 +81,9 @@ def test_build_log_goes_to_stderr_and_still_propagates(capsys):
             log.removeHandler(h)
 
 
-def test_flying_has_a_tilt_limit_by_default_and_none_restores_the_papers_bounds():
-    from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, build_controller
+def test_flying_has_a_tilt_limit_and_slew_weight_by_default_and_can_fly_the_papers_problem():
+    from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, FLY_SLEW_WEIGHT, build_controller
+    from nmpc_offboard.ocp import NmpcConfig
 
     parser = build_parser()
     assert 0.4 <= FLY_MAX_TILT_RAD <= 0.6
@@ -94,8 +95,13 @@ def test_flying_has_a_tilt_limit_by_default_and_none_restores_the_papers_bounds(
     assert parser.parse_args(["simulate"]).max_tilt is None  # simulate reproduces the paper
     args = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--backend", "ipopt"])
     assert build_controller(args, None).config.tilt_bound_rad == FLY_MAX_TILT_RAD
+    assert build_controller(args, None).config.lambda_du == FLY_SLEW_WEIGHT
     args.max_tilt = None
     assert build_controller(args, None).config.tilt_bound_rad == pytest.approx(1.5707963)
+    paper = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--backend", "ipopt",
+                               "--max-tilt", "none", "--slew-weight", "0.1"])
+    assert build_controller(paper, None).config == NmpcConfig()  # the paper's problem exactly
+    assert parser.parse_args(["demo", "--slew-weight", "0.1"]).slew_weight == 0.1
 
 
 @pytest.mark.parametrize("bad", ["0", "-0.2", "2", "nan", "abc"])
@@ -105,8 +111,15 @@ def test_a_bad_max_tilt_is_one_line_and_exit_2(bad, capsys):
     assert len(err.splitlines()) == 1 and "--max-tilt" in err
 
 
+@pytest.mark.parametrize("bad", ["-1", "nan", "inf"])
+def test_a_bad_slew_weight_is_one_line_and_exit_2(bad, capsys):
+    assert main(["fly", "--udp", "127.0.0.1:14550", f"--slew-weight={bad}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--slew-weight" in err
+
+
 def test_replay_of_a_log_without_max_tilt_flies_the_papers_bounds():
     ns, _ = fly_options(SimpleNamespace(config={"horizon": 10}))
-    assert ns.max_tilt is None
+    assert ns.max_tilt is None and ns.slew_weight == 0.1
     ns, _ = fly_options(SimpleNamespace(config={"horizon": 10, "max_tilt": 0.5}))
     assert ns.max_tilt == 0.5

@@ -11,9 +11,12 @@ setpoint; the controller stops commanding (link lost) or, if it rode out the cut
 vehicle out of OFFBOARD and stops; nothing puts the vehicle back in OFFBOARD except a new
 handshake (setpoint stream, DO_SET_MODE acknowledged); with 5 % loss and 20 ± 10 ms latency the
 step mission is flown within bounds (the EKF takes the rotor speeds the vehicle reports, with
-the switching-time uncertainty; setpoints go out three times a period). Limit: with the paper's
-±π/2 angle bounds the NMPC pitches to ~90° on the 1 m step; of seeds 0-2 of this schedule,
-seed 1 still loses the vehicle there (with a 0.5 rad tilt limit all three fly within bounds).
+the switching-time uncertainty; setpoints go out three times a period). With the paper's
+problem (±π/2 angle bounds, λ_Δu = 0.1) the NMPC pitches to ~90° on the 1 m step and switches
+rotors between 0 and Ω_max; a late command then holds a full torque too long, and of seeds 0-5
+of this schedule only some fly within bounds. With flying's defaults (``fly``/``demo``: a
+0.5 rad tilt limit, λ_Δu = 1) every seed does, the true tilt staying near the limit
+(``bench/lossy_seeds.py`` measures all of them; seeds 3 and 5, the last two lost, are tested).
 """
 
 from __future__ import annotations
@@ -21,10 +24,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nmpc_offboard.model import X, Y, Z
+from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, FLY_SLEW_WEIGHT
+from nmpc_offboard.model import PHI, THETA, X, Y, Z
+from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.reference import hover_reference, step_reference
 from sitl_stub.autopilot import Mode
 from sitl_stub.linkproxy import LinkFaults
+from tests.bridge_harness import P
 from tests.virtual_link import VirtualLink, fly_virtual, make_loop
 
 LOSSY = LinkFaults(loss=0.05, latency_s=0.02, jitter_s=0.01)
@@ -74,6 +80,32 @@ def test_lossy_laggy_link_still_flies_the_step_mission_within_bounds():
     assert f.link.counts["lost"] > 50
     assert np.linalg.norm(end_position(f) - STEP_END) < 0.2
     assert f.summary["hover_steps"] <= 10
+
+
+_FLYING: dict[str, Nmpc] = {}
+
+
+def flying_nmpc() -> Nmpc:
+    """The NMPC as ``fly`` builds it by default, with rti-c's QP form interpreted (rti-dense:
+    the same numbers, no compiler needed)."""
+    if "nmpc" not in _FLYING:
+        _FLYING["nmpc"] = Nmpc(NmpcConfig(backend="rti-dense", max_tilt_rad=FLY_MAX_TILT_RAD,
+                                          lambda_du=FLY_SLEW_WEIGHT), P)
+    return _FLYING["nmpc"]
+
+
+@pytest.mark.sitl
+@pytest.mark.parametrize("seed", [3, 5])
+def test_lossy_laggy_link_with_flying_defaults_keeps_the_tilt_near_its_limit(seed):
+    nmpc = flying_nmpc()
+    nmpc.reset()
+    f = fly_virtual(step_reference(duration_s=5.0), 5.0, LOSSY, seed=seed, controller=nmpc)
+    assert f.summary["exit_reason"] == "completed", f.summary["message"]
+    assert f.link.counts["lost"] > 50
+    assert np.linalg.norm(end_position(f) - STEP_END) < 0.1
+    tilt = max(float(np.max(np.abs(smp.x[[PHI, THETA]]))) for smp in f.link.samples)
+    assert tilt < FLY_MAX_TILT_RAD + 0.3  # measured 0.60-0.67; 1.0-6.7 with the paper's λ_Δu
+    assert f.summary["fallbacks"] <= 2 and f.summary["hover_steps"] <= 5
 
 
 def test_a_cut_triggers_the_failsafe_and_only_a_new_handshake_retakes_control():

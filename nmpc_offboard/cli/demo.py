@@ -22,7 +22,12 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_offboard.cli import UsageError, add_backend_option
-from nmpc_offboard.cli.fly import EKF_ACCEL_VAR_M2_S4, EKF_ANGULAR_VAR_RAD2_S4, add_max_tilt_option
+from nmpc_offboard.cli.fly import (
+    EKF_ACCEL_VAR_M2_S4,
+    EKF_ANGULAR_VAR_RAD2_S4,
+    add_max_tilt_option,
+    add_slew_weight_option,
+)
 from nmpc_offboard.output import OUTPUT_MODES
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
@@ -51,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"EKF translational acceleration noise, m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
     add_backend_option(p)
     add_max_tilt_option(p)
+    add_slew_weight_option(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress and status lines")
     p.add_argument("--json", action="store_true", help="print summary.json's object on stdout")
@@ -67,7 +73,8 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         udp=None, tcp=None, serial=None, baud=57600, signing_key=None, target_system=1,
         heartbeat_timeout=20.0, link_timeout=5.0, reference=None, trajectory=args.trajectory,
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
-        lockstep=True, horizon=10, ts=0.1, max_tilt=args.max_tilt, motor_fault=[], backend=args.backend,
+        lockstep=True, horizon=10, ts=0.1, max_tilt=args.max_tilt, slew_weight=args.slew_weight,
+        motor_fault=[], backend=args.backend,
         estimator="ekf",
         measurements="full", accel_noise=args.accel_noise, angular_noise=EKF_ANGULAR_VAR_RAD2_S4,
         params=None, log=str(out_dir), quiet=args.quiet, json=False)
@@ -224,7 +231,8 @@ def simulate_reference(args: argparse.Namespace) -> dict:
     from nmpc_offboard.simulate import run_closed_loop
 
     reference = reference_from_name(args.trajectory) if args.trajectory else paper_mission()
-    config = NmpcConfig(max_tilt_rad=args.max_tilt)  # the demo's tilt limit: like for like
+    # the demo's tilt limit and slew weight: like for like
+    config = NmpcConfig(max_tilt_rad=args.max_tilt, lambda_du=args.slew_weight)
     result = run_closed_loop(Nmpc(config), reference, args.scenario, duration_s=args.duration,
                              seed=args.seed)
     return result.summary()

@@ -49,6 +49,12 @@ EXIT_FAILED = 1
 # period, and through a lossy, laggy link the vehicle was lost (bench/lossy_seeds.py, README).
 # 0.5 rad costs little tracking on the paper mission (RMSE 1.0 mm against 0.9 mm).
 FLY_MAX_TILT_RAD = 0.5
+# Flying's slew weight λ_Δu of (12)/(14) (the paper's, which `simulate` keeps, is 0.1). With 0.1
+# the plan switches rotors between 0 and Ω_max from one period to the next; a command that lands
+# 10-30 ms late then holds a full torque too long, and through a lossy, laggy link the vehicle
+# reached 1-7 rad of tilt against a 0.5 rad limit. With 1.0 every seed of bench/lossy_seeds.py
+# stayed within 0.7 rad, for 3 mm instead of 1 mm RMSE on the clean paper mission.
+FLY_SLEW_WEIGHT = 1.0
 
 
 def parse_max_tilt(text: str) -> float | None:
@@ -62,6 +68,13 @@ def parse_max_tilt(text: str) -> float | None:
     if not (math.isfinite(value) and 0 < value <= math.pi / 2):
         raise argparse.ArgumentTypeError(f"{text!r}: expected radians in (0, π/2] or 'none'")
     return value
+
+
+def add_slew_weight_option(group: Any) -> None:
+    """``--slew-weight W`` (λ_Δu) with flying's default (fly and demo)."""
+    group.add_argument("--slew-weight", metavar="W", type=float, default=FLY_SLEW_WEIGHT,
+                       help=f"NMPC slew weight λ_Δu of (12)/(14) (default {FLY_SLEW_WEIGHT:g}; the "
+                       "paper's 0.1 tracks tighter but switches rotors between 0 and Ω_max)")
 
 
 def add_max_tilt_option(group: Any) -> None:
@@ -126,6 +139,7 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--horizon", metavar="N", type=int, default=10, help="H_p (default 10)")
     ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
     add_max_tilt_option(ctl)
+    add_slew_weight_option(ctl)
     ctl.add_argument("--motor-fault", metavar="T:ROTOR:FRACTION", action="append", default=[],
                      help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
                      "time T s: the NMPC flies with the reduced limits (repeatable)")
@@ -171,6 +185,8 @@ def _check(args: argparse.Namespace) -> None:
     positive("--link-timeout", args.link_timeout)
     positive("--accel-noise", args.accel_noise)
     positive("--angular-noise", args.angular_noise)
+    if not (math.isfinite(args.slew_weight) and args.slew_weight >= 0):
+        raise UsageError(f"--slew-weight {args.slew_weight}: expected a number >= 0")
     if args.horizon < 1:
         raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
     if args.target_system is not None and not 1 <= args.target_system <= 255:
@@ -196,7 +212,7 @@ def build_controller(args: argparse.Namespace, params: Any) -> Any:
 
     show_build_log()  # a first run that compiles says what and how long, on stderr
     config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
-                        backend=fly_backend(args))
+                        lambda_du=float(args.slew_weight), backend=fly_backend(args))
     return Nmpc(config, params)
 
 
