@@ -6,7 +6,8 @@ with the paper's ±π/2 angle bounds and with flying's tilt limit. Printed per c
 RMSE, its difference to IPOPT, fallbacks, rotor-bound violations, how many steps needed the
 full SQP, the mean number of QPs per step and the largest true tilt.
 
-Usage: ``python bench/rti_faults.py [--backend rti-c]... [--tilt none --tilt 0.5] [--json]``.
+Usage: ``python bench/rti_faults.py [--backend rti-c]... [--tilt none --tilt 0.5]
+[--slew-weight 1] [--json]``.
 """
 
 from __future__ import annotations
@@ -81,13 +82,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backend", action="append", default=None, help="fast backend (repeatable)")
     ap.add_argument("--tilt", action="append", default=None,
                     help="tilt limit in rad or 'none' (±π/2) (repeatable)")
+    ap.add_argument("--slew-weight", type=float, default=0.1,
+                    help="λ_Δu (default 0.1, the paper's; flying's default is 1.0)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     backends = args.backend or ["rti-c"]
     tilts = [None if t == "none" else float(t) for t in (args.tilt or ["none", "0.5"])]
     rows = []
     for tilt in tilts:
-        controllers = {b: Nmpc(NmpcConfig(backend=b, max_tilt_rad=tilt)) for b in ["ipopt", *backends]}
+        controllers = {b: Nmpc(NmpcConfig(backend=b, max_tilt_rad=tilt, lambda_du=args.slew_weight))
+                       for b in ["ipopt", *backends]}
         for name, make_reference, faults in CASES:
             reference = make_reference()
             ref = fly(controllers["ipopt"], reference, faults)
