@@ -104,9 +104,6 @@ class Nmpc:
         if self.params != self._initial_params:
             self.set_params(self._initial_params)
         self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
-        backend_reset = getattr(self._backend, "reset", None)
-        if callable(backend_reset):  # a backend with memory (the RTI's last window) forgets it
-            backend_reset()
         self._plan: _Plan | None = None
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None

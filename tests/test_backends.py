@@ -15,6 +15,7 @@ from nmpc_offboard.backends import codegen
 from nmpc_offboard.backends.fatrop import FatropBackend
 from nmpc_offboard.backends.layout import build_layout
 from nmpc_offboard.backends.rti import RtiBackend, RtiOptions, _cache_key_parts
+from nmpc_offboard.control import SolveStatus
 from nmpc_offboard.model import DZ, PHI, THETA, Z, hover_state, hover_virtual_input
 from nmpc_offboard.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.ocp import build_problem, default_state_bounds, rotor_square_bounds
@@ -165,7 +166,8 @@ def test_infeasible_qp_is_a_status_and_the_controller_falls_back():
     lo[:, DZ], hi[:, DZ] = -0.1, 0.1
     ctrl.set_state_bounds(lo, hi)
     res = ctrl.step(0.1, x, ref)
-    assert res.status.is_fallback
+    assert res.status is SolveStatus.FALLBACK_RELAXED and res.status.is_fallback  # QP re-solved
+    assert "qp_failed" in res.info["fallback_reason"]  # ...without the state bounds
     assert np.all(res.omega_rad_s <= PARAMS.omega_max) and np.all(np.isfinite(res.omega_rad_s))
 
 
@@ -364,3 +366,23 @@ def test_rti_tracks_like_ipopt_on_a_climb_that_rides_the_tilt_bound(backend, fau
     assert s["fallbacks"] == 0 and s["rotor_bound_violations"] == 0
     assert s["rmse_pos"] == pytest.approx(ref["rmse_pos"], rel=0.02)
     assert max(r.iterations) > 1  # the re-convergence ran
+
+
+
+def test_an_rti_flight_does_not_depend_on_the_flight_before():
+    """The RTI remembers the last window and bounds to detect jumps and faults; on a cold start
+    it used not to record them, so a flight's second step was compared with the previous
+    flight's last (a faulted one: a spurious full SQP, and near 90° pitch 0.24 m instead of
+    0.10 m of RMSE on the same mission)."""
+    from nmpc_offboard.reference import hover_reference, step_reference
+
+    fault = [(0.5, 3, 0.75)]
+    used = Nmpc(NmpcConfig(backend="rti-dense"), PARAMS)
+    run_closed_loop(used, hover_reference((0.0, 0.0, 1.0), duration_s=1.0), "deterministic",
+                    faults=fault)
+    used.reset()
+    again = run_closed_loop(used, step_reference(duration_s=3.0), "deterministic", faults=fault)
+    fresh = run_closed_loop(Nmpc(NmpcConfig(backend="rti-dense"), PARAMS),
+                            step_reference(duration_s=3.0), "deterministic", faults=fault)
+    assert np.array_equal(again.iterations, fresh.iterations)
+    assert np.array_equal(again.fine_x, fresh.fine_x)

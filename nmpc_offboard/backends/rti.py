@@ -188,7 +188,10 @@ class RtiBackend:
     def solve(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, z0: np.ndarray,
               lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> BackendSolution:
         ref = p[self._ref_slice].reshape(-1, NREF)
-        full = lam_x0 is None or self._jumped(ref) | self._problem_changed(p, lbz, ubz)
+        # Both checks run every step (they remember this step's window and bounds): skipped on a
+        # cold start, a flight would compare its second step with the previous flight's last.
+        jumped, changed = self._jumped(ref), self._problem_changed(p, lbz, ubz)
+        full = lam_x0 is None or jumped or changed
         self._last_ref = ref.copy()
         lam_x = self._zeros_x if lam_x0 is None else lam_x0
         lam_g = self._zeros_g if lam_g0 is None else lam_g0
@@ -219,11 +222,6 @@ class RtiBackend:
         return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=True, hit_limit=capped,
                                status=status, iterations=iterations, cost=float(self._res[3][0]),
                                max_residual=float(self._res[4][0]), wall_ms=self._ms(start))
-
-    def reset(self) -> None:
-        """Forget the previous window and problem (a new flight starts like the first)."""
-        self._last_ref = None
-        self._last_problem = None
 
     def _ms(self, start: float) -> float:
         return 0.0 if self._clock is None else 1e3 * (self._clock() - start)

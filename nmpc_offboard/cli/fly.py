@@ -81,7 +81,7 @@ def add_max_tilt_option(group: Any) -> None:
     """``--max-tilt RAD|none`` with flying's default (fly and demo)."""
     group.add_argument("--max-tilt", metavar="RAD|none", type=parse_max_tilt, default=FLY_MAX_TILT_RAD,
                        help="NMPC limit on |roll| and |pitch| in rad (default "
-                       f"{FLY_MAX_TILT_RAD:g}; 'none' or 1.5708 restores the paper's ±π/2, which "
+                       f"{FLY_MAX_TILT_RAD:g}; 'none' restores the paper's ±π/2, with which the NMPC "
                        "pitches to 90° on a 1 m step)")
 
 
