@@ -177,13 +177,8 @@ class Nmpc:
         wall_ms = sol.wall_ms
         relaxed = ""
         if not self._acceptable(sol) and self._has_state_bounds():
-            # Hard state bounds (a tilt limit, a floor) are infeasible from an estimate already
-            # beyond them (a gust, a late or lost setpoint): X_1 is nearly fixed by x̂. Solve
-            # once more with the rotor box alone (always feasible) — the tracking cost brings
-            # the vehicle back — rather than replaying a plan made for another state.
             first = sol
-            lbz, ubz = desc.bounds(self._w_lo, self._w_hi, *_free_state_bounds(self._x_lo))
-            sol = self._backend.solve(p, lbz, ubz, z0, None, None)
+            sol = self._solve_without_state_bounds(p, z0)
             wall_ms += sol.wall_ms
             if not self._acceptable(sol):
                 return self._fallback(f"solver: {first.status}", wall_ms, first.iterations)
@@ -237,6 +232,16 @@ class Nmpc:
         if self.yaw_relaxed:
             weights[3] = 0.0
         return weights
+
+    def _solve_without_state_bounds(self, p: np.ndarray, z0: np.ndarray) -> BackendSolution:
+        """Problem 1 with the rotor box alone, which is always feasible.
+
+        Hard state bounds (a tilt limit, a floor) are infeasible from an estimate already beyond
+        them (a gust, a late command): X_1 is nearly fixed by x̂. The tracking cost brings the
+        vehicle back; replaying the last plan would apply inputs made for another state.
+        """
+        lbz, ubz = self.description.bounds(self._w_lo, self._w_hi, *_free_state_bounds(self._x_lo))
+        return self._backend.solve(p, lbz, ubz, z0, None, None)
 
     def _has_state_bounds(self) -> bool:
         return bool(np.any(np.isfinite(self._x_lo)) or np.any(np.isfinite(self._x_hi)))
