@@ -1,7 +1,9 @@
 """How fast the stub simulates: wall time per lockstep step and the real-time factor.
 
 Run from the repository root: ``PYTHONPATH=. python bench/stub_speed.py [--steps N] [--log DIR]``.
-It drives an in-process vehicle (no sockets) through arming, OFFBOARD and an altitude hold in rates mode.
+It drives an in-process vehicle (no sockets) through arming, OFFBOARD and an altitude hold, in
+rates mode (``--output rates``, the stub's rate loop runs every physics step) or rotor-speed mode
+(``--output rotors``, the demo's: the physics runs in chunks, see ``sitl_stub.physics``).
 """
 
 from __future__ import annotations
@@ -11,8 +13,8 @@ import time
 
 import numpy as np
 
-from nmpc_offboard.codec import MavlinkCodec, mavlink2, rates_setpoint_msg
-from nmpc_offboard.setpoints import RatesThrust
+from nmpc_offboard.codec import MavlinkCodec, mavlink2, rates_setpoint_msg, rotors_setpoint_msg
+from nmpc_offboard.setpoints import RatesThrust, RotorSpeeds
 from sitl_stub.config import StubConfig
 from sitl_stub.recording import NullRecorder, open_recorder
 from sitl_stub.vehicle import Vehicle
@@ -23,18 +25,25 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--period", type=float, default=0.1)
     ap.add_argument("--log", default=None)
+    ap.add_argument("--output", choices=("rates", "rotors"), default="rates")
     args = ap.parse_args()
     rec = NullRecorder() if args.log is None else open_recorder(args.log, {"bench": "stub_speed"}, {})
     v = Vehicle(StubConfig(lockstep_period_s=args.period), recorder=rec)
     codec = MavlinkCodec(255, 190)
     v.start()
     v.receive(codec.encode(codec.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])))
-    hover = v.config.physics.params.hover_thrust_n
+    params = v.config.physics.params
+    hover = params.hover_thrust_n
     z = vz = 0.0
     t0 = time.perf_counter()
     for k in range(args.steps):
-        sp = RatesThrust(np.zeros(3), hover * (1 + 0.6 * (1.0 - z) - 0.6 * vz))
-        for f in v.receive(codec.encode(rates_setpoint_msg(sp, v.scales))):
+        thrust_n = hover * (1 + 0.6 * (1.0 - z) - 0.6 * vz)
+        if args.output == "rates":
+            msg = rates_setpoint_msg(RatesThrust(np.zeros(3), thrust_n), v.scales)
+        else:
+            omega = np.full(4, params.hover_omega_rad_s * np.sqrt(max(thrust_n, 0.0) / hover))
+            msg = rotors_setpoint_msg(RotorSpeeds(omega), v.scales)
+        for f in v.receive(codec.encode(msg)):
             for m in codec.decode(f):
                 if m.name == "LOCAL_POSITION_NED":
                     z, vz = -m.msg.z, -m.msg.vz
@@ -43,7 +52,8 @@ def main() -> None:
     wall = time.perf_counter() - t0
     rec.close()
     sim = args.steps * args.period
-    print(f"{args.steps} lockstep steps of {args.period} s: {wall:.2f} s wall for {sim:.1f} s sim "
+    print(f"{args.output}: {args.steps} lockstep steps of {args.period} s: {wall:.2f} s wall for "
+          f"{sim:.1f} s sim "
           f"-> {1e3 * wall / args.steps:.2f} ms per step, {sim / wall:.1f}x real time; z = {z:.3f} m")
 
 

@@ -191,6 +191,19 @@ class Autopilot:
         u14 = hold_control(x, self._target_enu, self._target_yaw, self.params, climb)
         return allocate(u14, self.params)
 
+    def held_until_us(self) -> int | None:
+        """The last sim time (µs) up to which :meth:`control` keeps returning the rotor speeds
+        it returns now, with no side effect; None when that is not known in advance.
+
+        True for OFFBOARD with a rotor-speed setpoint (the output ignores the state) until the
+        offboard-loss timeout would fire; the vehicle then runs the physics in one chunk.
+        """
+        if not (self.armed and self.mode is Mode.OFFBOARD and isinstance(self.setpoint, RotorSpeeds)):
+            return None
+        if self._last_setpoint_us is None or self._landed_since_us is not None:
+            return None
+        return self._last_setpoint_us + math.floor(self.config.offboard_timeout_s * US_PER_S)
+
     def _offboard_output(self, x: np.ndarray, omega_rad_s: np.ndarray, idle: np.ndarray) -> np.ndarray:
         sp = self.setpoint
         if isinstance(sp, RotorSpeeds):

@@ -7,6 +7,15 @@ process noise ω of (19a-c) is resampled every ``noise_period_s`` (zero-order ho
 evolves as a Gauss–Markov process; then one RK4 step of ``model.continuous_dynamics`` with
 everything held over the step.
 
+Fast path (issue 7): :meth:`Physics.advance` runs several steps with the command held. It does
+the per-step bookkeeping above in Python (same order, same random draws) and integrates all
+the steps in ONE call of a CasADi function built from ``model.continuous_dynamics`` and
+``model.rk4_step`` (no second copy of (19)): the same RK4 steps, ~10× cheaper than the NumPy
+path for scalars. The chunk is accepted only if the vehicle stayed clear of the ground (every
+state before a step above ``GROUND_EPS_M``, none below z = 0), where the per-step path takes no
+ground branch; otherwise it is redone step by step from the recorded inputs. Results equal the
+step-by-step path to round-off (``tests/test_sitl_physics.py`` compares them).
+
 Ground contact (a simplification of landing gear): the ground is z = 0. A vehicle on the ground
 whose vertical thrust cannot lift its weight rests there (velocities, rates, roll and pitch zero,
 heading kept). A vehicle that reaches z < 0 is put back on the ground; its vertical speed at
@@ -17,8 +26,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from nmpc_offboard.model import (
@@ -28,6 +39,7 @@ from nmpc_offboard.model import (
     DX,
     DY,
     DZ,
+    NX,
     PHI,
     THETA,
     Z,
@@ -41,6 +53,7 @@ from sitl_stub.config import PhysicsConfig
 
 US_PER_S = 1_000_000
 GROUND_EPS_M = 1e-9
+CHUNK_CALLS = [0]  # chunks integrated in one call (for tests and benchmarks)
 
 
 @dataclass(frozen=True)
@@ -81,10 +94,15 @@ class Disturbance:
 
 
 class Physics:
-    """State (5a) of the true vehicle and its integrator."""
+    """State (5a) of the true vehicle and its integrator.
 
-    def __init__(self, config: PhysicsConfig, rng: np.random.Generator):
+    ``fast=False`` makes :meth:`advance` step by step through the NumPy path (the reference the
+    fast path is tested against).
+    """
+
+    def __init__(self, config: PhysicsConfig, rng: np.random.Generator, fast: bool = True):
         self.config = config
+        self.fast = bool(fast)
         self.nominal_params = config.params
         self.params: VehicleParams = config.params  # true, possibly faulted
         self._rng = rng
@@ -125,6 +143,15 @@ class Physics:
             return
         self.omega_cmd_rad_s = _clip(w, self._omega_lo, self._omega_hi)
 
+    @property
+    def next_event_us(self) -> int | None:
+        """Sim time (µs, rounded up to a step start) of the next scheduled impulse or fault."""
+        times = [e[0].time_s for e in (self._pending_impulses, self._pending_faults) if e]
+        if not times:
+            return None
+        first_us = min(times) * US_PER_S
+        return math.ceil(first_us / self.dt_us) * self.dt_us  # applied at the first step start >= it
+
     def step(self) -> None:
         """Advance one physics step of ``dt_us``."""
         dt_s = self.dt_us / US_PER_S
@@ -132,22 +159,74 @@ class Physics:
         self._update_rotors(dt_s)
         self._update_noise()
         self._update_gust(dt_s)
+        self._integrate(self.omega_rad_s, self._noise, self._wind + self._gust, dt_s)
+        self.t_us += self.dt_us
+
+    def advance(self, n: int) -> None:
+        """``n`` physics steps with the command held: the same as ``n`` calls of :meth:`step`."""
+        while n > 0:
+            m = n if not self.fast else min(n, self.steps_before_event())
+            if not self.fast or m < 2:
+                for _ in range(m):
+                    self.step()
+            else:
+                self._advance_chunk(m)
+            n -= m
+
+    def steps_before_event(self) -> int:
+        """Steps from now (≥ 1) whose starts, after the first, come before the next scheduled
+        event: a chunk that long applies an event, if any, in its first step only."""
+        nxt = self.next_event_us
+        if nxt is None or nxt <= self.t_us:
+            return 1 << 30 if nxt is None else 1
+        return max(1, -(-(nxt - self.t_us) // self.dt_us))
+
+    def _advance_chunk(self, m: int) -> None:
+        """``m`` steps, no scheduled event after the first: bookkeeping per step, one integration."""
+        dt_s = self.dt_us / US_PER_S
+        self._apply_scheduled()  # only the first step start can have one (see advance)
+        x0 = self.x.copy()
+        t0_us, on_ground0 = self.t_us, self.on_ground
+        inputs = np.empty((13, m))
+        for k in range(m):
+            self._update_rotors(dt_s)
+            self._update_noise()
+            self._update_gust(dt_s)
+            inputs[0:4, k] = self.omega_rad_s
+            inputs[4:7, k] = self._friction
+            inputs[7:10, k] = self._noise
+            inputs[10:13, k] = self._wind + self._gust
+            self.t_us += self.dt_us
+        traj = _chunk_function(self.params, dt_s, m)(x0, inputs).full()
+        CHUNK_CALLS[0] += 1
+        starts_z = np.concatenate([[x0[Z]], traj[Z, :-1]])
+        if np.all(starts_z > GROUND_EPS_M) and traj[Z, -1] >= 0.0:
+            self.x = traj[:, -1].copy()
+            self.on_ground = False
+            return
+        # Near the ground: step by step from the recorded inputs (the random draws are made).
+        self.x, self.on_ground = x0, on_ground0
+        for k in range(m):
+            self._integrate(inputs[0:4, k], inputs[7:10, k], inputs[10:13, k], dt_s)
+        self.t_us = t0_us + m * self.dt_us
+
+    def _integrate(self, omega_rad_s: np.ndarray, noise: np.ndarray, wind: np.ndarray,
+                   dt_s: float) -> None:
+        """One RK4 step of (19) with ground contact, NumPy path (see the module docstring)."""
         coef: Any = self._coef  # duck-types VehicleParams for the model (see _Coefficients)
-        u = virtual_inputs(self.omega_rad_s, coef)
+        u = virtual_inputs(omega_rad_s, coef)
         if self._resting(u):
             self._rest()
-        else:
-            wind = self._wind + self._gust
+            return
 
-            def f(x: np.ndarray, uu: np.ndarray) -> np.ndarray:
-                return continuous_dynamics(x, uu, coef, self._friction, self._noise, wind)
+        def f(x: np.ndarray, uu: np.ndarray) -> np.ndarray:
+            return continuous_dynamics(x, uu, coef, self._friction, noise, wind)
 
-            self.x = rk4_step(f, self.x, u, dt_s)
-            self.on_ground = False
-            if self.x[Z] < 0.0:
-                self.touchdown_speed_m_s = float(-self.x[DZ])
-                self._rest()
-        self.t_us += self.dt_us
+        self.x = rk4_step(f, self.x, u, dt_s)
+        self.on_ground = False
+        if self.x[Z] < 0.0:
+            self.touchdown_speed_m_s = float(-self.x[DZ])
+            self._rest()
 
     def acceleration_enu_m_s2(self) -> np.ndarray:
         """The true linear acceleration now (zero while resting on the ground)."""
@@ -206,6 +285,23 @@ class Physics:
         for i in (PHI, DPHI, THETA, DTHETA, DPSI, Z, DZ, DX, DY):
             self.x[i] = 0.0
         self.on_ground = True
+
+
+@lru_cache(maxsize=32)
+def _chunk_function(params: VehicleParams, dt_s: float, steps: int) -> ca.Function:
+    """``F(x0[12], inputs[13×steps]) -> states[12×steps]`` (the state after each step).
+
+    One RK4 step of (19) per column of ``inputs`` = [Ω1..Ω4, K_a (3), ω (3), wind (3)], built
+    from ``model.continuous_dynamics`` and ``model.rk4_step`` on CasADi symbols and chained
+    with ``mapaccum``: one call from Python instead of ``4·steps`` NumPy evaluations.
+    """
+    x = ca.SX.sym("x", NX)
+    p = ca.SX.sym("p", 13)
+    omega, ka, w, wind = p[0:4], p[4:7], p[7:10], p[10:13]
+    x_next = rk4_step(lambda xx, uu: continuous_dynamics(xx, uu, params, ka, w, wind),
+                      x, virtual_inputs(omega, params), dt_s)
+    step = ca.Function("stub_rk4_step", [x, p], [x_next])
+    return step.mapaccum("stub_rk4_chunk", steps)
 
 
 def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -107,6 +107,12 @@ class StreamSchedule:
         self.interval_us[name] = value
         self._next_us[name] = (t_us // value + 1) * value
 
+    def next_due_us(self) -> int | None:
+        """The earliest time any running stream falls due (None: every stream stopped)."""
+        times = [self._next_us[name] for name, interval in self.interval_us.items()
+                 if interval is not None]
+        return min(times) if times else None
+
     def due(self, t_us: int) -> list[str]:
         out = []
         for name, interval in self.interval_us.items():
@@ -147,6 +153,12 @@ class Telemetry:
         while self._delayed and self._delayed[0][0] <= t_us:
             out.append(self._delayed.popleft()[1])
         return out
+
+    def next_due_us(self) -> int | None:
+        """The earliest time :meth:`collect` can return something (a stream or a delayed one)."""
+        times = [t for t in (self.schedule.next_due_us(),
+                             self._delayed[0][0] if self._delayed else None) if t is not None]
+        return min(times) if times else None
 
     def build(self, name: str, snap: Snapshot) -> Any:
         return getattr(self, "_" + name.lower())(snap)

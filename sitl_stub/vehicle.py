@@ -99,9 +99,28 @@ class Vehicle:
         while ph.t_us + ph.dt_us <= t_us:
             omega = self.autopilot.control(ph.t_us, ph.x, ph.omega_rad_s, ph.on_ground)
             ph.command(omega)
-            ph.step()
+            ph.advance(self._held_steps(t_us))
             out += self._emit()
         return out
+
+    def _held_steps(self, t_us: int) -> int:
+        """Physics steps from now (≥ 1, ending by ``t_us``) in which nothing but the physics
+        happens: the autopilot's output is held, and no telemetry and no scheduled event fall due
+        before the last one.
+        Step by step these would call :meth:`Autopilot.control` and :meth:`_emit` to no effect."""
+        ph = self.physics
+        held_us = self.autopilot.held_until_us() if ph.fast else None
+        if held_us is None:
+            return 1
+        dt_us, t0_us = ph.dt_us, ph.t_us
+        # An impulse or fault is announced (STATUSTEXT) after the step it hits: that step ends a chunk.
+        n = min((t_us - t0_us) // dt_us, (held_us - t0_us) // dt_us + 1, ph.steps_before_event())
+        emit_us = self.telemetry.next_due_us()
+        if self._recording:
+            emit_us = self._gt_next_us if emit_us is None else min(emit_us, self._gt_next_us)
+        if emit_us is not None:
+            n = min(n, -(-(emit_us - t0_us) // dt_us))  # steps starting before emit_us
+        return max(1, n)
 
     def advance_by(self, dt_s: float) -> list[bytes]:
         return self.advance_to(self.t_us + round(dt_s * US_PER_S))

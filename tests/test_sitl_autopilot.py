@@ -314,3 +314,65 @@ def test_random_messages_never_crash_the_vehicle_or_corrupt_its_state():
     assert np.all(np.isfinite(c.vehicle.physics.x))
     assert np.all(np.isfinite(c.vehicle.physics.omega_rad_s))
     assert c.vehicle.stats()["setpoints_rejected"] > 0
+
+
+# ---- the held-output fast path (rotor mode: physics in chunks) against step-by-step --------------
+def _twin_vehicles(lockstep: bool) -> list[Client]:
+    from sitl_stub.config import MotorFault, SensorConfig
+
+    cfg = StubConfig(
+        physics=PhysicsConfig(scenario="noisy", initial_position_enu_m=(0.0, 0.0, 3.0),
+                              motor_time_constant_s=0.02, gust_sigma_m_s=0.5,
+                              motor_faults=(MotorFault(1.23, 3, 0.7),)),
+        sensors=SensorConfig(position_noise_m=0.01, attitude_noise_rad=0.002, latency_s=0.004),
+        lockstep_period_s=PERIOD * 5 if lockstep else None, seed=3)
+    fast, ref = Client(Vehicle(cfg)), Client(Vehicle(cfg))
+    ref.vehicle.physics.fast = False  # step by step: autopilot, telemetry and NumPy physics
+    return [fast, ref]
+
+
+def _same_traffic(a: list, b: list) -> None:
+    assert [m.name for m in a] == [m.name for m in b]
+    for ma, mb in zip(a, b, strict=True):
+        da, db = ma.msg.to_dict(), mb.msg.to_dict()
+        for key, va in da.items():
+            vb = db[key]
+            if isinstance(va, float):
+                assert va == pytest.approx(vb, rel=1e-6, abs=1e-6, nan_ok=True), (ma.name, key)
+            elif isinstance(va, list) and va and isinstance(va[0], float):
+                np.testing.assert_allclose(va, vb, rtol=1e-6, atol=1e-6, err_msg=f"{ma.name}.{key}")
+            else:
+                assert va == vb, (ma.name, key)
+
+
+@pytest.mark.parametrize("lockstep", [True, False])
+def test_rotor_mode_chunks_give_the_same_flight_and_telemetry_as_step_by_step(lockstep):
+    from sitl_stub import physics
+
+    twins = _twin_vehicles(lockstep)
+    rng = np.random.default_rng(5)
+    chunks_before = physics.CHUNK_CALLS[0]
+    for c in twins:
+        assert c.arm(force=True) == ACCEPTED
+        for _ in range(5):
+            c.rotors([HOVER_W] * 4)
+            if not lockstep:
+                c.advance(PERIOD)
+        assert c.set_mode(PX4_MAIN_OFFBOARD) == ACCEPTED
+    for _ in range(25):
+        omega = HOVER_W * (1.0 + 0.03 * rng.uniform(-1, 1, 4))
+        for c in twins:
+            c.rotors(omega)
+            if not lockstep:
+                c.advance(0.0731)
+    if not lockstep:  # the stream stops: the offboard-loss failsafe fires at the same instant
+        for c in twins:
+            c.advance(1.5)
+        assert all(c.is_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER) for c in twins)
+    fast, ref = twins
+    assert physics.CHUNK_CALLS[0] - chunks_before >= 50  # the fast twin flew in chunks
+    _same_traffic(fast.received, ref.received)
+    np.testing.assert_allclose(fast.vehicle.physics.x, ref.vehicle.physics.x, rtol=1e-9, atol=1e-9)
+    assert fast.vehicle.t_us == ref.vehicle.t_us
+    assert fast.vehicle.physics.params == ref.vehicle.physics.params  # the fault struck in both
+    assert fast.vehicle.physics.params != P

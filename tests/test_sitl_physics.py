@@ -124,3 +124,70 @@ def test_gust_changes_the_air_velocity_with_the_given_spread():
         ph.step()
         winds.append(ph.disturbance.wind_enu_m_s)
     assert np.std(np.array(winds)[1000:]) == pytest.approx(1.0, rel=0.3)
+
+
+# ---- the fast path (Physics.advance: one CasADi call per chunk) against the NumPy step path ----
+def _twins(**kw) -> tuple[Physics, Physics]:
+    cfg = PhysicsConfig(**kw)
+    return (Physics(cfg, np.random.default_rng(7), fast=True),
+            Physics(cfg, np.random.default_rng(7), fast=False))
+
+
+def _fly_both(fast: Physics, ref: Physics, commands: list[tuple[np.ndarray, int]]) -> int:
+    """Same commands, each held for a chunk of steps; the states must agree after every chunk.
+    Returns how many chunks the fast twin integrated in one call."""
+    calls_before = _chunk_calls()
+    for omega, steps in commands:
+        for ph in (fast, ref):
+            ph.command(omega)
+            ph.advance(steps)
+        assert fast.t_us == ref.t_us
+        np.testing.assert_allclose(fast.x, ref.x, rtol=1e-10, atol=1e-9)
+        np.testing.assert_array_equal(fast.omega_rad_s, ref.omega_rad_s)
+        assert fast.on_ground == ref.on_ground
+        assert fast.events == ref.events
+        np.testing.assert_array_equal(fast.disturbance.omega_rad_s2, ref.disturbance.omega_rad_s2)
+        np.testing.assert_array_equal(fast.disturbance.wind_enu_m_s, ref.disturbance.wind_enu_m_s)
+    return _chunk_calls() - calls_before
+
+
+def _chunk_calls() -> int:
+    from sitl_stub import physics
+
+    return physics.CHUNK_CALLS[0]
+
+
+def _random_commands(seed: int, n: int, around: float, spread: float) -> list[tuple[np.ndarray, int]]:
+    rng = np.random.default_rng(seed)
+    return [(around * (1.0 + spread * rng.uniform(-1, 1, 4)), int(rng.integers(1, 60)))
+            for _ in range(n)]
+
+
+def test_fast_path_matches_the_step_path_with_lag_noise_wind_and_gust():
+    fast, ref = _twins(scenario="noisy", friction_per_s=(2.91, 2.91, 4.36), wind_enu_m_s=(1.0, -0.5, 0.2),
+                       gust_sigma_m_s=0.8, gust_time_constant_s=0.3, motor_time_constant_s=0.03,
+                       initial_position_enu_m=(1.0, 2.0, 30.0), initial_yaw_rad=0.7)
+    chunks = _fly_both(fast, ref, _random_commands(1, 40, HOVER, 0.05))
+    assert chunks >= 30  # the fast twin really took its fast path
+    assert abs(fast.x[PHI]) > 1e-3 and np.max(np.abs(fast.x[[DX, DZ]])) > 0.05  # it moved
+
+
+def test_fast_path_matches_the_step_path_across_faults_and_impulses():
+    fast, ref = _twins(scenario="resistant", motor_time_constant_s=0.02,
+                       motor_faults=(MotorFault(0.137, 2, 0.6), MotorFault(0.5, 4, 0.8)),
+                       impulses=(Impulse(0.0501, "dz", 0.4), Impulse(0.3, "dphi", 0.2),
+                                 Impulse(0.3, "dx", -0.3)),
+                       initial_position_enu_m=(0.0, 0.0, 20.0))
+    _fly_both(fast, ref, [(np.full(4, 330.0), 50), (np.full(4, 330.0), 137), (np.full(4, HOVER), 200)])
+    assert fast.params.omega_max[1] == pytest.approx(0.6 * 400.0) and len(fast.events) == 5
+
+
+def test_fast_path_matches_the_step_path_through_ground_contact():
+    fast, ref = _twins(motor_time_constant_s=0.02, gust_sigma_m_s=0.3)
+    commands = [(np.full(4, HOVER * 0.8), 40),  # rests on the ground
+                (np.full(4, HOVER * 1.08), 300),  # lifts off
+                (np.full(4, HOVER * 0.85), 50), (np.full(4, HOVER * 0.85), 400),  # falls, lands
+                (np.array([HOVER * 1.1, HOVER, HOVER * 1.1, HOVER]), 100)]
+    _fly_both(fast, ref, commands)
+    assert fast.touchdown_speed_m_s == pytest.approx(ref.touchdown_speed_m_s, rel=1e-9)
+    assert fast.touchdown_speed_m_s is not None and fast.touchdown_speed_m_s > 0.1
