@@ -140,5 +140,13 @@ def _derive(value: Any) -> dict[str, Any]:
 
 
 def schema_title(topic: str) -> str:
-    """Default schema name of a JSON topic without a declared schema: ``/a/b`` → ``a.b``."""
-    return topic.strip("/").replace("/", ".") or "root"
+    """Default schema name of a JSON topic without a declared schema: ``/a/b`` → ``a.b``.
+
+    A decoded MAVLink topic ``/mavlink/<rx|tx>/<MSG>`` is ``mavlink.<MSG>``, the name
+    ``write_mavlink`` gives it: the message of a multi-frame datagram, recorded with
+    ``write_json``, lands on the same channel as that of a one-frame datagram.
+    """
+    parts = topic.strip("/").split("/")
+    if len(parts) == 3 and parts[0] == "mavlink" and parts[1] in ("rx", "tx"):
+        return f"mavlink.{parts[2]}"
+    return ".".join(parts) if topic.strip("/") else "root"

@@ -15,7 +15,8 @@ Lockstep (``--lockstep``), like PX4's lockstep SITL — what a client must do:
    ``--lockstep-period`` (default 0.1 s). The stub then sends the telemetry due in that period
    in time order, and finally a SYSTEM_TIME whose ``time_boot_ms`` is the new sim time: the
    end-of-step marker. With zero latency the state messages stamped at the new time come
-   before the marker.
+   before the marker. The frames come packed into datagrams of up to ~1400 bytes (as PX4
+   sends them): decode every frame of each datagram; the marker is the last frame of the step.
 4. So a client loops: send one setpoint → read frames until the SYSTEM_TIME marker with
    ``time_boot_ms`` = previous + period → compute the next setpoint. To enter OFFBOARD, stream
    a few setpoints first (≥ 3 within the last second of sim time), then send the mode command.
@@ -27,7 +28,7 @@ Lockstep (``--lockstep``), like PX4's lockstep SITL — what a client must do:
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 
 from nmpc_offboard.transport import Link
 from sitl_stub.vehicle import US_PER_S, Vehicle
@@ -36,15 +37,14 @@ IDLE_BEACON_S = 1.0
 LOCKSTEP_POLL_S = 0.1
 
 
-def _send_all(link: Link, frames: Iterable[bytes]) -> None:
-    for frame in frames:
-        link.send(frame)
-
-
 def run_realtime(vehicle: Vehicle, link: Link, speed: float = 1.0, duration_s: float | None = None,
                  should_stop: Callable[[], bool] = lambda: False,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
-    """Free-running sim paced by the wall clock (× ``speed``) until stopped or ``duration_s``."""
+    """Free-running sim paced by the wall clock (× ``speed``) until stopped or ``duration_s``.
+
+    The vehicle hands its datagrams to the link itself (``Vehicle.on_datagram``): the frames of
+    one call (a catch-up, the replies to one datagram) share datagrams."""
+    vehicle.on_datagram = link.send
     t0 = monotonic()
     end_us = None if duration_s is None else round(duration_s * US_PER_S)
     poll_s = max(0.0005, vehicle.physics.dt_us / US_PER_S / speed)
@@ -53,15 +53,15 @@ def run_realtime(vehicle: Vehicle, link: Link, speed: float = 1.0, duration_s: f
         t = int((monotonic() - t0) * speed * US_PER_S)
         return t if end_us is None else min(t, end_us)
 
-    _send_all(link, vehicle.start())
+    vehicle.start()
     while not should_stop():
-        _send_all(link, vehicle.advance_to(now_us()))
+        vehicle.advance_to(now_us())
         if end_us is not None and vehicle.t_us + vehicle.physics.dt_us > end_us:
             return
         data = link.recv(poll_s)
         while data is not None:
-            _send_all(link, vehicle.advance_to(now_us()))
-            _send_all(link, vehicle.receive(data))
+            vehicle.advance_to(now_us())
+            vehicle.receive(data)
             data = link.recv(0.0)
 
 
@@ -70,11 +70,12 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
     """Sim time advances one period per received setpoint (see the module docstring).
 
-    Frames go out as they are built (``Vehicle.on_frame``), not when the step is over: the same
-    frames in the same order, but the client works on the first ones while the rest are computed.
+    Datagrams go out as they fill up (``Vehicle.on_datagram``), not when the step is over: the
+    same frames in the same order, but the client works on the first ones while the rest are
+    computed.
     """
     end_us = None if duration_s is None else round(duration_s * US_PER_S)
-    vehicle.on_frame = link.send
+    vehicle.on_datagram = link.send
     vehicle.start()
     last_activity = monotonic()
     while not should_stop():

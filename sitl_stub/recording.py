@@ -26,7 +26,8 @@ class Recorder(Protocol):
     def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
                       decoded: dict | None, msg_name: str | None) -> None: ...
 
-    def write_json(self, topic: str, payload: dict, log_time_ns: int) -> None: ...
+    def write_json(self, topic: str, payload: dict, log_time_ns: int,
+                   schema_name: str | None = None) -> None: ...
 
     def close(self) -> None: ...
 
@@ -40,7 +41,8 @@ class NullRecorder:
                       decoded: dict | None, msg_name: str | None) -> None:
         return None
 
-    def write_json(self, topic: str, payload: dict, log_time_ns: int) -> None:
+    def write_json(self, topic: str, payload: dict, log_time_ns: int,
+                   schema_name: str | None = None) -> None:
         return None
 
     def close(self) -> None:

@@ -5,16 +5,23 @@ returns the frames to send back; :meth:`Vehicle.advance_to` runs the physics (an
 autopilot's loops) up to a sim time and returns the telemetry that fell due. The runners in
 :mod:`sitl_stub.clock` connect it to a link and a clock; tests drive it directly.
 
+On the wire the frames of one call go out packed into datagrams of at most
+``MAX_DATAGRAM_BYTES`` (:mod:`sitl_stub.datagrams`), handed to :attr:`Vehicle.on_datagram` as
+each fills up and when the call ends; the raw ``/mavlink/tx`` log channel holds one record per
+such datagram (DESIGN.md §7), the decoded ``/mavlink/tx/<MSG>`` channels one per message.
+
 Lockstep (``config.lockstep_period_s`` set): every setpoint message addressed to us (valid or
 not — see :func:`sitl_stub.commands.handle_setpoint`) is applied and then advances the sim by
 exactly one period; the replies to that datagram are the telemetry of the period followed by a
-SYSTEM_TIME whose ``time_boot_ms`` is the new sim time, the end-of-step marker.
+SYSTEM_TIME whose ``time_boot_ms`` is the new sim time, the end-of-step marker (the last frame
+of the last datagram of the step).
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -26,6 +33,7 @@ from nmpc_offboard.setpoints import SetpointScales
 from sitl_stub import commands
 from sitl_stub.autopilot import Autopilot, Mode
 from sitl_stub.config import StubConfig
+from sitl_stub.datagrams import MAX_DATAGRAM_BYTES, DatagramPacker
 from sitl_stub.physics import Physics
 from sitl_stub.recording import (
     GROUND_TRUTH_TOPIC,
@@ -45,7 +53,8 @@ class Vehicle:
 
     def __init__(self, config: StubConfig, recorder: Recorder | None = None,
                  log_clock_ns: Callable[[], int] | None = None,
-                 codec_clock_s: Callable[[], float] | None = None):
+                 codec_clock_s: Callable[[], float] | None = None,
+                 max_datagram_bytes: int = MAX_DATAGRAM_BYTES):
         self.config = config
         seeds = np.random.SeedSequence(config.seed).spawn(2)
         physics_rng, sensor_rng = (np.random.default_rng(s) for s in seeds)
@@ -67,10 +76,13 @@ class Vehicle:
         self._gt_interval_us = max(1, round(US_PER_S / config.sensors.telemetry_rate_hz))
         self._gt_next_us = 0
         self._started = False
-        # Called with each frame the moment it is encoded (before the step that produces it is
-        # over), in the same order as the returned lists: a lockstep runner streams the step's
-        # telemetry so the client decodes it while the physics still runs (issue 7).
-        self.on_frame: Callable[[bytes], Any] | None = None
+        # Called with each datagram the moment it is full (before the step that produces it is
+        # over) and at the end of each call, frames in the order of the returned lists: a
+        # runner streams a lockstep step's telemetry, so the client decodes its first datagrams
+        # while the physics still runs (issue 7).
+        self.on_datagram: Callable[[bytes], Any] | None = None
+        self._packer = DatagramPacker(self._datagram_out, max_datagram_bytes)
+        self._burst_depth = 0
 
     # ---- time ----------------------------------------------------------------------------------
     @property
@@ -90,18 +102,20 @@ class Vehicle:
         if self._started:
             return []
         self._started = True
-        return self._emit()
+        with self._burst():
+            return self._emit()
 
     def advance_to(self, t_us: int) -> list[bytes]:
         """Run physics and autopilot up to ``t_us`` (whole physics steps); return due telemetry."""
-        out = self.start()
-        ph = self.physics
-        while ph.t_us + ph.dt_us <= t_us:
-            omega = self.autopilot.control(ph.t_us, ph.x, ph.omega_rad_s, ph.on_ground)
-            ph.command(omega)
-            ph.advance(self._held_steps(t_us))
-            out += self._emit()
-        return out
+        with self._burst():
+            out = self.start()
+            ph = self.physics
+            while ph.t_us + ph.dt_us <= t_us:
+                omega = self.autopilot.control(ph.t_us, ph.x, ph.omega_rad_s, ph.on_ground)
+                ph.command(omega)
+                ph.advance(self._held_steps(t_us))
+                out += self._emit()
+            return out
 
     def _held_steps(self, t_us: int) -> int:
         """Physics steps from now (≥ 1, ending by ``t_us``) in which nothing but the physics
@@ -128,15 +142,17 @@ class Vehicle:
     # ---- incoming ------------------------------------------------------------------------------
     def receive(self, datagram: bytes) -> list[bytes]:
         """Handle one datagram; return the frames to send (replies, and in lockstep the step)."""
-        out = self.start()
-        msgs = self.codec.decode(datagram)
-        if self._recording and not msgs:
-            self.recorder.write_mavlink("rx", bytes(datagram), self._log_clock_ns(), None, None)
-        for m in msgs:
-            if self._recording:
-                self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.msg.to_dict(), m.name)
-            out += self._dispatch(m)
-        return out
+        with self._burst():
+            out = self.start()
+            msgs = self.codec.decode(datagram)
+            if self._recording and not msgs:
+                self.recorder.write_mavlink("rx", bytes(datagram), self._log_clock_ns(), None, None)
+            for m in msgs:
+                if self._recording:
+                    self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.msg.to_dict(),
+                                                m.name)
+                out += self._dispatch(m)
+            return out
 
     def _dispatch(self, m: DecodedMessage) -> list[bytes]:
         if m.sysid == self.system_id and m.compid == self.component_id:
@@ -160,20 +176,22 @@ class Vehicle:
     def step_lockstep(self) -> list[bytes]:
         """One lockstep period: physics, telemetry, then the SYSTEM_TIME end-of-step marker."""
         assert self._lockstep_us is not None
-        out = self.advance_to(self.t_us + self._lockstep_us)
-        out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
-        return out
+        with self._burst():
+            out = self.advance_to(self.t_us + self._lockstep_us)
+            out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
+            return out
 
     def beacon(self) -> list[bytes]:
         """A HEARTBEAT and EXTENDED_SYS_STATE now: a lockstep vehicle waiting for setpoints still
         announces itself. Before the first step (t = 0) the state messages of t = 0 are repeated
         too, for a client that started listening late."""
-        out = self.start()
-        snap = self.snapshot()
-        names = ["HEARTBEAT", "EXTENDED_SYS_STATE"]
-        if snap.t_us == 0:
-            names += ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"]
-        return out + [self._send(self.telemetry.build(name, snap)) for name in names]
+        with self._burst():
+            out = self.start()
+            snap = self.snapshot()
+            names = ["HEARTBEAT", "EXTENDED_SYS_STATE"]
+            if snap.t_us == 0:
+                names += ["ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ODOMETRY"]
+            return out + [self._send(self.telemetry.build(name, snap)) for name in names]
 
     # ---- outgoing ------------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:
@@ -209,11 +227,29 @@ class Vehicle:
 
     def _send(self, msg: Any) -> bytes:
         frame = self.codec.encode(msg)
-        if self.on_frame is not None:
-            self.on_frame(frame)
-        if self._recording:
-            self.recorder.write_mavlink("tx", frame, self._log_clock_ns(), msg.to_dict(), msg.get_type())
+        if self._recording:  # the raw bytes are recorded per datagram (_datagram_out)
+            name = msg.get_type()
+            self.recorder.write_json(f"/mavlink/tx/{name}", msg.to_dict(), self._log_clock_ns(),
+                                     schema_name=f"mavlink.{name}")
+        self._packer.add(frame)
         return frame
+
+    def _datagram_out(self, data: bytes) -> None:
+        if self._recording:
+            self.recorder.write_mavlink("tx", data, self._log_clock_ns(), None, None)
+        if self.on_datagram is not None:
+            self.on_datagram(data)
+
+    @contextmanager
+    def _burst(self) -> Iterator[None]:
+        """Frames sent inside share datagrams; the last one goes out when the outermost ends."""
+        self._burst_depth += 1
+        try:
+            yield
+        finally:
+            self._burst_depth -= 1
+            if self._burst_depth == 0:
+                self._packer.flush()
 
     def _write_ground_truth(self, snap: Snapshot) -> None:
         payload = ground_truth_payload(snap.t_us * 1000, snap.x, snap.omega_rad_s, snap.mode.name,

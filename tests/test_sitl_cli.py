@@ -174,8 +174,10 @@ def test_log_option_writes_a_flight_log_or_says_why_not(tmp_path):
             from mcap.reader import make_reader
             with open(path, "rb") as f:
                 topics = Counter(ch.topic for _, ch, _ in make_reader(f).iter_messages())
-            assert topics["/sim/ground_truth"] >= 20 and topics["/mavlink/tx"] >= 100
-            assert topics["/mavlink/tx/ODOMETRY"] >= 20
+            decoded = sum(n for t, n in topics.items() if t.startswith("/mavlink/tx/"))
+            # raw /mavlink/tx: one record per datagram, each packing several frames
+            assert topics["/sim/ground_truth"] >= 20 and decoded >= 100
+            assert 20 <= topics["/mavlink/tx"] < decoded and topics["/mavlink/tx/ODOMETRY"] >= 20
         del link
 
 
