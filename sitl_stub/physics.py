@@ -187,27 +187,43 @@ class Physics:
         self._apply_scheduled()  # only the first step start can have one (see advance)
         x0 = self.x.copy()
         t0_us, on_ground0 = self.t_us, self.on_ground
-        inputs = np.empty((13, m))
-        for k in range(m):
+        chunk = _chunk_integrator(self.params, dt_s, m)
+        inputs = chunk.inputs
+        inputs[4:7, :] = self._friction[:, None]
+        if self.config.motor_time_constant_s <= 0.0 and self.config.gust_sigma_m_s <= 0.0:
+            # Rotor speeds and air velocity held: only the noise can change, at its period.
             self._update_rotors(dt_s)
-            self._update_noise()
-            self._update_gust(dt_s)
-            inputs[0:4, k] = self.omega_rad_s
-            inputs[4:7, k] = self._friction
-            inputs[7:10, k] = self._noise
-            inputs[10:13, k] = self._wind + self._gust
-            self.t_us += self.dt_us
-        traj = _chunk_function(self.params, dt_s, m)(x0, inputs).full()
+            inputs[0:4, :] = self.omega_rad_s[:, None]
+            inputs[10:13, :] = (self._wind + self._gust)[:, None]
+            k = 0
+            while k < m:
+                self._update_noise()
+                k_next = m
+                if self._noise_std > 0.0:  # the next resampling step start
+                    k_next = min(m, k + max(1, -(-(self._next_noise_us - self.t_us) // self.dt_us)))
+                inputs[7:10, k:k_next] = self._noise[:, None]
+                self.t_us += (k_next - k) * self.dt_us
+                k = k_next
+        else:
+            for k in range(m):
+                self._update_rotors(dt_s)
+                self._update_noise()
+                self._update_gust(dt_s)
+                inputs[0:4, k] = self.omega_rad_s
+                inputs[7:10, k] = self._noise
+                inputs[10:13, k] = self._wind + self._gust
+                self.t_us += self.dt_us
+        traj = chunk.run(x0)
         CHUNK_CALLS[0] += 1
-        starts_z = np.concatenate([[x0[Z]], traj[Z, :-1]])
-        if np.all(starts_z > GROUND_EPS_M) and traj[Z, -1] >= 0.0:
+        if x0[Z] > GROUND_EPS_M and np.all(traj[Z, :-1] > GROUND_EPS_M) and traj[Z, -1] >= 0.0:
             self.x = traj[:, -1].copy()
             self.on_ground = False
             return
         # Near the ground: step by step from the recorded inputs (the random draws are made).
         self.x, self.on_ground = x0, on_ground0
         for k in range(m):
-            self._integrate(inputs[0:4, k], inputs[7:10, k], inputs[10:13, k], dt_s)
+            self._integrate(inputs[0:4, k].copy(), inputs[7:10, k].copy(), inputs[10:13, k].copy(),
+                            dt_s)
         self.t_us = t0_us + m * self.dt_us
 
     def _integrate(self, omega_rad_s: np.ndarray, noise: np.ndarray, wind: np.ndarray,
@@ -287,21 +303,47 @@ class Physics:
         self.on_ground = True
 
 
-@lru_cache(maxsize=32)
-def _chunk_function(params: VehicleParams, dt_s: float, steps: int) -> ca.Function:
-    """``F(x0[12], inputs[13×steps]) -> states[12×steps]`` (the state after each step).
+class _ChunkIntegrator:
+    """``steps`` RK4 steps of (19) in one evaluation, on NumPy arrays bound in place.
 
-    One RK4 step of (19) per column of ``inputs`` = [Ω1..Ω4, K_a (3), ω (3), wind (3)], built
-    from ``model.continuous_dynamics`` and ``model.rk4_step`` on CasADi symbols and chained
-    with ``mapaccum``: one call from Python instead of ``4·steps`` NumPy evaluations.
+    One column of :attr:`inputs` per step: [Ω1..Ω4, K_a (3), ω (3), wind (3)]. The function is
+    built from ``model.continuous_dynamics`` and ``model.rk4_step`` on CasADi SX symbols (one
+    definition of (19)), the steps chained and expanded into one SX function; CasADi's buffer
+    API evaluates it on these arrays without the DM conversions of a plain call (which cost
+    more than the arithmetic here).
     """
-    x = ca.SX.sym("x", NX)
-    p = ca.SX.sym("p", 13)
-    omega, ka, w, wind = p[0:4], p[4:7], p[7:10], p[10:13]
-    x_next = rk4_step(lambda xx, uu: continuous_dynamics(xx, uu, params, ka, w, wind),
-                      x, virtual_inputs(omega, params), dt_s)
-    step = ca.Function("stub_rk4_step", [x, p], [x_next])
-    return step.mapaccum("stub_rk4_chunk", steps)
+
+    def __init__(self, params: VehicleParams, dt_s: float, steps: int):
+        x = ca.SX.sym("x", NX)
+        p = ca.SX.sym("p", 13)
+        omega, ka, w, wind = p[0:4], p[4:7], p[7:10], p[10:13]
+        x_next = rk4_step(lambda xx, uu: continuous_dynamics(xx, uu, params, ka, w, wind),
+                          x, virtual_inputs(omega, params), dt_s)
+        step = ca.Function("stub_rk4_step", [x, p], [x_next])
+        xs = ca.SX.sym("x0", NX)
+        ps = ca.SX.sym("inputs", 13, steps)
+        states = step.mapaccum("stub_rk4_chunk", steps)(xs, ps)
+        self.function = ca.Function("stub_rk4_chunk", [xs, ps], [states]).expand()
+        self._x0 = np.zeros(NX)
+        self._p = np.zeros(13 * steps)
+        self._out = np.zeros(NX * steps)
+        self.inputs = self._p.reshape(steps, 13).T  # column k = step k (column-major, as CasADi)
+        self.states = self._out.reshape(steps, NX).T  # column k = the state after step k
+        self._buffer, self._evaluate = self.function.buffer()
+        self._buffer.set_arg(0, memoryview(self._x0))
+        self._buffer.set_arg(1, memoryview(self._p))
+        self._buffer.set_res(0, memoryview(self._out))
+
+    def run(self, x0: np.ndarray) -> np.ndarray:
+        """The states after each step (12 × steps), from ``x0`` with the current inputs."""
+        self._x0[:] = x0
+        self._evaluate()
+        return self.states
+
+
+@lru_cache(maxsize=32)
+def _chunk_integrator(params: VehicleParams, dt_s: float, steps: int) -> _ChunkIntegrator:
+    return _ChunkIntegrator(params, dt_s, steps)
 
 
 def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
