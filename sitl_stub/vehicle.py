@@ -207,10 +207,17 @@ class Vehicle:
 
     def _emit(self) -> list[bytes]:
         t_us = self.t_us
-        out = [self._send(msg) for msg in self.telemetry.collect(t_us, self.snapshot)]
+        snaps: list[Snapshot] = []
+
+        def snapshot() -> Snapshot:  # one per instant, shared by telemetry and ground truth
+            if not snaps:
+                snaps.append(self.snapshot())
+            return snaps[0]
+
+        out = [self._send(msg) for msg in self.telemetry.collect(t_us, snapshot)]
         if self._recording and t_us >= self._gt_next_us:
             self._gt_next_us = (t_us // self._gt_interval_us + 1) * self._gt_interval_us
-            self._write_ground_truth(self.snapshot())
+            self._write_ground_truth(snapshot())
         return out + self._events()
 
     def _events(self) -> list[bytes]:
