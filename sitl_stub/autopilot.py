@@ -105,6 +105,7 @@ class Autopilot:
         self._target_enu = np.zeros(3)
         self._target_yaw = 0.0
         self.events: list[tuple[int, str]] = []
+        self._idle = np.full(4, IDLE_FRACTION_OF_HOVER * params.hover_omega_rad_s)  # read-only
 
     # ---- commands ------------------------------------------------------------------------------
     def arm(self, t_us: int, x: np.ndarray, landed: bool, force: bool = False) -> Result:
@@ -177,7 +178,7 @@ class Autopilot:
         self._supervise(t_us, x, landed)
         if not self.armed:
             return np.zeros(4)
-        idle = np.full(4, IDLE_FRACTION_OF_HOVER * self.params.hover_omega_rad_s)
+        idle = self._idle
         if self.mode is Mode.OFFBOARD:
             return self._offboard_output(x, omega_rad_s, idle)
         if self.mode is Mode.TAKEOFF:
@@ -186,7 +187,7 @@ class Autopilot:
                 self._note(SEVERITY_INFO, "Takeoff complete")
             return allocate(hold_control(x, self._target_enu, self._target_yaw, self.params), self.params)
         if landed:
-            return idle
+            return idle.copy()
         climb = -self.config.land_speed_m_s if self.mode is Mode.LAND else None
         u14 = hold_control(x, self._target_enu, self._target_yaw, self.params, climb)
         return allocate(u14, self.params)
@@ -216,7 +217,7 @@ class Autopilot:
             u14 = rate_control(x, sp.body_rates_flu_rad_s, sp.thrust_n, omega_r, self.params,
                                self.config.rate_gain_per_s)
             return allocate(u14, self.params)
-        return idle
+        return idle.copy()
 
     def _supervise(self, t_us: int, x: np.ndarray, landed: bool) -> None:
         cfg = self.config

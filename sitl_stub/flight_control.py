@@ -35,10 +35,9 @@ def allocate(u14: Sequence[float], params: VehicleParams) -> np.ndarray:
     [Ω_min², Ω_max²]; whatever still violates a bound (thrust alone out of range) is clipped.
     """
     u = np.asarray(u14, dtype=float)
-    inv = _inverse_mixer(params)
+    inv, lo, hi = _allocation_constants(params)
     base = inv @ np.array([u[0], 0.0, 0.0, 0.0])
     delta = inv @ np.array([0.0, u[1], u[2], u[3]])
-    lo, hi = params.omega_min**2, params.omega_max**2
     base = np.minimum(np.maximum(base, lo), hi)
     k = 1.0
     for i in range(4):
@@ -51,8 +50,10 @@ def allocate(u14: Sequence[float], params: VehicleParams) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _inverse_mixer(params: VehicleParams) -> np.ndarray:
-    return np.linalg.inv(params.mixer)
+def _allocation_constants(params: VehicleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """M⁻¹, Ω_min², Ω_max² (derived in properties: computed once per parameter set, not per
+    call — the rate loop allocates every physics step)."""
+    return np.linalg.inv(params.mixer), params.omega_min**2, params.omega_max**2
 
 
 def torques_for_euler_acc(x: np.ndarray, euler_acc: Sequence[float], omega_r_rad_s: float,

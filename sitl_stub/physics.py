@@ -103,6 +103,7 @@ class Physics:
     def __init__(self, config: PhysicsConfig, rng: np.random.Generator, fast: bool = True):
         self.config = config
         self.fast = bool(fast)
+        self._dt_us = config.physics_dt_us  # derived in a property: read several times per step
         self.nominal_params = config.params
         self.params: VehicleParams = config.params  # true, possibly faulted
         self._rng = rng
@@ -110,6 +111,7 @@ class Physics:
         self.x = hover_state(config.initial_position_enu_m, config.initial_yaw_rad)
         self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
         self._coef = _Coefficients.of(self.params)
+        self._chunks: dict[int, _ChunkIntegrator] = {}  # by length, for the current params
         self.omega_rad_s = np.zeros(4)
         self.omega_cmd_rad_s = np.zeros(4)
         self._friction = np.asarray(config.friction, dtype=float)
@@ -126,7 +128,7 @@ class Physics:
 
     @property
     def dt_us(self) -> int:
-        return self.config.physics_dt_us
+        return self._dt_us
 
     @property
     def t_s(self) -> float:
@@ -165,12 +167,12 @@ class Physics:
     def advance(self, n: int) -> None:
         """``n`` physics steps with the command held: the same as ``n`` calls of :meth:`step`."""
         while n > 0:
-            m = n if not self.fast else min(n, self.steps_before_event())
-            if not self.fast or m < 2:
-                for _ in range(m):
+            if not self.fast:
+                for _ in range(n):
                     self.step()
-            else:
-                self._advance_chunk(m)
+                return
+            m = min(n, self.steps_before_event())
+            self._advance_chunk(m)
             n -= m
 
     def steps_before_event(self) -> int:
@@ -187,7 +189,9 @@ class Physics:
         self._apply_scheduled()  # only the first step start can have one (see advance)
         x0 = self.x.copy()
         t0_us, on_ground0 = self.t_us, self.on_ground
-        chunk = _chunk_integrator(self.params, dt_s, m)
+        chunk = self._chunks.get(m)
+        if chunk is None:
+            chunk = self._chunks[m] = _chunk_integrator(self.params, dt_s, m)
         inputs = chunk.inputs
         inputs[4:7, :] = self._friction[:, None]
         if self.config.motor_time_constant_s <= 0.0 and self.config.gust_sigma_m_s <= 0.0:
@@ -264,6 +268,7 @@ class Physics:
             self.params = self.params.with_fault(fault.rotor, fault.fraction)
             self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max
             self._coef = _Coefficients.of(self.params)
+            self._chunks.clear()
             self.omega_cmd_rad_s = _clip(self.omega_cmd_rad_s, self._omega_lo, self._omega_hi)
             self.events.append(f"motor {fault.rotor} fault: {fault.fraction:.0%} of max speed")
 

@@ -97,29 +97,37 @@ class StreamSchedule:
                            | {name: US_PER_S // 5 for name in FIVE_HZ})
         self.interval_us: dict[str, int | None] = dict(self.default_us)
         self._next_us: dict[str, int] = dict.fromkeys(STREAMED, 0)
+        self._first_us: int | None = 0  # min of _next_us over the running streams (None: none)
 
     def set_interval(self, name: str, interval_us: int, t_us: int) -> None:
         """interval > 0: that period; 0: back to the default; < 0: stop the stream."""
         if interval_us < 0:
             self.interval_us[name] = None
-            return
-        value = self.default_us[name] if interval_us == 0 else max(1000, int(interval_us))
-        self.interval_us[name] = value
-        self._next_us[name] = (t_us // value + 1) * value
+        else:
+            value = self.default_us[name] if interval_us == 0 else max(1000, int(interval_us))
+            self.interval_us[name] = value
+            self._next_us[name] = (t_us // value + 1) * value
+        self._first_us = self._earliest()
 
     def next_due_us(self) -> int | None:
         """The earliest time any running stream falls due (None: every stream stopped)."""
+        return self._first_us
+
+    def _earliest(self) -> int | None:
         times = [self._next_us[name] for name, interval in self.interval_us.items()
                  if interval is not None]
         return min(times) if times else None
 
     def due(self, t_us: int) -> list[str]:
+        if self._first_us is None or t_us < self._first_us:
+            return []  # the common case between sample instants: nothing to scan
         out = []
         for name, interval in self.interval_us.items():
             if interval is None or self._next_us[name] > t_us:
                 continue
             out.append(name)
             self._next_us[name] = (t_us // interval + 1) * interval
+        self._first_us = self._earliest()
         return out
 
 
@@ -139,9 +147,11 @@ class Telemetry:
 
         ``snapshot()`` is called only when something is due (it costs a model evaluation).
         """
+        due = self.schedule.due(t_us)
+        if not due and not (self._delayed and self._delayed[0][0] <= t_us):
+            return []
         out = []
         latency_us = round(self.config.latency_s * US_PER_S)
-        due = self.schedule.due(t_us)
         snap = snapshot() if due else None
         for name in due:
             assert snap is not None

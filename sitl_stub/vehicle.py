@@ -221,6 +221,8 @@ class Vehicle:
         return out + self._events()
 
     def _events(self) -> list[bytes]:
+        if not self.physics.events and not self.autopilot.events:
+            return []
         notes = [(mavlink2.MAV_SEVERITY_NOTICE, text) for text in self.physics.events]
         self.physics.events.clear()
         autopilot_notes = self.autopilot.pop_events()
