@@ -191,7 +191,7 @@ class Physics:
         t0_us, on_ground0 = self.t_us, self.on_ground
         chunk = self._chunks.get(m)
         if chunk is None:
-            chunk = self._chunks[m] = _chunk_integrator(self.params, dt_s, m)
+            chunk = self._chunks[m] = _ChunkIntegrator(_chunk_function(self.params, dt_s, m))
         inputs = chunk.inputs
         inputs[4:7, :] = self._friction[:, None]
         if self.config.motor_time_constant_s <= 0.0 and self.config.gust_sigma_m_s <= 0.0:
@@ -308,33 +308,41 @@ class Physics:
         self.on_ground = True
 
 
-class _ChunkIntegrator:
-    """``steps`` RK4 steps of (19) in one evaluation, on NumPy arrays bound in place.
+@lru_cache(maxsize=32)
+def _chunk_function(params: VehicleParams, dt_s: float, steps: int) -> ca.Function:
+    """``F(x0[12], inputs[13×steps]) -> states[12×steps]``: ``steps`` RK4 steps of (19).
 
-    One column of :attr:`inputs` per step: [Ω1..Ω4, K_a (3), ω (3), wind (3)]. The function is
-    built from ``model.continuous_dynamics`` and ``model.rk4_step`` on CasADi SX symbols (one
-    definition of (19)), the steps chained and expanded into one SX function; CasADi's buffer
-    API evaluates it on these arrays without the DM conversions of a plain call (which cost
-    more than the arithmetic here).
+    Built from ``model.continuous_dynamics`` and ``model.rk4_step`` on CasADi SX symbols (one
+    definition of (19)); the steps are chained with ``mapaccum`` and expanded into one SX
+    function. One column of inputs per step: [Ω1..Ω4, K_a (3), ω (3), wind (3)].
+    """
+    x = ca.SX.sym("x", NX)
+    p = ca.SX.sym("p", 13)
+    omega, ka, w, wind = p[0:4], p[4:7], p[7:10], p[10:13]
+    x_next = rk4_step(lambda xx, uu: continuous_dynamics(xx, uu, params, ka, w, wind),
+                      x, virtual_inputs(omega, params), dt_s)
+    step = ca.Function("stub_rk4_step", [x, p], [x_next])
+    xs = ca.SX.sym("x0", NX)
+    ps = ca.SX.sym("inputs", 13, steps)
+    states = step.mapaccum("stub_rk4_chunk", steps)(xs, ps)
+    return ca.Function("stub_rk4_chunk", [xs, ps], [states]).expand()
+
+
+class _ChunkIntegrator:
+    """Evaluates a :func:`_chunk_function` on NumPy arrays bound in place (one per Physics).
+
+    CasADi's buffer API reads :attr:`inputs` and writes :attr:`states` directly, without the
+    DM conversions of a plain call (which cost more than the arithmetic here).
     """
 
-    def __init__(self, params: VehicleParams, dt_s: float, steps: int):
-        x = ca.SX.sym("x", NX)
-        p = ca.SX.sym("p", 13)
-        omega, ka, w, wind = p[0:4], p[4:7], p[7:10], p[10:13]
-        x_next = rk4_step(lambda xx, uu: continuous_dynamics(xx, uu, params, ka, w, wind),
-                          x, virtual_inputs(omega, params), dt_s)
-        step = ca.Function("stub_rk4_step", [x, p], [x_next])
-        xs = ca.SX.sym("x0", NX)
-        ps = ca.SX.sym("inputs", 13, steps)
-        states = step.mapaccum("stub_rk4_chunk", steps)(xs, ps)
-        self.function = ca.Function("stub_rk4_chunk", [xs, ps], [states]).expand()
+    def __init__(self, function: ca.Function):
+        steps = function.size2_in(1)
         self._x0 = np.zeros(NX)
         self._p = np.zeros(13 * steps)
         self._out = np.zeros(NX * steps)
         self.inputs = self._p.reshape(steps, 13).T  # column k = step k (column-major, as CasADi)
         self.states = self._out.reshape(steps, NX).T  # column k = the state after step k
-        self._buffer, self._evaluate = self.function.buffer()
+        self._buffer, self._evaluate = function.buffer()
         self._buffer.set_arg(0, memoryview(self._x0))
         self._buffer.set_arg(1, memoryview(self._p))
         self._buffer.set_res(0, memoryview(self._out))
@@ -344,11 +352,6 @@ class _ChunkIntegrator:
         self._x0[:] = x0
         self._evaluate()
         return self.states
-
-
-@lru_cache(maxsize=32)
-def _chunk_integrator(params: VehicleParams, dt_s: float, steps: int) -> _ChunkIntegrator:
-    return _ChunkIntegrator(params, dt_s, steps)
 
 
 def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

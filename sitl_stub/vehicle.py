@@ -120,8 +120,8 @@ class Vehicle:
     def _held_steps(self, t_us: int) -> int:
         """Physics steps from now (≥ 1, ending by ``t_us``) in which nothing but the physics
         happens: the autopilot's output is held, and no telemetry and no scheduled event fall due
-        before the last one.
-        Step by step these would call :meth:`Autopilot.control` and :meth:`_emit` to no effect."""
+        before the last one. Step by step, these would call :meth:`Autopilot.control` and
+        :meth:`_emit` to no effect; :meth:`Physics.advance` integrates them in one call."""
         ph = self.physics
         held_us = self.autopilot.held_until_us() if ph.fast else None
         if held_us is None:

@@ -60,7 +60,10 @@ def test_samples_are_small_and_from_both_sides():
 def test_info_and_plot_work_on_the_samples(tmp_path, capsys):
     assert flight_log_cli.main(["info", str(ROTORS), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["channels"]["/mavlink/rx"] > 1000 and info["channels"]["/nmpc/solver_stats"] > 25
+    decoded = sum(n for t, n in info["channels"].items() if t.startswith("/mavlink/rx/"))
+    # raw /mavlink/rx: one record per datagram, the stub packing each step's ~33 frames in a few
+    assert decoded > 1000 and 80 < info["channels"]["/mavlink/rx"] < decoded / 5
+    assert info["channels"]["/nmpc/solver_stats"] > 25
     assert info["metadata"]["run"]["role"] == "controller" and info["duration_s"] > 3.0
     assert flight_log_cli.main(["plot", str(ROTORS), str(STUB), "-o", str(tmp_path)]) == 0
     written = [Path(p) for p in capsys.readouterr().out.split()]
@@ -105,14 +108,18 @@ def test_replay_detects_a_tampered_telemetry_frame(rotors_run):
     frames = list(rotors_run.frames)
     codec = MavlinkCodec(0, 0)
     positions = [i for i, f in enumerate(frames) if f.direction == "rx"
-                 and [dm.name for dm in codec.decode(f.data)] == ["LOCAL_POSITION_NED"]]
-    i = positions[len(positions) // 2]  # mid-flight
-    (dm,) = codec.decode(frames[i].data)
+                 and "LOCAL_POSITION_NED" in [dm.name for dm in codec.decode(f.data)]]
+    i = positions[len(positions) // 2]  # mid-flight; a datagram packs several frames
+    parts = codec.decode(frames[i].data)
+    assert b"".join(dm.frame for dm in parts) == frames[i].data
+    k = next(j for j, dm in enumerate(parts) if dm.name == "LOCAL_POSITION_NED")
+    dm = parts[k]
     mav = MAVLink(None, srcSystem=dm.sysid, srcComponent=dm.compid)
-    mav.seq = frames[i].data[4]  # MAVLink 2 header: magic, len, incompat, compat, seq
+    mav.seq = dm.frame[4]  # MAVLink 2 header: magic, len, incompat, compat, seq
     dm.msg.z -= 0.01  # 1 cm higher (NED)
-    tampered = bytes(dm.msg.pack(mav))
-    assert tampered != frames[i].data and len(tampered) == len(frames[i].data)
+    frame = bytes(dm.msg.pack(mav))
+    assert frame != dm.frame and len(frame) == len(dm.frame)
+    tampered = b"".join(frame if j == k else p.frame for j, p in enumerate(parts))
     frames[i] = dataclasses.replace(frames[i], data=tampered)
     c = replay_controller(dataclasses.replace(rotors_run, frames=tuple(frames))).comparison
     assert not c.identical and c.max_abs_diff > 0.0
