@@ -12,7 +12,9 @@ SITL stub in lockstep, MCAP logging on) as a child process and reports
   (``outside_loop_s``: interpreter and imports, NMPC/EKF build, the stub's start, reading the
   stub's log for the ground-truth summary);
 - the controller process's peak resident memory (VmHWM of the demo process, which runs the
-  controller; the stub is a separate process), target ≤ 300 MB.
+  controller; the stub is a separate process), target ≤ 300 MB;
+- the CPU time (user + system) of the demo and the stub together (``cpu_s``, whole processes,
+  start-up included): on a shared machine wall times swing with the load, CPU time much less.
 
 The demo flies with its default backend (``rti-c``, see ``nmpc-offboard demo --help``); the
 first run after a model change compiles it (logged on stderr, counted in the wall time).
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -44,6 +47,11 @@ def peak_rss_mb(pid: int) -> float | None:
     return None
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_demo(duration_s: float | None) -> dict:
     with tempfile.TemporaryDirectory(prefix="nmpc-loop-") as out:
         cmd = [sys.executable, "-m", "nmpc_offboard", "demo", "--quiet", "--json", "--no-plots",
@@ -51,6 +59,7 @@ def run_demo(duration_s: float | None) -> dict:
         if duration_s is not None:
             cmd += ["--duration", repr(duration_s)]
         start = time.perf_counter()
+        cpu0 = _children_cpu_s()
         child = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                  cwd=REPO_ROOT)
         peak = 0.0
@@ -60,6 +69,7 @@ def run_demo(duration_s: float | None) -> dict:
             time.sleep(POLL_S)
         wall_s = time.perf_counter() - start
         stdout, stderr = child.communicate()
+        cpu_s = _children_cpu_s() - cpu0  # the demo waits for the stub: its time is included
     if child.returncode != 0:
         raise SystemExit(f"loop: demo failed ({child.returncode}): {stderr.strip()[-300:]}")
     summary = json.loads(stdout)
@@ -70,7 +80,7 @@ def run_demo(duration_s: float | None) -> dict:
     return {"flown_s": flown_s, "wall_s": wall_s, "real_time_factor": flown_s / wall_s,
             "loop_wall_s": loop_s, "loop_real_time_factor": sim_s / loop_s if loop_s else None,
             "outside_loop_s": wall_s - loop_s if loop_s else None,
-            "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos"),
+            "cpu_s": cpu_s, "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos"),
             "load_avg_1m": os.getloadavg()[0]}
 
 

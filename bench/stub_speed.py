@@ -35,7 +35,7 @@ def main() -> None:
     params = v.config.physics.params
     hover = params.hover_thrust_n
     z = vz = 0.0
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for k in range(args.steps):
         thrust_n = hover * (1 + 0.6 * (1.0 - z) - 0.6 * vz)
         if args.output == "rates":
@@ -49,12 +49,13 @@ def main() -> None:
                     z, vz = -m.msg.z, -m.msg.vz
         if k == 5:
             v.receive(codec.encode(codec.command_long(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, [1, 6, 0])))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     rec.close()
     sim = args.steps * args.period
     print(f"{args.output}: {args.steps} lockstep steps of {args.period} s: {wall:.2f} s wall for "
           f"{sim:.1f} s sim "
-          f"-> {1e3 * wall / args.steps:.2f} ms per step, {sim / wall:.1f}x real time; z = {z:.3f} m")
+          f"-> {1e3 * wall / args.steps:.2f} ms per step ({1e3 * cpu / args.steps:.2f} ms CPU), "
+          f"{sim / wall:.1f}x real time; z = {z:.3f} m")
 
 
 if __name__ == "__main__":
