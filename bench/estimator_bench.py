@@ -2,7 +2,8 @@
 
 Run from the repository root: ``python bench/estimator_bench.py [--steps N]``. Prints the median
 and 95th percentile of each public call and a breakdown of one predict + update: the CasADi
-process-model evaluation, filterpy's predict and update, and this module's bookkeeping.
+process-model evaluation, the EKF's predict and update (:class:`ModelEkf`), and the estimator's
+bookkeeping.
 """
 
 from __future__ import annotations
@@ -76,14 +77,14 @@ def breakdown(n: int) -> dict[str, float]:
     est = Estimator(params)
     est.update_attitude(0.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
     est.update_position(0.0, [0.0, 0.0, 1.0])
-    ekf = est._ekf  # the filterpy object, timed directly
+    ekf = est._ekf  # the ModelEkf, timed directly
     fn = process_model_function(params)
     u = mdl.hover_virtual_input(params)
     Q = ProcessNoise(0.05, 1.0)(DT_S)
-    H = np.zeros((3, mdl.NX))
-    H[[0, 1, 2], [mdl.X, mdl.Y, mdl.Z]] = 1.0
-    R = np.eye(3) * 4e-4
+    r_var = np.full(3, 4e-4)
     z = np.array([0.0, 0.0, 1.0])
+    r6 = np.full(6, 1e-4)
+    z6 = np.zeros(6)
     out = {}
 
     def per_call(fn_, *args):
@@ -93,9 +94,11 @@ def breakdown(n: int) -> dict[str, float]:
         return (time.perf_counter() - t0) / n * 1e6
 
     out["CasADi F(x,u,dt) plain call (DM conversion)"] = per_call(fn, ekf.x, u, DT_S)
-    out["CasADi F(x,u,dt) through its buffer"] = per_call(ekf._eval)
-    out["filterpy predict incl. buffer eval"] = per_call(ekf.predict_over, DT_S, u, Q)
-    out["filterpy update (3-dof)"] = per_call(ekf.update, z, lambda _x: H, lambda x: H @ x, R)
+    out["CasADi F(x,u,dt) through its buffer"] = per_call(ekf._predict.eval)
+    out["ModelEkf predict incl. buffer eval"] = per_call(ekf.predict_over, DT_S, u, Q)
+    out["ModelEkf update (3-dof)"] = per_call(ekf.update_selected, (mdl.X, mdl.Y, mdl.Z), z, r_var)
+    out["ModelEkf update (6-dof)"] = per_call(ekf.update_selected, (mdl.PHI, mdl.THETA, mdl.PSI, mdl.DPHI,
+                                                                   mdl.DTHETA, mdl.DPSI), z6, r6)
     return out
 
 

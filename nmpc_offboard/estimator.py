@@ -1,14 +1,15 @@
-"""The state estimator: an EKF over the 12 states (5a), built on filterpy.
+"""The state estimator: an EKF over the 12 states (5a).
 
 The process model is the nominal dynamics (2) (:func:`nmpc_offboard.model.continuous_dynamics`)
 driven by the applied virtual inputs ũ, integrated by RK4 over each interval between
 measurements; its Jacobian comes from CasADi, as one Function of (x, ũ, dt) built once per
 vehicle. Measurements arrive in the paper's frames (ENU world, Euler angles and Euler rates; the
 bridge converts MAVLink with :mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in
-seconds. The Kalman algebra is filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`; this
-module adds what a flying filter needs around it: the input history, time ordering, screening of
-bad values, innovation gating, initialisation from the first measurements, divergence recovery and
-a health verdict the control loop respects.
+seconds. The Kalman algebra (filterpy's ``ExtendedKalmanFilter``'s, written for this filter's
+structure) is :class:`~nmpc_offboard.estimator_kalman.ModelEkf`; this module adds what a flying
+filter needs around it: the input history, time ordering, screening of bad values, innovation
+gating, initialisation from the first measurements, divergence recovery and a health verdict the
+control loop respects.
 
 Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no sockets, no clock.
 """
@@ -20,7 +21,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.estimator_config import (
@@ -30,10 +30,10 @@ from nmpc_offboard.estimator_config import (
     UpdateResult,
     UpdateStatus,
 )
+from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile
 from nmpc_offboard.estimator_process import (
     TIME_EPS_S,
     InputHistory,
-    ModelEkf,
     ProcessNoise,
     process_model_function,
 )
@@ -113,12 +113,11 @@ class Estimator:
         self._params = params if params is not None else VehicleParams()
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
-        self._gates = {dof: float(chi2.ppf(self._config.gate_probability, dof)) for dof in range(1, 7)}
+        self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
         self._bounded = [i for i in range(NX)
                          if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
-        self._selectors: dict[tuple[int, ...], np.ndarray] = {}
         self._cov_check: tuple[bytes, str] = (b"", "")
         self._counters = _zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
@@ -579,13 +578,7 @@ class Estimator:
         return z, z - x[list(m.idx)]
 
     def _kalman_update(self, m: _Measurement, z: np.ndarray) -> float:
-        H = self._selectors.get(m.idx)
-        if H is None:  # the measurement models are selections of states: H is constant
-            H = self._selectors[m.idx] = np.eye(NX)[list(m.idx)]
-        self._ekf.update(z, HJacobian=lambda _x: H, Hx=lambda x: H @ x, R=np.diag(np.square(m.std)))
-        P = self._ekf.P
-        self._ekf.P = 0.5 * (P + P.T)
-        return float(self._ekf.mahalanobis) ** 2
+        return self._ekf.update_selected(m.idx, z, m.std * m.std)
 
     def _recover(self, m: _Measurement) -> UpdateStatus:
         """Divergence: forget what the filter believed about the measured states (decorrelate

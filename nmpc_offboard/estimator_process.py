@@ -1,9 +1,9 @@
 """The estimator's process model: the nominal dynamics (2), its noise, and the applied inputs.
 
 :func:`process_model_function` is the one CasADi Function of RK4 over (x, ũ, dt) with its exact
-Jacobian; :class:`ModelEkf` plugs it into filterpy's EKF (filterpy does the Kalman algebra);
-:class:`ProcessNoise` is Q for any dt; :class:`InputHistory` remembers which virtual input was
-applied when, so a prediction across a command change uses each input over its own interval.
+Jacobian (:mod:`nmpc_offboard.estimator_kalman` builds the EKF's prediction on it); :class:`ProcessNoise`
+is Q for any dt; :class:`InputHistory` remembers which virtual input was applied when, so a
+prediction across a command change uses each input over its own interval.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ import math
 
 import casadi as ca
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
 from nmpc_offboard.model import (
     DPHI,
@@ -55,39 +54,6 @@ def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Funct
                            substeps)
     return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
                        ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
-
-
-class ModelEkf(ExtendedKalmanFilter):
-    """filterpy's EKF whose state prediction integrates the model instead of computing F·x.
-
-    The CasADi Function is evaluated through its buffer interface on preallocated arrays: a
-    plain call converts to and from DM and costs ~35 µs, the evaluation itself ~3 µs.
-    """
-
-    def __init__(self, step_fn: ca.Function) -> None:
-        super().__init__(dim_x=NX, dim_z=3)  # dim_z is unused: every update passes its own R
-        self.x = np.zeros(NX)
-        self._args = (np.zeros(NX), np.zeros(NU_VIRTUAL), np.zeros(1))
-        self._x_next = np.zeros(NX)
-        self._jac = np.zeros(NX * NX)  # column-major, as CasADi stores dense matrices
-        self._buffer, self._eval = step_fn.buffer()
-        for k, arg in enumerate(self._args):
-            self._buffer.set_arg(k, memoryview(arg))
-        self._buffer.set_res(0, memoryview(self._x_next))
-        self._buffer.set_res(1, memoryview(self._jac))
-
-    def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
-        """One prediction step of ``dt_s`` with ``u_tilde`` held: x ← F(x, ũ, dt), P ← A P Aᵀ + Q."""
-        self._args[2][0] = dt_s
-        self.Q = Q
-        self.predict(u_tilde)  # filterpy: predict_x, then P = F P Fᵀ + Q
-
-    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[override]
-        self._args[0][:] = self.x
-        self._args[1][:] = u
-        self._eval()
-        self.x = self._x_next.copy()
-        self.F = self._jac.reshape(NX, NX, order="F").copy()
 
 
 class ProcessNoise:
