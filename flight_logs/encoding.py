@@ -65,9 +65,48 @@ def to_json_value(value: Any) -> Any:
     raise PayloadError(f"cannot encode a {type(value).__name__} as JSON: {value!r:.80}")
 
 
+def to_json_flat(payload: Mapping[str, Any]) -> dict[str, Any]:
+    """``to_json_value(payload)`` for a mapping, fast when its values are plain numbers, strings
+    and lists of numbers — a decoded MAVLink message (ODOMETRY's unknown covariances are NaN by
+    the protocol's convention, so that one goes this way on every message). Anything else
+    (nested mappings, NumPy, enums, bytes) takes :func:`to_json_value`: the result is the same.
+    """
+    out = {}
+    for key, value in payload.items():
+        cls = value.__class__
+        if cls is float:
+            out[str(key)] = value if _isfinite(value) else None
+        elif cls is int or cls is str or cls is bool or value is None:
+            out[str(key)] = value
+        elif cls is list:
+            out[str(key)] = _json_number_list(value)
+        else:
+            out[str(key)] = to_json_value(value)
+    return out
+
+
+def _json_number_list(values: list[Any]) -> list[Any]:
+    """``to_json_value`` of a list, fast for a list of plain floats and ints."""
+    if not _NUMBER_CLASSES.issuperset(map(type, values)):
+        return to_json_value(values)
+    try:
+        if all(map(_isfinite, values)):
+            return list(values)
+        return [v if _isfinite(v) else None for v in values]
+    except OverflowError:  # an int beyond float range: finite, kept as it is
+        return to_json_value(values)
+
+
+_isfinite = math.isfinite
+_NUMBER_CLASSES = frozenset((float, int))
+# One encoder each, built once: ``json.dumps`` with options builds a JSONEncoder per call.
+# Encoders keep no state between calls, so the producers' threads may share them.
+_STRICT_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def encode_json(payload: Mapping[str, Any]) -> bytes:
     """Compact UTF-8 JSON of an already converted payload; refuses NaN as a last guard."""
-    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    return _STRICT_ENCODER.encode(payload).encode()
 
 
 def _fast_default(value: Any) -> Any:
@@ -82,6 +121,9 @@ def _fast_default(value: Any) -> Any:
     raise TypeError(type(value).__name__)
 
 
+_FAST_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_fast_default)
+
+
 def encode_payload(payload: Mapping[str, Any]) -> bytes:
     """JSON bytes of any accepted payload, as :func:`encode_json` of :func:`to_json_value` gives.
 
@@ -89,14 +131,28 @@ def encode_payload(payload: Mapping[str, Any]) -> bytes:
     faster than converting first; a NaN or an unusual type falls back to the converting path.
     The bytes are a snapshot: later changes to the caller's arrays do not reach the log.
     """
+    data = encode_fast(payload)
+    return data if data is not None else encode_json(to_json_value(payload))
+
+
+def encode_fast(payload: Mapping[str, Any]) -> bytes | None:
+    """The fast path of :func:`encode_payload` alone: None when the payload needs converting
+    (a NaN or infinity, or a type only :func:`to_json_value` knows)."""
     try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_fast_default).encode()
+        return _FAST_ENCODER.encode(payload).encode()
     except (ValueError, TypeError):
-        return encode_json(to_json_value(payload))
+        return None
+
+
+def encode_flat_payload(payload: Mapping[str, Any]) -> bytes:
+    """The same bytes as :func:`encode_payload`, converting first with :func:`to_json_flat`:
+    for payloads known to carry NaN (a MAVLink type that had one), where the fast path's failed
+    attempt plus the recursive walk cost several times more."""
+    return encode_json(to_json_flat(payload))
 
 
 def metadata_value(value: Any) -> str:
     """MCAP metadata is str → str: strings stay, everything else becomes its JSON text."""
     if isinstance(value, str):
         return value
-    return json.dumps(to_json_value(value), separators=(",", ":"), allow_nan=False)
+    return _STRICT_ENCODER.encode(to_json_value(value))

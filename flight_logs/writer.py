@@ -26,6 +26,8 @@ from mcap.writer import LIBRARY_IDENTIFIER
 from flight_logs import schemas, sink, topics
 from flight_logs.encoding import (
     check_time_ns,
+    encode_fast,
+    encode_flat_payload,
     encode_json,
     encode_payload,
     metadata_value,
@@ -39,6 +41,7 @@ _ROLE = re.compile(r"^[A-Za-z0-9_]+$")
 _MSG_NAME = re.compile(r"^[A-Z0-9_]+$")
 _CLOSE_TIMEOUT_S = 30.0
 DEFAULT_MAX_QUEUED = 100_000
+_TIME_LIMIT_NS = 2**64
 
 
 def log_file_name(role: str, start_time_ns: int, pid: int, attempt: int = 0) -> str:
@@ -76,6 +79,11 @@ class FlightLogWriter:
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._max_queued = max_queued
         self._known_topics: set[str] = set()
+        # Per (direction, message name): the raw and decoded topics, validated once.
+        self._routes: dict[tuple[str, Any, bool], tuple[str, str | None]] = {}
+        # MAVLink types whose payload had a NaN (ODOMETRY's unknown covariances, every time):
+        # encoded through the flat conversion first instead of failing the fast path each time.
+        self._nonfinite_types: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
         self._queued = 0
@@ -130,32 +138,55 @@ class FlightLogWriter:
         JSON; ``msg_name`` defaults to ``decoded["mavpackettype"]``.
         """
         t0 = time.perf_counter_ns()
-        if direction not in topics.DIRECTIONS:
-            raise PayloadError(f"direction must be one of {topics.DIRECTIONS}, got {direction!r}")
         if not isinstance(data, bytes | bytearray | memoryview):
             raise PayloadError(f"data must be bytes, got {type(data).__name__}")
-        log_time_ns = check_time_ns(log_time_ns)
-        if decoded is not None:  # validate everything before queueing anything
+        if log_time_ns.__class__ is not int or not 0 <= log_time_ns < _TIME_LIMIT_NS:
+            log_time_ns = check_time_ns(log_time_ns)
+        name = None
+        if decoded is not None:
             name = msg_name if msg_name is not None else decoded.get("mavpackettype")
-            if not isinstance(name, str) or not _MSG_NAME.match(name):
-                raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
-                                   f"got {name!r}")
+        route = self._routes.get((direction, name, decoded is not None))
+        if route is None:  # validate everything before queueing anything
+            route = self._route(direction, name, decoded is not None)
+        raw_topic, topic = route
+        if decoded is not None:
             payload = _with_stamp(decoded, log_time_ns)
-            data_json = encode_payload(payload)
+            data_json = self._encode_mavlink(name, payload)
         publish_ns = time.time_ns()
-        raw_topic = topics.mavlink_topic(direction)
         if raw_topic not in self._known_topics:
             self._declare(raw_topic, topics.MAVLINK_ENCODING, None, None,
                           {"mavlink_version": "2", "dialect": "common"})
         self._put(raw_topic, log_time_ns, publish_ns, bytes(data))
         if decoded is not None:
-            topic = topics.mavlink_decoded_topic(direction, name)
             if topic not in self._known_topics:
                 schema_name = f"mavlink.{name}"
                 self._declare(topic, schemas.MESSAGE_ENCODING, schema_name,
                               schemas.derive_schema(to_json_value(payload), schema_name), {})
             self._put(topic, log_time_ns, publish_ns, data_json)
         self._account(t0)
+
+    def _route(self, direction: str, name: Any, with_decoded: bool) -> tuple[str, str | None]:
+        """The topics of a (direction, message name) seen for the first time, validated."""
+        if direction not in topics.DIRECTIONS:
+            raise PayloadError(f"direction must be one of {topics.DIRECTIONS}, got {direction!r}")
+        topic = None
+        if with_decoded:
+            if not isinstance(name, str) or not _MSG_NAME.match(name):
+                raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
+                                   f"got {name!r}")
+            topic = topics.mavlink_decoded_topic(direction, name)
+        route = (topics.mavlink_topic(direction), topic)
+        self._routes[(direction, name, with_decoded)] = route
+        return route
+
+    def _encode_mavlink(self, name: str, payload: Mapping[str, Any]) -> bytes:
+        """JSON of a decoded message; the same bytes whichever way (see :func:`encode_payload`)."""
+        if name not in self._nonfinite_types:
+            data = encode_fast(payload)
+            if data is not None:
+                return data
+            self._nonfinite_types.add(name)  # next time straight to the flat conversion
+        return encode_flat_payload(payload)
 
     def write_json(self, topic: str, payload: Mapping[str, Any], log_time_ns: int,
                    schema_name: str | None = None, schema: Mapping[str, Any] | None = None) -> None:

@@ -68,15 +68,18 @@ def ground_truth_payload(t_ns: int, x: np.ndarray, omega_rad_s: np.ndarray, mode
                          armed: bool, landed: bool, disturbance: list[float]) -> dict[str, Any]:
     return {
         "stamp": stamp(t_ns),
-        "x": [_finite(v) for v in x],
-        "omega_rad_s": [_finite(v) for v in omega_rad_s],
+        "x": _finite_list(x),
+        "omega_rad_s": _finite_list(omega_rad_s),
         "mode": mode,
         "armed": bool(armed),
         "landed": bool(landed),
-        "disturbance": [_finite(v) for v in disturbance],
+        "disturbance": _finite_list(disturbance),
     }
 
 
-def _finite(v: float) -> float | None:
-    f = float(v)
-    return f if math.isfinite(f) else None
+def _finite_list(values: Any) -> list[float | None]:
+    """Floats with NaN/inf as None (JSON has no NaN); one conversion, not one per element."""
+    out = np.asarray(values, dtype=float).ravel().tolist()
+    if all(map(math.isfinite, out)):
+        return out
+    return [v if math.isfinite(v) else None for v in out]

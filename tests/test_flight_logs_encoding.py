@@ -11,11 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flight_logs.encoding import (
+    encode_fast,
+    encode_flat_payload,
     encode_json,
     encode_payload,
     metadata_value,
     ns_from_stamp,
     stamp_from_ns,
+    to_json_flat,
     to_json_value,
 )
 from flight_logs.errors import PayloadError
@@ -40,6 +43,43 @@ def test_fast_path_equals_converting_path_and_has_no_nan(payload: dict) -> None:
     fast = encode_payload(payload)
     slow = encode_json(to_json_value(payload))
     assert _no_constants(fast) == _no_constants(slow)
+
+
+# Decoded MAVLink messages: flat fields of numbers (NaN, ±inf, ±1e308, -0.0 and ints beyond
+# 2^64 included), strings, and lists of numbers; plus the odd nested or NumPy value.
+special_floats = st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e308, -1e308,
+                                  5e-324, -0.0, 0.0])
+numbers = st.one_of(floats, special_floats, st.integers(-2**70, 2**70))
+flat_values = st.one_of(numbers, st.booleans(), st.none(), st.text(max_size=6),
+                        st.lists(numbers, max_size=25),
+                        st.lists(st.one_of(numbers, st.booleans()), max_size=4),
+                        st.just({"sec": 1, "nsec": 2}), st.just(np.array([1.0, np.nan])),
+                        st.just(np.float64(np.inf)))
+flat_payloads = st.dictionaries(st.text(max_size=8), flat_values, max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(flat_payloads)
+def test_flat_conversion_is_the_converting_path_byte_for_byte(payload: dict) -> None:
+    slow = encode_json(to_json_value(payload))
+    assert to_json_flat(payload) == to_json_value(payload)
+    assert encode_flat_payload(payload) == slow
+    assert encode_payload(payload) == slow  # the fast path, or its fallback
+    fast = encode_fast(payload)
+    assert fast is None or fast == slow
+    _no_constants(slow)
+
+
+def test_fast_path_declines_nan_and_unknown_types_and_passes_the_rest() -> None:
+    assert encode_fast({"a": [1.0, float("nan")]}) is None
+    assert encode_fast({"a": float("inf")}) is None
+    assert encode_fast({"a": object()}) is None
+    odometry = {"x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [float("nan")] * 21,
+                "n": 2**70, "stamp": {"sec": 1, "nsec": 5}}
+    assert json.loads(encode_flat_payload(odometry)) == {
+        "x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [None] * 21, "n": 2**70,
+        "stamp": {"sec": 1, "nsec": 5}}
+    assert encode_fast({"x": 1.5, "l": [1, 2.5], "s": "t"}) == b'{"x":1.5,"l":[1,2.5],"s":"t"}'
 
 
 class Status(enum.Enum):

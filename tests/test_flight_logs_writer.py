@@ -160,6 +160,25 @@ def test_explicit_schema_and_derived_schema(tmp_path: Path) -> None:
         validator.validate({"a": "not a number"})
 
 
+def test_decoded_messages_with_nan_log_the_same_json_as_the_converting_path(tmp_path: Path) -> None:
+    """The first NaN-carrying ODOMETRY fails the fast path; the next ones of that type take the
+    flat conversion directly, finite ones included: every record is the converting path's."""
+    from flight_logs.encoding import encode_json, stamp_from_ns, to_json_value
+
+    nan = float("nan")
+    sent = [{"x": 1.0, "pose_covariance": [nan] + [0.0] * 20, "q": [1.0, 0.0, 0.0, 0.0]},
+            {"x": float("inf"), "pose_covariance": [nan] * 21, "q": [1.0, 0.0, 0.0, 0.0]},
+            {"x": 2.0, "pose_covariance": [0.5] * 21, "q": [1.0, 0.0, 0.0, 0.0]}]
+    with FlightLogWriter.create(tmp_path) as log:
+        for k, fields in enumerate(sent):
+            log.write_mavlink("rx", b"\xfd", 10 + k, dict(fields), "ODOMETRY")
+    with open_log(log.path) as r:
+        records = [m.data for m in r.messages("/mavlink/rx/ODOMETRY")]
+    expected = [encode_json(to_json_value({**f, "stamp": stamp_from_ns(10 + k)}))
+                for k, f in enumerate(sent)]
+    assert records == expected
+
+
 def test_bad_payloads_raise_payload_error(tmp_path: Path) -> None:
     with FlightLogWriter.create(tmp_path) as log:
         with pytest.raises(PayloadError, match="direction"):
