@@ -16,6 +16,7 @@ Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no socket
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -81,6 +82,10 @@ _GROUP_OF_INDEX = {**dict.fromkeys(ANGLE_IDX, "angles"), **dict.fromkeys(RATE_ID
 _WRAPPED = (PHI, PSI)  # angles compared modulo 2π (erratum 9 for ψ; roll for completeness)
 # Groups that initialise the filter, and that must stay fresh for it to be healthy.
 _REQUIRED = {"full": ("angles", "position"), "paper20": ("velocity", "rates")}
+# The state selections each measurement set fuses from a telemetry stream (attitude with rates,
+# position, velocity; or ψ̇ and velocity under (20)): their update Functions are built up front.
+_SELECTIONS = {"full": (ANGLE_IDX + RATE_IDX, POSITION_IDX, VELOCITY_IDX),
+               "paper20": ((DPSI,), VELOCITY_IDX)}
 # States left out of the covariance bound under (20) (erratum 10): x, y, z are unobservable, ψ
 # is observable only through the direction of the thrust while tilted.
 _UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
@@ -113,6 +118,7 @@ class Estimator:
         self._params = params if params is not None else VehicleParams()
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
+        self._ekf.prepare(_SELECTIONS[self._config.measurements])
         self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
@@ -229,7 +235,7 @@ class Estimator:
         if abs(angles[0]) > math.pi + 1e-6 or abs(angles[1]) > 0.5 * math.pi + 1e-6:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"roll/pitch {angles[:2].tolist()} rad out of range")
-        if rates is not None and np.max(np.abs(rates)) > cfg.max_rate_rad_s:
+        if rates is not None and np.abs(rates).max() > cfg.max_rate_rad_s:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}")
         a_std = _std("std_rad", std_rad, cfg.attitude_std_rad, 3)
@@ -251,7 +257,7 @@ class Estimator:
         early = self._screen(kind, t_s, p)
         if early is not None:
             return early
-        if np.max(np.abs(p)) > self._config.max_position_m:
+        if np.abs(p).max() > self._config.max_position_m:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"position {p.tolist()} m beyond ±{self._config.max_position_m}")
         std = _std("std_m", std_m, self._config.position_std_m, 3)
@@ -267,7 +273,7 @@ class Estimator:
         early = self._screen(kind, t_s, v)
         if early is not None:
             return early
-        if float(np.linalg.norm(v)) > self._config.max_speed_m_s:
+        if math.sqrt(float(v @ v)) > self._config.max_speed_m_s:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"speed {float(np.linalg.norm(v)):.1f} m/s implausible")
         std = _std("std_m_s", std_m_s, self._config.velocity_std_m_s, 3)
@@ -371,8 +377,9 @@ class Estimator:
         for v in values:
             if v is not None and v.size == 0:
                 return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
-        if not all(v is None or bool(np.all(np.isfinite(v))) for v in values):
-            return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
+        for v in values:
+            if v is not None and not np.isfinite(v).all():
+                return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
         if self._t_s is not None and t_s < self._t_s - TIME_EPS_S and not self._late_ok(kind, t_s):
             self._out_of_order += 1
             if self._out_of_order < self._config.clock_reset_after:
@@ -544,7 +551,8 @@ class Estimator:
         self._propagate(m.t_s)
         z, innovation = self._innovation(m)
         verdict, nis = None, None
-        if m.kind == "position" and float(np.linalg.norm(innovation)) > self._config.position_jump_gate_m:
+        jump_m = math.sqrt(float(innovation @ innovation)) if m.kind == "position" else 0.0
+        if jump_m > self._config.position_jump_gate_m:
             verdict = UpdateStatus.JUMP
         else:
             nis = self._kalman_update(m, z)
@@ -631,11 +639,19 @@ def _finite_vector(name: str, value: object, n: int) -> np.ndarray:
 
 def _std(name: str, value: float | Sequence[float] | None, default: float, n: int) -> np.ndarray:
     if value is None:
-        return np.full(n, default)
+        return _default_std(default, n)
     arr = _vector(np.full(n, value) if np.ndim(value) == 0 else value, n)
     if arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
         raise ParamsError(name, value, f"one or {n} finite standard deviations > 0")
     return arr.astype(float)
+
+
+@functools.lru_cache(maxsize=64)
+def _default_std(default: float, n: int) -> np.ndarray:
+    """The configured standard deviations as an array, made once (read-only: it is shared)."""
+    arr = np.full(n, float(default))
+    arr.flags.writeable = False
+    return arr
 
 
 def _covariance(name: str, value: np.ndarray | None, default_var: np.ndarray) -> np.ndarray:

@@ -21,13 +21,12 @@ Numeric only: no sockets, no clock. Not thread-safe (the buffers are shared scra
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
 
 from nmpc_offboard.model import NX
-
-_OPTS = {"cse": True}
 
 
 def _cholesky_inverse(S: ca.SX) -> ca.SX:
@@ -65,20 +64,15 @@ def selection_update_function(idx: tuple[int, ...]) -> ca.Function:
     M = P - K @ PHt.T
     P_new = M - (M[:, sel] - K @ ca.diag(r)) @ K.T
     w = Linv @ y
+    # No "cse" option: it made the build 5× slower for 1 % fewer instructions.
     return ca.Function(f"ekf_update_{m}", [x, P, z, r], [x + K @ y, _symmetric(P_new), ca.dot(w, w)],
-                       ["x", "P", "z", "r"], ["x_new", "P_new", "nis"], _OPTS)
+                       ["x", "P", "z", "r"], ["x_new", "P_new", "nis"])
 
 
 def _symmetric(A: ca.SX) -> ca.SX:
     """A's lower triangle mirrored: exactly symmetric, and the upper triangle is never computed
     (an SX Function evaluates only what its outputs use) — half the Joseph form's work."""
-    n = A.shape[0]
-    out = ca.SX.zeros(n, n)
-    for j in range(n):
-        for i in range(j, n):
-            out[i, j] = A[i, j]
-            out[j, i] = A[i, j]
-    return out
+    return ca.densify(ca.tril(A) + ca.tril(A, False).T)
 
 
 class _Buffered:
@@ -104,6 +98,18 @@ class ModelEkf:
         self._predict = _Buffered(step_fn)
         self._updates: dict[tuple[int, ...], _Buffered] = {}
 
+    def prepare(self, selections: Sequence[tuple[int, ...]]) -> None:
+        """Build the update Functions of these selections now (a few ms each), not at their
+        first measurement inside the control loop."""
+        for idx in selections:
+            self._update_for(idx)
+
+    def _update_for(self, idx: tuple[int, ...]) -> _Buffered:
+        f = self._updates.get(idx)
+        if f is None:  # built on first use: only the selections this vehicle's telemetry has
+            f = self._updates[idx] = _Buffered(selection_update_function(idx))
+        return f
+
     def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
         """One prediction step of ``dt_s`` with ``u_tilde`` held: x ← F(x, ũ, dt), P ← A P Aᵀ + Q
         (two 12×12 BLAS products: cheaper than the same algebra in CasADi's virtual machine)."""
@@ -125,9 +131,7 @@ class ModelEkf:
         A non-finite result (P not positive definite, or overflow) changes nothing and returns
         ``inf``: the caller's innovation gate rejects it.
         """
-        f = self._updates.get(idx)
-        if f is None:  # built on first use: only the selections this vehicle's telemetry has
-            f = self._updates[idx] = _Buffered(selection_update_function(idx))
+        f = self._updates.get(idx) or self._update_for(idx)
         args = f.args
         args[0][:] = self.x
         _to_column_major(args[1], self.P)
