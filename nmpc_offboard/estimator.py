@@ -16,10 +16,8 @@ Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no socket
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,32 +30,35 @@ from nmpc_offboard.estimator_config import (
     UpdateStatus,
 )
 from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile
+from nmpc_offboard.estimator_measurement import (
+    ANGLE_IDX,
+    GROUP_OF_INDEX,
+    KINDS,
+    POSITION_IDX,
+    RATE_IDX,
+    REQUIRED,
+    SELECTIONS,
+    UNOBSERVABLE_PAPER20,
+    VELOCITY_IDX,
+    WRAPPED,
+    InitialisationWindow,
+    Measurement,
+    covariance_matrix,
+    finite,
+    finite_vector,
+    std_vector,
+    vector,
+    zero_counters,
+)
 from nmpc_offboard.estimator_process import (
     TIME_EPS_S,
     InputHistory,
     ProcessNoise,
     process_model_function,
+    propagate,
 )
 from nmpc_offboard.frames import unwrap_to
-from nmpc_offboard.model import (
-    DPHI,
-    DPSI,
-    DTHETA,
-    DX,
-    DY,
-    DZ,
-    NU_VIRTUAL,
-    NX,
-    PHI,
-    PSI,
-    THETA,
-    X,
-    Y,
-    Z,
-    continuous_dynamics,
-    hover_state,
-    hover_virtual_input,
-)
+from nmpc_offboard.model import DPSI, NU_VIRTUAL, NX, Z, continuous_dynamics, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
 __all__ = [
@@ -70,35 +71,6 @@ __all__ = [
     "UpdateStatus",
     "process_model_function",
 ]
-
-KINDS: tuple[str, ...] = ("attitude", "position", "velocity", "reduced")
-
-ANGLE_IDX = (PHI, THETA, PSI)
-RATE_IDX = (DPHI, DTHETA, DPSI)
-POSITION_IDX = (X, Y, Z)
-VELOCITY_IDX = (DX, DY, DZ)
-_GROUP_OF_INDEX = {**dict.fromkeys(ANGLE_IDX, "angles"), **dict.fromkeys(RATE_IDX, "rates"),
-                   **dict.fromkeys(POSITION_IDX, "position"), **dict.fromkeys(VELOCITY_IDX, "velocity")}
-_WRAPPED = (PHI, PSI)  # angles compared modulo 2π (erratum 9 for ψ; roll for completeness)
-# Groups that initialise the filter, and that must stay fresh for it to be healthy.
-_REQUIRED = {"full": ("angles", "position"), "paper20": ("velocity", "rates")}
-# The state selections each measurement set fuses from a telemetry stream (attitude with rates,
-# position, velocity; or ψ̇ and velocity under (20)): their update Functions are built up front.
-_SELECTIONS = {"full": (ANGLE_IDX + RATE_IDX, POSITION_IDX, VELOCITY_IDX),
-               "paper20": ((DPSI,), VELOCITY_IDX)}
-# States left out of the covariance bound under (20) (erratum 10): x, y, z are unobservable, ψ
-# is observable only through the direction of the thrust while tilted.
-_UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
-
-
-@dataclass(frozen=True)
-class _Measurement:
-    kind: str
-    t_s: float
-    idx: tuple[int, ...]
-    z: np.ndarray
-    std: np.ndarray
-    detail: str = ""
 
 
 class Estimator:
@@ -118,14 +90,14 @@ class Estimator:
         self._params = params if params is not None else VehicleParams()
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
-        self._ekf.prepare(_SELECTIONS[self._config.measurements])
+        self._ekf.prepare(SELECTIONS[self._config.measurements])
         self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
         self._bounded = [i for i in range(NX)
-                         if not (self._config.paper20 and i in _UNOBSERVABLE_PAPER20)]
+                         if not (self._config.paper20 and i in UNOBSERVABLE_PAPER20)]
         self._cov_check: tuple[bytes, str] = (b"", "")
-        self._counters = _zero_counters()
+        self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
         self._restart_clock(count=False)
@@ -182,10 +154,10 @@ class Estimator:
         the prediction crosses the change, the covariance grows by that of the state error an
         error δt in the switching time causes, (f(x, ũ_new) − f(x, ũ_old))·δt.
         """
-        u = _finite_vector("u_tilde", u_tilde, NU_VIRTUAL)
-        if t_s is not None and not _finite(t_s):
+        u = finite_vector("u_tilde", u_tilde, NU_VIRTUAL)
+        if t_s is not None and not finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
-        if not _finite(timing_std_s) or timing_std_s < 0.0:
+        if not finite(timing_std_s) or timing_std_s < 0.0:
             raise ParamsError("timing_std_s", timing_std_s, "a finite number >= 0 (s)")
         t_from = t_s if t_s is not None else self._now_s
         t_from = -math.inf if t_from is None else float(t_from)
@@ -205,9 +177,9 @@ class Estimator:
         if x0 is None:
             self._restart_clock(count=False)
             return
-        x = _finite_vector("x0", x0, NX)
-        P = _covariance("P0", P0, np.square(self._config.initial_std))
-        if t_s is not None and not _finite(t_s):
+        x = finite_vector("x0", x0, NX)
+        P = covariance_matrix("P0", P0, np.square(self._config.initial_std))
+        if t_s is not None and not finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
         self._restart_clock(count=False)  # only once everything is valid
         self._ekf.x, self._ekf.P = x.copy(), P
@@ -226,8 +198,8 @@ class Estimator:
         (erratum 9). Under (20) only ψ̇ is used.
         """
         kind = "attitude"
-        angles = _vector(angles_rad, 3)
-        rates = None if euler_rates_rad_s is None else _vector(euler_rates_rad_s, 3)
+        angles = vector(angles_rad, 3)
+        rates = None if euler_rates_rad_s is None else vector(euler_rates_rad_s, 3)
         early = self._screen(kind, t_s, angles, rates)
         if early is not None:
             return early
@@ -238,52 +210,52 @@ class Estimator:
         if rates is not None and np.abs(rates).max() > cfg.max_rate_rad_s:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}")
-        a_std = _std("std_rad", std_rad, cfg.attitude_std_rad, 3)
-        r_std = _std("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
+        a_std = std_vector("std_rad", std_rad, cfg.attitude_std_rad, 3)
+        r_std = std_vector("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
         if cfg.paper20:
             if rates is None:
                 return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="(20) needs ψ̇")
-            return self._ingest(_Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:]))
+            return self._ingest(Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:]))
         if rates is None:
-            return self._ingest(_Measurement(kind, t_s, ANGLE_IDX, angles, a_std))
-        return self._ingest(_Measurement(kind, t_s, ANGLE_IDX + RATE_IDX,
+            return self._ingest(Measurement(kind, t_s, ANGLE_IDX, angles, a_std))
+        return self._ingest(Measurement(kind, t_s, ANGLE_IDX + RATE_IDX,
                                          np.concatenate([angles, rates]), np.concatenate([a_std, r_std])))
 
     def update_position(self, t_s: float, position_enu_m: Sequence[float],
                         std_m: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the position (x, y, z) ENU. Ignored (and counted) under (20)."""
         kind = "position"
-        p = _vector(position_enu_m, 3)
+        p = vector(position_enu_m, 3)
         early = self._screen(kind, t_s, p)
         if early is not None:
             return early
         if np.abs(p).max() > self._config.max_position_m:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"position {p.tolist()} m beyond ±{self._config.max_position_m}")
-        std = _std("std_m", std_m, self._config.position_std_m, 3)
+        std = std_vector("std_m", std_m, self._config.position_std_m, 3)
         if self._config.paper20:
             return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="not in (20)")
-        return self._ingest(_Measurement(kind, t_s, POSITION_IDX, p, std))
+        return self._ingest(Measurement(kind, t_s, POSITION_IDX, p, std))
 
     def update_velocity(self, t_s: float, velocity_enu_m_s: Sequence[float],
                         std_m_s: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the velocity (ẋ, ẏ, ż) ENU."""
         kind = "velocity"
-        v = _vector(velocity_enu_m_s, 3)
+        v = vector(velocity_enu_m_s, 3)
         early = self._screen(kind, t_s, v)
         if early is not None:
             return early
         if math.sqrt(float(v @ v)) > self._config.max_speed_m_s:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
                                 detail=f"speed {float(np.linalg.norm(v)):.1f} m/s implausible")
-        std = _std("std_m_s", std_m_s, self._config.velocity_std_m_s, 3)
-        return self._ingest(_Measurement(kind, t_s, VELOCITY_IDX, v, std))
+        std = std_vector("std_m_s", std_m_s, self._config.velocity_std_m_s, 3)
+        return self._ingest(Measurement(kind, t_s, VELOCITY_IDX, v, std))
 
     def update_reduced(self, t_s: float, y: Sequence[float],
                        std: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the paper's measurement (20), y = [ẋ, ẏ, ż, ψ̇], in either measurement set."""
         kind = "reduced"
-        yv = _vector(y, 4)
+        yv = vector(y, 4)
         early = self._screen(kind, t_s, yv)
         if early is not None:
             return early
@@ -291,8 +263,8 @@ class Estimator:
         if float(np.linalg.norm(yv[:3])) > cfg.max_speed_m_s or abs(yv[3]) > cfg.max_rate_rad_s:
             return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE, detail=f"y = {yv.tolist()}")
         default = np.array([cfg.velocity_std_m_s] * 3 + [cfg.euler_rate_std_rad_s])
-        s = default if std is None else _std("std", std, 1.0, 4)
-        return self._ingest(_Measurement(kind, t_s, (*VELOCITY_IDX, DPSI), yv, s))
+        s = default if std is None else std_vector("std", std, 1.0, 4)
+        return self._ingest(Measurement(kind, t_s, (*VELOCITY_IDX, DPSI), yv, s))
 
     # ---- prediction for the control step ----------------------------------------------------
     def predict_to(self, t_s: float, commit: bool = False) -> Estimate:
@@ -302,7 +274,7 @@ class Estimator:
         By default the filter itself is not advanced, so measurements stamped slightly before
         ``t_s`` that arrive later are still fused; ``commit=True`` advances it.
         """
-        if not _finite(t_s):
+        if not finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
         t_s = float(t_s)
         self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
@@ -323,7 +295,7 @@ class Estimator:
     def health_at(self, t_s: float | None) -> Health:
         """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not."""
         if not self._initialised:
-            missing = [g for g in self._required() if g not in self._pending]
+            missing = self._window.missing()
             return Health(False, f"not initialised: waiting for {', '.join(missing) or 'data'}")
         cfg = self._config
         # Divergence is the more specific diagnosis: rejected measurements also age the group.
@@ -371,7 +343,7 @@ class Estimator:
     def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
         """Checks common to every measurement, before anything changes: shape, finiteness, time
         order (with the clock-restart rule) and duplicates."""
-        if not _finite(t_s):
+        if not finite(t_s):
             return self._finish(kind, t_s, UpdateStatus.NOT_FINITE, detail=f"t_s = {t_s!r}")
         t_s = float(t_s)
         for v in values:
@@ -405,7 +377,7 @@ class Estimator:
         return (self._t_s is not None and self._t_s - t_s <= self._config.late_tolerance_s
                 and (last is None or t_s > last + TIME_EPS_S))
 
-    def _carry_forward(self, m: _Measurement) -> _Measurement:
+    def _carry_forward(self, m: Measurement) -> Measurement:
         """A late measurement as it would read at the filter time: z + lag·ẋ (the model's
         derivative), with the variance of that shift added (the derivative's own variance for
         angles and positions, the acceleration noise for rates and velocities)."""
@@ -418,7 +390,7 @@ class Estimator:
                         for i in m.idx])
         idx = list(m.idx)
         self._counters["late_carried_forward"] += 1
-        return _Measurement(m.kind, self._t_s, m.idx, m.z + lag * xdot[idx],
+        return Measurement(m.kind, self._t_s, m.idx, m.z + lag * xdot[idx],
                             np.sqrt(np.square(m.std) + lag * lag * var), f"late by {lag:.4f} s")
 
     def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
@@ -427,9 +399,9 @@ class Estimator:
         if status.rejected:
             self._counters["rejected"] += 1
             self._counters[f"rejected.{status.value}"] += 1
-        return UpdateResult(kind, float(t_s) if _finite(t_s) else math.nan, status, nis, dof, detail)
+        return UpdateResult(kind, float(t_s) if finite(t_s) else math.nan, status, nis, dof, detail)
 
-    def _ingest(self, m: _Measurement) -> UpdateResult:
+    def _ingest(self, m: Measurement) -> UpdateResult:
         self._accept_time(m.kind, m.t_s)
         if self._initialised and self._t_s is not None and m.t_s - self._t_s > self._config.max_gap_s:
             self._counters["gap_reinitialisations"] += 1
@@ -441,7 +413,7 @@ class Estimator:
         return self._fuse(m)
 
     def _required(self) -> tuple[str, ...]:
-        return _REQUIRED[self._config.measurements]
+        return REQUIRED[self._config.measurements]
 
     # ---- internals: initialisation ------------------------------------------------------------
     def _restart_clock(self, count: bool) -> None:
@@ -460,38 +432,20 @@ class Estimator:
             self._prior = self._ekf.x.copy()
         self._initialised = False
         self._anchor_s: float | None = None
-        self._pending: dict[str, tuple[float, tuple[int, ...], np.ndarray, np.ndarray]] = {}
+        self._window = InitialisationWindow(self._required(), self._config.init_window_s)
         self._last_fused: dict[str, float] = {}
         self._consecutive: dict[str, int] = dict.fromkeys(KINDS, 0)
         self._mean_nis = 1.0
         self._settle_left = self._config.settle_updates
 
-    def _collect(self, m: _Measurement) -> UpdateResult:
-        """Hold a measurement until the required groups are present, then initialise from them
-        (measured states take the measured value and its variance; the rest the prior)."""
+    def _collect(self, m: Measurement) -> UpdateResult:
+        """Hold a measurement until the required groups are present, then initialise from them."""
         self._t_s = m.t_s if self._t_s is None else max(self._t_s, m.t_s)
-        for group in {_GROUP_OF_INDEX[i] for i in m.idx}:
-            if group in self._pending and self._pending[group][0] > m.t_s:
-                continue  # a late measurement does not replace a newer one
-            sel = [j for j, i in enumerate(m.idx) if _GROUP_OF_INDEX[i] == group]
-            self._pending[group] = (m.t_s, tuple(m.idx[j] for j in sel), m.z[sel], m.std[sel])
-        newest = self._t_s
-        self._pending = {g: e for g, e in self._pending.items()
-                         if newest - e[0] <= self._config.init_window_s + TIME_EPS_S}
-        if all(g in self._pending for g in self._required()):
-            self._initialise_from_pending()
+        if self._window.add(m, self._t_s):
+            self._ekf.x, self._ekf.P = self._window.initial_state(self._prior, self._config.initial_std)
+            self._mark_initialised(self._t_s, tuple(self._window.pending))
+            self._window.pending = {}
         return self._finish(m.kind, m.t_s, UpdateStatus.COLLECTED)
-
-    def _initialise_from_pending(self) -> None:
-        x = self._prior.copy()
-        var = np.square(np.array(self._config.initial_std))
-        for _t, idx, z, std in self._pending.values():
-            for i, zi, si in zip(idx, z, std, strict=True):
-                x[i] = unwrap_to(zi, x[i]) if i in _WRAPPED else zi
-                var[i] = si * si
-        self._ekf.x, self._ekf.P = x, np.diag(var)
-        self._mark_initialised(self._t_s, tuple(self._pending))
-        self._pending = {}
 
     def _mark_initialised(self, t_s: float | None, groups: Sequence[str]) -> None:
         self._initialised = True
@@ -503,37 +457,10 @@ class Estimator:
     # ---- internals: prediction and update -----------------------------------------------------
     def _propagate(self, t_to: float) -> None:
         """Advance x̂ and P to ``t_to`` through the input history, steps ≤ ``max_step_s``."""
-        if self._t_s is None:
-            self._t_s = t_to
-            return
-        t = self._t_s
-        if t < t_to - TIME_EPS_S:
-            self._switching_uncertainty(t)  # a change right at the filter time has not acted yet
-        while t < t_to - TIME_EPS_S:
-            u, t_change = self._inputs.at(t)
-            seg_end = min(t_to, t_change)
-            n = max(1, math.ceil((seg_end - t) / self._config.max_step_s - 1e-6))
-            h = (seg_end - t) / n
-            for _ in range(n):
-                self._ekf.predict_over(h, u, self._process_noise(h))
-            t = seg_end
-            if t_change < t_to - TIME_EPS_S:
-                self._switching_uncertainty(t_change)
-        self._t_s = max(self._t_s, t_to)
-
-    def _switching_uncertainty(self, t_change: float) -> None:
-        """P += σ_t²·ΔfΔfᵀ where an input whose start time is uncertain by σ_t begins (see
-        set_input); applied once, when the prediction leaves ``t_change``."""
-        std = self._inputs.timing_std_at(t_change)
-        if std <= 0.0:
-            return
-        x = self._ekf.x
-        u_new = self._inputs.at(t_change)[0]
-        u_old = self._inputs.at(t_change - 2.0 * TIME_EPS_S)[0]
-        df = (np.asarray(continuous_dynamics(x, u_new, self._params), dtype=float)
-              - np.asarray(continuous_dynamics(x, u_old, self._params), dtype=float))
-        if np.all(np.isfinite(df)):
-            self._ekf.P = self._ekf.P + (std * std) * np.outer(df, df)
+        if self._t_s is not None:
+            propagate(self._ekf, self._inputs, self._process_noise, self._params, self._t_s, t_to,
+                      self._config.max_step_s)
+        self._t_s = t_to if self._t_s is None else max(self._t_s, t_to)
 
     def _prune_inputs(self) -> None:
         if self._t_s is not None:
@@ -545,7 +472,7 @@ class Estimator:
     def _restore(self, saved: tuple[np.ndarray, np.ndarray, float | None]) -> None:
         self._ekf.x, self._ekf.P, self._t_s = saved[0].copy(), saved[1].copy(), saved[2]
 
-    def _fuse(self, m: _Measurement) -> UpdateResult:
+    def _fuse(self, m: Measurement) -> UpdateResult:
         """Predict to the measurement, gate it, update; a gated measurement leaves no trace."""
         saved = self._snapshot()
         self._propagate(m.t_s)
@@ -572,23 +499,23 @@ class Estimator:
         if self._anchor_s is None:
             self._anchor_s = m.t_s
         for i in m.idx:
-            self._last_fused[_GROUP_OF_INDEX[i]] = m.t_s
+            self._last_fused[GROUP_OF_INDEX[i]] = m.t_s
         self._settle_left = max(0, self._settle_left - 1)
         self._prune_inputs()
         return self._finish(m.kind, m.t_s, status, nis, len(m.idx), m.detail)
 
-    def _innovation(self, m: _Measurement) -> tuple[np.ndarray, np.ndarray]:
+    def _innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
         x = self._ekf.x
         z = m.z.copy()
         for j, i in enumerate(m.idx):
-            if i in _WRAPPED:
+            if i in WRAPPED:
                 z[j] = unwrap_to(z[j], x[i])  # erratum 9: heading stays continuous
         return z, z - x[list(m.idx)]
 
-    def _kalman_update(self, m: _Measurement, z: np.ndarray) -> float:
+    def _kalman_update(self, m: Measurement, z: np.ndarray) -> float:
         return self._ekf.update_selected(m.idx, z, m.std * m.std)
 
-    def _recover(self, m: _Measurement) -> UpdateStatus:
+    def _recover(self, m: Measurement) -> UpdateStatus:
         """Divergence: forget what the filter believed about the measured states (decorrelate
         them, variance of the innovation's size), then fuse the measurement."""
         self._propagate(m.t_s)
@@ -603,68 +530,3 @@ class Estimator:
         self._mean_nis = 1.0
         self._settle_left = self._config.settle_updates + 1
         return UpdateStatus.RECOVERED
-
-
-def _zero_counters() -> dict[str, int]:
-    out = {f"{kind}.{status.value}": 0 for kind in KINDS for status in UpdateStatus}
-    out.update({f"rejected.{s.value}": 0 for s in UpdateStatus if s.rejected})
-    out.update(dict.fromkeys(("rejected", "initialisations", "recoveries", "clock_resets",
-                              "gap_reinitialisations", "late_carried_forward", "predictions"), 0))
-    return out
-
-
-def _finite(value: object) -> bool:
-    try:
-        return math.isfinite(float(value))  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return False
-
-
-def _vector(value: object, n: int) -> np.ndarray:
-    """A float vector of ``n`` entries, or an empty array when the shape is wrong."""
-    try:
-        arr = np.asarray(value, dtype=float).ravel()
-    except (TypeError, ValueError):
-        return np.array([])
-    return arr if arr.shape == (n,) else np.array([])
-
-
-def _finite_vector(name: str, value: object, n: int) -> np.ndarray:
-    """A caller's vector (a programming interface, not telemetry): wrong values raise."""
-    arr = _vector(value, n)
-    if arr.size == 0 or not np.all(np.isfinite(arr)):
-        raise ParamsError(name, value, f"{n} finite numbers")
-    return arr.copy()
-
-
-def _std(name: str, value: float | Sequence[float] | None, default: float, n: int) -> np.ndarray:
-    if value is None:
-        return _default_std(default, n)
-    arr = _vector(np.full(n, value) if np.ndim(value) == 0 else value, n)
-    if arr.size == 0 or not np.all(np.isfinite(arr)) or np.any(arr <= 0.0):
-        raise ParamsError(name, value, f"one or {n} finite standard deviations > 0")
-    return arr.astype(float)
-
-
-@functools.lru_cache(maxsize=64)
-def _default_std(default: float, n: int) -> np.ndarray:
-    """The configured standard deviations as an array, made once (read-only: it is shared)."""
-    arr = np.full(n, float(default))
-    arr.flags.writeable = False
-    return arr
-
-
-def _covariance(name: str, value: np.ndarray | None, default_var: np.ndarray) -> np.ndarray:
-    if value is None:
-        return np.diag(default_var)
-    try:
-        P = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ParamsError(name, value, f"{NX} variances or a {NX}x{NX} covariance") from None
-    if P.shape == (NX,):
-        P = np.diag(P)
-    ok = P.shape == (NX, NX) and bool(np.all(np.isfinite(P))) and np.allclose(P, P.T)
-    if not ok or float(np.linalg.eigvalsh(0.5 * (P + P.T))[0]) < 0.0:
-        raise ParamsError(name, f"array of shape {P.shape}",
-                          f"{NX} variances or a symmetric positive semi-definite {NX}x{NX} matrix")
-    return 0.5 * (P + P.T)

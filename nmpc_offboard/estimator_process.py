@@ -14,6 +14,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from nmpc_offboard.estimator_kalman import ModelEkf
 from nmpc_offboard.model import (
     DPHI,
     DPSI,
@@ -125,3 +126,39 @@ class InputHistory:
     def restart(self) -> None:
         """The clock restarted: keep only the last input, held from the beginning of time."""
         self._entries = [(-math.inf, self._entries[-1][1], 0.0)]
+
+
+def propagate(ekf: ModelEkf, inputs: InputHistory, noise: ProcessNoise, params: VehicleParams,
+              t_from: float, t_to: float, max_step_s: float) -> None:
+    """Advance ``ekf`` (x̂, P at ``t_from``) to ``t_to`` through the input history, in RK4
+    steps ≤ ``max_step_s`` that end where an input changes; at each change whose time is
+    uncertain, P grows by :func:`switching_uncertainty`."""
+    t = t_from
+    if t < t_to - TIME_EPS_S:
+        switching_uncertainty(ekf, inputs, params, t)  # a change right at t_from has not acted yet
+    while t < t_to - TIME_EPS_S:
+        u, t_change = inputs.at(t)
+        seg_end = min(t_to, t_change)
+        n = max(1, math.ceil((seg_end - t) / max_step_s - 1e-6))
+        h = (seg_end - t) / n
+        for _ in range(n):
+            ekf.predict_over(h, u, noise(h))
+        t = seg_end
+        if t_change < t_to - TIME_EPS_S:
+            switching_uncertainty(ekf, inputs, params, t_change)
+
+
+def switching_uncertainty(ekf: ModelEkf, inputs: InputHistory, params: VehicleParams,
+                          t_change: float) -> None:
+    """P += σ_t²·ΔfΔfᵀ where an input whose start time is uncertain by σ_t begins (Δf: the
+    change of the model's derivative it makes); applied once, when the prediction leaves
+    ``t_change``."""
+    std = inputs.timing_std_at(t_change)
+    if std <= 0.0:
+        return
+    u_new = inputs.at(t_change)[0]
+    u_old = inputs.at(t_change - 2.0 * TIME_EPS_S)[0]
+    df = (np.asarray(continuous_dynamics(ekf.x, u_new, params), dtype=float)
+          - np.asarray(continuous_dynamics(ekf.x, u_old, params), dtype=float))
+    if np.all(np.isfinite(df)):
+        ekf.P = ekf.P + (std * std) * np.outer(df, df)
