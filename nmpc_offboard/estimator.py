@@ -9,7 +9,9 @@ seconds. The Kalman algebra (filterpy's ``ExtendedKalmanFilter``'s, written for 
 structure) is :class:`~nmpc_offboard.estimator_kalman.ModelEkf`; this module adds what a flying
 filter needs around it: the input history, time ordering, screening of bad values, innovation
 gating, initialisation from the first measurements, divergence recovery and a health verdict the
-control loop respects.
+control loop respects. What a measurement is and how its values are checked lives in
+:mod:`nmpc_offboard.estimator_measurement`, the prediction through the input history in
+:mod:`nmpc_offboard.estimator_process`.
 
 Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no sockets, no clock.
 """
@@ -29,25 +31,26 @@ from nmpc_offboard.estimator_config import (
     UpdateResult,
     UpdateStatus,
 )
-from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile
+from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile, covariance_problem
 from nmpc_offboard.estimator_measurement import (
-    ANGLE_IDX,
     GROUP_OF_INDEX,
     KINDS,
-    POSITION_IDX,
-    RATE_IDX,
     REQUIRED,
     SELECTIONS,
     UNOBSERVABLE_PAPER20,
-    VELOCITY_IDX,
     WRAPPED,
     InitialisationWindow,
     Measurement,
+    Rejection,
+    attitude_measurement,
+    carried_forward,
     covariance_matrix,
     finite,
     finite_vector,
-    std_vector,
+    position_measurement,
+    reduced_measurement,
     vector,
+    velocity_measurement,
     zero_counters,
 )
 from nmpc_offboard.estimator_process import (
@@ -58,7 +61,7 @@ from nmpc_offboard.estimator_process import (
     propagate,
 )
 from nmpc_offboard.frames import unwrap_to
-from nmpc_offboard.model import DPSI, NU_VIRTUAL, NX, Z, continuous_dynamics, hover_state, hover_virtual_input
+from nmpc_offboard.model import NU_VIRTUAL, NX, continuous_dynamics, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
 __all__ = [
@@ -197,74 +200,46 @@ class Estimator:
         ψ may be wrapped (telemetry gives (−π, π]); it is unwrapped against the estimate
         (erratum 9). Under (20) only ψ̇ is used.
         """
-        kind = "attitude"
         angles = vector(angles_rad, 3)
         rates = None if euler_rates_rad_s is None else vector(euler_rates_rad_s, 3)
-        early = self._screen(kind, t_s, angles, rates)
+        early = self._screen("attitude", t_s, angles, rates)
         if early is not None:
             return early
-        cfg = self._config
-        if abs(angles[0]) > math.pi + 1e-6 or abs(angles[1]) > 0.5 * math.pi + 1e-6:
-            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
-                                detail=f"roll/pitch {angles[:2].tolist()} rad out of range")
-        if rates is not None and np.abs(rates).max() > cfg.max_rate_rad_s:
-            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
-                                detail=f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}")
-        a_std = std_vector("std_rad", std_rad, cfg.attitude_std_rad, 3)
-        r_std = std_vector("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
-        if cfg.paper20:
-            if rates is None:
-                return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="(20) needs ψ̇")
-            return self._ingest(Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:]))
-        if rates is None:
-            return self._ingest(Measurement(kind, t_s, ANGLE_IDX, angles, a_std))
-        return self._ingest(Measurement(kind, t_s, ANGLE_IDX + RATE_IDX,
-                                         np.concatenate([angles, rates]), np.concatenate([a_std, r_std])))
+        return self._take("attitude", t_s, attitude_measurement(self._config, t_s, angles, rates,
+                                                                std_rad, rate_std_rad_s))
 
     def update_position(self, t_s: float, position_enu_m: Sequence[float],
                         std_m: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the position (x, y, z) ENU. Ignored (and counted) under (20)."""
-        kind = "position"
         p = vector(position_enu_m, 3)
-        early = self._screen(kind, t_s, p)
+        early = self._screen("position", t_s, p)
         if early is not None:
             return early
-        if np.abs(p).max() > self._config.max_position_m:
-            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
-                                detail=f"position {p.tolist()} m beyond ±{self._config.max_position_m}")
-        std = std_vector("std_m", std_m, self._config.position_std_m, 3)
-        if self._config.paper20:
-            return self._finish(kind, t_s, UpdateStatus.IGNORED, detail="not in (20)")
-        return self._ingest(Measurement(kind, t_s, POSITION_IDX, p, std))
+        return self._take("position", t_s, position_measurement(self._config, t_s, p, std_m))
 
     def update_velocity(self, t_s: float, velocity_enu_m_s: Sequence[float],
                         std_m_s: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the velocity (ẋ, ẏ, ż) ENU."""
-        kind = "velocity"
         v = vector(velocity_enu_m_s, 3)
-        early = self._screen(kind, t_s, v)
+        early = self._screen("velocity", t_s, v)
         if early is not None:
             return early
-        if math.sqrt(float(v @ v)) > self._config.max_speed_m_s:
-            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE,
-                                detail=f"speed {float(np.linalg.norm(v)):.1f} m/s implausible")
-        std = std_vector("std_m_s", std_m_s, self._config.velocity_std_m_s, 3)
-        return self._ingest(Measurement(kind, t_s, VELOCITY_IDX, v, std))
+        return self._take("velocity", t_s, velocity_measurement(self._config, t_s, v, std_m_s))
 
     def update_reduced(self, t_s: float, y: Sequence[float],
                        std: float | Sequence[float] | None = None) -> UpdateResult:
         """Fuse the paper's measurement (20), y = [ẋ, ẏ, ż, ψ̇], in either measurement set."""
-        kind = "reduced"
         yv = vector(y, 4)
-        early = self._screen(kind, t_s, yv)
+        early = self._screen("reduced", t_s, yv)
         if early is not None:
             return early
-        cfg = self._config
-        if float(np.linalg.norm(yv[:3])) > cfg.max_speed_m_s or abs(yv[3]) > cfg.max_rate_rad_s:
-            return self._finish(kind, t_s, UpdateStatus.IMPLAUSIBLE, detail=f"y = {yv.tolist()}")
-        default = np.array([cfg.velocity_std_m_s] * 3 + [cfg.euler_rate_std_rad_s])
-        s = default if std is None else std_vector("std", std, 1.0, 4)
-        return self._ingest(Measurement(kind, t_s, (*VELOCITY_IDX, DPSI), yv, s))
+        return self._take("reduced", t_s, reduced_measurement(self._config, t_s, yv, std))
+
+    def _take(self, kind: str, t_s: float, built: Measurement | Rejection) -> UpdateResult:
+        """Fuse a screened measurement, or count why it is not fused."""
+        if isinstance(built, Measurement):
+            return self._ingest(built)
+        return self._finish(kind, t_s, built[0], detail=built[1])
 
     # ---- prediction for the control step ----------------------------------------------------
     def predict_to(self, t_s: float, commit: bool = False) -> Estimate:
@@ -323,21 +298,9 @@ class Estimator:
         control step and the eigenvalue check dominates the cost."""
         key = self._ekf.P.tobytes()
         if self._cov_check[0] != key:
-            self._cov_check = (key, self._check_covariance(self._ekf.P))
+            self._cov_check = (key, covariance_problem(self._ekf.P, self._bounded,
+                                                       self._config.max_covariance_trace))
         return self._cov_check[1]
-
-    def _check_covariance(self, P: np.ndarray) -> str:
-        if not np.all(np.isfinite(P)):
-            return "covariance not finite"
-        scale = max(1.0, float(np.max(np.abs(P))))
-        if float(np.max(np.abs(P - P.T))) > 1e-9 * scale:
-            return "covariance not symmetric"
-        if float(np.linalg.eigvalsh(P)[0]) < -1e-9 * scale:
-            return "covariance not positive semi-definite"
-        trace = float(np.sum(np.diag(P)[self._bounded]))
-        if trace > self._config.max_covariance_trace:
-            return f"covariance trace {trace:.3g} > {self._config.max_covariance_trace}"
-        return ""
 
     # ---- internals: screening and bookkeeping -------------------------------------------------
     def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
@@ -378,20 +341,10 @@ class Estimator:
                 and (last is None or t_s > last + TIME_EPS_S))
 
     def _carry_forward(self, m: Measurement) -> Measurement:
-        """A late measurement as it would read at the filter time: z + lag·ẋ (the model's
-        derivative), with the variance of that shift added (the derivative's own variance for
-        angles and positions, the acceleration noise for rates and velocities)."""
-        lag = self._t_s - m.t_s
-        x, P = self._ekf.x, self._ekf.P
-        xdot = continuous_dynamics(x, self._inputs.at(self._t_s)[0], self._params)
-        cfg = self._config
-        var = np.array([P[i + 1, i + 1] if i % 2 == 0 else
-                        (cfg.angular_accel_var_rad2_s4 if i < Z else cfg.linear_accel_var_m2_s4)
-                        for i in m.idx])
-        idx = list(m.idx)
+        """A late measurement as it would read at the filter time (see :func:`carried_forward`)."""
         self._counters["late_carried_forward"] += 1
-        return Measurement(m.kind, self._t_s, m.idx, m.z + lag * xdot[idx],
-                            np.sqrt(np.square(m.std) + lag * lag * var), f"late by {lag:.4f} s")
+        xdot = continuous_dynamics(self._ekf.x, self._inputs.at(self._t_s)[0], self._params)
+        return carried_forward(m, self._t_s, np.asarray(xdot, dtype=float), self._ekf.P, self._config)
 
     def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
                 dof: int = 0, detail: str = "") -> UpdateResult:

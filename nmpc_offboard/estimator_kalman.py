@@ -156,6 +156,22 @@ def _from_column_major(buffer: np.ndarray) -> np.ndarray:
     return buffer.reshape(NX, NX).T.copy()
 
 
+def covariance_problem(P: np.ndarray, bounded: Sequence[int], max_trace: float) -> str:
+    """What is wrong with a covariance ("" if nothing): not finite, not symmetric, not positive
+    semi-definite (beyond round-off), or the trace over the ``bounded`` states above ``max_trace``."""
+    if not np.all(np.isfinite(P)):
+        return "covariance not finite"
+    scale = max(1.0, float(np.max(np.abs(P))))
+    if float(np.max(np.abs(P - P.T))) > 1e-9 * scale:
+        return "covariance not symmetric"
+    if float(np.linalg.eigvalsh(P)[0]) < -1e-9 * scale:
+        return "covariance not positive semi-definite"
+    trace = float(np.sum(np.diag(P)[list(bounded)]))
+    if trace > max_trace:
+        return f"covariance trace {trace:.3g} > {max_trace}"
+    return ""
+
+
 def chi2_quantile(probability: float, dof: int) -> float:
     """The χ² quantile (SciPy's ``chi2.ppf``) for an integer number of degrees of freedom: the
     innovation gate on the NIS. Closed-form survival function, inverted by bisection — so the

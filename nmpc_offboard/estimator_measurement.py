@@ -1,5 +1,5 @@
-"""What the estimator fuses: measurement records, the state groups they cover, their validation,
-and the window that initialises the filter from the first of them.
+"""What the estimator fuses: measurement records, the state groups they cover, their validation
+(plausibility, noise), and the window that initialises the filter from the first of them.
 
 Kept apart from :mod:`nmpc_offboard.estimator` (the filter's policy: time order, gating,
 recovery, health) because none of this depends on the filter's state: a measurement is checked
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nmpc_offboard.errors import ParamsError
-from nmpc_offboard.estimator_config import UpdateStatus
+from nmpc_offboard.estimator_config import EstimatorConfig, UpdateStatus
 from nmpc_offboard.estimator_process import TIME_EPS_S
 from nmpc_offboard.frames import unwrap_to
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
@@ -51,6 +51,75 @@ class Measurement:
     z: np.ndarray
     std: np.ndarray
     detail: str = ""
+
+
+# Why a measurement is not fused: its status and a detail for the log.
+Rejection = tuple[UpdateStatus, str]
+
+
+def attitude_measurement(cfg: EstimatorConfig, t_s: float, angles: np.ndarray, rates: np.ndarray | None,
+                         std_rad: float | Sequence[float] | None,
+                         rate_std_rad_s: float | Sequence[float] | None) -> Measurement | Rejection:
+    """(φ, θ, ψ) and optionally the Euler rates; under (20) only ψ̇."""
+    if abs(angles[0]) > math.pi + 1e-6 or abs(angles[1]) > 0.5 * math.pi + 1e-6:
+        return UpdateStatus.IMPLAUSIBLE, f"roll/pitch {angles[:2].tolist()} rad out of range"
+    if rates is not None and np.abs(rates).max() > cfg.max_rate_rad_s:
+        return UpdateStatus.IMPLAUSIBLE, f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}"
+    a_std = std_vector("std_rad", std_rad, cfg.attitude_std_rad, 3)
+    r_std = std_vector("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
+    kind = "attitude"
+    if cfg.paper20:
+        if rates is None:
+            return UpdateStatus.IGNORED, "(20) needs ψ̇"
+        return Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:])
+    if rates is None:
+        return Measurement(kind, t_s, ANGLE_IDX, angles, a_std)
+    return Measurement(kind, t_s, ANGLE_IDX + RATE_IDX, np.concatenate([angles, rates]),
+                       np.concatenate([a_std, r_std]))
+
+
+def position_measurement(cfg: EstimatorConfig, t_s: float, p: np.ndarray,
+                         std_m: float | Sequence[float] | None) -> Measurement | Rejection:
+    """(x, y, z) ENU; ignored under (20)."""
+    if np.abs(p).max() > cfg.max_position_m:
+        return UpdateStatus.IMPLAUSIBLE, f"position {p.tolist()} m beyond ±{cfg.max_position_m}"
+    std = std_vector("std_m", std_m, cfg.position_std_m, 3)
+    if cfg.paper20:
+        return UpdateStatus.IGNORED, "not in (20)"
+    return Measurement("position", t_s, POSITION_IDX, p, std)
+
+
+def velocity_measurement(cfg: EstimatorConfig, t_s: float, v: np.ndarray,
+                         std_m_s: float | Sequence[float] | None) -> Measurement | Rejection:
+    """(ẋ, ẏ, ż) ENU."""
+    speed = math.sqrt(float(v @ v))
+    if speed > cfg.max_speed_m_s:
+        return UpdateStatus.IMPLAUSIBLE, f"speed {speed:.1f} m/s implausible"
+    std = std_vector("std_m_s", std_m_s, cfg.velocity_std_m_s, 3)
+    return Measurement("velocity", t_s, VELOCITY_IDX, v, std)
+
+
+def reduced_measurement(cfg: EstimatorConfig, t_s: float, y: np.ndarray,
+                        std: float | Sequence[float] | None) -> Measurement | Rejection:
+    """The paper's y = [ẋ, ẏ, ż, ψ̇] (20)."""
+    if float(np.linalg.norm(y[:3])) > cfg.max_speed_m_s or abs(y[3]) > cfg.max_rate_rad_s:
+        return UpdateStatus.IMPLAUSIBLE, f"y = {y.tolist()}"
+    default = np.array([cfg.velocity_std_m_s] * 3 + [cfg.euler_rate_std_rad_s])
+    s = default if std is None else std_vector("std", std, 1.0, 4)
+    return Measurement("reduced", t_s, (*VELOCITY_IDX, DPSI), y, s)
+
+
+def carried_forward(m: Measurement, t_s: float, xdot: np.ndarray, P: np.ndarray,
+                    cfg: EstimatorConfig) -> Measurement:
+    """A measurement late by t_s − m.t_s as it would read at ``t_s``: z + lag·ẋ (the model's
+    derivative ``xdot``), with the variance of that shift added (the derivative's own variance
+    in P for angles and positions, the acceleration noise for rates and velocities)."""
+    lag = t_s - m.t_s
+    var = np.array([P[i + 1, i + 1] if i % 2 == 0 else
+                    (cfg.angular_accel_var_rad2_s4 if i < Z else cfg.linear_accel_var_m2_s4)
+                    for i in m.idx])
+    return Measurement(m.kind, t_s, m.idx, m.z + lag * xdot[list(m.idx)],
+                       np.sqrt(np.square(m.std) + lag * lag * var), f"late by {lag:.4f} s")
 
 
 class InitialisationWindow:
