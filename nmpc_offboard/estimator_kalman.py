@@ -159,12 +159,14 @@ def _from_column_major(buffer: np.ndarray) -> np.ndarray:
 def covariance_problem(P: np.ndarray, bounded: Sequence[int], max_trace: float) -> str:
     """What is wrong with a covariance ("" if nothing): not finite, not symmetric, not positive
     semi-definite (beyond round-off), or the trace over the ``bounded`` states above ``max_trace``."""
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         return "covariance not finite"
-    scale = max(1.0, float(np.max(np.abs(P))))
-    if float(np.max(np.abs(P - P.T))) > 1e-9 * scale:
+    scale = max(1.0, float(np.abs(P).max()))
+    if float(np.abs(P - P.T).max()) > 1e-9 * scale:
         return "covariance not symmetric"
-    if float(np.linalg.eigvalsh(P)[0]) < -1e-9 * scale:
+    try:  # λ_min(P) ≥ −ε ⇔ P + εI positive definite; a factorisation costs half an eigvalsh
+        np.linalg.cholesky(P + (1e-9 * scale) * np.eye(P.shape[0]))
+    except np.linalg.LinAlgError:
         return "covariance not positive semi-definite"
     trace = float(np.sum(np.diag(P)[list(bounded)]))
     if trace > max_trace:

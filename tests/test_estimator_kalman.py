@@ -10,7 +10,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from nmpc_offboard import model as mdl
-from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile
+from nmpc_offboard.estimator_kalman import ModelEkf, chi2_quantile, covariance_problem
 from nmpc_offboard.estimator_process import process_model_function
 from nmpc_offboard.params import VehicleParams
 
@@ -90,3 +90,26 @@ def test_chi2_quantile_is_scipys(dof: int):
 def test_chi2_quantile_refuses_impossible_arguments(p: float, dof: int):
     with pytest.raises(ValueError):
         chi2_quantile(p, dof)
+
+
+def test_covariance_problem_names_what_is_wrong():
+    rng = np.random.default_rng(3)
+    good = _random_covariance(rng)
+    bounded = list(range(mdl.NX))
+    assert covariance_problem(good, bounded, 1e6) == ""
+    bad = good.copy()
+    bad[2, 5] = np.nan
+    assert covariance_problem(bad, bounded, 1e6) == "covariance not finite"
+    bad = good.copy()
+    bad[2, 5] += 1e-3
+    assert covariance_problem(bad, bounded, 1e6) == "covariance not symmetric"
+    w, V = np.linalg.eigh(good)
+    for lam_min, verdict in ((-1e-3, "covariance not positive semi-definite"), (-1e-12, ""), (0.0, "")):
+        w2 = w.copy()
+        w2[0] = lam_min
+        indefinite = V @ np.diag(w2) @ V.T
+        indefinite = 0.5 * (indefinite + indefinite.T)
+        assert covariance_problem(indefinite, bounded, 1e6) == verdict, lam_min
+    trace = float(np.trace(good))
+    assert covariance_problem(good, bounded, 0.5 * trace).startswith("covariance trace")
+    assert covariance_problem(good, [0], 0.5 * trace) == ""  # only the bounded states count
