@@ -121,8 +121,7 @@ class ModelEkf:
         f.eval()
         self.x = f.res[0].copy()
         A = f.res[1].reshape(NX, NX).T  # a view, column-major: used before the next evaluation
-        P = A @ self.P @ A.T + Q
-        self.P = 0.5 * (P + P.T)
+        self.P = A @ self.P @ A.T + Q  # symmetric up to round-off, as filterpy's; updates symmetrise
 
     def update_selected(self, idx: tuple[int, ...], z: np.ndarray, r_var: np.ndarray) -> float:
         """Fuse z = x[idx] + v, v ~ N(0, diag(r_var)) (``z`` already unwrapped against x̂ where
