@@ -9,6 +9,7 @@ compares its wake-up lateness with the same loop using a NullRecorder.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import tempfile
 import time
@@ -37,11 +38,19 @@ def per_call(out_dir: str, n: int) -> None:
     m = mavlink.MAVLink(None)
     att = mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
     frame, decoded = att.pack(m), att.to_dict()
+    # ODOMETRY as the stub sends it: unknown covariances are NaN by MAVLink's convention, so
+    # every one of them goes through the NaN → null conversion.
+    odo = mavlink.MAVLink_odometry_message(1, 1, 8, 1.0, 2.0, -3.0, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2,
+                                           0.3, 0.01, 0.02, 0.03, [math.nan] * 21, [math.nan] * 21,
+                                           0, 0, 100)
+    odo_frame, odo_decoded = odo.pack(m), odo.to_dict()
     x = np.linspace(0.0, 1.0, 12)
     path = np.tile(np.linspace(0, 1, 4), (11, 1))
     calls = {
         "write_mavlink raw only": lambda log, k: log.write_mavlink("rx", frame, k),
         "write_mavlink raw+decoded": lambda log, k: log.write_mavlink("rx", frame, k, decoded, "ATTITUDE"),
+        "write_mavlink ODOMETRY (NaN)": lambda log, k: log.write_mavlink("rx", odo_frame, k, odo_decoded,
+                                                                       "ODOMETRY"),
         "write_json estimator state": lambda log, k: log.write_json(
             topics.ESTIMATOR_STATE, {"x": x, "P_diag": x}, k),
         "write_json prediction 11x12": lambda log, k: log.write_json(
