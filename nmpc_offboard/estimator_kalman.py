@@ -2,13 +2,14 @@
 
 :class:`ModelEkf` does what filterpy's ``ExtendedKalmanFilter`` does (``predict``:
 P ← A P Aᵀ + Q; ``update``: the Joseph form P ← (I − KH) P (I − KH)ᵀ + K R Kᵀ) — the tests
-compare the two on random problems — but as CasADi Functions built once and evaluated through
-their buffer interface, rather than through filterpy, because:
+compare the two on random problems — but the update as one CasADi Function per state selection,
+built once and evaluated through its buffer interface, and the prediction as the model's Function
+plus two BLAS products, rather than through filterpy, because:
 
 - the demo fuses ~16 measurements per 0.1 s control period and the loop must run ≥ 20× real
   time: filterpy's generic update (H and h(x) as callables, copies of the priors, SciPy's
-  ``inv``, 12×12 products with H) costs ~20-70 µs in the loop, and a NumPy version of the same
-  algebra, a dozen small-array calls of ~1.5 µs each, ~20 µs;
+  ``inv``, 12×12 products with H) costs ~17 µs alone and 20-70 µs in the loop, and a NumPy
+  version of the same algebra, a dozen small-array calls of ~1.5 µs each, ~20 µs;
 - every measurement here selects states (H is rows of the identity, R diagonal), so the update
   Function per selection is small: P Hᵀ is a column selection, H P Hᵀ a sub-block, and CasADi
   drops the products with H's zeros; one buffered call costs ~5 µs (3 states) to ~10 µs (6);
