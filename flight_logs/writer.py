@@ -26,8 +26,6 @@ from mcap.writer import LIBRARY_IDENTIFIER
 from flight_logs import schemas, sink, topics
 from flight_logs.encoding import (
     check_time_ns,
-    encode_fast,
-    encode_flat_payload,
     encode_json,
     encode_payload,
     metadata_value,
@@ -81,9 +79,6 @@ class FlightLogWriter:
         self._known_topics: set[str] = set()
         # Per (direction, message name): the raw and decoded topics, validated once.
         self._routes: dict[tuple[str, Any, bool], tuple[str, str | None]] = {}
-        # MAVLink types whose payload had a NaN (ODOMETRY's unknown covariances, every time):
-        # encoded through the flat conversion first instead of failing the fast path each time.
-        self._nonfinite_types: set[str] = set()
         self._lock = threading.Lock()
         self._closed = False
         self._queued = 0
@@ -151,7 +146,7 @@ class FlightLogWriter:
         raw_topic, topic = route
         if decoded is not None:
             payload = _with_stamp(decoded, log_time_ns)
-            data_json = self._encode_mavlink(name, payload)
+            data_json = encode_payload(payload)
         publish_ns = time.time_ns()
         if raw_topic not in self._known_topics:
             self._declare(raw_topic, topics.MAVLINK_ENCODING, None, None,
@@ -178,15 +173,6 @@ class FlightLogWriter:
         route = (topics.mavlink_topic(direction), topic)
         self._routes[(direction, name, with_decoded)] = route
         return route
-
-    def _encode_mavlink(self, name: str, payload: Mapping[str, Any]) -> bytes:
-        """JSON of a decoded message; the same bytes whichever way (see :func:`encode_payload`)."""
-        if name not in self._nonfinite_types:
-            data = encode_fast(payload)
-            if data is not None:
-                return data
-            self._nonfinite_types.add(name)  # next time straight to the flat conversion
-        return encode_flat_payload(payload)
 
     def write_json(self, topic: str, payload: Mapping[str, Any], log_time_ns: int,
                    schema_name: str | None = None, schema: Mapping[str, Any] | None = None) -> None:

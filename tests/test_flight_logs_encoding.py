@@ -11,14 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flight_logs.encoding import (
-    encode_fast,
-    encode_flat_payload,
     encode_json,
     encode_payload,
     metadata_value,
     ns_from_stamp,
     stamp_from_ns,
-    to_json_flat,
     to_json_value,
 )
 from flight_logs.errors import PayloadError
@@ -60,26 +57,27 @@ flat_payloads = st.dictionaries(st.text(max_size=8), flat_values, max_size=12)
 
 @settings(max_examples=300, deadline=None)
 @given(flat_payloads)
-def test_flat_conversion_is_the_converting_path_byte_for_byte(payload: dict) -> None:
+def test_orjson_path_is_the_converting_path_value_for_value(payload: dict) -> None:
+    """Same values (orjson prints some floats in another form, e.g. 0.00001 for 1e-05), and
+    ints beyond 64 bits, which orjson refuses, still come out exactly."""
     slow = encode_json(to_json_value(payload))
-    assert to_json_flat(payload) == to_json_value(payload)
-    assert encode_flat_payload(payload) == slow
-    assert encode_payload(payload) == slow  # the fast path, or its fallback
-    fast = encode_fast(payload)
-    assert fast is None or fast == slow
-    _no_constants(slow)
+    assert _no_constants(encode_payload(payload)) == _no_constants(slow)
 
 
-def test_fast_path_declines_nan_and_unknown_types_and_passes_the_rest() -> None:
-    assert encode_fast({"a": [1.0, float("nan")]}) is None
-    assert encode_fast({"a": float("inf")}) is None
-    assert encode_fast({"a": object()}) is None
+def test_nan_becomes_null_and_what_orjson_refuses_falls_back() -> None:
     odometry = {"x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [float("nan")] * 21,
                 "n": 2**70, "stamp": {"sec": 1, "nsec": 5}}
-    assert json.loads(encode_flat_payload(odometry)) == {
+    assert _no_constants(encode_payload(odometry)) == {
         "x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [None] * 21, "n": 2**70,
         "stamp": {"sec": 1, "nsec": 5}}
-    assert encode_fast({"x": 1.5, "l": [1, 2.5], "s": "t"}) == b'{"x":1.5,"l":[1,2.5],"s":"t"}'
+    assert encode_payload({"x": 1.5, "l": [1, 2.5], "s": "t"}) == b'{"x":1.5,"l":[1,2.5],"s":"t"}'
+    assert _no_constants(encode_payload({1: float("-inf")})) == {"1": None}  # non-str key
+
+
+def test_float32_keeps_its_double_value() -> None:
+    """NumPy float32 is written as the double it is (0.10000000149011612), not as "0.1"."""
+    assert json.loads(encode_payload({"f": np.float32(0.1), "a": np.array([0.1], np.float32)})) \
+        == {"f": float(np.float32(0.1)), "a": [float(np.float32(0.1))]}
 
 
 class Status(enum.Enum):
@@ -91,7 +89,7 @@ def test_numpy_enum_and_bytes_are_encoded() -> None:
                "d": np.array([[1, 2], [3, 4]], dtype=np.int32), "e": Status.OK, "f": b"\x01\xff",
                "g": np.bool_(True), "h": (1, 2)}
     decoded = _no_constants(encode_payload(payload))
-    assert decoded == {"a": [1.0, None, None], "b": 0.5, "c": 3, "d": [[1, 2], [3, 4]], "e": "OK",
+    assert decoded == {"a": [1.0, None, None], "b": 0.5, "c": 3, "d": [[1, 2], [3, 4]], "e": 0,
                        "f": "01ff", "g": True, "h": [1, 2]}
 
 
