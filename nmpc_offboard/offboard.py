@@ -74,7 +74,14 @@ from nmpc_offboard.output import (
 )
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.rotor_faults import describe_consequences, fault_consequences, faulted_params
-from nmpc_offboard.telemetry import MSG_ID, Estimate, StateEstimator, applied_rotor_speeds, vehicle_time_s
+from nmpc_offboard.telemetry import (
+    MSG_ID,
+    UNUSED_FAST_STREAMS,
+    Estimate,
+    StateEstimator,
+    applied_rotor_speeds,
+    vehicle_time_s,
+)
 from nmpc_offboard.vehicle import (
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
     MAV_MODE_FLAG_SAFETY_ARMED,
@@ -599,11 +606,22 @@ class OffboardLoop:
         return self._submit(name, MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)))
 
     def _request_telemetry(self) -> None:
+        """Ask for the streams the loop uses; in lockstep also stop the 50 Hz ones it does not.
+
+        A lockstep vehicle is a simulator on a link of its own: every frame on it costs both
+        processes an encode, a decode and two log records per step (a third of the demo's wire
+        traffic went to streams nobody read). A real vehicle's link may feed a ground station
+        too, so there its other streams are left as they are.
+        """
         interval_us = 1e6 / self.config.telemetry_rate_hz
-        for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS"):
+        requests = [(name, interval_us) for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
+                                                      "ACTUATOR_OUTPUT_STATUS")]
+        if self.config.lockstep:
+            requests += [(name, -1.0) for name in UNUSED_FAST_STREAMS]  # -1: stop the stream
+        for name, interval in requests:
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                MAV_CMD_SET_MESSAGE_INTERVAL,
-                                               (float(MSG_ID[name]), interval_us), 0))
+                                               (float(MSG_ID[name]), interval), 0))
         self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                            MAV_CMD_SET_MESSAGE_INTERVAL,
                                            (float(MSG_ID["EXTENDED_SYS_STATE"]), 1e6), 0))

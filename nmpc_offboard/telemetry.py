@@ -24,6 +24,8 @@ from nmpc_offboard.params import VehicleParams
 MSG_ID = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "ODOMETRY": 331,
           "EXTENDED_SYS_STATE": 245, "HIGHRES_IMU": 105, "ATTITUDE": 30,
           "ACTUATOR_OUTPUT_STATUS": 375}
+# Fast streams of a PX4-like vehicle that the estimators do not read (stopped in lockstep).
+UNUSED_FAST_STREAMS = ("ATTITUDE", "ODOMETRY", "HIGHRES_IMU")
 # A measurement waits at most this long (vehicle time, behind the newest telemetry) for the
 # actuator report that covers its time, then it is fused with the inputs as predicted.
 MAX_HOLD_S = 0.06

@@ -55,7 +55,7 @@ def position(flight) -> np.ndarray:
 
 def test_controller_flies_its_mission_through_interleaved_hostile_traffic():
     wires: list[AccountingWire] = []
-    f = fly_in_process(4.0, hostile=hostile(1, KINDS_ALL), rate=0.3,
+    f = fly_in_process(4.0, hostile=hostile(1, KINDS_ALL), rate=0.45,
                        wire=lambda w: wires.append(AccountingWire(w)) or wires[-1])
     s = f.summary
     assert s["exit_reason"] == "completed", s["message"]

@@ -61,8 +61,10 @@ def test_info_and_plot_work_on_the_samples(tmp_path, capsys):
     assert flight_log_cli.main(["info", str(ROTORS), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     decoded = sum(n for t, n in info["channels"].items() if t.startswith("/mavlink/rx/"))
-    # raw /mavlink/rx: one record per datagram, the stub packing each step's ~33 frames in a few
-    assert decoded > 1000 and 80 < info["channels"]["/mavlink/rx"] < decoded / 5
+    # raw /mavlink/rx: one record per datagram, the stub packing each step's ~18 frames (the
+    # lockstep controller stops the streams it does not read) in a few
+    assert decoded > 600 and 40 < info["channels"]["/mavlink/rx"] < decoded / 5
+    assert "/mavlink/rx/ODOMETRY" not in info["channels"]
     assert info["channels"]["/nmpc/solver_stats"] > 25
     assert info["metadata"]["run"]["role"] == "controller" and info["duration_s"] > 3.0
     assert flight_log_cli.main(["plot", str(ROTORS), str(STUB), "-o", str(tmp_path)]) == 0
