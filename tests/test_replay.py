@@ -64,7 +64,8 @@ def test_info_and_plot_work_on_the_samples(tmp_path, capsys):
     # raw /mavlink/rx: one record per datagram, the stub packing each step's ~18 frames (the
     # lockstep controller stops the streams it does not read) in a few
     assert decoded > 600 and 40 < info["channels"]["/mavlink/rx"] < decoded / 5
-    assert "/mavlink/rx/ODOMETRY" not in info["channels"]
+    ch = info["channels"]  # ODOMETRY only until the stop request is answered
+    assert ch.get("/mavlink/rx/ODOMETRY", 0) < ch["/mavlink/rx/LOCAL_POSITION_NED"] / 4
     assert info["channels"]["/nmpc/solver_stats"] > 25
     assert info["metadata"]["run"]["role"] == "controller" and info["duration_s"] > 3.0
     assert flight_log_cli.main(["plot", str(ROTORS), str(STUB), "-o", str(tmp_path)]) == 0
