@@ -29,7 +29,7 @@ from nmpc_offboard.truth import read_ground_truth
 from sitl_stub.config import MotorFault, PhysicsConfig, StubConfig
 from sitl_stub.linkproxy import LinkFaults
 from sitl_stub.vehicle import Vehicle
-from tests.conftest import REPO_ROOT, child_env, free_udp_port
+from tests.conftest import REPO_ROOT, child_env, end_process, free_udp_port
 from tests.fake_vehicle import FakeClock
 from tests.virtual_link import VirtualFlight, VirtualLink, fly_virtual, make_loop
 
@@ -127,13 +127,7 @@ def _fly_lockstep(root: Path, stub_args: list[str], ctl_args: list[str]) -> tupl
         out, err = ctl.communicate(timeout=PROCESS_TIMEOUT_S)
     finally:
         for proc in (ctl, stub):
-            if proc.poll() is None:
-                proc.terminate()
-            try:
-                proc.communicate(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate()
+            end_process(proc)
     lines = [ln for ln in out.splitlines() if ln.startswith("{")]
     assert lines, f"no JSON summary; stderr: {err[-800:]}"
     return json.loads(lines[-1]), next((root / "ctl").glob("*.mcap")), next((root / "stub").glob("*.mcap"))
