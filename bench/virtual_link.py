@@ -41,6 +41,7 @@ from sitl_stub.vehicle import US_PER_S, Vehicle
 STEP_S = 0.002
 SAMPLE_S = 0.02
 NO_FAULTS = LinkFaults()
+LOSSY_LAGGY = LinkFaults(loss=0.05, latency_s=0.02, jitter_s=0.01)  # issue 8: 5 %, 20 ± 10 ms
 P = VehicleParams()
 _NMPC: dict[str, Nmpc] = {}
 
@@ -196,14 +197,16 @@ class VirtualFlight:
 
 def make_loop(link: VirtualLink, reference: Reference, duration_s: float,
               output: OutputMode = OutputMode.ROTORS, telemetry_timeout_s: float = 1.0,
-              arm: bool = True, recorder: Any = None) -> tuple[OffboardLoop, Any]:
-    """The real loop (codec, EKF, shared NMPC) on ``link``; ``recorder`` default: none."""
+              arm: bool = True, recorder: Any = None, controller: Any = None) -> tuple[OffboardLoop, Any]:
+    """The real loop (codec, EKF) on ``link``; ``recorder`` default: none; ``controller``
+    default: the process's shared NMPC."""
     config = OffboardConfig(output=output, lockstep=False, arm=arm, duration_s=duration_s,
                             target_system=1, telemetry_timeout_s=telemetry_timeout_s)
     recorder = NullRecorder() if recorder is None else recorder
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID)
     estimator = EkfEstimator(Estimator(P, EstimatorConfig()), P)
-    loop = OffboardLoop(config, link, OffboardWire(codec, P), estimator, shared_nmpc(), reference, P,
+    controller = shared_nmpc() if controller is None else controller
+    loop = OffboardLoop(config, link, OffboardWire(codec, P), estimator, controller, reference, P,
                         recorder, link.clock, address="virtual link")
     return loop, recorder
 
@@ -212,12 +215,12 @@ def fly_virtual(reference: Reference, duration_s: float, faults: LinkFaults = NO
                 seed: int = 0, monitor: Callable[[VirtualLink], None] | None = None,
                 stub_config: StubConfig | None = None, output: OutputMode = OutputMode.ROTORS,
                 telemetry_timeout_s: float = 1.0, faults_down: LinkFaults | None = None,
-                recorder: Any = None) -> VirtualFlight:
+                recorder: Any = None, controller: Any = None) -> VirtualFlight:
     """One flight of ``reference`` for ``duration_s`` on a fresh vehicle and virtual clock."""
     clock = VirtualClock()
     link = VirtualLink(Vehicle(stub_config or StubConfig(seed=seed)), clock, faults, seed, monitor,
                        faults_down)
     loop, recorder = make_loop(link, reference, duration_s, output, telemetry_timeout_s,
-                               recorder=recorder)
+                               recorder=recorder, controller=controller)
     summary = loop.run()
     return VirtualFlight(loop, link, summary, recorder)

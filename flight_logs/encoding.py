@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+import orjson
 
 from flight_logs.errors import PayloadError
 
@@ -58,40 +59,49 @@ def to_json_value(value: Any) -> Any:
         return to_json_value(value.tolist())
     if isinstance(value, np.generic):
         return to_json_value(value.item())
-    if isinstance(value, enum.Enum):
-        return value.name
+    if isinstance(value, enum.Enum):  # by value, as orjson writes them
+        return to_json_value(value.value)
     if isinstance(value, bytes | bytearray | memoryview):
         return bytes(value).hex()
     raise PayloadError(f"cannot encode a {type(value).__name__} as JSON: {value!r:.80}")
 
 
+# orjson: the C encoder for every payload. It writes NaN and ±inf as null (DESIGN.md §7), is
+# compact, and is 5-25× faster than the standard library on our messages (~1 µs a message,
+# which both processes pay per MAVLink message logged). What it refuses (ints beyond 64 bits,
+# non-string keys, unknown types) goes through :func:`to_json_value` and the standard encoder.
+_ORJSON_OPTIONS = 0
+# One standard encoder, built once (``json.dumps`` with options builds one per call); encoders
+# keep no state between calls, so the producers' threads may share it.
+_STRICT_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def encode_json(payload: Mapping[str, Any]) -> bytes:
     """Compact UTF-8 JSON of an already converted payload; refuses NaN as a last guard."""
-    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    return _STRICT_ENCODER.encode(payload).encode()
 
 
-def _fast_default(value: Any) -> Any:
+def _orjson_default(value: Any) -> Any:
+    """Types orjson does not know natively. NumPy arrays become lists of Python numbers (not
+    orjson's NumPy option: it would print float32 with float32 digits, a different double)."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
-    if isinstance(value, enum.Enum):
-        return value.name
     if isinstance(value, bytes | bytearray | memoryview):
         return bytes(value).hex()
     raise TypeError(type(value).__name__)
 
 
 def encode_payload(payload: Mapping[str, Any]) -> bytes:
-    """JSON bytes of any accepted payload, as :func:`encode_json` of :func:`to_json_value` gives.
+    """JSON bytes of any accepted payload: the value of :func:`to_json_value` as compact JSON.
 
-    The common case (finite numbers, arrays) goes straight through the C encoder, several times
-    faster than converting first; a NaN or an unusual type falls back to the converting path.
     The bytes are a snapshot: later changes to the caller's arrays do not reach the log.
+    Numbers print in their shortest round-trip form (orjson's ``1e-05`` is ``0.00001``).
     """
     try:
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_fast_default).encode()
-    except (ValueError, TypeError):
+        return orjson.dumps(payload, default=_orjson_default, option=_ORJSON_OPTIONS)
+    except TypeError:  # orjson.JSONEncodeError is a TypeError
         return encode_json(to_json_value(payload))
 
 
@@ -99,4 +109,4 @@ def metadata_value(value: Any) -> str:
     """MCAP metadata is str → str: strings stay, everything else becomes its JSON text."""
     if isinstance(value, str):
         return value
-    return json.dumps(to_json_value(value), separators=(",", ":"), allow_nan=False)
+    return _STRICT_ENCODER.encode(to_json_value(value))

@@ -1,9 +1,9 @@
 """The estimator's process model: the nominal dynamics (2), its noise, and the applied inputs.
 
 :func:`process_model_function` is the one CasADi Function of RK4 over (x, ũ, dt) with its exact
-Jacobian; :class:`ModelEkf` plugs it into filterpy's EKF (filterpy does the Kalman algebra);
-:class:`ProcessNoise` is Q for any dt; :class:`InputHistory` remembers which virtual input was
-applied when, so a prediction across a command change uses each input over its own interval.
+Jacobian (:mod:`nmpc_offboard.estimator_kalman` builds the EKF's prediction on it); :class:`ProcessNoise`
+is Q for any dt; :class:`InputHistory` remembers which virtual input was applied when, so a
+prediction across a command change uses each input over its own interval.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import math
 
 import casadi as ca
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
+from nmpc_offboard.estimator_kalman import ModelEkf
 from nmpc_offboard.model import (
     DPHI,
     DPSI,
@@ -55,39 +55,6 @@ def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Funct
                            substeps)
     return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
                        ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
-
-
-class ModelEkf(ExtendedKalmanFilter):
-    """filterpy's EKF whose state prediction integrates the model instead of computing F·x.
-
-    The CasADi Function is evaluated through its buffer interface on preallocated arrays: a
-    plain call converts to and from DM and costs ~35 µs, the evaluation itself ~3 µs.
-    """
-
-    def __init__(self, step_fn: ca.Function) -> None:
-        super().__init__(dim_x=NX, dim_z=3)  # dim_z is unused: every update passes its own R
-        self.x = np.zeros(NX)
-        self._args = (np.zeros(NX), np.zeros(NU_VIRTUAL), np.zeros(1))
-        self._x_next = np.zeros(NX)
-        self._jac = np.zeros(NX * NX)  # column-major, as CasADi stores dense matrices
-        self._buffer, self._eval = step_fn.buffer()
-        for k, arg in enumerate(self._args):
-            self._buffer.set_arg(k, memoryview(arg))
-        self._buffer.set_res(0, memoryview(self._x_next))
-        self._buffer.set_res(1, memoryview(self._jac))
-
-    def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
-        """One prediction step of ``dt_s`` with ``u_tilde`` held: x ← F(x, ũ, dt), P ← A P Aᵀ + Q."""
-        self._args[2][0] = dt_s
-        self.Q = Q
-        self.predict(u_tilde)  # filterpy: predict_x, then P = F P Fᵀ + Q
-
-    def predict_x(self, u: np.ndarray = 0) -> None:  # type: ignore[override]
-        self._args[0][:] = self.x
-        self._args[1][:] = u
-        self._eval()
-        self.x = self._x_next.copy()
-        self.F = self._jac.reshape(NX, NX, order="F").copy()
 
 
 class ProcessNoise:
@@ -159,3 +126,39 @@ class InputHistory:
     def restart(self) -> None:
         """The clock restarted: keep only the last input, held from the beginning of time."""
         self._entries = [(-math.inf, self._entries[-1][1], 0.0)]
+
+
+def propagate(ekf: ModelEkf, inputs: InputHistory, noise: ProcessNoise, params: VehicleParams,
+              t_from: float, t_to: float, max_step_s: float) -> None:
+    """Advance ``ekf`` (x̂, P at ``t_from``) to ``t_to`` through the input history, in RK4
+    steps ≤ ``max_step_s`` that end where an input changes; at each change whose time is
+    uncertain, P grows by :func:`switching_uncertainty`."""
+    t = t_from
+    if t < t_to - TIME_EPS_S:
+        switching_uncertainty(ekf, inputs, params, t)  # a change right at t_from has not acted yet
+    while t < t_to - TIME_EPS_S:
+        u, t_change = inputs.at(t)
+        seg_end = min(t_to, t_change)
+        n = max(1, math.ceil((seg_end - t) / max_step_s - 1e-6))
+        h = (seg_end - t) / n
+        for _ in range(n):
+            ekf.predict_over(h, u, noise(h))
+        t = seg_end
+        if t_change < t_to - TIME_EPS_S:
+            switching_uncertainty(ekf, inputs, params, t_change)
+
+
+def switching_uncertainty(ekf: ModelEkf, inputs: InputHistory, params: VehicleParams,
+                          t_change: float) -> None:
+    """P += σ_t²·ΔfΔfᵀ where an input whose start time is uncertain by σ_t begins (Δf: the
+    change of the model's derivative it makes); applied once, when the prediction leaves
+    ``t_change``."""
+    std = inputs.timing_std_at(t_change)
+    if std <= 0.0:
+        return
+    u_new = inputs.at(t_change)[0]
+    u_old = inputs.at(t_change - 2.0 * TIME_EPS_S)[0]
+    df = (np.asarray(continuous_dynamics(ekf.x, u_new, params), dtype=float)
+          - np.asarray(continuous_dynamics(ekf.x, u_old, params), dtype=float))
+    if np.all(np.isfinite(df)):
+        ekf.P = ekf.P + (std * std) * np.outer(df, df)

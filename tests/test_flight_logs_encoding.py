@@ -42,6 +42,44 @@ def test_fast_path_equals_converting_path_and_has_no_nan(payload: dict) -> None:
     assert _no_constants(fast) == _no_constants(slow)
 
 
+# Decoded MAVLink messages: flat fields of numbers (NaN, ±inf, ±1e308, -0.0 and ints beyond
+# 2^64 included), strings, and lists of numbers; plus the odd nested or NumPy value.
+special_floats = st.sampled_from([float("nan"), float("inf"), -float("inf"), 1e308, -1e308,
+                                  5e-324, -0.0, 0.0])
+numbers = st.one_of(floats, special_floats, st.integers(-2**70, 2**70))
+flat_values = st.one_of(numbers, st.booleans(), st.none(), st.text(max_size=6),
+                        st.lists(numbers, max_size=25),
+                        st.lists(st.one_of(numbers, st.booleans()), max_size=4),
+                        st.just({"sec": 1, "nsec": 2}), st.just(np.array([1.0, np.nan])),
+                        st.just(np.float64(np.inf)))
+flat_payloads = st.dictionaries(st.text(max_size=8), flat_values, max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(flat_payloads)
+def test_orjson_path_is_the_converting_path_value_for_value(payload: dict) -> None:
+    """Same values (orjson prints some floats in another form, e.g. 0.00001 for 1e-05), and
+    ints beyond 64 bits, which orjson refuses, still come out exactly."""
+    slow = encode_json(to_json_value(payload))
+    assert _no_constants(encode_payload(payload)) == _no_constants(slow)
+
+
+def test_nan_becomes_null_and_what_orjson_refuses_falls_back() -> None:
+    odometry = {"x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [float("nan")] * 21,
+                "n": 2**70, "stamp": {"sec": 1, "nsec": 5}}
+    assert _no_constants(encode_payload(odometry)) == {
+        "x": 1.0, "q": [1.0, 0.0, 0.0, 0.0], "pose_covariance": [None] * 21, "n": 2**70,
+        "stamp": {"sec": 1, "nsec": 5}}
+    assert encode_payload({"x": 1.5, "l": [1, 2.5], "s": "t"}) == b'{"x":1.5,"l":[1,2.5],"s":"t"}'
+    assert _no_constants(encode_payload({1: float("-inf")})) == {"1": None}  # non-str key
+
+
+def test_float32_keeps_its_double_value() -> None:
+    """NumPy float32 is written as the double it is (0.10000000149011612), not as "0.1"."""
+    assert json.loads(encode_payload({"f": np.float32(0.1), "a": np.array([0.1], np.float32)})) \
+        == {"f": float(np.float32(0.1)), "a": [float(np.float32(0.1))]}
+
+
 class Status(enum.Enum):
     OK = 0
 
@@ -51,7 +89,7 @@ def test_numpy_enum_and_bytes_are_encoded() -> None:
                "d": np.array([[1, 2], [3, 4]], dtype=np.int32), "e": Status.OK, "f": b"\x01\xff",
                "g": np.bool_(True), "h": (1, 2)}
     decoded = _no_constants(encode_payload(payload))
-    assert decoded == {"a": [1.0, None, None], "b": 0.5, "c": 3, "d": [[1, 2], [3, 4]], "e": "OK",
+    assert decoded == {"a": [1.0, None, None], "b": 0.5, "c": 3, "d": [[1, 2], [3, 4]], "e": 0,
                        "f": "01ff", "g": True, "h": [1, 2]}
 
 

@@ -43,6 +43,46 @@ EKF_ACCEL_VAR_M2_S4 = 100.0
 # RMSE of `simulate` on that scenario instead of 1.4x, and changes nothing on the others.
 EKF_ANGULAR_VAR_RAD2_S4 = 0.5
 EXIT_FAILED = 1
+# Flying's default limit on |roll| and |pitch| (rad, ≈ 29°). The paper's ±π/2 (1a)-(1b) lets the
+# NMPC pitch to 90° on a 1 m step (`simulate`, which reproduces the paper, keeps them): there
+# the vertical thrust vanishes, one late or lost setpoint holds a full differential torque for a
+# period, and through a lossy, laggy link the vehicle was lost (bench/lossy_seeds.py, README).
+# 0.5 rad costs little tracking on the paper mission (RMSE 1.0 mm against 0.9 mm).
+FLY_MAX_TILT_RAD = 0.5
+# Flying's slew weight λ_Δu of (12)/(14) (the paper's, which `simulate` keeps, is 0.1). With 0.1
+# the plan switches rotors between 0 and Ω_max from one period to the next; a command that lands
+# 10-30 ms late then holds a full torque too long, and through a lossy, laggy link the vehicle
+# reached 1-7 rad of tilt against a 0.5 rad limit. With 1.0 every seed of bench/lossy_seeds.py
+# stayed within 0.7 rad, for 3 mm instead of 1 mm RMSE on the clean paper mission.
+FLY_SLEW_WEIGHT = 1.0
+
+
+def parse_max_tilt(text: str) -> float | None:
+    """``--max-tilt RAD`` or ``none`` (the paper's ±π/2; None in NmpcConfig)."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected radians in (0, π/2] or 'none'") from None
+    if not (math.isfinite(value) and 0 < value <= math.pi / 2):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected radians in (0, π/2] or 'none'")
+    return value
+
+
+def add_slew_weight_option(group: Any) -> None:
+    """``--slew-weight W`` (λ_Δu) with flying's default (fly and demo)."""
+    group.add_argument("--slew-weight", metavar="W", type=float, default=FLY_SLEW_WEIGHT,
+                       help=f"NMPC slew weight λ_Δu of (12)/(14) (default {FLY_SLEW_WEIGHT:g}; the "
+                       "paper's 0.1 tracks tighter but switches rotors between 0 and Ω_max)")
+
+
+def add_max_tilt_option(group: Any) -> None:
+    """``--max-tilt RAD|none`` with flying's default (fly and demo)."""
+    group.add_argument("--max-tilt", metavar="RAD|none", type=parse_max_tilt, default=FLY_MAX_TILT_RAD,
+                       help="NMPC limit on |roll| and |pitch| in rad (default "
+                       f"{FLY_MAX_TILT_RAD:g}; 'none' restores the paper's ±π/2, with which the NMPC "
+                       "pitches to 90° on a 1 m step)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -98,14 +138,16 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                      help="the vehicle advances one period per setpoint (sitl-stub --lockstep)")
     ctl.add_argument("--horizon", metavar="N", type=int, default=10, help="H_p (default 10)")
     ctl.add_argument("--ts", metavar="S", type=float, default=0.1, help="Ts in s (default 0.1)")
-    ctl.add_argument("--max-tilt", metavar="RAD", type=float, default=None,
-                     help="NMPC limit on |roll| and |pitch| in rad")
+    add_max_tilt_option(ctl)
+    add_slew_weight_option(ctl)
     ctl.add_argument("--motor-fault", metavar="T:ROTOR:FRACTION", action="append", default=[],
                      help="declare that ROTOR (1..4) keeps FRACTION of its Ω_max from mission "
-                     "time T s: the NMPC flies with the reduced limits (repeatable); the "
-                     "default backend is then ipopt (rti-c failed a 75 %% climb case)")
+                     "time T s: the NMPC flies with the reduced limits (repeatable)")
+    ctl.add_argument("--no-fault-detection", dest="fault_detection", action="store_false",
+                     help="do not detect degraded rotors from the vehicle's rotor-speed reports "
+                     "(on by default with --output rotors: a rotor that stays flat below its "
+                     "command gets its bounds re-contracted, as a declared fault)")
     add_backend_option(ctl)
-    ctl.set_defaults(backend=None)  # resolved by fly_backend(): it depends on --motor-fault
     ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
@@ -147,6 +189,8 @@ def _check(args: argparse.Namespace) -> None:
     positive("--link-timeout", args.link_timeout)
     positive("--accel-noise", args.accel_noise)
     positive("--angular-noise", args.angular_noise)
+    if not (math.isfinite(args.slew_weight) and args.slew_weight >= 0):
+        raise UsageError(f"--slew-weight {args.slew_weight}: expected a number >= 0")
     if args.horizon < 1:
         raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
     if args.target_system is not None and not 1 <= args.target_system <= 255:
@@ -172,19 +216,18 @@ def build_controller(args: argparse.Namespace, params: Any) -> Any:
 
     show_build_log()  # a first run that compiles says what and how long, on stderr
     config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
-                        backend=fly_backend(args))
+                        lambda_du=float(args.slew_weight), backend=fly_backend(args))
     return Nmpc(config, params)
 
 
 def fly_backend(args: argparse.Namespace) -> str:
-    """The backend asked for, else the fastest (rti-c) — but ipopt when a motor fault is
-    declared: the real-time iteration lost the vehicle on a climb with a rotor at 75 %, which
-    IPOPT flies through."""
+    """The backend asked for, else the fastest (rti-c), with or without a declared motor fault.
+
+    (Declared faults used to fly IPOPT: the real-time iteration lost a climb with a rotor at
+    75 %. It now converges the steps whose linearisation was wrong, see backends/rti.py.)"""
     from nmpc_offboard.ocp import FLY_BACKEND
 
-    if args.backend is not None:
-        return str(args.backend)
-    return "ipopt" if getattr(args, "motor_fault", None) else FLY_BACKEND
+    return FLY_BACKEND if args.backend is None else str(args.backend)
 
 
 def build_estimator(args: argparse.Namespace, params: Any) -> Any:
@@ -209,7 +252,8 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
                           telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
-                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault))
+                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault),
+                          detect_motor_faults=bool(getattr(args, "fault_detection", True)))
 
 
 def link_timeout_s(args: argparse.Namespace) -> float:
@@ -386,3 +430,9 @@ def print_summary(s: dict, stream: Any) -> None:
           f"rotor-bound violations {s['rotor_bound_violations']}", file=stream)
     print(f"  step time median {f(ms['median'], ' ms')}, p99 {f(ms['p99'], ' ms')}, "
           f"max {f(ms['max'], ' ms')}; frames rx {s['frames_rx']}, tx {s['frames_tx']}", file=stream)
+    for fault in s.get("motor_faults", []):
+        given_up = ", ".join(fault.get("given_up", [])) or "nothing"
+        print(f"  motor fault ({fault.get('source', 'declared')}): rotor {fault['rotor']} at "
+              f"{fault['fraction']:.0%} of Ω_max from t={fault['t_s']:.2f} s; given up at hover: {given_up}; "
+              f"climb authority {f(fault.get('thrust_to_weight'))} × weight holding yaw, "
+              f"{f(fault.get('thrust_to_weight_yaw_free'))} × giving yaw up", file=stream)
