@@ -4,7 +4,8 @@
 solve time) and the link counters, and turns them into the summary object (the fields of
 ``simulate --json``, measured against the estimate: the controller does not know the truth).
 :class:`TickRecorder` writes the estimate, reference, prediction and solver statistics and the
-raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7).
+raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7), at once or, deferred, when
+the loop says (:meth:`TickRecorder.flush`).
 """
 
 from __future__ import annotations
@@ -153,12 +154,47 @@ def _pose_quaternion(x: np.ndarray) -> list[float]:
     return [float(v) for v in q]
 
 
-class TickRecorder:
-    """Writes the loop's exchanges and numerics to a ``flight_logs`` recorder."""
+# Deferred records kept at most before they are written anyway (a flood between two flushes).
+MAX_DEFERRED_RECORDS = 512
 
-    def __init__(self, recorder: Any):
+
+class TickRecorder:
+    """Writes the loop's exchanges and numerics to a ``flight_logs`` recorder.
+
+    With ``defer`` each call only notes its arguments (log time included, taken by the caller
+    when the event happens) and :meth:`flush` writes them, in call order: the lockstep loop
+    flushes right after it has sent the setpoint, so building and encoding the records runs
+    while the vehicle computes its step instead of before (issue 7). The file gets the same
+    records in the same order with the same log times; only the writer's publish (wall) times
+    are later, by at most one period, so real time (where a replay releases the received frames
+    at their publish times) records at once. At most ``MAX_DEFERRED_RECORDS`` wait.
+    """
+
+    def __init__(self, recorder: Any, defer: bool = False):
         self.recorder = recorder
         self.errors = 0
+        self.defer = defer
+        self._pending: list[tuple[Any, tuple[Any, ...]]] = []
+
+    def flush(self) -> None:
+        """Write the deferred records (a failing one is counted in ``errors``, the rest go on)."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        for write, args in pending:
+            try:
+                write(*args)
+            except Exception:  # the log must never stop the control loop
+                self.errors += 1
+
+    def _note(self, write: Any, *args: Any) -> None:
+        if not self.defer:
+            write(*args)
+            return
+        self._pending.append((write, args))
+        if len(self._pending) >= MAX_DEFERRED_RECORDS:
+            self.flush()
 
     def _guard(self, fn: Any, *args: Any, **kwargs: Any) -> None:
         try:
@@ -167,6 +203,9 @@ class TickRecorder:
             self.errors += 1
 
     def rx(self, data: bytes, messages: list[Any], log_ns: int) -> None:
+        self._note(self._rx, data, messages, log_ns)
+
+    def _rx(self, data: bytes, messages: list[Any], log_ns: int) -> None:
         if len(messages) == 1:
             m = messages[0]
             self._guard(self.recorder.write_mavlink, "rx", data, log_ns, m.to_dict(), m.name)
@@ -176,6 +215,9 @@ class TickRecorder:
             self._guard(self.recorder.write_json, f"/mavlink/rx/{m.name}", m.to_dict(), log_ns)
 
     def tx(self, frame: bytes, msg: Any, log_ns: int) -> None:
+        self._note(self._tx, frame, msg, log_ns)
+
+    def _tx(self, frame: bytes, msg: Any, log_ns: int) -> None:
         decoded = msg.to_dict() if hasattr(msg, "to_dict") else None
         name = msg.get_type() if hasattr(msg, "get_type") else None
         if decoded is not None:
@@ -183,13 +225,24 @@ class TickRecorder:
         self._guard(self.recorder.write_mavlink, "tx", frame, log_ns, decoded, name)
 
     def link_stats(self, counters: dict[str, int], log_ns: int) -> None:
+        self._note(self._link_stats, counters, log_ns)
+
+    def _link_stats(self, counters: dict[str, int], log_ns: int) -> None:
         self._guard(self.recorder.write_json, LINK_STATS, {"stamp": _stamp(log_ns), **counters}, log_ns)
 
     def log(self, level: str, message: str, log_ns: int) -> None:
+        self._note(self._log, level, message, log_ns)
+
+    def _log(self, level: str, message: str, log_ns: int) -> None:
         self._guard(self.recorder.write_log, level, message, "nmpc_offboard", log_ns)
 
     def step(self, log_ns: int, estimate: Estimate, ref: np.ndarray, result: ControlResult,
              dt_s: float, command: Any) -> None:
+        """The tick's estimate, reference, prediction and solver statistics (4-6 records)."""
+        self._note(self._step, log_ns, estimate, ref, result, dt_s, command)
+
+    def _step(self, log_ns: int, estimate: Estimate, ref: np.ndarray, result: ControlResult,
+              dt_s: float, command: Any) -> None:
         stamp = _stamp(log_ns)
         x = estimate.x
         p_diag = estimate.p_diag if estimate.p_diag is not None else np.full(len(x), np.nan)

@@ -131,7 +131,8 @@ class OffboardLoop:
         self.vehicle = VehicleStatus()
         self.commands = CommandTracker(config.command_timeout_s, config.command_retries)
         self.record = FlightRecord(params)
-        self.log = TickRecorder(recorder)
+        # Lockstep: the tick's records are written once its setpoint is out (see _on_tick).
+        self.log = TickRecorder(recorder, defer=config.lockstep)
         self.phase = Phase.WAIT_VEHICLE
         self.target_system = config.target_system
         self._stop_reason: ExitReason | None = None
@@ -186,6 +187,12 @@ class OffboardLoop:
     def run(self) -> dict:
         """Fly; returns the summary (see :meth:`FlightRecord.summary`). Raises LinkError when no
         vehicle is heard."""
+        try:
+            return self._run()
+        finally:  # deferred records (lockstep) are written whatever ends the run
+            self.log.flush()
+
+    def _run(self) -> dict:
         self._wait_for_vehicle()
         self._request_telemetry()
         if not self.config.lockstep:  # phase timers run on the control clock from here on
@@ -493,6 +500,10 @@ class OffboardLoop:
                 self.motor_health.pause()
         self._send_due_commands()
         self._status()
+        # Lockstep: the vehicle now computes its step; meanwhile this tick's records (the
+        # frames received for it, its prediction and solver statistics, what was sent) are
+        # built and queued for the writer (TickRecorder.defer), off the critical path.
+        self.log.flush()
 
     def _advance_phase(self) -> None:
         t = self._t_ctrl_s

@@ -10,6 +10,14 @@ On the wire the frames of one call go out packed into datagrams of at most
 each fills up and when the call ends; the raw ``/mavlink/tx`` log channel holds one record per
 such datagram (DESIGN.md §7), the decoded ``/mavlink/tx/<MSG>`` channels one per message.
 
+Recording is deferred (``defer_recording``, the default): each record of a call is noted as a
+cheap tuple with its log time taken at once, and written to the recorder when the call's last
+datagram has gone out. In lockstep the controller and the stub take turns, so the stub's
+logging then runs while the controller works on the step (on the other core) instead of
+delaying the step's telemetry (issue 7). The records, their order and their log times are
+those of immediate recording (``defer_recording=False``); only the writer's publish (wall)
+times are later, by at most one call.
+
 Lockstep (``config.lockstep_period_s`` set): every setpoint message addressed to us (valid or
 not — see :func:`sitl_stub.commands.handle_setpoint`) is applied and then advances the sim by
 exactly one period; the replies to that datagram are the telemetry of the period followed by a
@@ -54,7 +62,7 @@ class Vehicle:
     def __init__(self, config: StubConfig, recorder: Recorder | None = None,
                  log_clock_ns: Callable[[], int] | None = None,
                  codec_clock_s: Callable[[], float] | None = None,
-                 max_datagram_bytes: int = MAX_DATAGRAM_BYTES):
+                 max_datagram_bytes: int = MAX_DATAGRAM_BYTES, defer_recording: bool = True):
         self.config = config
         seeds = np.random.SeedSequence(config.seed).spawn(2)
         physics_rng, sensor_rng = (np.random.default_rng(s) for s in seeds)
@@ -83,6 +91,10 @@ class Vehicle:
         self.on_datagram: Callable[[bytes], Any] | None = None
         self._packer = DatagramPacker(self._datagram_out, max_datagram_bytes)
         self._burst_depth = 0
+        # (write function, its arguments) of the records of the current call, in call order;
+        # None: written at once.
+        self._deferred: list[tuple[Callable[..., Any], tuple[Any, ...]]] | None = (
+            [] if defer_recording else None)
 
     # ---- time ----------------------------------------------------------------------------------
     @property
@@ -146,11 +158,11 @@ class Vehicle:
             out = self.start()
             msgs = self.codec.decode(datagram)
             if self._recording and not msgs:
-                self.recorder.write_mavlink("rx", bytes(datagram), self._log_clock_ns(), None, None)
+                self._record(self.recorder.write_mavlink, "rx", bytes(datagram), self._log_clock_ns(),
+                             None, None)
             for m in msgs:
                 if self._recording:
-                    self.recorder.write_mavlink("rx", m.frame, self._log_clock_ns(), m.msg.to_dict(),
-                                                m.name)
+                    self._record(self._write_rx, m, self._log_clock_ns())
                 out += self._dispatch(m)
             return out
 
@@ -237,33 +249,63 @@ class Vehicle:
     def _send(self, msg: Any) -> bytes:
         frame = self.codec.encode(msg)
         if self._recording:  # the raw bytes are recorded per datagram (_datagram_out)
-            name = msg.get_type()
-            self.recorder.write_json(f"/mavlink/tx/{name}", msg.to_dict(), self._log_clock_ns(),
-                                     schema_name=f"mavlink.{name}")
+            self._record(self._write_tx, msg, self._log_clock_ns())
         self._packer.add(frame)
         return frame
 
     def _datagram_out(self, data: bytes) -> None:
         if self._recording:
-            self.recorder.write_mavlink("tx", data, self._log_clock_ns(), None, None)
+            self._record(self.recorder.write_mavlink, "tx", data, self._log_clock_ns(), None, None)
         if self.on_datagram is not None:
             self.on_datagram(data)
 
+    # ---- recording -----------------------------------------------------------------------------
+    def _record(self, write: Callable[..., Any], *args: Any) -> None:
+        """Write one record now, or note it for the end of the call (log time already taken)."""
+        if self._deferred is None:
+            write(*args)
+        else:
+            self._deferred.append((write, args))
+
+    def _flush_records(self) -> None:
+        """Write the noted records in call order (after the call's datagrams went out)."""
+        pending = self._deferred
+        if not pending:
+            return
+        self._deferred = []
+        for write, args in pending:
+            write(*args)
+
+    def _write_rx(self, m: DecodedMessage, t_ns: int) -> None:
+        self.recorder.write_mavlink("rx", m.frame, t_ns, m.msg.to_dict(), m.name)
+
+    def _write_tx(self, msg: Any, t_ns: int) -> None:
+        name = msg.get_type()
+        self.recorder.write_json(f"/mavlink/tx/{name}", msg.to_dict(), t_ns, schema_name=f"mavlink.{name}")
+
     @contextmanager
     def _burst(self) -> Iterator[None]:
-        """Frames sent inside share datagrams; the last one goes out when the outermost ends."""
+        """Frames sent inside share datagrams; the last one goes out when the outermost ends,
+        then the burst's records are written (deferred recording)."""
         self._burst_depth += 1
         try:
             yield
         finally:
             self._burst_depth -= 1
             if self._burst_depth == 0:
-                self._packer.flush()
+                try:
+                    self._packer.flush()
+                finally:
+                    self._flush_records()
 
     def _write_ground_truth(self, snap: Snapshot) -> None:
+        # The snapshot holds copies; the disturbance changes with time: taken now.
+        self._record(self._write_ground_truth_now, snap, self.physics.disturbance.as_list(),
+                     self._log_clock_ns())
+
+    def _write_ground_truth_now(self, snap: Snapshot, disturbance: list[float], t_ns: int) -> None:
         payload = ground_truth_payload(snap.t_us * 1000, snap.x, snap.omega_rad_s, snap.mode.name,
-                                       snap.armed, snap.landed, self.physics.disturbance.as_list())
-        t_ns = self._log_clock_ns()
+                                       snap.armed, snap.landed, disturbance)
         self.recorder.write_json(GROUND_TRUTH_TOPIC, payload, t_ns)
         write_pose = getattr(self.recorder, "write_pose", None)
         if write_pose is not None:  # Foxglove's 3-D panel picks up the true pose
