@@ -176,6 +176,11 @@ class TickRecorder:
         self.defer = defer
         self._pending: list[tuple[Any, tuple[Any, ...]]] = []
 
+    @property
+    def pending(self) -> int:
+        """Deferred records not yet written."""
+        return len(self._pending)
+
     def flush(self) -> None:
         """Write the deferred records (a failing one is counted in ``errors``, the rest go on)."""
         pending = self._pending
