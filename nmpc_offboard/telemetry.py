@@ -77,15 +77,17 @@ def applied_rotor_speeds(msg: Any, params: VehicleParams) -> tuple[float, np.nda
     if msg.get_type() != "ACTUATOR_OUTPUT_STATUS":
         return None
     try:
-        omega = np.array([float(v) for v in list(msg.actuator)[:4]])
+        values = [float(v) for v in list(msg.actuator)[:4]]
         t_s = float(msg.time_usec) * 1e-6
     except (TypeError, ValueError):
         return None
-    limit = 2.0 * float(np.max(params.omega_max))
-    if (omega.shape != (4,) or not np.all(np.isfinite(omega)) or not math.isfinite(t_s)
-            or np.any(omega < 0.0) or np.any(omega > limit) or int(msg.active) & 0b1111 != 0b1111):
+    # Plain floats: this runs for every report on the loop's critical path (twice: the
+    # estimator and the fault detector), where NumPy's calls on 4 values cost ~20 µs each.
+    limit = 2.0 * max(map(float, params.omega_max_rad_s))
+    if (len(values) != 4 or not math.isfinite(t_s) or int(msg.active) & 0b1111 != 0b1111
+            or not all(0.0 <= v <= limit for v in values)):  # NaN fails both comparisons
         return None
-    return t_s, omega
+    return t_s, np.array(values)
 
 
 def vehicle_time_s(msg: Any) -> float | None:

@@ -68,13 +68,25 @@ class Snapshot:
     t_us: int
     x: np.ndarray  # true state (5a)
     omega_rad_s: np.ndarray
-    accel_enu_m_s2: np.ndarray
+    accel_enu_m_s2: np.ndarray | None  # None: ask ``accel_fn`` (see :meth:`acceleration_enu_m_s2`)
     armed: bool
     mode: Mode
     failsafe: bool
     landed: bool
     errors_comm: int = 0
     gravity_m_s2: float = 9.81
+    # The true acceleration at t_us, computed on first use: only the IMU stream needs it (stopped
+    # in the lockstep demo), and it costs a model evaluation per telemetry instant. Called at the
+    # snapshot's instant (telemetry builds its messages there).
+    accel_fn: Callable[[], np.ndarray] | None = None
+
+    def acceleration_enu_m_s2(self) -> np.ndarray:
+        """The true linear acceleration at ``t_us`` (ENU, m/s²)."""
+        if self.accel_enu_m_s2 is None:
+            if self.accel_fn is None:
+                raise ValueError("a Snapshot needs accel_enu_m_s2 or accel_fn")
+            object.__setattr__(self, "accel_enu_m_s2", np.asarray(self.accel_fn(), dtype=float))
+        return self.accel_enu_m_s2
 
 
 @dataclass(frozen=True)
@@ -85,7 +97,7 @@ class _Sample:
     ned: NedTelemetry
     R_ned_frd: np.ndarray
     euler_ned_rad: tuple[float, float, float]
-    specific_force_frd_m_s2: np.ndarray  # uses the measured attitude
+    R_enu_flu: np.ndarray  # the measured attitude, for the IMU's specific force
 
 
 class StreamSchedule:
@@ -191,9 +203,7 @@ class Telemetry:
         )
         R_ned_frd = rotation_from_quaternion_wxyz(t.q_wxyz)
         R_enu_flu = rotation_ned_frd_to_enu_flu(R_ned_frd)
-        f_enu = np.asarray(snap.accel_enu_m_s2) + np.array([0.0, 0.0, snap.gravity_m_s2])  # a − g
-        self._sample = _Sample(snap.t_us, t, R_ned_frd, euler_zyx_from_rotation(R_ned_frd),
-                               flu_to_frd(R_enu_flu.T @ f_enu))
+        self._sample = _Sample(snap.t_us, t, R_ned_frd, euler_zyx_from_rotation(R_ned_frd), R_enu_flu)
         return self._sample
 
     # ---- builders ------------------------------------------------------------------------------
@@ -244,7 +254,8 @@ class Telemetry:
 
     def _highres_imu(self, snap: Snapshot) -> Any:
         m = self._measure(snap)
-        t, f_frd = m.ned, m.specific_force_frd_m_s2
+        f_enu = snap.acceleration_enu_m_s2() + np.array([0.0, 0.0, snap.gravity_m_s2])  # a − g
+        t, f_frd = m.ned, flu_to_frd(m.R_enu_flu.T @ f_enu)  # with the measured attitude
         mag = m.R_ned_frd.T @ MAG_NED_GAUSS
         alt_m = float(snap.x[Z]) + HOME_ALT_MM / 1000.0
         pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt_m) ** 5.25588

@@ -209,8 +209,8 @@ class Vehicle:
     def snapshot(self) -> Snapshot:
         ph, ap = self.physics, self.autopilot
         return Snapshot(t_us=ph.t_us, x=ph.x.copy(), omega_rad_s=ph.omega_rad_s.copy(),
-                        accel_enu_m_s2=ph.acceleration_enu_m_s2(), armed=ap.armed, mode=ap.mode,
-                        failsafe=ap.failsafe, landed=bool(ph.on_ground),
+                        accel_enu_m_s2=None, accel_fn=ph.acceleration_enu_m_s2, armed=ap.armed,
+                        mode=ap.mode, failsafe=ap.failsafe, landed=bool(ph.on_ground),
                         errors_comm=self.codec.stats.bad_crc + self.codec.stats.rejected_signature,
                         gravity_m_s2=ph.params.gravity_m_s2)
 
