@@ -134,6 +134,7 @@ def test_every_frame_of_a_packed_datagram_is_dispatched_despite_a_hostile_frame_
         assert loop._receive(1.0)
         assert names == expected  # the stranger's valid HEARTBEAT is ignored, not dispatched
         assert loop.record.ignored_messages == 1
+        loop.log.flush()  # lockstep: a tick writes its records once its setpoint is out
         rx = [r for r in recorder.mavlink if r[0] == "rx"]
         assert [r[1] for r in rx] == [tampered]  # one raw record: the exact datagram
         decoded_topics = [t for t, _, _ in recorder.json if t.startswith("/mavlink/rx/")]
