@@ -194,6 +194,8 @@ class EkfEstimator:
         self._held: list[tuple[float, int, AttitudeSample | PositionSample]] = []
         self._order = 0
         self._newest_s = -math.inf
+        # (params, Ω bytes, ũ of them): within a control period the reports repeat the speeds
+        self._last_u: tuple[VehicleParams | None, bytes, np.ndarray] = (None, b"", np.zeros(0))
 
     def on_message(self, msg: Any) -> None:
         kind = msg.get_type()
@@ -281,7 +283,13 @@ class EkfEstimator:
                               change.timing_std_s))
 
     def _set(self, change: InputChange) -> None:
-        u = virtual_inputs(np.asarray(change.omega_rad_s, dtype=float), self.params)
+        omega = np.asarray(change.omega_rad_s, dtype=float)
+        key = omega.tobytes()
+        cached_params, cached_key, cached_u = self._last_u
+        if cached_params is not self.params or cached_key != key:  # reports repeat the speeds
+            cached_u = virtual_inputs(omega, self.params)
+            self._last_u = (self.params, key, cached_u)
+        u = cached_u.copy()
         if np.all(np.isfinite(u)) and math.isfinite(change.t_s):
             self.ekf.set_input(u, change.t_s, change.timing_std_s)
 
