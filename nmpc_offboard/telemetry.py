@@ -77,15 +77,17 @@ def applied_rotor_speeds(msg: Any, params: VehicleParams) -> tuple[float, np.nda
     if msg.get_type() != "ACTUATOR_OUTPUT_STATUS":
         return None
     try:
-        omega = np.array([float(v) for v in list(msg.actuator)[:4]])
+        values = [float(v) for v in list(msg.actuator)[:4]]
         t_s = float(msg.time_usec) * 1e-6
     except (TypeError, ValueError):
         return None
-    limit = 2.0 * float(np.max(params.omega_max))
-    if (omega.shape != (4,) or not np.all(np.isfinite(omega)) or not math.isfinite(t_s)
-            or np.any(omega < 0.0) or np.any(omega > limit) or int(msg.active) & 0b1111 != 0b1111):
+    # Plain floats: this runs for every report on the loop's critical path (twice: the
+    # estimator and the fault detector), where NumPy's calls on 4 values cost ~20 µs each.
+    limit = 2.0 * max(map(float, params.omega_max_rad_s))
+    if (len(values) != 4 or not math.isfinite(t_s) or int(msg.active) & 0b1111 != 0b1111
+            or not all(0.0 <= v <= limit for v in values)):  # NaN fails both comparisons
         return None
-    return t_s, omega
+    return t_s, np.array(values)
 
 
 def vehicle_time_s(msg: Any) -> float | None:
@@ -192,6 +194,8 @@ class EkfEstimator:
         self._held: list[tuple[float, int, AttitudeSample | PositionSample]] = []
         self._order = 0
         self._newest_s = -math.inf
+        # (params, Ω bytes, ũ of them): within a control period the reports repeat the speeds
+        self._last_u: tuple[VehicleParams | None, bytes, np.ndarray] = (None, b"", np.zeros(0))
 
     def on_message(self, msg: Any) -> None:
         kind = msg.get_type()
@@ -279,7 +283,13 @@ class EkfEstimator:
                               change.timing_std_s))
 
     def _set(self, change: InputChange) -> None:
-        u = virtual_inputs(np.asarray(change.omega_rad_s, dtype=float), self.params)
+        omega = np.asarray(change.omega_rad_s, dtype=float)
+        key = omega.tobytes()
+        cached_params, cached_key, cached_u = self._last_u
+        if cached_params is not self.params or cached_key != key:  # reports repeat the speeds
+            cached_u = virtual_inputs(omega, self.params)
+            self._last_u = (self.params, key, cached_u)
+        u = cached_u.copy()
         if np.all(np.isfinite(u)) and math.isfinite(change.t_s):
             self.ekf.set_input(u, change.t_s, change.timing_std_s)
 
