@@ -279,7 +279,8 @@ def analyse(args: argparse.Namespace, run: dict[str, Any], out: Path) -> dict[st
     flight_s = float(s.get("sim_s") or 0.0)
     t_warm = None if window is None else window[0] / 1e9 + WARMUP_S  # wall clock, like the samples
     ctrl_expected = {"/mavlink/rx": s.get("frames_rx", -1), "/mavlink/tx": s.get("frames_tx", -1)}
-    stub_expected = {"/mavlink/tx": stub_stats.get("frames_sent", -1)}
+    # the stub packs frames into datagrams; its raw /mavlink/tx holds one record per datagram
+    stub_expected = {"/mavlink/tx": stub_stats.get("datagrams_sent", -1)}
     logs = {"controller": [check_log(f, ctrl_expected, window, flight_s, "/mavlink/rx") for f in ctrl_files],
             "stub": [check_log(f, stub_expected, window, flight_s, "/mavlink/tx") for f in stub_files]}
     rates = []

@@ -254,6 +254,7 @@ class Vehicle:
         return frame
 
     def _datagram_out(self, data: bytes) -> None:
+        self.counters["datagrams_sent"] += 1  # one raw /mavlink/tx record each
         if self._recording:
             self._record(self.recorder.write_mavlink, "tx", data, self._log_clock_ns(), None, None)
         if self.on_datagram is not None:
