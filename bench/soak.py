@@ -22,7 +22,7 @@ the machine's load average are read from ``/proc``. At the end:
 Targets of issue 8: overruns ≤ 1 % of steps, memory growth ≤ 10 MB, logs complete.
 
 Usage: ``python bench/soak.py [--duration 600] [--loss 0.05] [--latency 0] [--jitter 0]
-[--trajectory hover] [--out DIR] [--report FILE.md]``. Prints one JSON object and a verdict line;
+[--trajectory circle] [--out DIR] [--report FILE.md]``. Prints one JSON object and a verdict line;
 ``--report`` also writes them as Markdown.
 """
 
@@ -178,8 +178,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--loss", type=float, default=0.05)
     p.add_argument("--latency", type=float, default=0.0)
     p.add_argument("--jitter", type=float, default=0.0)
-    p.add_argument("--trajectory", default="hover",
-                   help="default hover: what is soaked is the loop, not the tracking (see the README)")
+    p.add_argument("--trajectory", default="circle",
+                   help="default circle (flown through the lossy link with flying's defaults; "
+                   "hover soaks the loop, link and logs alone)")
     p.add_argument("--output", default="rotors")
     p.add_argument("--sample", type=float, default=5.0, help="memory sampling period in s")
     p.add_argument("--seed", type=int, default=0)
