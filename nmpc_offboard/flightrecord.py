@@ -71,6 +71,8 @@ class FlightRecord:
         self.estimator_alarms = 0
         self.rotor_bound_violations = 0
         self.state_bound_violations = 0
+        # Datagrams (a vehicle may pack several MAVLink frames into one, as PX4 and the stub do);
+        # the JSON keys keep their first name, frames_rx/frames_tx, for scripts that read them.
         self.frames_rx = 0
         self.frames_tx = 0
         self.setpoint_resends = 0  # real time: copies of the period's setpoint (loss tolerance)

@@ -253,7 +253,7 @@ def print_table(s: dict, out: Path) -> None:
         ("rotor-bound violations", str(s.get("rotor_bound_violations"))),
         ("fallbacks / overruns", f"{s.get('fallbacks')} / {off['overruns']}"),
         ("solve median / p99", f"{f(off['solve_ms']['median'], ' ms')} / {f(off['solve_ms']['p99'], ' ms')}"),
-        ("frames rx / tx", f"{s['frames_rx']} / {s['frames_tx']}"),
+        ("datagrams rx / tx", f"{s['frames_rx']} / {s['frames_tx']}"),
     ]
     if "simulate" in s:
         rows.append(("simulate RMSE (ratio)", f"{f(s['simulate'].get('rmse_pos'), ' m')} "
