@@ -34,6 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.processes import child_env, children_cpu_s, stop_process  # noqa: E402
 from nmpc_offboard.codec import PX4_MAIN_OFFBOARD, MavlinkCodec, mavlink2, px4_custom_mode  # noqa: E402
 from nmpc_offboard.params import VehicleParams  # noqa: E402
 from nmpc_offboard.setpoints import RatesThrust, SetpointScales  # noqa: E402
@@ -44,23 +45,6 @@ from sitl_stub.linkproxy import UP, LinkFaults, LinkProxy  # noqa: E402
 P = VehicleParams()
 SCALES = SetpointScales.from_params(P)
 PERIOD_S = 0.02
-
-
-def child_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env["MAVLINK20"] = "1"
-    return env
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> tuple[str, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.communicate()
 
 
 def stub_stats(stderr: str) -> dict:
@@ -263,13 +247,6 @@ def udp_drops(port: int) -> int | None:
     return None
 
 
-def _children_cpu_s() -> float:
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
-
-
 def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: bool,
                     stall_mean_s: float = 0.0, stall_max_s: float = 0.6) -> dict:
     kinds = KINDS_CONTROLLER if with_time_forwards else tuple(k for k in KINDS_CONTROLLER
@@ -286,7 +263,7 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
                                  "--log", str(stub_log)],
                                 cwd=ROOT, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True)
-        cpu0 = _children_cpu_s()  # nothing is reaped before the controller
+        cpu0 = children_cpu_s()  # nothing is reaped before the controller
         ctrl = subprocess.Popen([sys.executable, "-m", "nmpc_offboard", "fly", "--udp", f"127.0.0.1:{port}",
                                  "--arm", "--trajectory", "hover", "--duration", repr(duration_s),
                                  "--target-system", "1", "--json", "--quiet"],
@@ -313,7 +290,7 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             drops = max(drops, udp_drops(port) or 0)
             fuzz_s = time.monotonic() - t0
             out, err = ctrl.communicate(timeout=duration_s + 60)
-            ctrl_cpu_s = _children_cpu_s() - cpu0  # the controller is the first child reaped
+            ctrl_cpu_s = children_cpu_s() - cpu0  # the controller is the first child reaped
         finally:
             if ctrl.poll() is None:
                 ctrl.kill()

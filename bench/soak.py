@@ -34,9 +34,7 @@ import json
 import os
 import platform
 import re
-import resource
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -49,6 +47,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.processes import child_env, children_cpu_s, stop_process  # noqa: E402
 from flight_logs.reader import open_log  # noqa: E402
 from flight_logs.recover import recover  # noqa: E402
 from nmpc_offboard.transport import UdpLink  # noqa: E402
@@ -59,13 +58,6 @@ STUB_TELEMETRY_HZ = 50.0  # ATTITUDE_QUATERNION, LOCAL_POSITION_NED (the control
 FLYING = "phase: flying"
 
 
-def child_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env["MAVLINK20"] = "1"
-    return env
-
-
 def rss_mb(pid: int) -> float | None:
     try:
         text = Path(f"/proc/{pid}/status").read_text()
@@ -73,11 +65,6 @@ def rss_mb(pid: int) -> float | None:
         return None
     m = re.search(r"VmRSS:\s+(\d+) kB", text)
     return int(m.group(1)) / 1024.0 if m else None
-
-
-def children_cpu_s() -> float:
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
 
 
 # ---- memory -------------------------------------------------------------------------------------------
@@ -220,14 +207,8 @@ def sample_until_done(ctrl: subprocess.Popen, stub: subprocess.Popen, period_s: 
     return mem
 
 
-def stop(proc: subprocess.Popen, timeout_s: float = 20.0) -> tuple[str, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.communicate()
+def stop(proc: subprocess.Popen) -> tuple[str, str]:
+    return stop_process(proc, timeout_s=20.0)
 
 
 def last_json(text: str) -> dict[str, Any]:

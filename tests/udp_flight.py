@@ -1,7 +1,7 @@
 """A real-time flight over loopback UDP through the link proxy: the stub's vehicle and the proxy
 in threads of this process, the controller (``python -m nmpc_offboard fly``) as a child.
 
-Used by the link-fault tests and by ``bench/soak.py`` / ``bench/fuzz.py``. The vehicle runs in
+Used by the link-fault tests (the bench scripts start their own processes). The vehicle runs in
 this process so the ground truth, its mode and failsafe flag can be sampled directly.
 """
 
