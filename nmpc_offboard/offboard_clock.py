@@ -4,8 +4,9 @@ lockstep), catching up after a stall, and the vehicle clock as the loop knows it
 A mixin of :class:`~nmpc_offboard.offboard.OffboardLoop` (see :mod:`nmpc_offboard.offboard_link`
 for why not a collaborator object): waiting is receiving (``_receive``, patched on the loop by
 tests and benches), and a tick moves the control time every other part reads. It holds no state:
-it reads and writes the loop's ``_tick``, ``_t_ctrl_s``, ``_marker_t``, ``_clock_offset_s``,
-``_last_rx_host_s``, ``_stalled`` and the skipped-tick counters.
+it writes the loop's ``_tick``, ``_t_ctrl_s``, ``_stalled``, ``_last_rx_host_s``,
+``_last_tick_host_s`` and the skipped-tick counters; the lockstep markers and the clock offset it
+reads are kept by the receiver (:mod:`nmpc_offboard.offboard_link`).
 """
 
 from __future__ import annotations

@@ -7,8 +7,9 @@ loop's tests and benches patch ``_receive`` and ``_dispatch`` on the loop itself
 would need a shared state object handed to every piece plus callbacks for each of those cross
 calls; a mixin with no state of its own (everything lives in ``OffboardLoop.__init__``) keeps
 the code as it was, moved, not rewritten. Reads and writes: ``link``, ``wire``, ``record``,
-``log``, ``target_system``, the pending stream frames, the clock offset, the lockstep markers and
-the resend schedule.
+``log``, ``target_system``, the pending stream frames, the last-heard time, the clock offset, the
+lockstep markers, the resend schedule and (once, when the control clock switches to the
+vehicle's) the preflight and heartbeat timers.
 """
 
 from __future__ import annotations

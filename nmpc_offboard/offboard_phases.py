@@ -5,7 +5,8 @@ A mixin of :class:`~nmpc_offboard.offboard.OffboardLoop` (see :mod:`nmpc_offboar
 for why not a collaborator object): the safety checks, the receiver and the tick all begin a
 hand-back or end the run, and entering a phase resets the controller and reports on the status
 line. It holds no state: it reads and writes the loop's ``phase``, ``commands``, ``_submitted``,
-``_handback_cmd``, ``_exit``, ``_message`` and the phase and flight start times.
+``_handback_cmd``, ``_exit``, ``_message``, the phase and flight start times, the ground height
+(``_ground_z_m``) and the OFFBOARD watch (``_offboard_seen``, ``_non_offboard_beats``).
 """
 
 from __future__ import annotations
