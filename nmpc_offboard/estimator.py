@@ -76,6 +76,27 @@ __all__ = [
 ]
 
 
+_HEALTHY = Health(True)  # immutable: one instance serves every healthy verdict
+# Counter keys per (kind, status) and per rejection status, built once: the f-strings cost
+# more than the counting.
+_COUNTER_KEY = {(kind, status): f"{kind}.{status.value}" for kind in KINDS for status in UpdateStatus}
+_REJECTED_KEY = {status: f"rejected.{status.value}" for status in UpdateStatus if status.rejected}
+
+
+class _Selection:
+    """Per state selection ``idx``: its columns as an index array, the wrapped angles in it
+    (position in z, state index), the state groups it refreshes, its dof and its χ² gate."""
+
+    __slots__ = ("columns", "dof", "gate", "groups", "wrapped")
+
+    def __init__(self, idx: tuple[int, ...], gate: float) -> None:
+        self.columns = np.array(idx, dtype=np.intp)
+        self.dof = len(idx)
+        self.gate = gate
+        self.groups = tuple(dict.fromkeys(GROUP_OF_INDEX[i] for i in idx))
+        self.wrapped = tuple((j, i) for j, i in enumerate(idx) if i in WRAPPED)
+
+
 class Estimator:
     """EKF of the quadcopter state (5a) from telemetry in the paper's frames.
 
@@ -100,6 +121,7 @@ class Estimator:
         self._bounded = [i for i in range(NX)
                          if not (self._config.paper20 and i in UNOBSERVABLE_PAPER20)]
         self._cov_check: tuple[bytes, str] = (b"", "")
+        self._selections: dict[tuple[int, ...], _Selection] = {}
         self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
@@ -261,7 +283,8 @@ class Estimator:
         target = min(max(t_s, start), start + self._config.max_prediction_s)
         saved = self._snapshot()
         self._propagate(target)
-        est = Estimate(t_s, self._ekf.x.copy(), np.diag(self._ekf.P).copy(), target - start, health)
+        ekf = self._ekf
+        est = Estimate(t_s, ekf.x.copy(), ekf.P.diagonal().copy(), target - start, health)
         if not commit:
             self._restore(saved)
         return est
@@ -291,7 +314,7 @@ class Estimator:
                                  f"> {cfg.max_mean_nis}")
         if self._settle_left > 0:
             return Health(False, f"settling: {self._settle_left} more updates after (re)initialisation")
-        return Health(True)
+        return _HEALTHY
 
     def _covariance_problem(self) -> str:
         """What is wrong with P ("" if nothing); cached on P's bytes, as the loop asks every
@@ -348,11 +371,15 @@ class Estimator:
 
     def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
                 dof: int = 0, detail: str = "") -> UpdateResult:
-        self._counters[f"{kind}.{status.value}"] += 1
-        if status.rejected:
-            self._counters["rejected"] += 1
-            self._counters[f"rejected.{status.value}"] += 1
-        return UpdateResult(kind, float(t_s) if finite(t_s) else math.nan, status, nis, dof, detail)
+        counters = self._counters
+        counters[_COUNTER_KEY[kind, status]] += 1
+        rejected_key = _REJECTED_KEY.get(status)
+        if rejected_key is not None:
+            counters["rejected"] += 1
+            counters[rejected_key] += 1
+        if t_s.__class__ is not float or not math.isfinite(t_s):  # the screening path's
+            t_s = float(t_s) if finite(t_s) else math.nan
+        return UpdateResult(kind, t_s, status, nis, dof, detail)
 
     def _ingest(self, m: Measurement) -> UpdateResult:
         self._accept_time(m.kind, m.t_s)
@@ -420,50 +447,76 @@ class Estimator:
             self._inputs.prune(self._t_s)
 
     def _snapshot(self) -> tuple[np.ndarray, np.ndarray, float | None]:
-        return self._ekf.x.copy(), self._ekf.P.copy(), self._t_s
+        """x̂, P and the filter time, to undo a prediction or a gated update. References, not
+        copies: :class:`ModelEkf` replaces its ``x`` and ``P`` with new arrays on every
+        prediction and update and never writes into them, and neither does this class (the
+        recovery writes into a copy), so the arrays held here stay as they were."""
+        return self._ekf.x, self._ekf.P, self._t_s
 
     def _restore(self, saved: tuple[np.ndarray, np.ndarray, float | None]) -> None:
-        self._ekf.x, self._ekf.P, self._t_s = saved[0].copy(), saved[1].copy(), saved[2]
+        self._ekf.x, self._ekf.P, self._t_s = saved
 
     def _fuse(self, m: Measurement) -> UpdateResult:
         """Predict to the measurement, gate it, update; a gated measurement leaves no trace."""
         saved = self._snapshot()
         self._propagate(m.t_s)
-        z, innovation = self._innovation(m)
+        sel = self._selection(m.idx)
+        kind, t_s, dof = m.kind, m.t_s, sel.dof
+        z = self._unwrapped(m, sel)
         verdict, nis = None, None
-        jump_m = math.sqrt(float(innovation @ innovation)) if m.kind == "position" else 0.0
-        if jump_m > self._config.position_jump_gate_m:
+        if kind == "position" and self._jump_m(z, sel) > self._config.position_jump_gate_m:
             verdict = UpdateStatus.JUMP
         else:
             nis = self._kalman_update(m, z)
-            if nis > self._gates[len(m.idx)]:
+            if nis > sel.gate:
                 verdict = UpdateStatus.INNOVATION_GATE
         status = UpdateStatus.FUSED
         if verdict is not None:
             self._restore(saved)
-            self._consecutive[m.kind] += 1
-            if self._consecutive[m.kind] <= self._config.max_consecutive_rejections:
-                return self._finish(m.kind, m.t_s, verdict, nis, len(m.idx), m.detail)
+            self._consecutive[kind] += 1
+            if self._consecutive[kind] <= self._config.max_consecutive_rejections:
+                return self._finish(kind, t_s, verdict, nis, dof, m.detail)
             status = self._recover(m)
             nis = None
         else:
-            self._mean_nis += (nis / len(m.idx) - self._mean_nis) / self._config.nis_window
-        self._consecutive[m.kind] = 0
+            self._mean_nis += (nis / dof - self._mean_nis) / self._config.nis_window
+        self._consecutive[kind] = 0
         if self._anchor_s is None:
-            self._anchor_s = m.t_s
-        for i in m.idx:
-            self._last_fused[GROUP_OF_INDEX[i]] = m.t_s
-        self._settle_left = max(0, self._settle_left - 1)
+            self._anchor_s = t_s
+        last_fused = self._last_fused
+        for group in sel.groups:
+            last_fused[group] = t_s
+        if self._settle_left > 0:
+            self._settle_left -= 1
         self._prune_inputs()
-        return self._finish(m.kind, m.t_s, status, nis, len(m.idx), m.detail)
+        return self._finish(kind, t_s, status, nis, dof, m.detail)
 
-    def _innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    def _selection(self, idx: tuple[int, ...]) -> _Selection:
+        """What an update of the states ``idx`` needs besides the values, made once per selection."""
+        sel = self._selections.get(idx)
+        if sel is None:
+            sel = self._selections[idx] = _Selection(idx, self._gates[len(idx)])
+        return sel
+
+    def _unwrapped(self, m: Measurement, sel: _Selection) -> np.ndarray:
+        """z with the wrapped angles unwrapped against x̂ (erratum 9: heading stays continuous);
+        ``m.z`` itself when nothing wraps (it is never written into)."""
+        if not sel.wrapped:
+            return m.z
         x = self._ekf.x
         z = m.z.copy()
-        for j, i in enumerate(m.idx):
-            if i in WRAPPED:
-                z[j] = unwrap_to(z[j], x[i])  # erratum 9: heading stays continuous
-        return z, z - x[list(m.idx)]
+        for j, i in sel.wrapped:
+            z[j] = unwrap_to(z[j], x[i])
+        return z
+
+    def _innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+        sel = self._selection(m.idx)
+        z = self._unwrapped(m, sel)
+        return z, z - self._ekf.x[sel.columns]
+
+    def _jump_m(self, z: np.ndarray, sel: _Selection) -> float:
+        innovation = z - self._ekf.x[sel.columns]
+        return math.sqrt(float(innovation @ innovation))
 
     def _kalman_update(self, m: Measurement, z: np.ndarray) -> float:
         return self._ekf.update_selected(m.idx, z, m.std * m.std)
@@ -473,11 +526,12 @@ class Estimator:
         them, variance of the innovation's size), then fuse the measurement."""
         self._propagate(m.t_s)
         z, innovation = self._innovation(m)
-        P = self._ekf.P
+        P = self._ekf.P.copy()  # a snapshot may hold the old P: it is replaced, not written into
         for i, e, s in zip(m.idx, innovation, m.std, strict=True):
             P[i, :] = 0.0
             P[:, i] = 0.0
             P[i, i] = 4.0 * e * e + s * s
+        self._ekf.P = P
         self._kalman_update(m, z)
         self._counters["recoveries"] += 1
         self._mean_nis = 1.0

@@ -116,6 +116,9 @@ class InputHistory:
 
     def prune(self, t_s: float) -> None:
         """Forget inputs superseded before ``t_s`` (the filter never predicts from before it)."""
+        entries = self._entries  # start times strictly increase
+        if len(entries) < 2 or entries[1][0] > t_s + TIME_EPS_S:
+            return  # only the first entry is held at t_s: nothing is superseded (the usual case)
         keep = [k for k, e in enumerate(self._entries) if e[0] <= t_s + TIME_EPS_S]
         if keep:
             first = keep[-1]
