@@ -335,8 +335,8 @@ class Estimator:
         for v in values:
             if v is not None and v.size == 0:
                 return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
-        for v in values:
-            if v is not None and not np.isfinite(v).all():
+        for v in values:  # a few entries: Python's isfinite beats a NumPy reduction here
+            if v is not None and not all(map(math.isfinite, v.tolist())):
                 return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
         if self._t_s is not None and t_s < self._t_s - TIME_EPS_S and not self._late_ok(kind, t_s):
             self._out_of_order += 1
@@ -437,6 +437,8 @@ class Estimator:
     # ---- internals: prediction and update -----------------------------------------------------
     def _propagate(self, t_to: float) -> None:
         """Advance x̂ and P to ``t_to`` through the input history, steps ≤ ``max_step_s``."""
+        if self._t_s == t_to:
+            return  # the other measurements of a sample: nothing to predict
         if self._t_s is not None:
             propagate(self._ekf, self._inputs, self._process_noise, self._params, self._t_s, t_to,
                       self._config.max_step_s)

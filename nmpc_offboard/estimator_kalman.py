@@ -21,6 +21,7 @@ Numeric only: no sockets, no clock. Not thread-safe (the buffers are shared scra
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -159,19 +160,28 @@ def _from_column_major(buffer: np.ndarray) -> np.ndarray:
 def covariance_problem(P: np.ndarray, bounded: Sequence[int], max_trace: float) -> str:
     """What is wrong with a covariance ("" if nothing): not finite, not symmetric, not positive
     semi-definite (beyond round-off), or the trace over the ``bounded`` states above ``max_trace``."""
-    if not np.isfinite(P).all():
+    largest = float(np.abs(P).max())  # NaN or inf when any entry is: NumPy's max propagates them
+    if not math.isfinite(largest):
         return "covariance not finite"
-    scale = max(1.0, float(np.abs(P).max()))
+    scale = max(1.0, largest)
     if float(np.abs(P - P.T).max()) > 1e-9 * scale:
         return "covariance not symmetric"
     try:  # λ_min(P) ≥ −ε ⇔ P + εI positive definite; a factorisation costs half an eigvalsh
-        np.linalg.cholesky(P + (1e-9 * scale) * np.eye(P.shape[0]))
+        np.linalg.cholesky(P + (1e-9 * scale) * _eye(P.shape[0]))
     except np.linalg.LinAlgError:
         return "covariance not positive semi-definite"
-    trace = float(np.sum(np.diag(P)[list(bounded)]))
+    trace = float(np.sum(P.diagonal()[list(bounded)]))
     if trace > max_trace:
         return f"covariance trace {trace:.3g} > {max_trace}"
     return ""
+
+
+@functools.lru_cache(maxsize=4)
+def _eye(n: int) -> np.ndarray:
+    """The n×n identity, made once (read-only: it is shared)."""
+    eye = np.eye(n)
+    eye.flags.writeable = False
+    return eye
 
 
 def chi2_quantile(probability: float, dof: int) -> float:

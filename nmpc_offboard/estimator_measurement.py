@@ -60,10 +60,14 @@ Rejection = tuple[UpdateStatus, str]
 def attitude_measurement(cfg: EstimatorConfig, t_s: float, angles: np.ndarray, rates: np.ndarray | None,
                          std_rad: float | Sequence[float] | None,
                          rate_std_rad_s: float | Sequence[float] | None) -> Measurement | Rejection:
-    """(φ, θ, ψ) and optionally the Euler rates; under (20) only ψ̇."""
-    if abs(angles[0]) > math.pi + 1e-6 or abs(angles[1]) > 0.5 * math.pi + 1e-6:
+    """(φ, θ, ψ) and optionally the Euler rates; under (20) only ψ̇.
+
+    The values are finite (screened before): the range checks run on Python floats, cheaper
+    than NumPy reductions over three entries and equal to them."""
+    roll, pitch, _yaw = angles.tolist()
+    if abs(roll) > math.pi + 1e-6 or abs(pitch) > 0.5 * math.pi + 1e-6:
         return UpdateStatus.IMPLAUSIBLE, f"roll/pitch {angles[:2].tolist()} rad out of range"
-    if rates is not None and np.abs(rates).max() > cfg.max_rate_rad_s:
+    if rates is not None and max(map(abs, rates.tolist())) > cfg.max_rate_rad_s:
         return UpdateStatus.IMPLAUSIBLE, f"Euler rates {rates.tolist()} rad/s beyond {cfg.max_rate_rad_s}"
     a_std = std_vector("std_rad", std_rad, cfg.attitude_std_rad, 3)
     r_std = std_vector("rate_std_rad_s", rate_std_rad_s, cfg.euler_rate_std_rad_s, 3)
@@ -74,14 +78,17 @@ def attitude_measurement(cfg: EstimatorConfig, t_s: float, angles: np.ndarray, r
         return Measurement(kind, t_s, (DPSI,), rates[2:], r_std[2:])
     if rates is None:
         return Measurement(kind, t_s, ANGLE_IDX, angles, a_std)
-    return Measurement(kind, t_s, ANGLE_IDX + RATE_IDX, np.concatenate([angles, rates]),
-                       np.concatenate([a_std, r_std]))
+    if std_rad is None and rate_std_rad_s is None:  # the configured σ: concatenated once
+        std = _default_attitude_std(cfg.attitude_std_rad, cfg.euler_rate_std_rad_s)
+    else:
+        std = np.concatenate([a_std, r_std])
+    return Measurement(kind, t_s, ANGLE_IDX + RATE_IDX, np.concatenate([angles, rates]), std)
 
 
 def position_measurement(cfg: EstimatorConfig, t_s: float, p: np.ndarray,
                          std_m: float | Sequence[float] | None) -> Measurement | Rejection:
-    """(x, y, z) ENU; ignored under (20)."""
-    if np.abs(p).max() > cfg.max_position_m:
+    """(x, y, z) ENU (finite: screened before); ignored under (20)."""
+    if max(map(abs, p.tolist())) > cfg.max_position_m:
         return UpdateStatus.IMPLAUSIBLE, f"position {p.tolist()} m beyond ±{cfg.max_position_m}"
     std = std_vector("std_m", std_m, cfg.position_std_m, 3)
     if cfg.paper20:
@@ -203,6 +210,14 @@ def std_vector(name: str, value: float | Sequence[float] | None, default: float,
 def _default_std(default: float, n: int) -> np.ndarray:
     """The configured standard deviations as an array, made once (read-only: it is shared)."""
     arr = np.full(n, float(default))
+    arr.flags.writeable = False
+    return arr
+
+
+@functools.lru_cache(maxsize=16)
+def _default_attitude_std(attitude_std_rad: float, euler_rate_std_rad_s: float) -> np.ndarray:
+    """The configured σ of (φ, θ, ψ, φ̇, θ̇, ψ̇), made once (read-only: it is shared)."""
+    arr = np.concatenate([_default_std(attitude_std_rad, 3), _default_std(euler_rate_std_rad_s, 3)])
     arr.flags.writeable = False
     return arr
 
