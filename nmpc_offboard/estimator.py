@@ -379,7 +379,7 @@ class Estimator:
             counters[rejected_key] += 1
         if t_s.__class__ is not float or not math.isfinite(t_s):  # the screening path's
             t_s = float(t_s) if finite(t_s) else math.nan
-        return UpdateResult(kind, t_s, status, nis, dof, detail)
+        return UpdateResult._unchecked(kind, t_s, status, nis, dof, detail)
 
     def _ingest(self, m: Measurement) -> UpdateResult:
         self._accept_time(m.kind, m.t_s)

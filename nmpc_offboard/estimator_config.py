@@ -201,6 +201,15 @@ class UpdateResult:
     def accepted(self) -> bool:
         return self.status.accepted
 
+    @classmethod
+    def _unchecked(cls, kind: str, t_s: float, status: UpdateStatus, nis: float | None, dof: int,
+           detail: str) -> UpdateResult:
+        """The same result without the field-by-field checked construction: for the estimator,
+        which makes one per measurement and whose ``status`` is always an :class:`UpdateStatus`."""
+        result = object.__new__(cls)
+        result.__dict__.update(kind=kind, t_s=t_s, status=status, nis=nis, dof=dof, detail=detail)
+        return result
+
 
 @dataclass(frozen=True)
 class Health:

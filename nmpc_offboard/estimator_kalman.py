@@ -164,7 +164,8 @@ def covariance_problem(P: np.ndarray, bounded: Sequence[int], max_trace: float) 
     if not math.isfinite(largest):
         return "covariance not finite"
     scale = max(1.0, largest)
-    if float(np.abs(P - P.T).max()) > 1e-9 * scale:
+    # max |P − Pᵀ| = max (P − Pᵀ): the difference is exactly antisymmetric (a − b = −(b − a))
+    if float((P - P.T).max()) > 1e-9 * scale:
         return "covariance not symmetric"
     try:  # λ_min(P) ≥ −ε ⇔ P + εI positive definite; a factorisation costs half an eigvalsh
         np.linalg.cholesky(P + (1e-9 * scale) * _eye(P.shape[0]))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -41,9 +41,12 @@ SELECTIONS = {"full": (ANGLE_IDX + RATE_IDX, POSITION_IDX, VELOCITY_IDX),
 UNOBSERVABLE_PAPER20 = (X, Y, Z, PSI)
 
 
-@dataclass(frozen=True)
-class Measurement:
-    """Values ``z`` of the states ``idx`` at vehicle time ``t_s``, each with its σ ``std``."""
+class Measurement(NamedTuple):
+    """Values ``z`` of the states ``idx`` at vehicle time ``t_s``, each with its σ ``std``.
+
+    A named tuple, not a frozen dataclass: one is built per measurement, and the tuple costs a
+    third of the dataclass's checked ``__setattr__`` calls. Its arrays are never written into.
+    """
 
     kind: str
     t_s: float

@@ -36,6 +36,7 @@ from nmpc_offboard.model import (
 from nmpc_offboard.params import VehicleParams
 
 TIME_EPS_S = 1e-9
+_Q_CACHE_SIZE = 64  # distinct step lengths remembered by ProcessNoise
 MAX_INPUT_HISTORY = 256  # 5 s of 50 Hz commands, well beyond max_gap_s
 # Pairs (angle or position, its rate) in the state order (5a), for the process noise blocks.
 _PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
@@ -70,15 +71,20 @@ class ProcessNoise:
             self._masks[0][i, i] = var
             self._masks[1][i, j] = self._masks[1][j, i] = var
             self._masks[2][j, j] = var
-        self._last: tuple[float, np.ndarray] = (-1.0, np.zeros((NX, NX)))
+        self._cache: dict[float, np.ndarray] = {}
 
     def __call__(self, dt_s: float) -> np.ndarray:
-        if self._last[0] != dt_s:
+        """Q for ``dt_s`` (shared: not to be written into). The intervals between telemetry
+        stamps repeat a few values (to the last bit), so the recent ones are kept."""
+        Q = self._cache.get(dt_s)
+        if Q is None:
             d2 = dt_s * dt_s
             Q = (0.25 * d2 * d2) * self._masks[0] + (0.5 * d2 * dt_s) * self._masks[1] \
                 + d2 * self._masks[2]
-            self._last = (dt_s, Q)
-        return self._last[1]
+            if len(self._cache) >= _Q_CACHE_SIZE:
+                self._cache.clear()
+            self._cache[dt_s] = Q
+        return Q
 
 
 class InputHistory:
