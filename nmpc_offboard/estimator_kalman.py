@@ -89,6 +89,16 @@ class _Buffered:
         for k, r in enumerate(self.res):
             self._buffer.set_res(k, memoryview(r))
 
+    def matrix_arg(self, k: int) -> np.ndarray:
+        """Argument ``k`` (NX×NX) as a row-major view of its column-major buffer: assigning a
+        matrix to it writes the buffer in CasADi's order."""
+        return self.args[k].reshape(NX, NX).T
+
+    def matrix_res(self, k: int) -> np.ndarray:
+        """Result ``k`` (NX×NX) as a row-major view of its column-major buffer (valid until the
+        next evaluation)."""
+        return self.res[k].reshape(NX, NX).T
+
 
 class ModelEkf:
     """x̂ (:attr:`x`, 12) and P (:attr:`P`, 12×12) with the prediction through the model and
@@ -98,7 +108,8 @@ class ModelEkf:
         self.x = np.zeros(NX)
         self.P = np.eye(NX)
         self._predict = _Buffered(step_fn)
-        self._updates: dict[tuple[int, ...], _Buffered] = {}
+        self._A = self._predict.matrix_res(1)  # views made once: they stay on the same buffers
+        self._updates: dict[tuple[int, ...], tuple[_Buffered, np.ndarray, np.ndarray]] = {}
 
     def prepare(self, selections: Sequence[tuple[int, ...]]) -> None:
         """Build the update Functions of these selections now (a few ms each), not at their
@@ -106,11 +117,13 @@ class ModelEkf:
         for idx in selections:
             self._update_for(idx)
 
-    def _update_for(self, idx: tuple[int, ...]) -> _Buffered:
-        f = self._updates.get(idx)
-        if f is None:  # built on first use: only the selections this vehicle's telemetry has
-            f = self._updates[idx] = _Buffered(selection_update_function(idx))
-        return f
+    def _update_for(self, idx: tuple[int, ...]) -> tuple[_Buffered, np.ndarray, np.ndarray]:
+        """The update Function of ``idx`` with the views of its P argument and P result."""
+        entry = self._updates.get(idx)
+        if entry is None:  # built on first use: only the selections this vehicle's telemetry has
+            f = _Buffered(selection_update_function(idx))
+            entry = self._updates[idx] = (f, f.matrix_arg(1), f.matrix_res(1))
+        return entry
 
     def predict_over(self, dt_s: float, u_tilde: np.ndarray, Q: np.ndarray) -> None:
         """One prediction step of ``dt_s`` with ``u_tilde`` held: x ← F(x, ũ, dt), P ← A P Aᵀ + Q
@@ -122,7 +135,7 @@ class ModelEkf:
         args[2][0] = dt_s
         f.eval()
         self.x = f.res[0].copy()
-        A = f.res[1].reshape(NX, NX).T  # a view, column-major: used before the next evaluation
+        A = self._A  # a view of the column-major result: used before the next evaluation
         self.P = A @ self.P @ A.T + Q  # symmetric up to round-off, as filterpy's; updates symmetrise
 
     def update_selected(self, idx: tuple[int, ...], z: np.ndarray, r_var: np.ndarray) -> float:
@@ -132,10 +145,10 @@ class ModelEkf:
         A non-finite result (P not positive definite, or overflow) changes nothing and returns
         ``inf``: the caller's innovation gate rejects it.
         """
-        f = self._updates.get(idx) or self._update_for(idx)
+        f, P_arg, P_res = self._updates.get(idx) or self._update_for(idx)
         args = f.args
         args[0][:] = self.x
-        _to_column_major(args[1], self.P)
+        P_arg[...] = self.P  # column-major, CasADi's order
         args[2][:] = z
         args[3][:] = r_var
         f.eval()
@@ -143,18 +156,8 @@ class ModelEkf:
         if not math.isfinite(nis):
             return math.inf
         self.x = f.res[0].copy()
-        self.P = _from_column_major(f.res[1])
+        self.P = P_res.copy()  # a C-ordered copy of the column-major result
         return nis
-
-
-def _to_column_major(buffer: np.ndarray, A: np.ndarray) -> None:
-    """Copy the NX×NX matrix ``A`` into a flat buffer in CasADi's (column-major) order."""
-    buffer.reshape(NX, NX).T[...] = A
-
-
-def _from_column_major(buffer: np.ndarray) -> np.ndarray:
-    """A C-ordered copy of the NX×NX matrix stored column-major in ``buffer``."""
-    return buffer.reshape(NX, NX).T.copy()
 
 
 def covariance_problem(P: np.ndarray, bounded: Sequence[int], max_trace: float) -> str:
