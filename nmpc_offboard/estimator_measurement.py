@@ -194,7 +194,7 @@ def vector(value: object, n: int) -> np.ndarray:
 def finite_vector(name: str, value: object, n: int) -> np.ndarray:
     """A caller's vector (a programming interface, not telemetry): wrong values raise."""
     arr = vector(value, n)
-    if arr.size == 0 or not np.all(np.isfinite(arr)):
+    if arr.size == 0 or not all(map(math.isfinite, arr.tolist())):  # few entries: Python's check
         raise ParamsError(name, value, f"{n} finite numbers")
     return arr.copy()
 
