@@ -507,3 +507,51 @@ def test_a_failed_reset_leaves_the_filter_as_it_was():
     _assert_unchanged(est, before)
     est.reset()
     assert not est.initialised and "not initialised" in est.health_reason
+
+
+def _prune_reference(entries: list[float], t_s: float) -> list[float]:
+    """InputHistory.prune's rule, written out without its shortcut."""
+    eps = 1e-9
+    keep = [k for k, t in enumerate(entries) if t <= t_s + eps]
+    if not keep:
+        return entries
+    first = keep[-1]
+    if first > 0 and entries[first] >= t_s - eps:
+        first -= 1
+    return entries[first:]
+
+
+@settings(max_examples=200, deadline=None)
+@given(starts=st.lists(st.one_of(st.floats(0.0, 1.0), st.sampled_from([0.5, 0.5 + 4e-10, 0.5 + 1.5e-9])),
+                       max_size=6, unique=True),
+       t_s=st.one_of(st.floats(-0.1, 1.1), st.sampled_from([0.0, 0.5, 1.0])),
+       jitter=st.sampled_from([0.0, 5e-10, -5e-10, 1.2e-9]))
+def test_input_pruning_keeps_what_the_full_rule_keeps(starts, t_s, jitter):
+    h = InputHistory(np.zeros(5))
+    for t in sorted(starts):
+        h.set(np.full(5, t), t)
+    before = [e[0] for e in h._entries]
+    h.prune(t_s + jitter)
+    assert [e[0] for e in h._entries] == _prune_reference(before, t_s + jitter)
+
+
+def test_process_noise_is_the_same_array_values_whether_cached_or_not():
+    noise = ProcessNoise(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)
+    dts = [0.02 * (k + 1) - 0.02 * k for k in range(200)] + [0.001 * k for k in range(1, 150)]
+    first = {dt: noise(dt).copy() for dt in dts}  # more step lengths than the cache keeps
+    for dt in reversed(dts):
+        fresh = ProcessNoise(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)(dt)
+        np.testing.assert_array_equal(noise(dt), fresh)
+        np.testing.assert_array_equal(first[dt], fresh)
+
+
+def test_a_gated_update_and_an_uncommitted_prediction_leave_x_and_P_bit_identical():
+    est, x, t = _converged_flight()
+    before = (est.state, est.covariance, est.time_s)
+    est.predict_to(t + 0.05)
+    _assert_unchanged(est, before)
+    r = est.update_velocity(t + 0.02, x[VEL] + 5.0)
+    assert r.status is UpdateStatus.INNOVATION_GATE
+    _assert_unchanged(est, before)
+    est.predict_to(t + 0.05)
+    _assert_unchanged(est, before)

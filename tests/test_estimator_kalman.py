@@ -113,3 +113,27 @@ def test_covariance_problem_names_what_is_wrong():
     trace = float(np.trace(good))
     assert covariance_problem(good, bounded, 0.5 * trace).startswith("covariance trace")
     assert covariance_problem(good, [0], 0.5 * trace) == ""  # only the bounded states count
+
+
+def test_predict_and_update_replace_x_and_P_and_never_write_into_them(ekf: ModelEkf):
+    """The estimator's snapshots hold x̂ and P by reference (no copies): ModelEkf must hand out
+    new arrays on every step and leave the ones it held as they were."""
+    rng = np.random.default_rng(11)
+    ekf.x = mdl.hover_state((0.0, 0.0, 1.0), 0.3) + rng.normal(0.0, 0.01, mdl.NX)
+    ekf.P = _random_covariance(rng)
+    u = mdl.hover_virtual_input(P)
+    Q = np.diag(rng.uniform(1e-6, 1e-4, mdl.NX))
+    for idx in SELECTIONS:
+        x_held, P_held = ekf.x, ekf.P
+        x_copy, P_copy = x_held.copy(), P_held.copy()
+        ekf.predict_over(0.02, u, Q)
+        assert ekf.x is not x_held and ekf.P is not P_held
+        np.testing.assert_array_equal(x_held, x_copy)
+        np.testing.assert_array_equal(P_held, P_copy)
+        x_held, P_held = ekf.x, ekf.P
+        x_mid, P_mid = x_held.copy(), P_held.copy()
+        ekf.update_selected(idx, x_held[list(idx)] + 0.01, np.full(len(idx), 1e-2))
+        assert ekf.x is not x_held and ekf.P is not P_held
+        np.testing.assert_array_equal(x_held, x_mid)
+        np.testing.assert_array_equal(P_held, P_mid)
+        assert ekf.P.flags.c_contiguous
