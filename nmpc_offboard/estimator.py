@@ -377,7 +377,7 @@ class Estimator:
         if rejected_key is not None:
             counters["rejected"] += 1
             counters[rejected_key] += 1
-        if t_s.__class__ is not float or not math.isfinite(t_s):  # the screening path's
+        if t_s.__class__ is not float or not math.isfinite(t_s):  # a caller's value, unscreened
             t_s = float(t_s) if finite(t_s) else math.nan
         return UpdateResult._unchecked(kind, t_s, status, nis, dof, detail)
 
