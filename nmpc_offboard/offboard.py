@@ -142,6 +142,7 @@ class OffboardLoop(LinkMixin, ClockMixin, PhaseMixin, CommandMixin, MotorFaultMi
         self._last_estimate: Estimate | None = None
         self._ground_z_m: float | None = None  # estimated z while disarmed: the ground
         self._resend: tuple[VehicleCommand, int] | None = None  # (setpoint, its time_boot_ms)
+        self._setpoint_sent_host_s = math.inf  # lockstep: when the step's setpoint last went out
         self._resends_left = 0
         self._next_resend_host_s = math.inf
         if config.lockstep and config.output is not OutputMode.ROTORS and hasattr(estimator, "use_reports"):

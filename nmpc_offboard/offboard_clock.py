@@ -89,6 +89,8 @@ class ClockMixin:
                 settle_until = settle_until or now + self.config.lockstep_settle_s
                 if now >= settle_until:
                     break
+            elif now - self._setpoint_sent_host_s >= self.config.lockstep_repeat_s:
+                self._repeat_lockstep_setpoint(now)  # nothing of the step came: lost on the way
             self._receive(0.05)
         self._last_tick_host_s = self.clock.monotonic_s()
         have_t = min(self._marker_t.get(k, -math.inf) for k in LOCKSTEP_MARKERS)

@@ -110,6 +110,8 @@ class OffboardConfig:
     telemetry_rate_hz: float = 50.0
     status_interval_s: float = 0.5
     lockstep_settle_s: float = 0.25
+    # Lockstep: no end of step this long after the setpoint → send it again (a lost datagram).
+    lockstep_repeat_s: float = 0.3
     unhealthy_handback_s: float = 1.0
     overrun_window: int = 20
     max_overrun_fraction: float = 0.5

@@ -141,10 +141,23 @@ class LinkMixin:
         self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
                                        time_boot_ms))
         copies = 1 if self.config.lockstep else self.config.setpoint_copies
+        self._setpoint_sent_host_s = self.clock.monotonic_s()
         self._resend = (command, time_boot_ms)
         self._resends_left = copies - 1
         self._next_resend_host_s = (self.clock.monotonic_s() + self.config.period_s / copies
                                     if copies > 1 else math.inf)
+
+    def _repeat_lockstep_setpoint(self, now_host_s: float) -> None:
+        """Lockstep over a lossy link: the setpoint or the end of the step was lost. Send the
+        setpoint again with the same stamp; the vehicle answers a setpoint stamped with its last
+        step's start by sending that step again, so nothing is stepped twice (sitl_stub.vehicle)."""
+        if self._resend is None:
+            return
+        command, time_boot_ms = self._resend
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        self.record.setpoint_resends += 1
+        self._setpoint_sent_host_s = now_host_s
 
     def _resend_setpoint(self, now_host_s: float) -> None:
         """Send the current setpoint again, ``setpoint_copies`` times a period in all.

@@ -20,7 +20,11 @@ Lockstep (``--lockstep``), like PX4's lockstep SITL — what a client must do:
 4. So a client loops: send one setpoint → read frames until the SYSTEM_TIME marker with
    ``time_boot_ms`` = previous + period → compute the next setpoint. To enter OFFBOARD, stream
    a few setpoints first (≥ 3 within the last second of sim time), then send the mode command.
-5. Sim time does not advance without setpoints, so there is no offboard-loss failsafe in
+5. A lossy link: a client that gets no end of step sends its setpoint again, stamped as before
+   (``time_usec`` / ``time_boot_ms`` = the step's start, the vehicle time it was computed for).
+   A setpoint stamped with the last step's start (not 0) is answered with that step's frames
+   again and does not advance the sim; any other setpoint is a new step.
+6. Sim time does not advance without setpoints, so there is no offboard-loss failsafe in
    lockstep unless the client's setpoints stop while it keeps stepping (it cannot); test the
    failsafe in real time.
 """

@@ -56,6 +56,15 @@ US_PER_S = 1_000_000
 SETPOINT_NAMES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "HIL_ACTUATOR_CONTROLS")
 
 
+def setpoint_stamp_us(msg: Any) -> int | None:
+    """The time stamp of a setpoint message in µs (``time_usec`` or ``time_boot_ms``), or None."""
+    usec = getattr(msg, "time_usec", None)
+    if isinstance(usec, int):
+        return usec
+    ms = getattr(msg, "time_boot_ms", None)
+    return ms * 1000 if isinstance(ms, int) else None
+
+
 class Vehicle:
     """A PX4-like quadcopter on the wire (sysid/compid from the config)."""
 
@@ -79,6 +88,10 @@ class Vehicle:
         self._recording = getattr(self.recorder, "enabled", True)
         self._log_clock_ns = log_clock_ns or (lambda: self.t_us * 1000)
         self.counters: Counter[str] = Counter()
+        # Lockstep: the start time and frames of the last step, to answer a repeated setpoint
+        # (see _repeated_step) with the same step instead of a second one.
+        self._last_step_start_us: int | None = None
+        self._last_step_frames: list[bytes] = []
         self._lockstep_us = (None if config.lockstep_period_s is None
                              else round(config.lockstep_period_s * US_PER_S))
         self._gt_interval_us = max(1, round(US_PER_S / config.sensors.telemetry_rate_hz))
@@ -173,7 +186,12 @@ class Vehicle:
         if m.name in SETPOINT_NAMES:
             tick = commands.handle_setpoint(self, m)
             if tick and self._lockstep_us is not None:
-                return self.step_lockstep()
+                if self._repeated_step(m):
+                    return self._resend_last_step()
+                start_us = self.t_us
+                out = self.step_lockstep()
+                self._last_step_start_us, self._last_step_frames = start_us, out
+                return out
             return []
         if m.name in ("COMMAND_LONG", "COMMAND_INT"):
             replies = commands.handle_command(self, m)
@@ -192,6 +210,22 @@ class Vehicle:
             out = self.advance_to(self.t_us + self._lockstep_us)
             out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
             return out
+
+    def _repeated_step(self, m: DecodedMessage) -> bool:
+        """A lockstep client that lost the end of a step sends its setpoint again, stamped with
+        the step's start time (the vehicle time it was computed for, as ours are): that asks
+        for the same step, not for a second one. A stamp of 0 (unstamped clients) never does."""
+        stamp_us = setpoint_stamp_us(m.msg)
+        return (stamp_us is not None and stamp_us > 0 and stamp_us == self._last_step_start_us
+                and bool(self._last_step_frames))
+
+    def _resend_last_step(self) -> list[bytes]:
+        """The last step's frames again (its telemetry and end-of-step marker), sim time unmoved."""
+        self.counters["lockstep_repeats"] += 1
+        with self._burst():
+            for frame in self._last_step_frames:
+                self._packer.add(frame)
+        return list(self._last_step_frames)
 
     def beacon(self) -> list[bytes]:
         """A HEARTBEAT and EXTENDED_SYS_STATE now: a lockstep vehicle waiting for setpoints still
