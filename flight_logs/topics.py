@@ -55,6 +55,7 @@ NMPC_SOLVER_STATS = "/nmpc/solver_stats"
 SIM_GROUND_TRUTH = "/sim/ground_truth"
 SIM_POSE = "/sim/pose"
 LOG = "/log"
+LINK_STATS = "/link/stats"  # controller, once a second: rejected frames, ignored messages
 
 FRAME_WORLD = "world"
 RUN_METADATA = "run"

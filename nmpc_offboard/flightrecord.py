@@ -17,21 +17,21 @@ from typing import Any
 
 import numpy as np
 
+from flight_logs.topics import (  # the channel layout of DESIGN.md §7
+    ESTIMATOR_POSE,
+    ESTIMATOR_STATE,
+    FRAME_WORLD,
+    LINK_STATS,
+    NMPC_PREDICTED_PATH,
+    NMPC_PREDICTION,
+    NMPC_REFERENCE,
+    NMPC_SOLVER_STATS,
+)
 from nmpc_offboard.control import ControlResult
 from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx, wrap_to_pi
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.telemetry import Estimate
-
-# Topics of flight_logs.topics (DESIGN.md §7).
-ESTIMATOR_STATE = "/estimator/state"
-ESTIMATOR_POSE = "/estimator/pose"
-NMPC_REFERENCE = "/nmpc/reference"
-NMPC_PREDICTION = "/nmpc/prediction"
-NMPC_PREDICTED_PATH = "/nmpc/predicted_path"
-NMPC_SOLVER_STATS = "/nmpc/solver_stats"
-LINK_STATS = "/link/stats"  # once a second: rejected frames and ignored messages (counters)
-FRAME_WORLD = "world"
 
 _BOUND_TOL_RAD_S = 1e-6
 

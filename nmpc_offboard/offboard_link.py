@@ -151,13 +151,9 @@ class LinkMixin:
         """Lockstep over a lossy link: the setpoint or the end of the step was lost. Send the
         setpoint again with the same stamp; the vehicle answers a setpoint stamped with its last
         step's start by sending that step again, so nothing is stepped twice (sitl_stub.vehicle)."""
-        if self._resend is None:
-            return
-        command, time_boot_ms = self._resend
-        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
-                                       time_boot_ms))
-        self.record.setpoint_resends += 1
-        self._setpoint_sent_host_s = now_host_s
+        if self._resend is not None:
+            self._send_setpoint_again()
+            self._setpoint_sent_host_s = now_host_s
 
     def _resend_setpoint(self, now_host_s: float) -> None:
         """Send the current setpoint again, ``setpoint_copies`` times a period in all.
@@ -165,19 +161,24 @@ class LinkMixin:
         The vehicle holds the last setpoint it got: a lost datagram would keep the previous
         period's rotor speeds for a whole extra period (a torque held twice as long), and the
         estimator would believe the new ones. With copies, a loss delays the new setpoint by a
-        fraction of the period only. Each copy is encoded afresh (new sequence number and, when
-        signing, a new signature timestamp: a repeated frame would be rejected as a replay).
+        fraction of the period only.
         """
         if self._resend is None or now_host_s < self._next_resend_host_s:
             return
-        command, time_boot_ms = self._resend
-        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
-                                       time_boot_ms))
-        self.record.setpoint_resends += 1
+        self._send_setpoint_again()
         self._resends_left -= 1
         copies = self.config.setpoint_copies
         self._next_resend_host_s = (self._next_resend_host_s + self.config.period_s / copies
                                     if self._resends_left > 0 else math.inf)
+
+    def _send_setpoint_again(self) -> None:
+        """The current setpoint once more, encoded afresh (new sequence number and signature
+        timestamp: a repeated frame would be rejected as a replay), counted as a resend."""
+        assert self._resend is not None
+        command, time_boot_ms = self._resend
+        self._send(*self.wire.setpoint(command, self.target_system or 1, self.config.target_component,
+                                       time_boot_ms))
+        self.record.setpoint_resends += 1
 
     def _send(self, frame: bytes, msg: Any) -> None:
         try:

@@ -14,12 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from flight_logs.topics import SIM_GROUND_TRUTH as GROUND_TRUTH_TOPIC
 from nmpc_offboard.errors import ConfigFileError
 from nmpc_offboard.model import NX, virtual_inputs
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.simulate import SimulationResult, controller_state_bounds
-
-GROUND_TRUTH_TOPIC = "/sim/ground_truth"
 
 
 def _as_array(rows: list, width: int) -> np.ndarray:

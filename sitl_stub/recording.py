@@ -17,10 +17,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from flight_logs.topics import SIM_GROUND_TRUTH, SIM_POSE
 from nmpc_offboard.errors import ConfigFileError
 
-GROUND_TRUTH_TOPIC = "/sim/ground_truth"
-SIM_POSE_TOPIC = "/sim/pose"  # foxglove.PoseInFrame of the true pose, ENU world / FLU body
+# the true state, and its pose as foxglove.PoseInFrame (ENU world / FLU body)
+GROUND_TRUTH_TOPIC, SIM_POSE_TOPIC = SIM_GROUND_TRUTH, SIM_POSE
 
 
 class Recorder(Protocol):
