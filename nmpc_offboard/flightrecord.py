@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from flight_logs.deferred import DeferredWrites
 from flight_logs.topics import (  # the channel layout of DESIGN.md §7
     ESTIMATOR_POSE,
     ESTIMATOR_STATE,
@@ -183,33 +184,29 @@ class TickRecorder:
     def __init__(self, recorder: Any, defer: bool = False):
         self.recorder = recorder
         self.errors = 0
-        self.defer = defer
-        self._pending: list[tuple[Any, tuple[Any, ...]]] = []
+        self._deferred = DeferredWrites(defer, MAX_DEFERRED_RECORDS, self._count_error)
+        self._note = self._deferred.note
+
+    @property
+    def defer(self) -> bool:
+        """Whether records wait for :meth:`flush` (the lockstep loop) or are written at once."""
+        return self._deferred.enabled
+
+    @defer.setter
+    def defer(self, value: bool) -> None:
+        self._deferred.enabled = bool(value)
 
     @property
     def pending(self) -> int:
         """Deferred records not yet written."""
-        return len(self._pending)
+        return len(self._deferred)
 
     def flush(self) -> None:
         """Write the deferred records (a failing one is counted in ``errors``, the rest go on)."""
-        pending = self._pending
-        if not pending:
-            return
-        self._pending = []
-        for write, args in pending:
-            try:
-                write(*args)
-            except Exception:  # the log must never stop the control loop
-                self.errors += 1
+        self._deferred.flush()
 
-    def _note(self, write: Any, *args: Any) -> None:
-        if not self.defer:
-            write(*args)
-            return
-        self._pending.append((write, args))
-        if len(self._pending) >= MAX_DEFERRED_RECORDS:
-            self.flush()
+    def _count_error(self, _exc: Exception) -> None:
+        self.errors += 1
 
     @property
     def failure(self) -> str | None:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from flight_logs.deferred import DeferredWrites
 from nmpc_offboard.codec import DecodedMessage, MavlinkCodec, mavlink2
 from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
@@ -106,8 +107,7 @@ class Vehicle:
         self._burst_depth = 0
         # (write function, its arguments) of the records of the current call, in call order;
         # None: written at once.
-        self._deferred: list[tuple[Callable[..., Any], tuple[Any, ...]]] | None = (
-            [] if defer_recording else None)
+        self._deferred = DeferredWrites(enabled=defer_recording)
 
     # ---- time ----------------------------------------------------------------------------------
     @property
@@ -297,19 +297,11 @@ class Vehicle:
     # ---- recording -----------------------------------------------------------------------------
     def _record(self, write: Callable[..., Any], *args: Any) -> None:
         """Write one record now, or note it for the end of the call (log time already taken)."""
-        if self._deferred is None:
-            write(*args)
-        else:
-            self._deferred.append((write, args))
+        self._deferred.note(write, *args)
 
     def _flush_records(self) -> None:
         """Write the noted records in call order (after the call's datagrams went out)."""
-        pending = self._deferred
-        if not pending:
-            return
-        self._deferred = []
-        for write, args in pending:
-            write(*args)
+        self._deferred.flush()
 
     def _write_rx(self, m: DecodedMessage, t_ns: int) -> None:
         self.recorder.write_mavlink("rx", m.frame, t_ns, m.msg.to_dict(), m.name)

@@ -1,0 +1,51 @@
+"""Records written later: a producer notes each write (its log time already taken) and flushes
+them, in call order, when it has time (issue 7: in lockstep, after its output has gone out, so
+the encoding overlaps the other process's turn). The controller's loop and the stub use it."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+
+class DeferredWrites:
+    """Noted writes, flushed in order; immediate when not ``enabled``.
+
+    ``max_pending`` bounds what waits (a flood between two flushes writes through).
+    ``on_error``: called with each exception a write raises during a flush, the rest are still
+    written; None lets it propagate (a producer whose writes never raise).
+    """
+
+    def __init__(self, enabled: bool = True, max_pending: int | None = None,
+                 on_error: Callable[[Exception], None] | None = None):
+        self.enabled = enabled
+        self.max_pending = max_pending
+        self.on_error = on_error
+        self._pending: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def note(self, write: Callable[..., Any], *args: Any) -> None:
+        """``write(*args)`` now if not enabled, else at the next :meth:`flush`."""
+        if not self.enabled:
+            write(*args)
+            return
+        self._pending.append((write, args))
+        if self.max_pending is not None and len(self._pending) >= self.max_pending:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write what waits, in call order."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        for write, args in pending:
+            if self.on_error is None:
+                write(*args)
+                continue
+            try:
+                write(*args)
+            except Exception as exc:  # the log must never stop the producer
+                self.on_error(exc)
