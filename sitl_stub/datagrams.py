@@ -4,6 +4,10 @@ PX4 writes the frames of a burst into one buffer and sends it as one datagram up
 MTU; one datagram per frame would cost the receiver a system call, a decode call and a log
 record per frame (issue 7: ~33 frames per 0.1 s lockstep step). A receiver must decode every
 frame of a datagram (``MavlinkCodec.decode`` does).
+
+The vehicle flushes at each telemetry instant (``Vehicle.advance_to``), as PX4 sends what its
+streams produced in each pass of its loop: a lockstep client then fuses one sample while the
+stub integrates the next (≈ 5 datagrams per 0.1 s step at 50 Hz instead of 1-2 at its end).
 """
 
 from __future__ import annotations

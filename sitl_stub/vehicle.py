@@ -93,6 +93,8 @@ class Vehicle:
         # (see _repeated_step) with the same step instead of a second one.
         self._last_step_start_us: int | None = None
         self._last_step_frames: list[bytes] = []
+        self._last_step_datagrams: list[bytes] = []
+        self._capture: list[bytes] | None = None  # datagrams of the step in progress
         self._lockstep_us = (None if config.lockstep_period_s is None
                              else round(config.lockstep_period_s * US_PER_S))
         self._gt_interval_us = max(1, round(US_PER_S / config.sensors.telemetry_rate_hz))
@@ -136,6 +138,9 @@ class Vehicle:
             out = self.start()
             ph = self.physics
             while ph.t_us + ph.dt_us <= t_us:
+                # What fell due goes out before the next stretch is integrated: a lockstep client
+                # fuses this instant's telemetry while the stub computes the next one.
+                self._packer.flush()
                 omega = self.autopilot.control(ph.t_us, ph.x, ph.omega_rad_s, ph.on_ground)
                 ph.command(omega)
                 ph.advance(self._held_steps(t_us))
@@ -204,11 +209,21 @@ class Vehicle:
         return [self._send(msg) for msg in replies] + self._events()
 
     def step_lockstep(self) -> list[bytes]:
-        """One lockstep period: physics, telemetry, then the SYSTEM_TIME end-of-step marker."""
+        """One lockstep period: physics, telemetry, then the SYSTEM_TIME end-of-step marker.
+
+        The step's datagrams hold its frames only (what was pending goes out first, the last one
+        at the marker) and are kept, so a repeated step resends exactly them."""
         assert self._lockstep_us is not None
         with self._burst():
-            out = self.advance_to(self.t_us + self._lockstep_us)
-            out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
+            self._packer.flush()
+            self._capture = []
+            try:
+                out = self.advance_to(self.t_us + self._lockstep_us)
+                out.append(self._send(self.telemetry.build("SYSTEM_TIME", self.snapshot())))
+                self._packer.flush()
+                self._last_step_datagrams = self._capture
+            finally:
+                self._capture = None
             return out
 
     def _repeated_step(self, m: DecodedMessage) -> bool:
@@ -223,8 +238,8 @@ class Vehicle:
         """The last step's frames again (its telemetry and end-of-step marker), sim time unmoved."""
         self.counters["lockstep_repeats"] += 1
         with self._burst():
-            for frame in self._last_step_frames:
-                self._packer.add(frame)
+            for data in self._last_step_datagrams:
+                self._datagram_out(data)
         return list(self._last_step_frames)
 
     def beacon(self) -> list[bytes]:
@@ -289,6 +304,8 @@ class Vehicle:
 
     def _datagram_out(self, data: bytes) -> None:
         self.counters["datagrams_sent"] += 1  # one raw /mavlink/tx record each
+        if self._capture is not None:
+            self._capture.append(data)
         if self._recording:
             self._record(self.recorder.write_mavlink, "tx", data, self._log_clock_ns(), None, None)
         if self.on_datagram is not None:

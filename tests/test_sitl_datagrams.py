@@ -1,4 +1,4 @@
-"""Packed datagrams (issue 7): the stub packs a step's frames, the controller decodes them all.
+"""Packed datagrams (issue 7): the stub packs each instant's frames, the controller decodes them all.
 
 The stub side: frames keep their order, datagrams stay within the size, a lockstep step ends
 with its SYSTEM_TIME marker, and the raw ``/mavlink/tx`` log holds the datagrams. The
@@ -69,6 +69,29 @@ def test_a_lockstep_step_goes_out_in_few_datagrams_ending_with_its_marker():
         assert sum(map(len, decoded)) == len(frames)
         assert decoded[-1][-1] == "SYSTEM_TIME"
         assert all("SYSTEM_TIME" not in names for names in decoded[:-1])
+
+
+def test_each_telemetry_instant_goes_out_before_the_next_stretch_is_integrated():
+    """A lockstep client fuses the 20 ms sample while the stub integrates the next: each
+    instant's frames leave in their own datagram(s), sent while the sim time still is that
+    instant's (the vehicle has not integrated further)."""
+    v, sent, codec = _lockstep_vehicle()
+    sent_at_us: list[int] = []
+    v.on_datagram = lambda data: (sent.append(data), sent_at_us.append(v.t_us))
+    v.start()
+    v.receive(_setpoint(codec, v))
+    sent.clear()
+    sent_at_us.clear()
+    start_us = v.t_us
+    v.receive(_setpoint(codec, v))
+    stamps = []
+    for data, at_us in zip(sent, sent_at_us, strict=True):
+        times = {m.msg.time_boot_ms * 1000 for m in codec.decode(data) if hasattr(m.msg, "time_boot_ms")}
+        assert len(times) <= 1, "one datagram, one instant"
+        stamps += [(t, at_us) for t in times]
+    instants = sorted({t for t, _ in stamps})
+    assert instants == [start_us + k * 20_000 for k in range(1, 6)]  # 50 Hz over the 0.1 s step
+    assert all(at_us == t for t, at_us in stamps)  # sent at its instant, before integrating on
 
 
 def test_the_stub_log_holds_one_raw_record_per_datagram_and_one_decoded_per_message():
