@@ -182,9 +182,14 @@ class MotorHealth:
             return []
         self._last_t_s = t
         self.reports += 1
-        candidates = self._candidates(t, max(0.0, float(lookback_s)) if math.isfinite(lookback_s) else 0.0)
-        if candidates is None or self._matches_a_command(w):
-            self._runs = [_Run() for _ in range(NUM_ROTORS)]
+        if self._matches_a_command(w):  # the usual case, and the cheaper test: first
+            candidates = None
+        else:
+            lookback = max(0.0, float(lookback_s)) if math.isfinite(lookback_s) else 0.0
+            candidates = self._candidates(t, lookback)
+        if candidates is None:
+            if any(run.samples for run in self._runs):
+                self._runs = [_Run() for _ in range(NUM_ROTORS)]
             return []
         lowest = np.min(candidates, axis=0)
         evidence = lowest - w > self.margin_rad_s
@@ -212,8 +217,16 @@ class MotorHealth:
         return np.asarray([*inside, older[-1]])
 
     def _matches_a_command(self, w: np.ndarray) -> bool:
+        """Whether the report equals (within the tolerance) a command sent in the history.
+
+        Newest first: a healthy vehicle reports the command in force, usually the last one, so
+        the test ends at its first comparison (it runs for every report, 50 per second)."""
         tol = self.config.match_tol_rad_s
-        return any(float(np.max(np.abs(omega - w))) <= tol for _, omega in self._sent)
+        reported = w.tolist()
+        for _, omega in reversed(self._sent):
+            if max(abs(a - b) for a, b in zip(omega.tolist(), reported, strict=True)) <= tol:
+                return True
+        return False
 
     def _extend(self, i: int, t_s: float, omega: float) -> RotorDetection | None:
         cfg = self.config
