@@ -329,7 +329,7 @@ class FlightLogWriter:
         if topic not in self._known_topics:
             self._declare(topic, schemas.MESSAGE_ENCODING, schema_name,
                           schemas.FOXGLOVE_SCHEMAS[schema_name], {})
-        self._put(topic, log_time_ns, time.time_ns(), encode_json(body))
+        self._put(topic, log_time_ns, time.time_ns(), encode_payload(body))
 
     def _declare_json(self, topic: str, body: dict[str, Any], schema_name: str | None,
                       schema: Mapping[str, Any] | None) -> None:

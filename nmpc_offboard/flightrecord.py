@@ -29,8 +29,8 @@ from flight_logs.topics import (  # the channel layout of DESIGN.md §7
     NMPC_SOLVER_STATS,
 )
 from nmpc_offboard.control import ControlResult
-from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx, wrap_to_pi
-from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
+from nmpc_offboard.frames import quaternions_wxyz_from_euler_zyx, wrap_to_pi
+from nmpc_offboard.model import NX, PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.telemetry import Estimate
 
@@ -160,9 +160,9 @@ def _finite_list(values: Any) -> list:
     return [_finite_list(row) for row in a]
 
 
-def _pose_quaternion(x: np.ndarray) -> list[float]:
-    q = quaternion_wxyz_from_rotation(rotation_from_euler_zyx(x[PHI], x[THETA], x[PSI]))
-    return [float(v) for v in q]
+def _pose_quaternions(states: np.ndarray) -> np.ndarray:
+    """The attitude quaternions (N×4, wxyz) of N states (N×12) for the Foxglove poses."""
+    return quaternions_wxyz_from_euler_zyx(states[:, [PHI, THETA, PSI]])
 
 
 # Deferred records kept at most before they are written anyway (a flood between two flushes).
@@ -272,19 +272,20 @@ class TickRecorder:
         w = self.recorder.write_json
         self._guard(w, ESTIMATOR_STATE, {"stamp": stamp, "x": _finite_list(x),
                                          "P_diag": _finite_list(p_diag)}, log_ns)
-        self._guard(self.recorder.write_pose, ESTIMATOR_POSE, [float(x[X]), float(x[Y]), float(x[Z])],
-                    _pose_quaternion(x), FRAME_WORLD, log_ns)
-        self._guard(w, NMPC_REFERENCE, {"stamp": stamp, "ref": _finite_list(ref)}, log_ns)
         pred = result.predicted_states
+        # The estimate's attitude and the predicted path's in one vectorised call.
+        states = np.asarray(x if pred is None else np.vstack([x, pred]), dtype=float).reshape(-1, NX)
+        quats = _pose_quaternions(states)
+        self._guard(self.recorder.write_pose, ESTIMATOR_POSE, [float(x[X]), float(x[Y]), float(x[Z])],
+                    quats[0].tolist(), FRAME_WORLD, log_ns)
+        self._guard(w, NMPC_REFERENCE, {"stamp": stamp, "ref": _finite_list(ref)}, log_ns)
         if pred is not None:
             plan = result.info.get("omega_plan_rad_s") if isinstance(result.info, dict) else None
             omega_plan = plan if plan is not None else [list(map(float, result.omega_rad_s))]
             self._guard(w, NMPC_PREDICTION, {"stamp": stamp, "dt_s": dt_s, "x": _finite_list(pred),
                                              "omega_rad_s": _finite_list(omega_plan)}, log_ns)
-            positions = [[float(s[X]), float(s[Y]), float(s[Z])] for s in pred]
-            quats = [_pose_quaternion(s) for s in pred]
-            self._guard(self.recorder.write_poses, NMPC_PREDICTED_PATH, positions, quats, FRAME_WORLD,
-                        log_ns)
+            self._guard(self.recorder.write_poses, NMPC_PREDICTED_PATH, states[1:, [X, Y, Z]], quats[1:],
+                        FRAME_WORLD, log_ns)
         self._guard(w, NMPC_SOLVER_STATS, {"stamp": stamp, "status": result.status.value,
                                            "solve_ms": float(result.solve_ms),
                                            "iterations": int(result.iterations),

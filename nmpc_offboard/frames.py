@@ -97,6 +97,23 @@ def quaternion_wxyz_from_rotation(R: np.ndarray) -> np.ndarray:
     return np.array([q[0] * scale, q[1] * scale, q[2] * scale, q[3] * scale])
 
 
+def quaternions_wxyz_from_euler_zyx(angles_rad: np.ndarray) -> np.ndarray:
+    """Unit quaternions [w, x, y, z] (N×4, w ≥ 0) of N ZYX Euler triples (N×3: φ, θ, ψ), the
+    rotation of :func:`rotation_from_euler_zyx`: q = q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ) from half angles.
+
+    Vectorised for the logs' predicted paths (a pose per horizon step, every control step): one
+    call instead of a rotation matrix and Shepperd's method per state.
+    """
+    a = np.asarray(angles_rad, dtype=float).reshape(-1, 3) * 0.5
+    c, s = np.cos(a), np.sin(a)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    q = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                  cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    q[q[:, 0] < 0.0] *= -1.0
+    return q
+
+
 def rotation_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> np.ndarray:
     """R of a quaternion [w, x, y, z]; normalises, rejects a zero or non-finite one."""
     q = np.asarray(q_wxyz, dtype=float)

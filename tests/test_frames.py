@@ -13,6 +13,7 @@ from nmpc_offboard.frames import (
     euler_zyx_from_rotation,
     flu_to_frd,
     quaternion_wxyz_from_rotation,
+    quaternions_wxyz_from_euler_zyx,
     rotation_from_euler_zyx,
     rotation_from_quaternion_wxyz,
     state_from_ned,
@@ -110,6 +111,18 @@ def test_hand_written_rotations_match_scipy_rotation():
             ys, ps, rs = ref.as_euler("ZYX")
             np.testing.assert_allclose(back, [rs, ps, ys], atol=1e-9)
             np.testing.assert_allclose(back, [roll, pitch, yaw], atol=1e-9)
+
+
+def test_vectorised_quaternions_match_the_scalar_conversion():
+    """The logs' path quaternions (one call for N states) against rotation → Shepperd."""
+    angles = _random_attitudes(2000)
+    q = quaternions_wxyz_from_euler_zyx(angles)
+    assert q.shape == (2000, 4) and np.all(q[:, 0] >= 0.0)
+    for a, qa in zip(angles, q, strict=True):
+        ref = quaternion_wxyz_from_rotation(rotation_from_euler_zyx(*a))
+        if ref[0] > 1e-9:  # at w = 0, q and −q are both valid
+            np.testing.assert_allclose(qa, ref, atol=1e-14)
+    assert quaternions_wxyz_from_euler_zyx(np.zeros(3)).tolist() == [[1.0, 0.0, 0.0, 0.0]]
 
 
 def test_euler_of_a_gimbal_locked_attitude_puts_the_heading_in_yaw():
