@@ -84,12 +84,20 @@ def step_sequence(name: str, start: Sequence[float], events: Sequence[StepEvent]
     def sampler(t: np.ndarray) -> np.ndarray:
         out = np.tile(start_arr, (t.size, 1))
         current = start_arr.copy()
+        t_first, t_last = (float(t.min()), float(t.max())) if t.size else (0.0, -1.0)
         for ev in events:
             before = current[ev.axis]
+            current[ev.axis] = ev.value
+            # The control loop asks a short window every step: most events lie wholly before it
+            # (blend done: the full change) or after it (none), which need no blend per sample.
+            if t_last < ev.t_s:
+                continue
+            if t_first >= ev.t_s + blend_s and (blend_s > 0.0 or t_first >= ev.t_s):
+                out[:, ev.axis] += ev.value - before
+                continue
             lag = t - ev.t_s
             frac = _smoothstep(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
             out[:, ev.axis] += (ev.value - before) * frac
-            current[ev.axis] = ev.value
         return out
 
     return Reference(name=name, duration_s=float(duration_s), sampler=sampler)
