@@ -21,7 +21,7 @@ from nmpc_offboard.commands import MAV_CMD_SET_MESSAGE_INTERVAL
 from nmpc_offboard.offboard_config import LOCKSTEP_MARKERS
 from nmpc_offboard.offboard_report import quoted
 from nmpc_offboard.output import Command as VehicleCommand
-from nmpc_offboard.telemetry import MSG_ID, UNUSED_FAST_STREAMS, vehicle_time_s
+from nmpc_offboard.telemetry import MSG_ID, UNUSED_STREAMS, vehicle_time_s
 from nmpc_offboard.vehicle import is_vehicle_heartbeat
 
 
@@ -111,7 +111,7 @@ class LinkMixin:
         self.estimator.on_message(msg)
 
     def _request_telemetry(self) -> None:
-        """Ask for the streams the loop uses; in lockstep also stop the 50 Hz ones it does not.
+        """Ask for the streams the loop uses; in lockstep also stop those it does not read.
 
         A lockstep vehicle is a simulator on a link of its own: every frame on it costs both
         processes an encode, a decode and two log records per step (a third of the demo's wire
@@ -122,7 +122,7 @@ class LinkMixin:
         requests = [(name, interval_us) for name in ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED",
                                                       "ACTUATOR_OUTPUT_STATUS")]
         if self.config.lockstep:
-            requests += [(name, -1.0) for name in UNUSED_FAST_STREAMS]  # -1: stop the stream
+            requests += [(name, -1.0) for name in UNUSED_STREAMS]  # -1: stop the stream
         for name, interval in requests:
             self._send(*self.wire.command_long(self.target_system or 1, self.config.target_component,
                                                MAV_CMD_SET_MESSAGE_INTERVAL,

@@ -23,9 +23,10 @@ from nmpc_offboard.params import VehicleParams
 # Messages the estimators use, and the rates the loop asks for (MAV_CMD_SET_MESSAGE_INTERVAL).
 MSG_ID = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "ODOMETRY": 331,
           "EXTENDED_SYS_STATE": 245, "HIGHRES_IMU": 105, "ATTITUDE": 30,
-          "ACTUATOR_OUTPUT_STATUS": 375}
-# Fast streams of a PX4-like vehicle that the estimators do not read (stopped in lockstep).
-UNUSED_FAST_STREAMS = ("ATTITUDE", "ODOMETRY", "HIGHRES_IMU")
+          "ACTUATOR_OUTPUT_STATUS": 375, "GLOBAL_POSITION_INT": 33, "GPS_RAW_INT": 24}
+# Streams of a PX4-like vehicle that the loop does not read (stopped in lockstep): the 50 Hz
+# sensor duplicates and the 5 Hz map position for ground stations.
+UNUSED_STREAMS = ("ATTITUDE", "ODOMETRY", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "GPS_RAW_INT")
 # A measurement waits at most this long (vehicle time, behind the newest telemetry) for the
 # actuator report that covers its time, then it is fused with the inputs as predicted.
 MAX_HOLD_S = 0.06

@@ -61,9 +61,9 @@ def test_info_and_plot_work_on_the_samples(tmp_path, capsys):
     assert flight_log_cli.main(["info", str(ROTORS), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     decoded = sum(n for t, n in info["channels"].items() if t.startswith("/mavlink/rx/"))
-    # raw /mavlink/rx: one record per datagram, the stub packing each step's ~18 frames (the
-    # lockstep controller stops the streams it does not read) in a few
-    assert decoded > 600 and 40 < info["channels"]["/mavlink/rx"] < decoded / 5
+    # raw /mavlink/rx: one record per datagram, the stub packing each telemetry instant's frames
+    # (3-4: the lockstep controller stops the streams it does not read) in one
+    assert decoded > 600 and 40 < info["channels"]["/mavlink/rx"] < decoded / 2.5
     ch = info["channels"]  # ODOMETRY only until the stop request is answered
     assert ch.get("/mavlink/rx/ODOMETRY", 0) < ch["/mavlink/rx/LOCAL_POSITION_NED"] / 4
     assert info["channels"]["/nmpc/solver_stats"] > 25
