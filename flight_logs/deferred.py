@@ -7,6 +7,19 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+# A lockstep process also writes the file itself while it waits for its peer (a writer's
+# ``write_queued``), this many records between two looks at its socket; its writer thread takes
+# the records left longer than OWNER_DELAY_S (``owner_delay_s``: a process with no waits).
+IDLE_WRITE_BATCH = 4
+OWNER_DELAY_S = 0.25
+
+
+def write_while_idle(recorder: Any, max_items: int = IDLE_WRITE_BATCH) -> int:
+    """Write up to ``max_items`` of ``recorder``'s queued records now; how many (0: none queued,
+    or a recorder without a queue of its own). Exceptions propagate (callers count them)."""
+    write = getattr(recorder, "write_queued", None)
+    return 0 if write is None else int(write(max_items))
+
 
 class DeferredWrites:
     """Noted writes, flushed in order; immediate when not ``enabled``.

@@ -1,9 +1,16 @@
-"""The writer thread: the only code that touches the ``mcap.writer.Writer`` of a log.
+"""The writer thread: drains the producers' queue into the ``mcap.writer.Writer`` of a log.
 
 ``mcap``'s writer is not thread-safe and closing a zstd chunk takes milliseconds, so producers
 only append tuples to a deque and this thread drains it, registers schemas and channels on first
 use, writes, and flushes (finishing the open chunk) at least every ``flush_interval_s`` so a
 killed process loses at most that much.
+
+A producer with idle moments of its own (the lockstep loop waiting for the vehicle's next
+sample) can write the queue itself (:meth:`LogSink.write_some`) instead: a second thread
+drawing on the same GIL delays the control thread whenever both want it (issue 7: ~8 % of the
+lockstep demo's step). With ``owner_delay_s`` set, this thread leaves the records younger than
+that to the owner and writes only what waited longer (a busy owner), so nothing waits long.
+Either way one lock keeps a single writer at a time and the queue's order.
 """
 
 from __future__ import annotations
@@ -36,9 +43,11 @@ class LogSink(threading.Thread):
 
     def __init__(self, stream: IO[bytes], queue: collections.deque[tuple[Any, ...]], chunk_size: int,
                  flush_interval_s: float, library: str,
-                 on_error: Callable[[str], None] | None = None) -> None:
+                 on_error: Callable[[str], None] | None = None, owner_delay_s: float | None = None) -> None:
         super().__init__(name="flight-log-writer", daemon=True)
         self._stream = stream
+        self._write_lock = threading.Lock()  # one writer at a time: this thread or the owner
+        self.owner_delay_s = owner_delay_s
         self._on_error = on_error
         self._queue = queue
         self._flush_interval_s = flush_interval_s
@@ -64,30 +73,54 @@ class LogSink(threading.Thread):
             self._drain()
             now_s = time.monotonic()
             if now_s - last_flush_s >= self._flush_interval_s:
-                if self._unflushed:
-                    self._guarded(self._writer.flush)
-                    self._unflushed = 0
-                self._check_file()
+                with self._write_lock:
+                    if self._unflushed:
+                        self._guarded(self._writer.flush)
+                        self._unflushed = 0
+                    self._check_file()
                 last_flush_s = now_s
             if stopping and not self._queue:
                 break
             self._stop_requested.wait(_POLL_S)
-        self._guarded(self._writer.finish)
+        with self._write_lock:
+            self._guarded(self._writer.finish)
+
+    def write_some(self, max_items: int) -> int:
+        """Write up to ``max_items`` queued records now, on the calling thread; how many."""
+        done = 0
+        while done < max_items and self._write_next(None):
+            done += 1
+        return done
 
     def _drain(self) -> None:
+        delay = self.owner_delay_s
         done = 0
         while True:
-            try:
-                item = self._queue.popleft()
-            except IndexError:
+            # Everything when stopping; else what the owner left for longer than its delay.
+            due_ns = None if delay is None or self._stop_requested.is_set() else \
+                time.time_ns() - int(delay * 1e9)
+            if not self._write_next(due_ns):
                 return
-            if self.error is not None:
-                self.dropped += item[0] == MESSAGE
-                continue
-            self._guarded(self._write_item, item)
             done += 1
             if done % _BATCH == 0:
                 time.sleep(0)  # let the producers run
+
+    def _write_next(self, due_before_ns: int | None) -> bool:
+        """Write the oldest queued item (if it is a message, only if queued before
+        ``due_before_ns``, when given); False when there was none to write."""
+        with self._write_lock:
+            queue = self._queue
+            if not queue:
+                return False
+            item = queue[0]
+            if due_before_ns is not None and item[0] == MESSAGE and item[3] > due_before_ns:
+                return False
+            queue.popleft()
+            if self.error is not None:
+                self.dropped += item[0] == MESSAGE
+                return True
+            self._guarded(self._write_item, item)
+            return True
 
     def _guarded(self, fn: Any, *args: Any) -> None:
         """Run ``fn``; a failure (disk full, closed stream) is kept, later messages are dropped."""

@@ -309,6 +309,30 @@ class FlightLogWriter:
         """Ask the writer thread to finish the open chunk and flush the file soon (non-blocking)."""
         self._put_control((sink.FLUSH,))
 
+    def write_queued(self, max_items: int = 8) -> int:
+        """Write up to ``max_items`` queued records now, on the calling thread; how many.
+
+        For a producer with idle moments (a lockstep loop waiting for the vehicle): writing
+        there costs it nothing, where the writer thread would contend for the GIL while the
+        producer computes. See :attr:`owner_delay_s`.
+        """
+        if max_items <= 0:
+            return 0
+        return self._sink.write_some(int(max_items))
+
+    @property
+    def owner_delay_s(self) -> float | None:
+        """None (default): the writer thread writes every record at once. A number: it leaves
+        records younger than that to the producer's :meth:`write_queued` and writes only those
+        that waited longer (at most this plus its poll interval, well under the flush interval)."""
+        return self._sink.owner_delay_s
+
+    @owner_delay_s.setter
+    def owner_delay_s(self, delay_s: float | None) -> None:
+        if delay_s is not None and not (math.isfinite(delay_s) and 0.0 <= delay_s <= 1.0):
+            raise UsageError(f"owner_delay_s must be None or a number of seconds in [0, 1], got {delay_s!r}")
+        self._sink.owner_delay_s = None if delay_s is None else float(delay_s)
+
     def _close_at_exit(self) -> None:
         """A producer that forgot :meth:`close` still leaves a finished file at interpreter exit."""
         try:

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from flight_logs.deferred import DeferredWrites
+from flight_logs.deferred import OWNER_DELAY_S, DeferredWrites, write_while_idle
 from flight_logs.topics import (  # the channel layout of DESIGN.md §7
     ESTIMATOR_POSE,
     ESTIMATOR_STATE,
@@ -186,6 +186,7 @@ class TickRecorder:
         self.errors = 0
         self._deferred = DeferredWrites(defer, MAX_DEFERRED_RECORDS, self._count_error)
         self._note = self._deferred.note
+        self._share_writing()
 
     @property
     def defer(self) -> bool:
@@ -195,6 +196,22 @@ class TickRecorder:
     @defer.setter
     def defer(self, value: bool) -> None:
         self._deferred.enabled = bool(value)
+        self._share_writing()
+
+    def _share_writing(self) -> None:
+        """A deferring loop also writes the file in its waits (:meth:`write_idle`): the
+        recorder's writer thread then leaves it the recent records (``owner_delay_s``)."""
+        if hasattr(self.recorder, "owner_delay_s"):
+            self._guard(setattr, self.recorder, "owner_delay_s", OWNER_DELAY_S if self.defer else None)
+
+    def write_idle(self) -> int:
+        """Write a few queued records to the file now (the loop has nothing else to do); how
+        many (0: none waiting, or a recorder that writes on its own)."""
+        try:
+            return write_while_idle(self.recorder)
+        except Exception:  # the log must never stop the control loop
+            self.errors += 1
+            return 0
 
     @property
     def pending(self) -> int:

@@ -91,7 +91,7 @@ class ClockMixin:
                     break
             elif now - self._setpoint_sent_host_s >= self.config.lockstep_repeat_s:
                 self._repeat_lockstep_setpoint(now)  # nothing of the step came: lost on the way
-            self._receive(0.05)
+            self._receive_or_write_log(0.05)
         self._last_tick_host_s = self.clock.monotonic_s()
         have_t = min(self._marker_t.get(k, -math.inf) for k in LOCKSTEP_MARKERS)
         self._t_ctrl_s = max(self._t_ctrl_s, have_t) if math.isfinite(have_t) else self._t_ctrl_s

@@ -68,6 +68,16 @@ class LinkMixin:
                 confirm()
         return True
 
+    def _receive_or_write_log(self, timeout_s: float) -> bool:
+        """Lockstep waiting: take what has arrived; while nothing has, write a few queued log
+        records (the writer thread would contend for the GIL once the loop computes again),
+        then wait up to ``timeout_s``. A datagram waits for at most one batch of records."""
+        while True:
+            if self._receive(0.0):
+                return True
+            if not self.log.write_idle():
+                return self._receive(timeout_s)
+
     def _dispatch(self, dm: Any, now_host_s: float) -> None:
         msg = dm.msg
         name = dm.name

@@ -15,8 +15,9 @@ Lockstep (``--lockstep``), like PX4's lockstep SITL — what a client must do:
    ``--lockstep-period`` (default 0.1 s). The stub then sends the telemetry due in that period
    in time order, and finally a SYSTEM_TIME whose ``time_boot_ms`` is the new sim time: the
    end-of-step marker. With zero latency the state messages stamped at the new time come
-   before the marker. The frames come packed into datagrams of up to ~1400 bytes (as PX4
-   sends them): decode every frame of each datagram; the marker is the last frame of the step.
+   before the marker. The frames come packed into datagrams of up to ~1400 bytes, one or more
+   per telemetry instant (as PX4 sends what each pass of its loop produced): decode every
+   frame of each datagram; the marker is the last frame of the step.
 4. So a client loops: send one setpoint → read frames until the SYSTEM_TIME marker with
    ``time_boot_ms`` = previous + period → compute the next setpoint. To enter OFFBOARD, stream
    a few setpoints first (≥ 3 within the last second of sim time), then send the mode command.
@@ -34,6 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
+from flight_logs.deferred import OWNER_DELAY_S, write_while_idle
 from nmpc_offboard.transport import Link
 from sitl_stub.vehicle import US_PER_S, Vehicle
 
@@ -74,18 +76,26 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
                  monotonic: Callable[[], float] = time.monotonic) -> None:
     """Sim time advances one period per received setpoint (see the module docstring).
 
-    Datagrams go out as they fill up (``Vehicle.on_datagram``), not when the step is over: the
-    same frames in the same order, but the client works on the first ones while the rest are
-    computed.
+    Datagrams go out at each telemetry instant (``Vehicle.on_datagram``), not when the step is
+    over: the same frames in the same order, but the client works on the first ones while the
+    rest are computed. While no datagram waits, the log's queued records are written here (a
+    few at a time) rather than by its writer thread, which would compete with the next step.
     """
     end_us = None if duration_s is None else round(duration_s * US_PER_S)
     vehicle.on_datagram = link.send
+    recorder = vehicle.recorder
+    if hasattr(recorder, "owner_delay_s"):
+        recorder.owner_delay_s = OWNER_DELAY_S
     vehicle.start()
     last_activity = monotonic()
     while not should_stop():
         if end_us is not None and vehicle.t_us >= end_us:
             return
-        data = link.recv(LOCKSTEP_POLL_S)
+        data = link.recv(0.0)
+        while data is None and _write_some(recorder):
+            data = link.recv(0.0)
+        if data is None:
+            data = link.recv(LOCKSTEP_POLL_S)
         if data is not None:
             t_before = vehicle.t_us
             vehicle.receive(data)  # its frames are already sent
@@ -94,3 +104,12 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
         elif monotonic() - last_activity >= IDLE_BEACON_S:
             vehicle.beacon()
             last_activity = monotonic()
+
+
+def _write_some(recorder: object) -> int:
+    """A few of the log's queued records written now; 0 also if writing raised (the writer
+    reports its own failures: the simulation goes on)."""
+    try:
+        return write_while_idle(recorder)
+    except Exception:
+        return 0

@@ -324,3 +324,38 @@ def test_bad_metadata_fails_before_a_file_is_created(tmp_path: Path) -> None:
     with pytest.raises(PayloadError):
         FlightLogWriter.create(tmp_path / "d", attachments={"a.txt": "not bytes"})
     assert not (tmp_path / "d").exists()
+
+
+def test_the_owner_writes_the_recent_records_and_the_thread_only_what_waited(tmp_path: Path) -> None:
+    """owner_delay_s (the lockstep loops): the writer thread leaves fresh records to the
+    producer's write_queued, in queue order, and takes those that waited longer than the delay."""
+    with FlightLogWriter.create(tmp_path) as log:
+        log.owner_delay_s = 0.5
+        assert log.owner_delay_s == 0.5
+        for i in range(20):
+            log.write_json("/a", {"i": i}, i)
+        threading.Event().wait(3 * sink._POLL_S)  # the thread polled: it left them queued
+        assert log.stats()["written"] == 0
+        assert log.write_queued(8) == 8 and log.stats()["written"] == 8  # on this thread, now
+        deadline = threading.Event()
+        for _ in range(100):  # the rest waited past the delay: the thread writes them
+            if log.stats()["written"] == 20:
+                break
+            deadline.wait(0.02)
+        assert log.stats()["written"] == 20 and log.write_queued(8) == 0
+        with pytest.raises(flight_logs.errors.UsageError):
+            log.owner_delay_s = -1.0
+    with open_log(log.path) as r:
+        assert [m.payload["i"] for m in r.messages("/a")] == list(range(20))
+
+
+def test_owner_and_thread_writing_together_keep_the_order(tmp_path: Path) -> None:
+    with FlightLogWriter.create(tmp_path) as log:
+        log.owner_delay_s = 0.0  # the thread writes everything at once, the owner competes
+        for i in range(3000):
+            log.write_json("/a", {"i": i}, i)
+            if i % 3 == 0:
+                log.write_queued(2)
+    with open_log(log.path) as r:
+        assert [m.payload["i"] for m in r.messages("/a")] == list(range(3000))
+        assert r.verify() == 3000

@@ -268,3 +268,48 @@ def test_an_unwritable_log_directory_is_one_line_and_exit_2_before_flying(tmp_pa
     rc = stub_main(["--udp", "127.0.0.1:9", "--log", str(blocker / "logs"), "--duration", "0.1"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Not a directory" in err
+
+
+def test_lockstep_waiting_writes_the_log_until_a_datagram_arrives() -> None:
+    """While nothing has arrived the loop writes a batch of queued records, looks at the socket
+    again, and blocks only when nothing is left to write."""
+    loop, _, _ = _loop_with(FailingRecorder(after_calls=10**9))
+    calls: list[tuple] = []
+    arrivals = iter([False, False, True])
+    loop._receive = lambda t: calls.append(("rx", t)) or next(arrivals)
+    loop.log.write_idle = lambda: calls.append(("write",)) or 4
+    assert loop._receive_or_write_log(0.05) is True
+    assert calls == [("rx", 0.0), ("write",), ("rx", 0.0), ("write",), ("rx", 0.0)]
+    calls.clear()
+    loop._receive = lambda t: calls.append(("rx", t)) or False
+    loop.log.write_idle = lambda: calls.append(("write",)) or 0  # nothing queued
+    assert loop._receive_or_write_log(0.05) is False
+    assert calls == [("rx", 0.0), ("write",), ("rx", 0.05)]
+
+
+def test_a_lockstep_loop_shares_the_writing_and_the_log_is_complete(tmp_path: Path) -> None:
+    from flight_logs.deferred import OWNER_DELAY_S
+    from flight_logs.reader import open_log
+
+    log = FlightLogWriter.create(tmp_path)
+    loop, _, _ = _loop_with(log, duration_s=2.0)
+    assert log.owner_delay_s == OWNER_DELAY_S  # the writer thread leaves the loop the fresh records
+    summary = loop.run()
+    log.close()
+    assert summary["exit_reason"] == "completed" and summary["log_error"] is None
+    with open_log(log.path) as r:
+        assert r.verify() == log.stats()["written"] > 100
+        stamps = [m.log_time_ns for m in r.messages("/nmpc/solver_stats")]
+    assert len(stamps) >= 19 and stamps == sorted(stamps)
+
+
+def test_a_failing_idle_write_is_counted_not_raised() -> None:
+    from nmpc_offboard.flightrecord import TickRecorder
+
+    class Broken(FailingRecorder):
+        def write_queued(self, n: int) -> int:
+            raise OSError("no")
+
+    rec = TickRecorder(Broken(after_calls=10**9), defer=True)
+    assert rec.write_idle() == 0 and rec.errors == 1
+    assert TickRecorder(FailingRecorder(after_calls=10**9), defer=True).write_idle() == 0  # no queue

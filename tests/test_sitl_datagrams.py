@@ -211,3 +211,39 @@ def test_multi_frame_messages_land_on_the_same_decoded_channels_as_single_frame_
     assert schemas["single"] == schemas["packed"] and len(schemas["single"]) >= 4
     assert all(name == "mavlink." + topic.rsplit("/", 1)[1]
                for topic, (name, _) in schemas["packed"].items())
+
+
+def test_the_lockstep_runner_writes_the_stubs_log_while_no_datagram_waits():
+    """sitl_stub.clock.run_lockstep: between datagrams the log's queued records are written
+    by the runner (owner_delay_s set so the writer thread leaves them), a few at a time."""
+    from flight_logs.deferred import OWNER_DELAY_S
+    from sitl_stub.clock import run_lockstep
+
+    class SharedWriter(ListRecorder):
+        owner_delay_s = None
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.queued, self.idle_writes = 50, []
+
+        def write_queued(self, n: int) -> int:
+            done = min(n, self.queued)
+            self.queued -= done
+            self.idle_writes.append(done)
+            return done
+
+    rec = SharedWriter()
+    v = Vehicle(StubConfig(lockstep_period_s=0.1), recorder=rec)
+    codec = MavlinkCodec(255, 190)
+    inbox = [None, _setpoint(codec, v), None, None]
+
+    class Link:
+        def recv(self, timeout_s: float):
+            return inbox.pop(0) if inbox else None
+
+        def send(self, data: bytes) -> bool:
+            return True
+
+    run_lockstep(v, Link(), should_stop=lambda: not inbox)
+    assert rec.owner_delay_s == OWNER_DELAY_S and v.t_us == 100_000
+    assert sum(rec.idle_writes) == 50 and max(rec.idle_writes) <= 4
