@@ -220,13 +220,34 @@ def attitude_from_ned(q_wxyz: Sequence[float], body_rates_frd_rad_s: Sequence[fl
 
     ψ is unwrapped against ``yaw_reference_rad`` (erratum 9).
     """
-    R = rotation_ned_frd_to_enu_flu(rotation_from_quaternion_wxyz(q_wxyz))
-    roll, pitch, yaw = euler_zyx_from_rotation(R)
+    # Written out (it runs for every attitude sample the EKF fuses): the entries of
+    # R_enu_flu = ENU_TO_NED · R_ned_frd · FLU_TO_FRD are entries of R_ned_frd, swapped and negated,
+    # and only the five that the ZYX angles need are formed. Same values as composing
+    # rotation_from_quaternion_wxyz, rotation_ned_frd_to_enu_flu and euler_zyx_from_rotation
+    # (tests/test_frames.py), without the 3×3 arrays.
+    w, x, y, z = (float(v) for v in q_wxyz) if len(q_wxyz) == 4 else (math.nan,) * 4
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f"not a usable quaternion: {list(q_wxyz)!r}")
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    m00 = 2.0 * (x * y + z * w)  # R_ned_frd[1][0]
+    m10 = 1.0 - 2.0 * (y * y + z * z)  # R_ned_frd[0][0]
+    m20 = -2.0 * (x * z - y * w)  # −R_ned_frd[2][0]
+    m21 = 2.0 * (y * z + x * w)  # R_ned_frd[2][1]
+    m22 = 1.0 - 2.0 * (x * x + y * y)  # R_ned_frd[2][2]
+    cth = math.hypot(m00, m10)
+    pitch = math.atan2(-m20, cth)
+    if cth < GIMBAL_LOCK_EPS:  # gimbal lock: only ψ ∓ φ is defined; take φ = 0
+        m01 = -(1.0 - 2.0 * (x * x + z * z))  # −R_ned_frd[1][1]
+        m11 = -2.0 * (x * y - z * w)  # −R_ned_frd[0][1]
+        roll, yaw = 0.0, math.atan2(-m01, m11)
+    else:
+        roll, yaw = math.atan2(m21, m22), math.atan2(m10, m00)
     angles = np.array([roll, pitch, unwrap_to(yaw, yaw_reference_rad)])
     if body_rates_frd_rad_s is None:
         return angles, None
-    rates = euler_rates_from_body_rates(roll, pitch, frd_to_flu(body_rates_frd_rad_s))
-    return angles, rates
+    p, q, r = (float(v) for v in body_rates_frd_rad_s)
+    return angles, euler_rates_from_body_rates(roll, pitch, (p, -q, -r))  # FRD → FLU
 
 
 def state_from_ned(t: NedTelemetry, yaw_reference_rad: float = 0.0) -> np.ndarray:

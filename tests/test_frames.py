@@ -12,10 +12,13 @@ from nmpc_offboard.frames import (
     euler_rates_from_body_rates,
     euler_zyx_from_rotation,
     flu_to_frd,
+    frd_to_flu,
     quaternion_wxyz_from_rotation,
     quaternions_wxyz_from_euler_zyx,
+    rotation_enu_flu_to_ned_frd,
     rotation_from_euler_zyx,
     rotation_from_quaternion_wxyz,
+    rotation_ned_frd_to_enu_flu,
     state_from_ned,
     state_to_ned,
     unwrap_to,
@@ -123,6 +126,30 @@ def test_vectorised_quaternions_match_the_scalar_conversion():
         if ref[0] > 1e-9:  # at w = 0, q and −q are both valid
             np.testing.assert_allclose(qa, ref, atol=1e-14)
     assert quaternions_wxyz_from_euler_zyx(np.zeros(3)).tolist() == [[1.0, 0.0, 0.0, 0.0]]
+
+
+def test_attitude_from_ned_equals_the_composed_conversions():
+    """The written-out telemetry conversion against quaternion → R → paper frames → ZYX."""
+    rng = np.random.default_rng(3)
+    for roll, pitch, yaw in _random_attitudes(2000):
+        R_ned_frd = rotation_enu_flu_to_ned_frd(rotation_from_euler_zyx(roll, pitch, yaw))
+        q = quaternion_wxyz_from_rotation(R_ned_frd) * rng.uniform(0.5, 2.0)  # not unit: normalised
+        rates = rng.normal(size=3)
+        y_ref = rng.uniform(-10.0, 10.0)
+        R = rotation_ned_frd_to_enu_flu(rotation_from_quaternion_wxyz(q))
+        r, p, y = euler_zyx_from_rotation(R)
+        try:
+            expected_rates = euler_rates_from_body_rates(r, p, frd_to_flu(rates))
+        except ValueError:
+            with pytest.raises(ValueError):
+                attitude_from_ned(q, rates, y_ref)
+            continue
+        angles, got_rates = attitude_from_ned(q, rates, y_ref)
+        np.testing.assert_allclose(angles, [r, p, unwrap_to(y, y_ref)], atol=1e-12)
+        np.testing.assert_allclose(got_rates, expected_rates, rtol=1e-9, atol=1e-9)
+    for bad in ([0.0, 0.0, 0.0, 0.0], [float("nan"), 0.0, 0.0, 1.0], [1.0, 0.0, 0.0]):
+        with pytest.raises(ValueError):
+            attitude_from_ned(bad, None)
 
 
 def test_euler_of_a_gimbal_locked_attitude_puts_the_heading_in_yaw():
