@@ -122,7 +122,10 @@ class AppliedInputs:
         return self._interval_s / math.sqrt(12.0)
 
     def _same(self, a: np.ndarray, b: np.ndarray) -> bool:
-        return bool(np.max(np.abs(a - b)) <= self.match_tol_rad_s)
+        # Plain floats: four values, compared several times for every report (NumPy's calls on
+        # them cost ~10 µs). NaN compares unequal, as NumPy's max would make it.
+        tol = self.match_tol_rad_s
+        return all(abs(x - y) <= tol for x, y in zip(a.tolist(), b.tolist(), strict=True))
 
     def _match(self, w: np.ndarray) -> int | None:
         """Index of the newest command in flight that the report shows applied."""

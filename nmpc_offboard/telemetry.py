@@ -291,7 +291,7 @@ class EkfEstimator:
             cached_u = virtual_inputs(omega, self.params)
             self._last_u = (self.params, key, cached_u)
         u = cached_u.copy()
-        if np.all(np.isfinite(u)) and math.isfinite(change.t_s):
+        if all(map(math.isfinite, u.tolist())) and math.isfinite(change.t_s):
             self.ekf.set_input(u, change.t_s, change.timing_std_s)
 
     def estimate(self, t_s: float) -> Estimate | None:
