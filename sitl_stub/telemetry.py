@@ -17,6 +17,7 @@ Wire conventions worth knowing on the receiving side:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Callable
@@ -91,13 +92,24 @@ class Snapshot:
 
 @dataclass(frozen=True)
 class _Sample:
-    """One instant's measurement (noise applied) in the wire's frames."""
+    """One instant's measurement (noise applied) in the wire's frames; the attitude's other
+    forms are made on first use (a lockstep client stops the messages that need them)."""
 
     t_us: int
     ned: NedTelemetry
-    R_ned_frd: np.ndarray
-    euler_ned_rad: tuple[float, float, float]
-    R_enu_flu: np.ndarray  # the measured attitude, for the IMU's specific force
+
+    @functools.cached_property
+    def R_ned_frd(self) -> np.ndarray:
+        return rotation_from_quaternion_wxyz(self.ned.q_wxyz)
+
+    @functools.cached_property
+    def euler_ned_rad(self) -> tuple[float, float, float]:
+        return euler_zyx_from_rotation(self.R_ned_frd)
+
+    @functools.cached_property
+    def R_enu_flu(self) -> np.ndarray:
+        """The measured attitude in the paper's frames, for the IMU's specific force."""
+        return rotation_ned_frd_to_enu_flu(self.R_ned_frd)
 
 
 class StreamSchedule:
@@ -201,9 +213,7 @@ class Telemetry:
             q_wxyz=t.q_wxyz,
             body_rates_frd_rad_s=t.body_rates_frd_rad_s + _noise(rng, c.rate_noise_rad_s),
         )
-        R_ned_frd = rotation_from_quaternion_wxyz(t.q_wxyz)
-        R_enu_flu = rotation_ned_frd_to_enu_flu(R_ned_frd)
-        self._sample = _Sample(snap.t_us, t, R_ned_frd, euler_zyx_from_rotation(R_ned_frd), R_enu_flu)
+        self._sample = _Sample(snap.t_us, t)
         return self._sample
 
     # ---- builders ------------------------------------------------------------------------------
