@@ -14,7 +14,11 @@ SITL stub in lockstep, MCAP logging on) as a child process and reports
 - the controller process's peak resident memory (VmHWM of the demo process, which runs the
   controller; the stub is a separate process), target ≤ 300 MB;
 - the CPU time (user + system) of the demo and the stub together (``cpu_s``, whole processes,
-  start-up included): on a shared machine wall times swing with the load, CPU time much less.
+  start-up included): on a shared machine wall times swing with the load, CPU time much less;
+- the median and 90th percentile of the wall time between two control steps while flying
+  (``step_ms_median``, ``step_ms_p90``: the publish times of the controller log's
+  ``/nmpc/solver_stats``, one record per step), which a short stall of the machine does not move
+  as it moves the real-time factor.
 
 The demo flies with its default backend (``rti-c``, see ``nmpc-offboard demo --help``); the
 first run after a model change compiles it (logged on stderr, counted in the wall time).
@@ -23,9 +27,11 @@ first run after a model change compiles it (logged on stderr, counted in the wal
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -70,9 +76,10 @@ def run_demo(duration_s: float | None) -> dict:
         wall_s = time.perf_counter() - start
         stdout, stderr = child.communicate()
         cpu_s = _children_cpu_s() - cpu0  # the demo waits for the stub: its time is included
-    if child.returncode != 0:
-        raise SystemExit(f"loop: demo failed ({child.returncode}): {stderr.strip()[-300:]}")
-    summary = json.loads(stdout)
+        if child.returncode != 0:
+            raise SystemExit(f"loop: demo failed ({child.returncode}): {stderr.strip()[-300:]}")
+        summary = json.loads(stdout)
+        steps_ms = step_intervals_ms(summary.get("logs", {}).get("controller"))
     flown_s = float(summary.get("duration_s") or summary["steps"] * summary["ts_s"])
     offboard = summary.get("offboard") or {}
     loop_s = offboard.get("wall_s")  # the offboard loop alone: vehicle heard to hand-back done
@@ -81,7 +88,21 @@ def run_demo(duration_s: float | None) -> dict:
             "loop_wall_s": loop_s, "loop_real_time_factor": sim_s / loop_s if loop_s else None,
             "outside_loop_s": wall_s - loop_s if loop_s else None,
             "cpu_s": cpu_s, "peak_rss_mb": peak, "rmse_pos": summary.get("rmse_pos"),
+            "step_ms_median": statistics.median(steps_ms) if steps_ms else None,
+            "step_ms_p90": statistics.quantiles(steps_ms, n=10)[-1] if len(steps_ms) > 1 else None,
             "load_avg_1m": os.getloadavg()[0]}
+
+
+def step_intervals_ms(controller_log: str | None) -> list[float]:
+    """Wall ms between consecutive control steps of a flight, from the log's publish times."""
+    if not controller_log:
+        return []
+    sys.path.insert(0, str(REPO_ROOT))
+    from flight_logs.reader import open_log
+
+    with open_log(controller_log) as log:
+        stamps = sorted(m.publish_time_ns for m in log.messages("/nmpc/solver_stats"))
+    return [(b - a) * 1e-6 for a, b in itertools.pairwise(stamps)]
 
 
 def main() -> int:
