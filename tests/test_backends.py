@@ -213,6 +213,34 @@ def test_second_build_loads_the_cache_without_compiling(compiled_backends, compi
     assert sorted(p.name for p in compiled_cache.iterdir()) == before
 
 
+def test_a_cache_hit_never_builds_the_symbolic_step(compiled_backends, compiled_cache, monkeypatch):
+    """The step is loaded by name (rti.STEP_NAMES): a warm start-up skips its CasADi build."""
+    from nmpc_offboard.backends import rti
+
+    d, _, _ = compiled_backends
+    monkeypatch.setenv(codegen.CACHE_ENV, str(compiled_cache))
+    built: list[str] = []
+    real_build = rti.build_step_function
+
+    def counting_build(description, options):
+        fn = real_build(description, options)
+        built.append(fn.name())
+        return fn
+
+    monkeypatch.setattr(rti, "build_step_function", counting_build)
+    for qp in ("hpipm", "condensed"):
+        backend = RtiBackend(d, RtiOptions(qp=qp, compiled=True, cflags=FAST_CFLAGS))
+        assert backend.compiled and backend.build_info.reason == "cache hit"
+    assert built == []
+    for qp, name in rti.STEP_NAMES.items():  # the names are those the builders give
+        assert RtiBackend(d, RtiOptions(qp=qp))._step.name() == name
+    assert built == ["rti_hpipm", "rti_condensed"]
+    with pytest.raises(ValueError):  # a builder whose function is not the named one
+        env = {"CC": "gcc", codegen.CACHE_ENV: str(compiled_cache)}
+        codegen.compile_cached(lambda: real_build(d, RtiOptions(qp="hpipm")), name="rti_condensed",
+                               key_parts=["changed"], env=env)
+
+
 def test_a_changed_model_or_configuration_gets_its_own_library(tmp_path):
     descriptions = {
         "nominal": build_problem(NmpcConfig(horizon=COMPILE_HORIZON), PARAMS),

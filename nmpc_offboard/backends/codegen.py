@@ -126,51 +126,71 @@ def source_digest(paths: Sequence[Path]) -> str:
 
 
 def compile_cached(
-    fn: ca.Function,
+    fn: ca.Function | Callable[[], ca.Function],
     libs: Sequence[str] = (),
     log: Log | None = None,
     env: Mapping[str, str] | None = None,
     cflags: Sequence[str] = DEFAULT_CFLAGS,
     clock: Callable[[], float] = time.perf_counter,
     key_parts: Sequence[str] | None = None,
+    name: str | None = None,
 ) -> tuple[ca.Function | None, BuildInfo]:
     """Load ``fn`` as compiled C, compiling it on a cache miss; ``(None, info)`` on any failure.
 
     ``libs`` are linked from CasADi's directory (e.g. ``("hpipm", "blasfeo")`` for an HPIPM
     call). ``log`` receives one line before a compilation starts (what and where) and one after
     (how long), so a first run says why it is slow.
+
+    ``fn`` may be a builder of the function, with its ``name`` and ``key_parts``: on a cache hit
+    it is then never called (building the RTI step symbolically is a third of a second of every
+    start-up). A built function must carry that name (the library's symbol).
     """
     say = log or (lambda _msg: None)
+    if isinstance(fn, ca.Function):
+        built, name = fn, fn.name()
+    elif name is None or key_parts is None:
+        raise ValueError("compile_cached: a builder needs its function's name and key_parts")
+    else:
+        built = None
+
+    def function() -> ca.Function:
+        nonlocal built
+        if built is None:
+            built = fn()
+            if built.name() != name:
+                raise ValueError(f"compile_cached: the builder made {built.name()!r}, not {name!r}")
+        return built
+
     compiler = find_compiler(env)
     if compiler is None:
         requested = (os.environ if env is None else env).get("CC")
         why = f"C compiler {requested!r} not found" if requested else "no C compiler (gcc, cc) found"
-        say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+        say(f"{name}: {why}; using the interpreted CasADi function (slower)")
         return None, BuildInfo(None, False, 0.0, why)
     include, libdir = casadi_dirs()
     link = [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *(f"-l{lib}" for lib in libs), "-lm"]
     with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
         src = None
         if key_parts is None:
-            src = generate_source(fn, Path(tmp))
+            src = generate_source(function(), Path(tmp))
             identity = src.read_text()
         else:
-            identity = "\0".join([fn.name(), *key_parts])
+            identity = "\0".join([name, *key_parts])
         key = library_key(identity, compiler, cflags, link)
-        target = cache_dir(env) / f"{fn.name()}-{key}.so"
+        target = cache_dir(env) / f"{name}-{key}.so"
         if target.is_file():
-            loaded = _load(fn.name(), target, say)
+            loaded = _load(name, target, say)
             if loaded is not None:
                 return loaded, BuildInfo(target, False, 0.0, "cache hit")
         if src is None:
-            src = generate_source(fn, Path(tmp))
+            src = generate_source(function(), Path(tmp))
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             why = f"cache directory {target.parent} not writable ({exc.strerror})"
-            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
             return None, BuildInfo(None, False, 0.0, why)
-        say(f"compiling {fn.name()} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
+        say(f"compiling {name} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
             f"into {target} (once per model and configuration; this can take minutes)")
         partial = Path(tmp) / target.name
         cmd = [compiler, *cflags, f"-I{include}", str(src), "-o", str(partial), *link]
@@ -180,13 +200,13 @@ def compile_cached(
                                   check=False)
         except (OSError, subprocess.TimeoutExpired) as exc:
             why = f"compiler failed to run: {exc}"
-            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
             return None, BuildInfo(None, False, 0.0, why)
         elapsed = clock() - start
         if done.returncode != 0:
             tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
             why = f"compiler exited with {done.returncode}: {tail}"
-            say(f"{fn.name()}: {why}; using the interpreted CasADi function (slower)")
+            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
             return None, BuildInfo(None, True, elapsed, why)
         # Atomic publish: a concurrent process sees either no library or a complete one.
         fd, staging = tempfile.mkstemp(dir=target.parent, suffix=".so.part")
@@ -194,8 +214,8 @@ def compile_cached(
         shutil.copyfile(partial, staging)
         os.chmod(staging, 0o755)  # mkstemp makes it private; a library is readable like any other
         os.replace(staging, target)
-    say(f"compiled {fn.name()} in {elapsed:.1f} s")
-    loaded = _load(fn.name(), target, say)
+    say(f"compiled {name} in {elapsed:.1f} s")
+    loaded = _load(name, target, say)
     if loaded is None:
         return None, BuildInfo(None, True, elapsed, "compiled library failed to load")
     return loaded, BuildInfo(target, True, elapsed, "compiled")

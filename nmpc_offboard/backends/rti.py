@@ -59,6 +59,9 @@ QP_FORMS: tuple[str, ...] = ("hpipm", "condensed", "auto")
 # C grows with H_p² (4.5 MB of C, 1-3 min of gcc at H_p = 10 on a busy 2-core machine).
 AUTO_CONDENSED_MAX_HORIZON = 12
 _LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
+# The step Function's name per QP form (.qp), known without building it: a cached library is
+# loaded by this name, so a start-up with a warm cache never builds the symbolic step.
+STEP_NAMES = {"hpipm": "rti_hpipm", "condensed": "rti_condensed"}
 
 
 @dataclass(frozen=True)
@@ -139,14 +142,21 @@ class RtiBackend:
         self.description = description
         self._clock = clock
         self.options = RtiOptions() if options is None else options
-        self._step = build_step_function(description, self.options)
+        form = qp_form(description, self.options)
+        interpreted: list[ca.Function] = []
+
+        def build() -> ca.Function:  # at most once: on a cache miss, or without a compiler
+            if not interpreted:
+                interpreted.append(build_step_function(description, self.options))
+            return interpreted[0]
+
         self.build_info: codegen.BuildInfo | None = None
+        compiled = None
         if self.options.compiled:
             compiled, self.build_info = codegen.compile_cached(
-                self._step, _LIBS[qp_form(description, self.options)], log=log or _log_build,
-                cflags=self.options.cflags, key_parts=_cache_key_parts(description, self.options))
-            if compiled is not None:
-                self._step = compiled
+                build, _LIBS[form], log=log or _log_build, cflags=self.options.cflags,
+                key_parts=_cache_key_parts(description, self.options), name=STEP_NAMES[form])
+        self._step = compiled if compiled is not None else build()
         self._ref_slice = description.p_slices["reference"]
         self._weights_slice = description.p_slices["weights"]
         self._last_ref: np.ndarray | None = None
