@@ -7,8 +7,9 @@ SITL stub in lockstep, MCAP logging on) as a child process and reports
 - the real-time factor: simulated mission seconds / wall seconds of the whole demo process
   (process start to exit, so start-up and any code generation are included), issue 7 target
   ≥ 20×;
-- the same for the offboard loop alone (``loop_real_time_factor``: the demo's ``offboard.sim_s``
-  over ``offboard.wall_s``, loop start to hand-back), and what lies outside it
+- the same for the offboard loop alone (``loop_real_time_factor``: the demo's ``offboard.sim_s``,
+  the 20 s mission, over ``offboard.loop_wall_s``, from the stub's first HEARTBEAT through
+  preflight, the mission and the hand-back), and what lies outside it
   (``outside_loop_s``: interpreter and imports, NMPC/EKF build, the stub's start, reading the
   stub's log for the ground-truth summary);
 - the controller process's peak resident memory (VmHWM of the demo process, which runs the
@@ -82,7 +83,8 @@ def run_demo(duration_s: float | None) -> dict:
         steps_ms = step_intervals_ms(summary.get("logs", {}).get("controller"))
     flown_s = float(summary.get("duration_s") or summary["steps"] * summary["ts_s"])
     offboard = summary.get("offboard") or {}
-    loop_s = offboard.get("wall_s")  # the offboard loop alone: vehicle heard to hand-back done
+    # the offboard loop alone: vehicle heard (the stub started) to hand-back done
+    loop_s = offboard.get("loop_wall_s") or offboard.get("wall_s")
     sim_s = offboard.get("sim_s") or flown_s
     return {"flown_s": flown_s, "wall_s": wall_s, "real_time_factor": flown_s / wall_s,
             "loop_wall_s": loop_s, "loop_real_time_factor": sim_s / loop_s if loop_s else None,

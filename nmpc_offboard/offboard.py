@@ -112,6 +112,7 @@ class OffboardLoop(LinkMixin, ClockMixin, PhaseMixin, CommandMixin, MotorFaultMi
         self._exit: ExitReason | None = None
         self._message = ""
         self._host_start_s = clock.monotonic_s()
+        self._heard_host_s: float | None = None  # when the vehicle's first HEARTBEAT came
         self._last_rx_host_s = self._host_start_s
         self._faults_reported: list[dict[str, Any]] = []  # declared faults, once active
         self._detected_reported: list[dict[str, Any]] = []  # faults detected from telemetry

@@ -38,7 +38,7 @@ class ClockMixin:
                     f"no HEARTBEAT from a vehicle{who} on {self.address} within "
                     f"{self.config.heartbeat_timeout_s:g} s; is it running and sending to this address?")
             self._receive(min(left, 0.2))
-        self._last_rx_host_s = self.clock.monotonic_s()
+        self._last_rx_host_s = self._heard_host_s = self.clock.monotonic_s()
         self.log.log("info", f"vehicle system {self.target_system} heard on {self.address}, "
                      f"mode {self.vehicle.mode_name}", self._log_ns())
 

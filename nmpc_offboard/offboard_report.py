@@ -32,6 +32,9 @@ class ReportMixin:
             "ok": bool(self._exit and self._exit.ok),
             "message": self._message,
             "wall_s": self.clock.monotonic_s() - self._host_start_s,
+            # from the vehicle's first HEARTBEAT: without the wait for a simulator to start
+            "loop_wall_s": (self.clock.monotonic_s() - self._heard_host_s
+                            if self._heard_host_s is not None else None),
             "sim_s": 0.0 if self._t_flight_s is None else self._t_ctrl_s - self._t_flight_s,
             "lockstep": self.config.lockstep,
             "rate_hz": 1.0 / self.config.period_s,

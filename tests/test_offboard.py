@@ -415,3 +415,14 @@ def test_a_vehicle_that_really_went_silent_is_still_a_lost_link_in_real_time():
                          config_kw={"duration_s": 10.0})
     summary = loop.run()
     assert summary["exit_reason"] == "link_lost"
+
+
+def test_loop_wall_time_starts_when_the_vehicle_is_heard():
+    """``loop_wall_s`` leaves out the wait for a vehicle that is still starting (a simulator
+    started beside the controller); ``wall_s`` counts from the loop's creation."""
+    loop, _, _, _, _ = make_loop()
+    loop.clock.t_s += 5.0  # the loop was built 5 s before it runs
+    summary = loop.run()
+    assert summary["exit_reason"] == "completed"
+    assert summary["wall_s"] == pytest.approx(summary["loop_wall_s"] + 5.0)
+    assert summary["loop_wall_s"] >= 0.0
