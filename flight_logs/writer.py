@@ -324,7 +324,8 @@ class FlightLogWriter:
     def owner_delay_s(self) -> float | None:
         """None (default): the writer thread writes every record at once. A number: it leaves
         records younger than that to the producer's :meth:`write_queued` and writes only those
-        that waited longer (at most this plus its poll interval, well under the flush interval)."""
+        that waited longer (at most this plus its poll interval, well under the flush interval).
+        A killed process then loses at most the flush interval plus this delay of records."""
         return self._sink.owner_delay_s
 
     @owner_delay_s.setter
