@@ -167,7 +167,11 @@ class UdpLink(_ClosingContext):
 
     def recv(self, timeout_s: float = 0.0) -> bytes | None:
         """One whole datagram, waiting at most ``timeout_s`` (0: poll); None if none came."""
-        if not _readable(self._sock, timeout_s):
+        # A poll needs no select: the socket is non-blocking (one system call, not two, for the
+        # lockstep loops' many looks between datagrams).
+        if timeout_s > 0.0 and not _readable(self._sock, timeout_s):
+            return None
+        if self._sock.fileno() < 0:
             return None
         try:
             data, addr = self._sock.recvfrom(MAX_DATAGRAM)
