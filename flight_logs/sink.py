@@ -86,9 +86,11 @@ class LogSink(threading.Thread):
             self._guarded(self._writer.finish)
 
     def write_some(self, max_items: int) -> int:
-        """Write up to ``max_items`` queued records now, on the calling thread; how many."""
+        """Write up to ``max_items`` queued records now, on the calling thread; how many. None
+        while this thread holds the writer (a flush compresses a chunk for milliseconds): the
+        caller has better to do than wait for it."""
         done = 0
-        while done < max_items and self._write_next(None):
+        while done < max_items and self._write_next(None, wait=False):
             done += 1
         return done
 
@@ -105,10 +107,13 @@ class LogSink(threading.Thread):
             if done % _BATCH == 0:
                 time.sleep(0)  # let the producers run
 
-    def _write_next(self, due_before_ns: int | None) -> bool:
+    def _write_next(self, due_before_ns: int | None, wait: bool = True) -> bool:
         """Write the oldest queued item (if it is a message, only if queued before
-        ``due_before_ns``, when given); False when there was none to write."""
-        with self._write_lock:
+        ``due_before_ns``, when given); False when there was none to write, or, with ``wait``
+        false, when the writer is in use."""
+        if not self._write_lock.acquire(blocking=wait):
+            return False
+        try:
             queue = self._queue
             if not queue:
                 return False
@@ -121,6 +126,8 @@ class LogSink(threading.Thread):
                 return True
             self._guarded(self._write_item, item)
             return True
+        finally:
+            self._write_lock.release()
 
     def _guarded(self, fn: Any, *args: Any) -> None:
         """Run ``fn``; a failure (disk full, closed stream) is kept, later messages are dropped."""

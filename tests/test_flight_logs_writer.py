@@ -359,3 +359,18 @@ def test_owner_and_thread_writing_together_keep_the_order(tmp_path: Path) -> Non
     with open_log(log.path) as r:
         assert [m.payload["i"] for m in r.messages("/a")] == list(range(3000))
         assert r.verify() == 3000
+
+
+def test_the_owner_does_not_wait_for_a_busy_writer_thread(tmp_path: Path) -> None:
+    """While the writer thread holds the file (a flush compressing a chunk), write_queued
+    returns at once with nothing written rather than block the control loop."""
+    with FlightLogWriter.create(tmp_path) as log:
+        log.owner_delay_s = 1.0
+        for i in range(5):
+            log.write_json("/a", {"i": i}, i)
+        with log._sink._write_lock:  # the thread's flush in progress
+            assert log.write_queued(8) == 0
+        # the records, and the run metadata and channel unless the thread wrote them already
+        assert 5 <= log.write_queued(8) <= 5 + 2
+    with open_log(log.path) as r:
+        assert [m.payload["i"] for m in r.messages("/a")] == list(range(5))
