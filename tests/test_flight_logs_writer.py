@@ -334,8 +334,13 @@ def test_the_owner_writes_the_recent_records_and_the_thread_only_what_waited(tmp
         assert log.owner_delay_s == 0.5
         for i in range(20):
             log.write_json("/a", {"i": i}, i)
-        threading.Event().wait(3 * sink._POLL_S)  # the thread polled: it left them queued
-        assert log.stats()["written"] == 0
+        pause = threading.Event()
+        for _ in range(100):  # the thread writes the run metadata and the channel: always due
+            if len(log._sink._queue) == 20:
+                break
+            pause.wait(0.02)
+        pause.wait(3 * sink._POLL_S)  # and it polled again: it left the records queued
+        assert log.stats()["written"] == 0 and len(log._sink._queue) == 20
         assert log.write_queued(8) == 8 and log.stats()["written"] == 8  # on this thread, now
         deadline = threading.Event()
         for _ in range(100):  # the rest waited past the delay: the thread writes them
