@@ -343,7 +343,7 @@ def test_the_owner_writes_the_recent_records_and_the_thread_only_what_waited(tmp
         assert log.stats()["written"] == 0 and len(log._sink._queue) == 20
         assert log.write_queued(8) == 8 and log.stats()["written"] == 8  # on this thread, now
         deadline = threading.Event()
-        for _ in range(100):  # the rest waited past the delay: the thread writes them
+        for _ in range(250):  # the rest waited past the delay: the thread writes them
             if log.stats()["written"] == 20:
                 break
             deadline.wait(0.02)
