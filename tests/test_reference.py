@@ -137,3 +137,27 @@ def test_ramped_figure_eight_starts_and_ends_at_rest_after_whole_laps():
     assert ref.sample([ref.duration_s])[0] == pytest.approx([0.0, 0.0, 1.0, 0.0], abs=1e-9)
     t = np.linspace(0.0, ref.duration_s, 1401)
     assert np.max(np.abs(np.diff(ref.sample(t), axis=0))) < 0.03  # continuous
+
+
+@pytest.mark.parametrize("blend_s", [1.0, 0.0])
+def test_step_windows_equal_the_blend_of_every_event(blend_s):
+    """The sampler skips the blend of events wholly before or after the window: the same values
+    to the bit as blending every event at every sample, for windows all over the mission."""
+    from nmpc_offboard.reference import StepEvent, _smoothstep, step_sequence
+
+    events = [StepEvent(0.0, 2, 1.0), StepEvent(2.0, 0, 1.0), StepEvent(4.0, 1, 1.0),
+              StepEvent(6.0, 2, 2.0), StepEvent(14.0, 3, math.pi / 2)]
+    ref = step_sequence("grid", (0.0, 0.0, 0.0, 0.0), events, 20.0, blend_s)
+
+    def every_event(t):
+        out, current = np.zeros((t.size, 4)), np.zeros(4)
+        for ev in events:
+            lag = t - ev.t_s
+            frac = _smoothstep(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
+            out[:, ev.axis] += (ev.value - current[ev.axis]) * frac
+            current[ev.axis] = ev.value
+        return out
+
+    for t0 in np.arange(-1.0, 22.0, 0.05):
+        t = t0 + 0.1 * np.arange(11)
+        assert np.array_equal(ref.sampler(t), every_event(t)), t0
