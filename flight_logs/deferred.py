@@ -12,6 +12,24 @@ from typing import Any
 # the records left longer than OWNER_DELAY_S (``owner_delay_s``: a process with no waits).
 IDLE_WRITE_BATCH = 4
 OWNER_DELAY_S = 0.25
+# Batches written in one wait at most (~1 ms) before the process looks after its other duties
+# (timeouts, repeats, a stop request): a backlog is written over several waits.
+IDLE_WRITE_ROUNDS = 32
+
+
+def receive_while_writing(receive: Callable[[float], Any], write: Callable[[], int],
+                          timeout_s: float) -> Any:
+    """Lockstep waiting: ``receive(0.0)`` what has arrived; while nothing has (None or False),
+    ``write()`` a batch of queued records and look again; once nothing is left to write, wait
+    in ``receive(timeout_s)``. After IDLE_WRITE_ROUNDS batches of a backlog it returns None
+    without waiting, so the caller's own checks (timeouts, repeats, a stop request) run."""
+    for _ in range(IDLE_WRITE_ROUNDS):
+        got = receive(0.0)
+        if got is not None and got is not False:
+            return got
+        if not write():
+            return receive(timeout_s)
+    return None
 
 
 def write_while_idle(recorder: Any, max_items: int = IDLE_WRITE_BATCH) -> int:

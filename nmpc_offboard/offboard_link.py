@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from flight_logs.deferred import receive_while_writing
 from nmpc_offboard.commands import MAV_CMD_SET_MESSAGE_INTERVAL
 from nmpc_offboard.offboard_config import LOCKSTEP_MARKERS
 from nmpc_offboard.offboard_report import quoted
@@ -71,12 +72,10 @@ class LinkMixin:
     def _receive_or_write_log(self, timeout_s: float) -> bool:
         """Lockstep waiting: take what has arrived; while nothing has, write a few queued log
         records (the writer thread would contend for the GIL once the loop computes again),
-        then wait up to ``timeout_s``. A datagram waits for at most one batch of records."""
-        while True:
-            if self._receive(0.0):
-                return True
-            if not self.log.write_idle():
-                return self._receive(timeout_s)
+        then wait up to ``timeout_s``. A datagram waits for at most one batch of records; a
+        backlog is written over several calls (False in between), so the caller's timeouts and
+        repeats still run."""
+        return bool(receive_while_writing(self._receive, self.log.write_idle, timeout_s))
 
     def _dispatch(self, dm: Any, now_host_s: float) -> None:
         msg = dm.msg

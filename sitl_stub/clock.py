@@ -35,7 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from flight_logs.deferred import OWNER_DELAY_S, write_while_idle
+from flight_logs.deferred import OWNER_DELAY_S, receive_while_writing, write_while_idle
 from nmpc_offboard.transport import Link
 from sitl_stub.vehicle import US_PER_S, Vehicle
 
@@ -91,11 +91,7 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
     while not should_stop():
         if end_us is not None and vehicle.t_us >= end_us:
             return
-        data = link.recv(0.0)
-        while data is None and _write_some(recorder):
-            data = link.recv(0.0)
-        if data is None:
-            data = link.recv(LOCKSTEP_POLL_S)
+        data = receive_while_writing(link.recv, lambda: _write_some(recorder), LOCKSTEP_POLL_S)
         if data is not None:
             t_before = vehicle.t_us
             vehicle.receive(data)  # its frames are already sent

@@ -313,3 +313,16 @@ def test_a_failing_idle_write_is_counted_not_raised() -> None:
     rec = TickRecorder(Broken(after_calls=10**9), defer=True)
     assert rec.write_idle() == 0 and rec.errors == 1
     assert TickRecorder(FailingRecorder(after_calls=10**9), defer=True).write_idle() == 0  # no queue
+
+
+def test_a_log_backlog_is_written_over_several_waits() -> None:
+    """With records always left to write and nothing arriving, a wait returns after
+    IDLE_WRITE_ROUNDS batches without blocking: the loop's timeouts and repeats still run."""
+    from flight_logs.deferred import IDLE_WRITE_ROUNDS, receive_while_writing
+
+    calls: list[tuple] = []
+    got = receive_while_writing(lambda t: calls.append(("rx", t)) or None,
+                                lambda: calls.append(("write",)) or 4, 0.05)
+    assert got is None and ("rx", 0.05) not in calls
+    assert calls.count(("write",)) == IDLE_WRITE_ROUNDS
+    assert receive_while_writing(lambda t: b"", lambda: 4, 0.05) == b""  # an empty datagram is one
