@@ -99,7 +99,8 @@ def step_intervals_ms(controller_log: str | None) -> list[float]:
     """Wall ms between consecutive control steps of a flight, from the log's publish times."""
     if not controller_log:
         return []
-    sys.path.insert(0, str(REPO_ROOT))
+    if str(REPO_ROOT) not in sys.path:  # this checkout's reader, as the child ran its package
+        sys.path.insert(0, str(REPO_ROOT))
     from flight_logs.reader import open_log
 
     with open_log(controller_log) as log:

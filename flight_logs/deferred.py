@@ -32,6 +32,13 @@ def receive_while_writing(receive: Callable[[float], Any], write: Callable[[], i
     return None
 
 
+def share_writing(recorder: Any, enabled: bool) -> None:
+    """Tell ``recorder``'s writer thread (if it has one) whether its producer writes in its
+    waits: then the thread leaves it the records younger than OWNER_DELAY_S."""
+    if hasattr(recorder, "owner_delay_s"):
+        recorder.owner_delay_s = OWNER_DELAY_S if enabled else None
+
+
 def write_while_idle(recorder: Any, max_items: int = IDLE_WRITE_BATCH) -> int:
     """Write up to ``max_items`` of ``recorder``'s queued records now; how many (0: none queued,
     or a recorder without a queue of its own). Exceptions propagate (callers count them)."""

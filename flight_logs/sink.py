@@ -43,11 +43,11 @@ class LogSink(threading.Thread):
 
     def __init__(self, stream: IO[bytes], queue: collections.deque[tuple[Any, ...]], chunk_size: int,
                  flush_interval_s: float, library: str,
-                 on_error: Callable[[str], None] | None = None, owner_delay_s: float | None = None) -> None:
+                 on_error: Callable[[str], None] | None = None) -> None:
         super().__init__(name="flight-log-writer", daemon=True)
         self._stream = stream
         self._write_lock = threading.Lock()  # one writer at a time: this thread or the owner
-        self.owner_delay_s = owner_delay_s
+        self.owner_delay_s: float | None = None  # set by FlightLogWriter.owner_delay_s
         self._on_error = on_error
         self._queue = queue
         self._flush_interval_s = flush_interval_s
@@ -86,7 +86,7 @@ class LogSink(threading.Thread):
             self._guarded(self._writer.finish)
 
     def write_some(self, max_items: int) -> int:
-        """Write up to ``max_items`` queued records now, on the calling thread; how many. None
+        """Write up to ``max_items`` queued records now, on the calling thread; how many. 0
         while this thread holds the writer (a flush compresses a chunk for milliseconds): the
         caller has better to do than wait for it."""
         done = 0

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from flight_logs.deferred import OWNER_DELAY_S, DeferredWrites, write_while_idle
+from flight_logs.deferred import DeferredWrites, share_writing, write_while_idle
 from flight_logs.topics import (  # the channel layout of DESIGN.md §7
     ESTIMATOR_POSE,
     ESTIMATOR_STATE,
@@ -201,8 +201,7 @@ class TickRecorder:
     def _share_writing(self) -> None:
         """A deferring loop also writes the file in its waits (:meth:`write_idle`): the
         recorder's writer thread then leaves it the recent records (``owner_delay_s``)."""
-        if hasattr(self.recorder, "owner_delay_s"):
-            self._guard(setattr, self.recorder, "owner_delay_s", OWNER_DELAY_S if self.defer else None)
+        self._guard(share_writing, self.recorder, self.defer)
 
     def write_idle(self) -> int:
         """Write a few queued records to the file now (the loop has nothing else to do); how

@@ -35,7 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from flight_logs.deferred import OWNER_DELAY_S, receive_while_writing, write_while_idle
+from flight_logs.deferred import receive_while_writing, share_writing, write_while_idle
 from nmpc_offboard.transport import Link
 from sitl_stub.vehicle import US_PER_S, Vehicle
 
@@ -84,8 +84,7 @@ def run_lockstep(vehicle: Vehicle, link: Link, duration_s: float | None = None,
     end_us = None if duration_s is None else round(duration_s * US_PER_S)
     vehicle.on_datagram = link.send
     recorder = vehicle.recorder
-    if hasattr(recorder, "owner_delay_s"):
-        recorder.owner_delay_s = OWNER_DELAY_S
+    share_writing(recorder, True)
     vehicle.start()
     last_activity = monotonic()
     while not should_stop():
