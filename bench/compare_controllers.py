@@ -28,11 +28,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout
 
-from nmpc_offboard.baselines import CascadedPid, LinearMpc, LinearMpcConfig, PidConfig
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.control.baselines import CascadedPid, LinearMpc, LinearMpcConfig, PidConfig
+from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import reference_from_name
-from nmpc_offboard.simulate import SCENARIOS, run_closed_loop
+from nmpc_offboard.sim.closed_loop import SCENARIOS, run_closed_loop
 
 MISSIONS = {"paper": "default mission (paper: take-off, 1 m moves along x, y, z, heading turn)",
             "figure8-fast": "aggressive mission (2 m figure-eight in 6 s after a 2 s run-up, "

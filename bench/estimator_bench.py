@@ -1,4 +1,4 @@
-"""Cost of the EKF's calls (nmpc_offboard.estimator), in µs, on a simulated 50 Hz flight.
+"""Cost of the EKF's calls (nmpc_offboard.estimation.ekf), in µs, on a simulated 50 Hz flight.
 
 Run from the repository root: ``python bench/estimator_bench.py [--steps N]``. Prints the median
 and 95th percentile of each public call and a breakdown of one predict + update: the CasADi
@@ -15,8 +15,8 @@ import time
 import numpy as np
 
 from nmpc_offboard import model as mdl
-from nmpc_offboard.estimator import Estimator, process_model_function
-from nmpc_offboard.estimator_process import ProcessNoise
+from nmpc_offboard.estimation.ekf import Estimator, process_model_function
+from nmpc_offboard.estimation.process import ProcessNoise
 from nmpc_offboard.frames import wrap_to_pi
 from nmpc_offboard.params import VehicleParams
 

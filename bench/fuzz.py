@@ -34,13 +34,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.processes import child_env, children_cpu_s, stop_process  # noqa: E402
-from nmpc_offboard.codec import PX4_MAIN_OFFBOARD, MavlinkCodec, mavlink2, px4_custom_mode  # noqa: E402
+from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2  # noqa: E402
+from nmpc_offboard.mavlink.modes import PX4_MAIN_OFFBOARD, px4_custom_mode  # noqa: E402
+from nmpc_offboard.mavlink.setpoints import RatesThrust, SetpointScales  # noqa: E402
+from nmpc_offboard.mavlink.transport import UdpLink  # noqa: E402
 from nmpc_offboard.params import VehicleParams  # noqa: E402
-from nmpc_offboard.setpoints import RatesThrust, SetpointScales  # noqa: E402
-from nmpc_offboard.transport import UdpLink  # noqa: E402
 from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic  # noqa: E402
 from sitl_stub.linkproxy import UP, LinkFaults, LinkProxy  # noqa: E402
+from tests.support.processes import child_env, children_cpu_s, end_process  # noqa: E402
 
 P = VehicleParams()
 SCALES = SetpointScales.from_params(P)
@@ -83,7 +84,7 @@ class Gcs:
 def _rates(thrust_n: float) -> object:
     import numpy as np
 
-    from nmpc_offboard.codec import rates_setpoint_msg
+    from nmpc_offboard.mavlink.codec import rates_setpoint_msg
 
     return rates_setpoint_msg(RatesThrust(np.zeros(3), thrust_n), SCALES)
 
@@ -143,7 +144,7 @@ def fuzz_stub(count: int, rate_hz: float, seed: int) -> dict:
             hb = gcs.latest["HEARTBEAT"]
             attacker.close()
         finally:
-            _, err = stop_process(proc)
+            _, err = end_process(proc)
     stats = stub_stats(err)
     tail = heights[len(heights) // 10:]
     return {"endpoint": "stub", "datagrams": count, "generate_s": round(gen_s, 1),
@@ -295,7 +296,7 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
             if ctrl.poll() is None:
                 ctrl.kill()
                 ctrl.communicate()
-            _, stub_err = stop_process(stub)
+            _, stub_err = end_process(stub)
     lines = [ln for ln in out.splitlines() if ln.startswith("{")]
     summary = json.loads(lines[-1]) if lines else {"stderr": err[-500:]}
     keep = ("exit_reason", "message", "steps", "hover_steps", "overruns", "skipped_ticks", "fallbacks",
@@ -317,7 +318,7 @@ def fuzz_controller_virtual(count: int, rate_hz: float, seed: int) -> dict:
     dependence on the machine's load; the wall time of every receive and tick is measured."""
     from bench.virtual_link import fly_virtual
     from nmpc_offboard.model import X, Y, Z
-    from nmpc_offboard.offboard import OffboardLoop
+    from nmpc_offboard.offboard.loop import OffboardLoop
     from nmpc_offboard.reference import hover_reference
 
     per_sample = max(1, round(rate_hz * 0.02))  # the monitor runs every 20 ms of vehicle time

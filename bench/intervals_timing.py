@@ -12,7 +12,11 @@ import time
 import numpy as np
 
 from nmpc_offboard.allocation import allocate
-from nmpc_offboard.intervals import contract_virtual_inputs, contractor_for, rotor_bounds_over_horizon
+from nmpc_offboard.intervals.contractors import (
+    contract_virtual_inputs,
+    contractor_for,
+    rotor_bounds_over_horizon,
+)
 from nmpc_offboard.params import VehicleParams
 
 

@@ -1,4 +1,5 @@
-"""The 1 m step through the lossy, laggy link of ``tests/test_link_faults.py``, seed by seed.
+"""The 1 m step through the lossy, laggy link of ``tests/nmpc_offboard/offboard/test_link_faults.py``,
+seed by seed.
 
 The test flies one seed of the fault schedule (5 % loss both ways, 20 ± 10 ms latency) on the
 virtual clock of ``bench/virtual_link.py`` (control computation takes no virtual time, so only
@@ -28,8 +29,8 @@ import numpy as np  # noqa: E402
 
 from bench.virtual_link import LOSSY_LAGGY as LOSSY  # noqa: E402
 from bench.virtual_link import P, fly_virtual  # noqa: E402
+from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig  # noqa: E402
 from nmpc_offboard.model import PHI, THETA, X, Y, Z  # noqa: E402
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig  # noqa: E402
 from nmpc_offboard.reference import step_reference  # noqa: E402
 
 STEP_END = np.asarray(step_reference().window(1e6, 0.1, 0)[0][:3])  # where the step ends (x, y, z)

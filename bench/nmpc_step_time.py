@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import argparse
 
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.reference import paper_mission
-from nmpc_offboard.simulate import SCENARIOS, run_closed_loop
+from nmpc_offboard.sim.closed_loop import SCENARIOS, run_closed_loop
 
 
 def main() -> None:

@@ -9,10 +9,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from nmpc_offboard.nmpc import Nmpc
-from nmpc_offboard.plots import write_plots
+from nmpc_offboard.control.nmpc import Nmpc
 from nmpc_offboard.reference import paper_mission
-from nmpc_offboard.simulate import SCENARIOS, run_closed_loop
+from nmpc_offboard.sim.closed_loop import SCENARIOS, run_closed_loop
+from nmpc_offboard.sim.plots import write_plots
 
 
 def main() -> None:

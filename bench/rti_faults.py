@@ -24,8 +24,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig  # noqa: E402
 from nmpc_offboard.model import PHI, THETA  # noqa: E402
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig  # noqa: E402
 from nmpc_offboard.reference import (  # noqa: E402
     StepEvent,
     fast_figure_eight_reference,
@@ -33,11 +33,11 @@ from nmpc_offboard.reference import (  # noqa: E402
     step_reference,
     step_sequence,
 )
-from nmpc_offboard.simulate import run_closed_loop  # noqa: E402
+from nmpc_offboard.sim.closed_loop import run_closed_loop  # noqa: E402
 
 
 def climb():
-    """z 1 → 2.5 m and x 0 → 1 m together, blended over 0.8 s (tests/test_simulate.py)."""
+    """z 1 → 2.5 m and x 0 → 1 m together, blended over 0.8 s (tests/nmpc_offboard/sim/test_simulate.py)."""
     return step_sequence("climb", (0.0, 0.0, 1.0, 0.0),
                          [StepEvent(1.0, 2, 2.5), StepEvent(1.0, 0, 1.0)], 4.0, 0.8)
 

@@ -47,11 +47,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.processes import child_env, children_cpu_s, stop_process  # noqa: E402
 from flight_logs.reader import open_log  # noqa: E402
 from flight_logs.recover import recover  # noqa: E402
-from nmpc_offboard.transport import UdpLink  # noqa: E402
+from nmpc_offboard.mavlink.transport import UdpLink  # noqa: E402
 from sitl_stub.linkproxy import LinkFaults, LinkProxy  # noqa: E402
+from tests.support.processes import child_env, children_cpu_s, end_process  # noqa: E402
 
 WARMUP_S = 30.0  # after the flight starts: NMPC caches, allocator arenas, log channels settle
 STUB_TELEMETRY_HZ = 50.0  # ATTITUDE_QUATERNION, LOCAL_POSITION_NED (the controller asks for 50 Hz)
@@ -208,7 +208,7 @@ def sample_until_done(ctrl: subprocess.Popen, stub: subprocess.Popen, period_s: 
 
 
 def stop(proc: subprocess.Popen) -> tuple[str, str]:
-    return stop_process(proc, timeout_s=20.0)
+    return end_process(proc, timeout_s=20.0)
 
 
 def last_json(text: str) -> dict[str, Any]:

@@ -1,7 +1,7 @@
 """Real-time flights on a virtual clock: the offboard loop and the stub's vehicle (free-running,
 not lockstep) joined by a simulated link with the proxy's seeded fault schedule.
 
-Used by ``bench/fuzz.py --only virtual`` and by the tests (``tests/virtual_link.py`` gives them
+Used by ``bench/fuzz.py --only virtual`` and by the tests (``tests/support/virtual_link.py`` gives them
 a recorder that keeps every call). It sits outside the three packages because it joins two of
 them that must not import each other: the controller's loop and the stub's vehicle.
 
@@ -23,16 +23,16 @@ from typing import Any
 import numpy as np
 
 from flight_logs.recorder import NullRecorder
-from nmpc_offboard.codec import MavlinkCodec
-from nmpc_offboard.estimator import Estimator
-from nmpc_offboard.estimator_config import EstimatorConfig
-from nmpc_offboard.nmpc import Nmpc, NmpcConfig
-from nmpc_offboard.offboard import OffboardConfig, OffboardLoop
-from nmpc_offboard.output import OutputMode
+from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
+from nmpc_offboard.control.output import OutputMode
+from nmpc_offboard.estimation.config import EstimatorConfig
+from nmpc_offboard.estimation.ekf import Estimator
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
+from nmpc_offboard.offboard.telemetry import EkfEstimator
+from nmpc_offboard.offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import Reference
-from nmpc_offboard.telemetry import EkfEstimator
-from nmpc_offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 from sitl_stub.autopilot import Mode
 from sitl_stub.config import StubConfig
 from sitl_stub.linkproxy import DOWN, UP, FaultSchedule, LinkFaults

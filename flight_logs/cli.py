@@ -4,7 +4,7 @@ Every :class:`~flight_logs.errors.FlightLogError` (bad file, bad argument) becom
 stderr and exit code 2, never a traceback.
 
 ``flight-log replay ...`` needs the controller, which this package must not import: its
-arguments go unchanged to ``nmpc_offboard.replay.main(argv) -> int`` through one lazy import.
+arguments go unchanged to ``nmpc_offboard.cli.replay.main(argv) -> int`` through one lazy import.
 That function parses its own arguments and prints its own one-line errors; it may raise
 ``FlightLogError`` (from the reader), which is printed here.
 """
@@ -27,7 +27,7 @@ from flight_logs.errors import FlightLogError, LogWriteError, UsageError
 PROG = "flight-log"
 EXIT_OK = 0
 EXIT_USAGE = 2
-REPLAY_MODULE = "nmpc_offboard.replay"
+REPLAY_MODULE = "nmpc_offboard.cli.replay"
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):

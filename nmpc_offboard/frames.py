@@ -49,7 +49,7 @@ def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
 
 # The four conversions below are written out instead of going through scipy's Rotation: they run
 # for every telemetry sample on both sides of the link (≈ 20 µs each with Rotation, ≈ 2 µs here,
-# issue 7). tests/test_frames.py checks them against Rotation on random attitudes.
+# issue 7). tests/nmpc_offboard/test_frames.py checks them against Rotation on random attitudes.
 GIMBAL_LOCK_EPS = 1e-7  # cos θ below this (θ within 1e-7 rad of ±π/2): roll is not observable, 0
 
 
@@ -224,7 +224,7 @@ def attitude_from_ned(q_wxyz: Sequence[float], body_rates_frd_rad_s: Sequence[fl
     # R_enu_flu = ENU_TO_NED · R_ned_frd · FLU_TO_FRD are entries of R_ned_frd, swapped and negated,
     # and only the five that the ZYX angles need are formed. Same values as composing
     # rotation_from_quaternion_wxyz, rotation_ned_frd_to_enu_flu and euler_zyx_from_rotation
-    # (tests/test_frames.py), without the 3×3 arrays.
+    # (tests/nmpc_offboard/test_frames.py), without the 3×3 arrays.
     w, x, y, z = (float(v) for v in q_wxyz) if len(q_wxyz) == 4 else (math.nan,) * 4
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if not math.isfinite(norm) or norm < 1e-9:

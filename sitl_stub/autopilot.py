@@ -24,7 +24,7 @@ from enum import Enum
 
 import numpy as np
 
-from nmpc_offboard.codec import (
+from nmpc_offboard.mavlink.modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL,
@@ -32,9 +32,9 @@ from nmpc_offboard.codec import (
     PX4_SUB_AUTO_LOITER,
     PX4_SUB_AUTO_TAKEOFF,
 )
+from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, Setpoint, SetpointScales, TorquesThrust
 from nmpc_offboard.model import PSI, X, Y, Z
 from nmpc_offboard.params import VehicleParams
-from nmpc_offboard.setpoints import RatesThrust, RotorSpeeds, Setpoint, SetpointScales, TorquesThrust
 from sitl_stub.config import AutopilotConfig
 from sitl_stub.flight_control import allocate, hold_control, rate_control
 

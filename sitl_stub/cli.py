@@ -21,12 +21,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from nmpc_offboard.cli import OneLineArgumentParser, UsageError, add_params_option, parse_timed_fault
-from nmpc_offboard.codec import load_signing_key
+from nmpc_offboard.arguments import (
+    OneLineArgumentParser,
+    UsageError,
+    add_params_option,
+    parse_timed_fault,
+    print_error,
+)
 from nmpc_offboard.errors import NmpcError
+from nmpc_offboard.mavlink.codec import load_signing_key
+from nmpc_offboard.mavlink.transport import UdpLink, parse_address
 from nmpc_offboard.model import STATE_NAMES
 from nmpc_offboard.params import load_params
-from nmpc_offboard.transport import UdpLink, parse_address
 from sitl_stub import __version__
 from sitl_stub.clock import run_lockstep, run_realtime
 from sitl_stub.config import (
@@ -229,12 +235,6 @@ def _write_ready_file(path: str, host: str, port: int) -> None:
     os.replace(tmp, path)
 
 
-def _print_error(exc: Exception) -> None:
-    text = str(exc)
-    prefix = f"{PROG}: "
-    print(f"{prefix}error: {text.removeprefix(prefix)}", file=sys.stderr)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     stop = {"flag": False}
 
@@ -246,8 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = config_from_args(args)
         link = open_link(args)
     except NmpcError as exc:
-        _print_error(exc)
-        return EXIT_USAGE
+        return print_error(PROG, exc)
     recorder: Recorder = NullRecorder()
     log_error: list[str] = []
 
@@ -283,8 +282,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: stopped at t = {vehicle.t_s:.3f} s; {json.dumps(stats)}", file=sys.stderr)
         return EXIT_OK
     except NmpcError as exc:
-        _print_error(exc)
-        return EXIT_USAGE
+        return print_error(PROG, exc)
     except KeyboardInterrupt:
         return EXIT_OK
     finally:

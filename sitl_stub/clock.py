@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable
 
 from flight_logs.deferred import receive_while_writing, share_writing, write_while_idle
-from nmpc_offboard.transport import Link
+from nmpc_offboard.mavlink.transport import Link
 from sitl_stub.vehicle import US_PER_S, Vehicle
 
 IDLE_BEACON_S = 1.0

@@ -8,15 +8,35 @@ target 0 is broadcast and accepted (DESIGN.md §6).
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-from nmpc_offboard.codec import DecodedMessage, mavlink2, parse_setpoint, px4_mode_parts
-from sitl_stub.autopilot import DEFAULT_TAKEOFF_ALTITUDE_M, FORCE_DISARM_MAGIC, Mode, Result
-from sitl_stub.telemetry import HOME_ALT_MM, NAMES_BY_ID, STREAMED
+from nmpc_offboard.mavlink.codec import DecodedMessage, mavlink2, parse_setpoint
+from nmpc_offboard.mavlink.modes import px4_mode_parts
+from nmpc_offboard.mavlink.setpoints import SetpointScales
+from sitl_stub.autopilot import DEFAULT_TAKEOFF_ALTITUDE_M, FORCE_DISARM_MAGIC, Autopilot, Mode, Result
+from sitl_stub.physics import Physics
+from sitl_stub.telemetry import HOME_ALT_MM, NAMES_BY_ID, STREAMED, Snapshot, Telemetry
 
-if TYPE_CHECKING:
-    from sitl_stub.vehicle import Vehicle
+
+class Vehicle(Protocol):
+    """What the handlers use of :class:`sitl_stub.vehicle.Vehicle` (which dispatches to them)."""
+
+    system_id: int
+    component_id: int
+    physics: Physics
+    scales: SetpointScales
+    autopilot: Autopilot
+    telemetry: Telemetry
+    counters: Counter[str]
+
+    @property
+    def t_us(self) -> int: ...
+
+    def snapshot(self) -> Snapshot: ...
+
+    def heartbeat(self) -> Any: ...
 
 MAV_RESULTS = {
     Result.ACCEPTED: mavlink2.MAV_RESULT_ACCEPTED,
@@ -26,7 +46,7 @@ MAV_RESULTS = {
 }
 
 Params = list[float]
-CommandHandler = Callable[["Vehicle", Params], tuple[Result, list[Any]]]
+CommandHandler = Callable[[Vehicle, Params], tuple[Result, list[Any]]]
 
 
 def addressed_to(v: Vehicle, target_system: int, target_component: int | None) -> bool:

@@ -15,7 +15,7 @@ None of them is a *plausible* command: every decodable frame is non-finite, impl
 addressed elsewhere, unknown or of a kind the receiver must not act on, so a receiver fed this
 traffic interleaved with its normal traffic must keep doing its job. (A well-formed in-range
 setpoint from an unauthenticated sender is indistinguishable from a genuine one; that is what
-signing is for, see ``tests/test_security.py``.)
+signing is for, see ``tests/sitl_stub/test_security.py``.)
 
 Each datagram says what a receiver should make of it (:attr:`Hostile.decodable`): False when no
 frame in it may decode (the codec must count it as garbage, bad CRC, truncated or unknown).

@@ -14,7 +14,7 @@ same traffic order gets the same schedule; only the wall-clock delivery has OS j
 
 Bounded: at most ``max_queue`` datagrams wait in the delay line (more are dropped and counted).
 Loopback only: both addresses must be 127.0.0.0/8 (a test tool must not talk to the network).
-Sockets come from :mod:`nmpc_offboard.transport`, the project's only socket module.
+Sockets come from :mod:`nmpc_offboard.mavlink.transport`, the project's only socket module.
 
 In-process use (a thread)::
 
@@ -45,9 +45,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from nmpc_offboard.cli import OneLineArgumentParser
+from nmpc_offboard.arguments import OneLineArgumentParser
 from nmpc_offboard.errors import LinkError
-from nmpc_offboard.transport import Address, UdpLink, parse_address
+from nmpc_offboard.mavlink.transport import Address, UdpLink, parse_address
 
 UP, DOWN = 0, 1  # UP: vehicle → controller (listen → target); DOWN: controller → vehicle
 DIRECTION_NAMES = ("up", "down")

@@ -14,7 +14,7 @@ the steps in ONE call of a CasADi function built from ``model.continuous_dynamic
 path for scalars. The chunk is accepted only if the vehicle stayed clear of the ground (every
 state before a step above ``GROUND_EPS_M``, none below z = 0), where the per-step path takes no
 ground branch; otherwise it is redone step by step from the recorded inputs. Results equal the
-step-by-step path to round-off (``tests/test_sitl_physics.py`` compares them).
+step-by-step path to round-off (``tests/sitl_stub/test_physics.py`` compares them).
 
 Ground contact (a simplification of landing gear): the ground is z = 0. A vehicle on the ground
 whose vertical thrust cannot lift its weight rests there (velocities, rates, roll and pitch zero,

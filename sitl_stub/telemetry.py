@@ -10,7 +10,7 @@ sample time (their timestamps stay the sample time). Everything goes out in NED/
 Wire conventions worth knowing on the receiving side:
 
 * ODOMETRY: frame_id LOCAL_NED, child_frame_id BODY_FRD; per the MAVLink spec its velocity is in
-  the child frame (body FRD); ``nmpc_offboard.codec.odometry_to_ned`` rotates it back.
+  the child frame (body FRD); ``nmpc_offboard.mavlink.codec.odometry_to_ned`` rotates it back.
 * HIGHRES_IMU: specific force in FRD (≈ [0, 0, −9.81] at rest), gyro = body rates FRD.
 * ACTUATOR_OUTPUT_STATUS: ``actuator[0..3]`` are the rotor speeds Ω1..Ω4 in rad/s (not PWM).
 """
@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from nmpc_offboard.codec import mavlink2, px4_custom_mode
 from nmpc_offboard.frames import (
     NedTelemetry,
     euler_zyx_from_rotation,
@@ -35,6 +34,8 @@ from nmpc_offboard.frames import (
     rotation_ned_frd_to_enu_flu,
     state_to_ned,
 )
+from nmpc_offboard.mavlink.codec import mavlink2
+from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.model import PHI, PSI, THETA, Z
 from sitl_stub.autopilot import Mode
 from sitl_stub.config import SensorConfig

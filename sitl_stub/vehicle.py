@@ -35,10 +35,10 @@ from typing import Any
 import numpy as np
 
 from flight_logs.deferred import DeferredWrites
-from nmpc_offboard.codec import DecodedMessage, MavlinkCodec, mavlink2
 from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx
+from nmpc_offboard.mavlink.codec import DecodedMessage, MavlinkCodec, mavlink2
+from nmpc_offboard.mavlink.setpoints import SetpointScales
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
-from nmpc_offboard.setpoints import SetpointScales
 from sitl_stub import commands
 from sitl_stub.autopilot import Autopilot, Mode
 from sitl_stub.config import StubConfig

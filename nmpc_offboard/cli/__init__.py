@@ -7,7 +7,7 @@ belong to ``fly`` (the offboard bridge), so ``nmpc-offboard --udp 127.0.0.1:1455
 users expect.
 
 Every deliberate error (:class:`~nmpc_offboard.errors.NmpcError`) and every usage error becomes
-one line on stderr and exit code 2.
+one line on stderr and exit code 2 (:func:`nmpc_offboard.arguments.run_command`).
 """
 
 from __future__ import annotations
@@ -18,10 +18,16 @@ import importlib.util
 import os
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
 
 from nmpc_offboard import __version__
-from nmpc_offboard.errors import NmpcError
+from nmpc_offboard.arguments import (
+    OneLineArgumentParser,
+    UsageError,
+    add_params_option,
+    parse_fault,
+    parse_timed_fault,
+    run_command,
+)
 
 PROG = "nmpc-offboard"
 
@@ -36,18 +42,6 @@ SUBCOMMANDS: dict[str, str] = {
 DEFAULT_SUBCOMMAND = "fly"
 
 EXIT_OK = 0
-EXIT_USAGE = 2
-
-
-class UsageError(NmpcError, ValueError):
-    """A command-line argument is wrong."""
-
-
-class OneLineArgumentParser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line on stderr and exit code 2 (no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        raise UsageError(f"{self.prog}: {message}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -86,7 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         and DEFAULT_SUBCOMMAND in SUBCOMMANDS
     ):
         args_list.insert(0, DEFAULT_SUBCOMMAND)
-    try:
+
+    def body() -> int:
         parser = build_parser()
         args = parser.parse_args(args_list)
         if args.command is None:
@@ -94,25 +89,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_OK
         module = importlib.import_module(f"{__name__}.{SUBCOMMANDS[args.command]}")
         return int(module.run(args) or 0)
-    except NmpcError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
 
-
-def add_params_option(parser: argparse.ArgumentParser) -> None:
-    """``--params FILE``: the vehicle parameters (TOML), on every command that flies or computes."""
-    parser.add_argument("--params", metavar="FILE", default=None,
-                        help="vehicle parameters as TOML (keys as VehicleParams fields); "
-                        "default: the OS4 quadrotor of DESIGN.md §3")
+    return run_command(PROG, body)
 
 
 def add_backend_option(parser: argparse.ArgumentParser, default: str | None = None) -> None:
-    """``--backend NAME``: the NMPC solver backend (one of ``nmpc_offboard.ocp.BACKENDS``);
+    """``--backend NAME``: the NMPC solver backend (one of ``nmpc_offboard.control.ocp.BACKENDS``);
     ``default`` None means what flying uses (``ocp.FLY_BACKEND``, rti-c)."""
-    from nmpc_offboard.ocp import BACKENDS, FLY_BACKEND
+    from nmpc_offboard.control.ocp import BACKENDS, FLY_BACKEND
 
     default = FLY_BACKEND if default is None else default
     parser.add_argument("--backend", metavar="NAME", choices=BACKENDS, default=default,
@@ -124,7 +108,7 @@ def show_build_log() -> None:
     """Code generation's messages (what it compiles, how long it took) go to stderr, once."""
     import logging
 
-    log = logging.getLogger("nmpc_offboard.backends")
+    log = logging.getLogger("nmpc_offboard.control.solvers")
     if log.handlers:
         return
     handler = logging.StreamHandler(sys.stderr)
@@ -133,37 +117,5 @@ def show_build_log() -> None:
     log.setLevel(logging.INFO)
 
 
-def parse_fault(text: str, option: str = "--fault") -> tuple[int, float]:
-    """``ROTOR:FRACTION`` → (rotor 1..4, remaining share 0..1)."""
-    from nmpc_offboard.params import check_fault
-
-    parts = text.split(":")
-    if len(parts) != 2:
-        raise UsageError(f"{option} {text!r}: expected ROTOR:FRACTION, e.g. 3:0.75")
-    try:
-        rotor, fraction = int(parts[0]), float(parts[1])
-    except ValueError:
-        raise UsageError(f"{option} {text!r}: ROTOR must be an integer 1..4 and FRACTION a "
-                         "number 0..1") from None
-    try:
-        check_fault(rotor, fraction)
-    except NmpcError as exc:
-        raise UsageError(f"{option} {text!r}: {exc}") from None
-    return rotor, fraction
-
-
-def parse_timed_fault(text: str, option: str = "--fault") -> tuple[float, int, float]:
-    """``T:ROTOR:FRACTION`` → (time s ≥ 0, rotor 1..4, remaining share 0..1)."""
-    head, sep, rest = text.partition(":")
-    try:
-        t = float(head)
-    except ValueError:
-        t = float("nan")
-    if not sep or not (t >= 0.0):
-        raise UsageError(f"{option} {text!r}: expected T:ROTOR:FRACTION with T >= 0 s, e.g. 8:3:0.75")
-    try:
-        rotor, fraction = parse_fault(rest, option)
-    except UsageError:
-        raise UsageError(f"{option} {text!r}: expected T:ROTOR:FRACTION with ROTOR 1..4 and "
-                         "FRACTION 0..1, e.g. 8:3:0.75") from None
-    return t, rotor, fraction
+__all__ = ["SUBCOMMANDS", "OneLineArgumentParser", "UsageError", "add_backend_option", "add_params_option",
+           "build_parser", "main", "parse_fault", "parse_timed_fault", "show_build_log"]

@@ -19,9 +19,9 @@ from nmpc_offboard.cli import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from nmpc_offboard.bench import DEFAULT_BACKENDS, DEFAULT_HORIZONS, MISSIONS
-    from nmpc_offboard.ocp import BACKENDS
-    from nmpc_offboard.simulate import SCENARIOS
+    from nmpc_offboard.control.ocp import BACKENDS
+    from nmpc_offboard.sim.bench import DEFAULT_BACKENDS, DEFAULT_HORIZONS, MISSIONS
+    from nmpc_offboard.sim.closed_loop import SCENARIOS
 
     p = sub.add_parser("bench", help="benchmark the NMPC backends (step time, tracking)",
                        description="Fly every backend on the same missions in one process and "
@@ -46,7 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nmpc_offboard.bench import (
+    from nmpc_offboard.errors import ParamsError
+    from nmpc_offboard.sim.bench import (
         DEFAULT_BACKENDS,
         DEFAULT_HORIZONS,
         MISSIONS,
@@ -54,7 +55,6 @@ def run(args: argparse.Namespace) -> int:
         recommended_backend,
         run_bench,
     )
-    from nmpc_offboard.errors import ParamsError
 
     horizons = tuple(args.horizon or DEFAULT_HORIZONS)
     backends = tuple(args.backend or DEFAULT_BACKENDS)
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _log_builds(quiet: bool) -> None:
     """Code generation says what it compiles and how long it took, on stderr."""
-    log = logging.getLogger("nmpc_offboard.backends")
+    log = logging.getLogger("nmpc_offboard.control.solvers")
     if quiet or log.handlers:
         return
     handler = logging.StreamHandler(sys.stderr)

@@ -73,7 +73,7 @@ def _finite(x: float) -> float | None:
 
 def bounds_report(params: VehicleParams, horizon: int) -> dict[str, Any]:
     """The JSON object of the command (boxes of the first step at top level)."""
-    from nmpc_offboard.intervals import (  # numerics on demand: other commands need no codac
+    from nmpc_offboard.intervals.contractors import (  # numerics on demand: other commands need no codac
         check_hover,
         contract_virtual_inputs,
         contractor_for,

@@ -28,7 +28,7 @@ from nmpc_offboard.cli.fly import (
     add_max_tilt_option,
     add_slew_weight_option,
 )
-from nmpc_offboard.output import OUTPUT_MODES
+from nmpc_offboard.control.output import OUTPUT_MODES
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
 # Figure 5: ±0.5 m/s impulses in ż at k = 80 and k = 120 of the mission (Ts = 0.1 s).
@@ -102,7 +102,7 @@ def expected_flight_start_s(period_s: float) -> float:
     Preflight streams 1 s, then OFFBOARD and arming take one period each to be acknowledged and
     one to be seen: deterministic in lockstep; the demo checks it after the flight.
     """
-    from nmpc_offboard.offboard import OffboardConfig
+    from nmpc_offboard.offboard.loop import OffboardConfig
 
     return OffboardConfig().preflight_stream_s + 4 * period_s
 
@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace, out: Path) -> dict:
     from nmpc_offboard.cli.fly import fly_loop
-    from nmpc_offboard.transport import UdpLink
+    from nmpc_offboard.mavlink.transport import UdpLink
 
     period_s = 0.1
     t_start = time.monotonic()
@@ -166,7 +166,7 @@ def run_demo(args: argparse.Namespace, out: Path) -> dict:
         "stub": stub_output, "offboard": offboard,
     })
     if not args.no_plots and summary.get("_result") is not None:
-        from nmpc_offboard.plots import write_plots
+        from nmpc_offboard.sim.plots import write_plots
 
         summary["plots"] = [str(p) for p in write_plots(summary["_result"], out)]
     summary.pop("_result", None)
@@ -205,7 +205,7 @@ def move_stub_log(stub_dir: Path, out: Path) -> Path | None:
 def ground_truth_summary(stub_log: Path | None, loop: Any, scenario: str, seed: int,
                          flight_start_expected_s: float) -> dict:
     """``simulate``'s summary fields, measured on the stub's ground truth at the control steps."""
-    from nmpc_offboard.truth import result_from_ground_truth
+    from nmpc_offboard.sim.truth import result_from_ground_truth
 
     if stub_log is None:
         return {"scenario": scenario, "tracking_source": "none (no stub log)", "_result": None}
@@ -226,9 +226,9 @@ def ground_truth_summary(stub_log: Path | None, loop: Any, scenario: str, seed: 
 
 def simulate_reference(args: argparse.Namespace) -> dict:
     """``simulate --json`` of the same mission and scenario, in-process."""
-    from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+    from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
     from nmpc_offboard.reference import paper_mission, reference_from_name
-    from nmpc_offboard.simulate import run_closed_loop
+    from nmpc_offboard.sim.closed_loop import run_closed_loop
 
     reference = reference_from_name(args.trajectory) if args.trajectory else paper_mission()
     # the demo's tilt limit and slew weight: like for like

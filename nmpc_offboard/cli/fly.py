@@ -3,7 +3,7 @@
 Telemetry → EKF → NMPC → setpoints.
 
 The default subcommand. Builds the pieces (link, codec, estimator, NMPC, reference, recorder)
-and hands them to :class:`~nmpc_offboard.offboard.OffboardLoop`; SIGINT/SIGTERM ask the loop
+and hands them to :class:`~nmpc_offboard.offboard.loop.OffboardLoop`; SIGINT/SIGTERM ask the loop
 to hand back (AUTO.LOITER or AUTO.LAND) and the log is closed. Exit codes: 0 when the flight
 ended as planned (mission complete or stopped by a signal, control handed back), 1 when it
 ended by a failure (link lost, handshake refused, vehicle took control back, no telemetry), 2 for
@@ -31,7 +31,7 @@ from nmpc_offboard.cli import (
     parse_timed_fault,
     show_build_log,
 )
-from nmpc_offboard.output import OUTPUT_MODES
+from nmpc_offboard.control.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
 # The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s
@@ -212,7 +212,7 @@ def load_reference(args: argparse.Namespace) -> Any:
 
 
 def build_controller(args: argparse.Namespace, params: Any) -> Any:
-    from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+    from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
 
     show_build_log()  # a first run that compiles says what and how long, on stderr
     config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
@@ -225,18 +225,18 @@ def fly_backend(args: argparse.Namespace) -> str:
 
     (Declared faults used to fly IPOPT: the real-time iteration lost a climb with a rotor at
     75 %. It now converges the steps whose linearisation was wrong, see backends/rti.py.)"""
-    from nmpc_offboard.ocp import FLY_BACKEND
+    from nmpc_offboard.control.ocp import FLY_BACKEND
 
     return FLY_BACKEND if args.backend is None else str(args.backend)
 
 
 def build_estimator(args: argparse.Namespace, params: Any) -> Any:
-    from nmpc_offboard.telemetry import EkfEstimator, TelemetryEstimator
+    from nmpc_offboard.offboard.telemetry import EkfEstimator, TelemetryEstimator
 
     if args.estimator == "telemetry":
         return TelemetryEstimator()
-    from nmpc_offboard.estimator import Estimator
-    from nmpc_offboard.estimator_config import EstimatorConfig
+    from nmpc_offboard.estimation.config import EstimatorConfig
+    from nmpc_offboard.estimation.ekf import Estimator
 
     config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise,
                              angular_accel_var_rad2_s4=args.angular_noise)
@@ -244,8 +244,8 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
 
 
 def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
-    from nmpc_offboard.offboard import OffboardConfig
-    from nmpc_offboard.output import OutputMode
+    from nmpc_offboard.control.output import OutputMode
+    from nmpc_offboard.offboard.loop import OffboardConfig
 
     duration = args.duration if args.duration is not None else float(reference.duration_s)
     return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
@@ -355,11 +355,11 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     ``on_ready`` is called once the controller is built, just before listening for the vehicle
     (the demo starts the vehicle then, so the NMPC build does not count against its timeouts).
     """
-    from nmpc_offboard.codec import MavlinkCodec, load_signing_key
-    from nmpc_offboard.offboard import OffboardLoop
+    from nmpc_offboard.mavlink.codec import MavlinkCodec, load_signing_key
+    from nmpc_offboard.mavlink.transport import SerialLink, TcpLink, UdpLink, parse_address
+    from nmpc_offboard.offboard.loop import OffboardLoop
+    from nmpc_offboard.offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
     from nmpc_offboard.params import load_params
-    from nmpc_offboard.transport import SerialLink, TcpLink, UdpLink, parse_address
-    from nmpc_offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 
     _check(args)
     tcp_peer = serial_device = bind = None

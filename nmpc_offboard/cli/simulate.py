@@ -28,7 +28,7 @@ PROGRESS_MIN_STEPS = 100  # shorter runs finish before progress would help
 
 def register(sub: argparse._SubParsersAction) -> None:
     from nmpc_offboard.reference import REFERENCE_NAMES
-    from nmpc_offboard.simulate import SCENARIOS
+    from nmpc_offboard.sim.closed_loop import SCENARIOS
 
     p = sub.add_parser("simulate", help="closed loop against the uncertain model (19), in-process",
                        description="Fly a controller along a reference against the simulator "
@@ -71,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from nmpc_offboard.params import load_params
     from nmpc_offboard.reference import load_reference_csv, paper_mission, reference_from_name
-    from nmpc_offboard.simulate import run_closed_loop
+    from nmpc_offboard.sim.closed_loop import run_closed_loop
 
     faults = [parse_timed_fault(text) for text in args.fault]
     _check_numbers(args)
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     summary = result.summary()
     summary["reference"] = reference.name
     if args.plot is not None:
-        from nmpc_offboard.plots import write_plots
+        from nmpc_offboard.sim.plots import write_plots
 
         summary["plots"] = [str(p) for p in write_plots(result, args.plot)]
     try:
@@ -128,7 +128,7 @@ def _check_numbers(args: argparse.Namespace) -> None:
 
 def _make_controller(args: argparse.Namespace, params):  # -> Controller
     if args.controller == "nmpc":
-        from nmpc_offboard.nmpc import Nmpc, NmpcConfig
+        from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
 
         config = NmpcConfig(ts_s=args.ts, horizon=args.horizon,
                             discretisation=args.discretisation or "rk4",
@@ -138,9 +138,9 @@ def _make_controller(args: argparse.Namespace, params):  # -> Controller
             show_build_log()
         controller = Nmpc(config, params)
         if args.tighten:
-            from nmpc_offboard.nmpc_bounds import scenario_error_bounds, tightened_state_bounds
-            from nmpc_offboard.simulate import Scenario
-            from nmpc_offboard.tightening import StateConstraints
+            from nmpc_offboard.control.bounds import scenario_error_bounds, tightened_state_bounds
+            from nmpc_offboard.intervals.tightening import StateConstraints
+            from nmpc_offboard.sim.closed_loop import Scenario
 
             scen = Scenario.from_name(args.scenario)
             constraints = StateConstraints(z_floor_m=args.z_floor, max_tilt_rad=args.max_tilt)
@@ -148,11 +148,11 @@ def _make_controller(args: argparse.Namespace, params):  # -> Controller
             controller.set_state_bounds(*tightened_state_bounds(config, params, constraints, bounds))
         return controller
     try:
-        baselines = importlib.import_module("nmpc_offboard.baselines")
+        baselines = importlib.import_module("nmpc_offboard.control.baselines")
         make_baseline = baselines.make_baseline
     except (ImportError, AttributeError):
         raise UsageError(f"--controller {args.controller}: the baselines module "
-                         "(nmpc_offboard.baselines) is not available in this installation") from None
+                         "(nmpc_offboard.control.baselines) is not available in this installation") from None
     return make_baseline(args.controller, params, ts_s=args.ts, horizon=args.horizon)
 
 

@@ -1,0 +1,254 @@
+"""Real-time iteration (RTI): one Gauss-Newton QP per control step, for Problem 1.
+
+The controller (:class:`~nmpc_offboard.control.nmpc.Nmpc`) hands every backend the shifted previous
+plan as the initial guess, with the estimate embedded in X_0, and the shifted multipliers. An
+RTI backend linearises the prediction at that guess and solves one QP (:mod:`.qp`): the plan
+improves by one SQP iteration per control period while the problem moves on, which is enough
+once the plan has been converged (Diehl's real-time iteration). From a cold guess one QP per
+step tracks 70-190 % worse (DESIGN.md §8), so the backend iterates the QP until the step is
+small (a full SQP, capped at ``max_sqp_iter``) when
+
+- there is no previous plan (start-up, after a fallback, or ``warm_start=False``: the
+  controller then passes no multipliers), or
+- the reference jumped: the new window differs from the previous one shifted by a step by more
+  than ``jump_threshold`` (m for x, y, z; rad for ψ), or
+- the bounds or weights changed (a rotor fault, λ_ψ relaxed), or
+- the real-time step itself says its linearisation was wrong: the plan it returns misses the
+  nonlinear prediction by more than ``reconverge_residual`` (the largest dynamics gap, SI units).
+  Riding a large tilt (the paper's ±π/2 allows 90°, where the vertical thrust cos φ cos θ·U1
+  is as nonlinear as it gets) with a rotor at its limit, one Gauss-Newton QP per step stopped
+  converging: the gap grew from 0.05 to 1-6 over ten steps and the vehicle was lost (a 75 %
+  rotor on a climb; the condensed form lost the healthy climb too), where IPOPT and a full SQP
+  fly it. The gap is computed by the step anyway, so the check is free.
+
+The fused step is a CasADi Function, evaluated interpreted or — ``compiled=True`` — as
+generated C built once and cached (:mod:`.codegen`), falling back to the interpreted function
+when no compiler works. Both give the same numbers.
+
+Each iterate is applied (that is the method), so a QP that solved reports ``success``; a full
+SQP that stopped at its cap reports ``hit_limit`` with status ``"sqp_capped"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from nmpc_offboard.control.ocp import NREF, OcpDescription
+from nmpc_offboard.control.solvers import codegen
+from nmpc_offboard.control.solvers.base import BackendSolution
+from nmpc_offboard.control.solvers.layout import build_layout
+from nmpc_offboard.control.solvers.qp import condensed_step, hpipm_step
+
+LOG = logging.getLogger("nmpc_offboard.control.solvers")
+
+
+def _log_build(message: str) -> None:
+    """Build messages are warnings: a first start that compiles for minutes must say so even
+    when the application configured no logging (Python then prints warnings to stderr)."""
+    LOG.warning("%s", message)
+
+QP_FORMS: tuple[str, ...] = ("hpipm", "condensed", "auto")
+# "auto": condensed (fastest) up to this horizon, HPIPM (linear in H_p) beyond. The condensed
+# C grows with H_p² (4.5 MB of C, 1-3 min of gcc at H_p = 10 on a busy 2-core machine).
+AUTO_CONDENSED_MAX_HORIZON = 12
+_LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
+# The step Function's name per QP form (.qp), known without building it: a cached library is
+# loaded by this name, so a start-up with a warm cache never builds the symbolic step.
+STEP_NAMES = {"hpipm": "rti_hpipm", "condensed": "rti_condensed"}
+
+
+@dataclass(frozen=True)
+class RtiOptions:
+    """Settings of the real-time iteration.
+
+    Attributes
+    ----------
+    qp : "hpipm" (multiple shooting, linear in H_p), "condensed" (daqp, short horizons) or
+        "auto" (condensed up to H_p = AUTO_CONDENSED_MAX_HORIZON, HPIPM beyond).
+    compiled : evaluate the fused step as generated C (cached); falls back when no compiler.
+    max_sqp_iter : cap of the full SQP at start-up and after a reference jump.
+    sqp_tol : the full SQP stops when the largest change of a state (SI units) or of a scaled
+        rotor variable Ω²/Ω_max² is below this.
+    jump_threshold : reference change (m, rad) beyond the shifted previous window that counts
+        as a jump.
+    reconverge_residual : a real-time step whose plan misses the nonlinear prediction by more
+        than this (largest dynamics gap, SI units: m, m/s, rad, rad/s) continues as a full SQP.
+    damping : Levenberg-Marquardt μ on the scaled rotor variables in a real-time step (see
+        :mod:`.qp`); the full SQP adapts it, μ = clip(last change, damping, max_damping), so
+        large steps are damped and the end game converges at the Gauss-Newton rate.
+    max_damping : the largest μ of the full SQP.
+    cflags : compiler flags of the generated C (part of the cache key).
+    """
+
+    qp: str = "hpipm"
+    compiled: bool = False
+    max_sqp_iter: int = 60
+    sqp_tol: float = 1e-6
+    jump_threshold: float = 0.25
+    reconverge_residual: float = 1.0
+    damping: float = 1e-3
+    max_damping: float = 0.1
+    cflags: tuple[str, ...] = codegen.DEFAULT_CFLAGS
+
+    def __post_init__(self) -> None:
+        if self.qp not in QP_FORMS:
+            raise ValueError(f"qp must be one of {QP_FORMS}, got {self.qp!r}")
+        if self.max_sqp_iter < 1:
+            raise ValueError(f"max_sqp_iter must be >= 1, got {self.max_sqp_iter}")
+
+
+def qp_form(description: OcpDescription, options: RtiOptions) -> str:
+    """The QP form actually used ("auto" resolved by the horizon)."""
+    if options.qp != "auto":
+        return options.qp
+    return "condensed" if description.horizon <= AUTO_CONDENSED_MAX_HORIZON else "hpipm"
+
+
+def build_step_function(description: OcpDescription, options: RtiOptions) -> ca.Function:
+    """The interpreted fused GN-QP step of :mod:`.qp` for this description."""
+    if qp_form(description, options) == "hpipm":
+        return hpipm_step(build_layout(description))
+    return condensed_step(description)
+
+
+def _cache_key_parts(description: OcpDescription, options: RtiOptions) -> list[str]:
+    """What the generated step depends on: configuration, parameters, QP form, and the source
+    of every module that builds it (so an edited model or transcription never loads a stale
+    library)."""
+    from nmpc_offboard import model, params
+    from nmpc_offboard.control import ocp
+
+    sources = [Path(m.__file__).resolve() for m in (model, ocp, params)]
+    sources += sorted(Path(__file__).resolve().parent.glob("*.py"))
+    # The backend name does not change the function (rti-c and rti-hpipm-c share a library).
+    config = dataclasses.replace(description.config, backend="ipopt")
+    return [repr(config), repr(description.params), qp_form(description, options),
+            codegen.source_digest(sources)]
+
+
+class RtiBackend:
+    """A :class:`~nmpc_offboard.control.solvers.base.Backend` running the real-time iteration."""
+
+    def __init__(self, description: OcpDescription, options: RtiOptions | None = None,
+                 log: codegen.Log | None = None,
+                 clock: Callable[[], float] | None = codegen.DEFAULT_CLOCK):
+        self.description = description
+        self._clock = clock
+        self.options = RtiOptions() if options is None else options
+        form = qp_form(description, self.options)
+        interpreted: list[ca.Function] = []
+
+        def build() -> ca.Function:  # at most once: on a cache miss, or without a compiler
+            if not interpreted:
+                interpreted.append(build_step_function(description, self.options))
+            return interpreted[0]
+
+        self.build_info: codegen.BuildInfo | None = None
+        compiled = None
+        if self.options.compiled:
+            compiled, self.build_info = codegen.compile_cached(
+                build, _LIBS[form], log=log or _log_build, cflags=self.options.cflags,
+                key_parts=_cache_key_parts(description, self.options), name=STEP_NAMES[form])
+        self._step = compiled if compiled is not None else build()
+        self._ref_slice = description.p_slices["reference"]
+        self._weights_slice = description.p_slices["weights"]
+        self._last_ref: np.ndarray | None = None
+        self._last_problem: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._w_scale = float(np.max(np.square(description.params.omega_max)))
+        self._change_scale = np.ones(description.n_z)
+        self._change_scale[description.w_index] = self._w_scale
+        self._zeros_x = np.zeros(description.n_z)
+        self._zeros_g = np.zeros(description.n_g)
+        self._bind_buffers()
+
+    def _bind_buffers(self) -> None:
+        """Zero-copy evaluation: a plain call converts six arrays to DM and back (~70 µs);
+        CasADi's buffer API reads and writes these NumPy arrays in place (~1 µs)."""
+        f = self._step
+        self._buf, self._trigger = f.buffer()
+        self._args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._args):
+            self._buf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buf.set_res(i, memoryview(r))
+
+    def _evaluate(self, *args: np.ndarray | float) -> bool:
+        """One fused step on the bound buffers; False when the QP failed."""
+        for dst, src in zip(self._args, args, strict=True):
+            dst[:] = src
+        try:
+            self._trigger()
+        except RuntimeError:
+            return False
+        return self._buf.ret() == 0 and bool(np.all(np.isfinite(self._res[0])))
+
+    @property
+    def compiled(self) -> bool:
+        """True when the step runs as generated C."""
+        return self.build_info is not None and self.build_info.library is not None
+
+    def solve(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, z0: np.ndarray,
+              lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> BackendSolution:
+        ref = p[self._ref_slice].reshape(-1, NREF)
+        # Both checks run every step (they remember this step's window and bounds): skipped on a
+        # cold start, a flight would compare its second step with the previous flight's last.
+        jumped, changed = self._jumped(ref), self._problem_changed(p, lbz, ubz)
+        full = lam_x0 is None or jumped or changed
+        self._last_ref = ref.copy()
+        lam_x = self._zeros_x if lam_x0 is None else lam_x0
+        lam_g = self._zeros_g if lam_g0 is None else lam_g0
+        z = np.asarray(z0, dtype=float)
+        change = np.inf
+        iterations = 0
+        start = self._clock() if self._clock is not None else 0.0
+        while True:
+            iterations += 1
+            mu = (min(self.options.max_damping, max(self.options.damping, change)) if full
+                  else self.options.damping)
+            if not self._evaluate(z, p, lbz, ubz, lam_x, lam_g, mu):
+                self._last_ref = None  # re-converge from the next guess
+                return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=False,
+                                       hit_limit=False, status="qp_failed",
+                                       iterations=iterations, cost=float("nan"),
+                                       max_residual=float("inf"), wall_ms=self._ms(start))
+            z_next, lam_x, lam_g = (r.copy() for r in self._res[:3])
+            change = float(np.max(np.abs(z_next - z) / self._change_scale))
+            z = z_next
+            if not full and float(self._res[4][0]) > self.options.reconverge_residual:
+                full = True  # the linearisation was wrong: converge this step instead
+                continue
+            if not full or change < self.options.sqp_tol or iterations >= self.options.max_sqp_iter:
+                break
+        capped = full and change >= self.options.sqp_tol
+        status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
+        return BackendSolution(z=z, lam_x=lam_x, lam_g=lam_g, success=True, hit_limit=capped,
+                               status=status, iterations=iterations, cost=float(self._res[3][0]),
+                               max_residual=float(self._res[4][0]), wall_ms=self._ms(start))
+
+    def _ms(self, start: float) -> float:
+        return 0.0 if self._clock is None else 1e3 * (self._clock() - start)
+
+    def _problem_changed(self, p: np.ndarray, lbz: np.ndarray, ubz: np.ndarray) -> bool:
+        """New bounds (a rotor fault, tightened states) or weights (λ_ψ relaxed): the previous
+        solution may be far from the new optimum or infeasible, and one QP from it can diverge
+        (a rotor at 40 % flew 3.8 m away): re-converge, as after a reference jump."""
+        weights = p[self._weights_slice]
+        last = self._last_problem
+        changed = last is not None and not (np.array_equal(last[0], lbz)
+                                            and np.array_equal(last[1], ubz)
+                                            and np.array_equal(last[2], weights))
+        self._last_problem = (np.array(lbz, dtype=float), np.array(ubz, dtype=float), weights.copy())
+        return changed
+
+    def _jumped(self, ref: np.ndarray) -> bool:
+        if self._last_ref is None or self._last_ref.shape != ref.shape:
+            return True
+        return bool(np.max(np.abs(ref[:-1] - self._last_ref[1:])) > self.options.jump_threshold)

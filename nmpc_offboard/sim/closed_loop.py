@@ -1,0 +1,400 @@
+"""In-process closed loop of §5: a controller against the uncertain simulator model (19).
+
+The plant integrates (19) with classical RK4 sub-steps of at most 2 ms, the rotor speeds held
+between control steps (zero-order hold, as a motor controller would). The controller sees the
+true state (no estimator here), the reference window of its horizon, and — when a motor fault
+happens — the degraded rotor limits through its ``params`` argument.
+
+Scenarios (§5): ``deterministic`` (the nominal model), ``resistant`` (friction
+K_a^z = 4.36, K_a^x = K_a^y = 2.91 1/s, erratum 6), ``noisy`` (ω_1..3 ~ N(0, 0.05) on the
+angular accelerations, erratum 7; one sample per control step, held over the step: white noise
+re-drawn every 2 ms sub-step would average out and leave almost no trace) and ``disturbance``
+(the deterministic plant with +0.5 m/s and −0.5 m/s impulses in ż at k = 80 and k = 120,
+Figure 5). Every run is seeded and deterministic.
+
+This module is numeric: no printing, no argv. Wall time is measured around each controller step
+with an injectable clock (``time.perf_counter`` by default) because that is the statistic the
+user asks for.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from nmpc_offboard.control.interface import Controller, SolveStatus
+from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.model import (
+    DZ,
+    NX,
+    PHI,
+    PSI,
+    THETA,
+    X,
+    Y,
+    Z,
+    hover_state,
+    rk4_step,
+    uncertain_dynamics_function,
+    virtual_inputs,
+)
+from nmpc_offboard.params import VehicleParams, check_fault
+from nmpc_offboard.reference import Reference
+
+MAX_SUBSTEP_S = 0.002
+ROTOR_TOLERANCE_RAD_S = 1e-6
+STATE_TOLERANCE = 1e-9
+AXES = ("x", "y", "z", "psi")
+TimedFault = tuple[float, int, float]  # (t_s, rotor 1..4, remaining fraction of Ω_max)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Uncertainty of the simulator model (19) and the impulses of Figure 5.
+
+    Attributes
+    ----------
+    name : scenario name.
+    friction_per_s : K_a = (K_a^x, K_a^y, K_a^z), 1/s.
+    noise_variance : variance of each ω_i of (19a-c), (rad/s²)².
+    impulses : (k, Δż m/s) velocity kicks applied before the controller's step k.
+    wind_enu_m_s : steady air velocity; with friction it is a constant force (not in §5).
+    """
+
+    name: str
+    friction_per_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_variance: float = 0.0
+    impulses: tuple[tuple[int, float], ...] = ()
+    wind_enu_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if len(self.friction_per_s) != 3 or not all(
+                math.isfinite(v) and v >= 0.0 for v in self.friction_per_s):
+            raise ParamsError("friction_per_s", self.friction_per_s, "three finite numbers >= 0")
+        if not (math.isfinite(self.noise_variance) and self.noise_variance >= 0.0):
+            raise ParamsError("noise_variance", self.noise_variance, "a finite number >= 0")
+        if len(self.wind_enu_m_s) != 3 or not all(math.isfinite(v) for v in self.wind_enu_m_s):
+            raise ParamsError("wind_enu_m_s", self.wind_enu_m_s, "three finite numbers (m/s)")
+        for k, dv in self.impulses:
+            if not (isinstance(k, int) and k >= 0 and math.isfinite(dv)):
+                raise ParamsError("impulses", self.impulses, "pairs (step k >= 0, finite Δż)")
+
+    @classmethod
+    def from_name(cls, name: str) -> Scenario:
+        """One of :data:`SCENARIOS` with the values of §5."""
+        if name == "deterministic":
+            return cls(name)
+        if name == "resistant":
+            return cls(name, friction_per_s=(2.91, 2.91, 4.36))
+        if name == "noisy":
+            return cls(name, noise_variance=0.05)
+        if name == "disturbance":
+            return cls(name, impulses=((80, 0.5), (120, -0.5)))
+        raise ParamsError("scenario", name, f"one of {', '.join(SCENARIOS)}")
+
+
+SCENARIOS: tuple[str, ...] = ("deterministic", "resistant", "noisy", "disturbance")
+
+
+@functools.lru_cache(maxsize=8)
+def plant_function(params: VehicleParams, ts_s: float, substeps: int) -> ca.Function:
+    """``P(x, ũ, ka, ω, wind) -> (x_next, trajectory 12×substeps)``: (19) over one control
+    step, inputs and disturbances held."""
+    f = uncertain_dynamics_function(params)
+    x0 = ca.SX.sym("x", NX)
+    u = ca.SX.sym("u", 5)
+    ka = ca.SX.sym("ka", 3)
+    w = ca.SX.sym("w", 3)
+    wind = ca.SX.sym("wind", 3)
+    h = ts_s / substeps
+    x = x0
+    samples = []
+    for _ in range(substeps):
+        x = rk4_step(lambda xx, uu: f(xx, uu, ka, w, wind), x, u, h)
+        samples.append(x)
+    return ca.Function("plant", [x0, u, ka, w, wind], [x, ca.horzcat(*samples)])
+
+
+@dataclass
+class SimulationResult:
+    """Time series of one closed-loop run (row k is control step k at t = k·Ts).
+
+    x holds the true state the controller saw at step k (after any impulse); omega the rotor
+    speeds applied (clipped to what the motors can do); omega_min/omega_max the true limits.
+    fine_t/fine_x are the plant's sub-step samples (for bound checks and plots). solve_ms is
+    the wall time of each ``controller.step`` call measured by the loop (solver plus Python
+    overhead); reported_ms is what the controller itself reported (e.g. IPOPT's wall time);
+    solver_cpu_ms the solver's CPU time where the controller reports ``info["solver_cpu_ms"]``.
+    """
+
+    scenario: str
+    controller: str
+    ts_s: float
+    seed: int
+    t: np.ndarray
+    x: np.ndarray
+    reference: np.ndarray
+    omega: np.ndarray
+    omega_commanded: np.ndarray
+    omega_min: np.ndarray
+    omega_max: np.ndarray
+    u_tilde: np.ndarray
+    solve_ms: np.ndarray
+    status: list[str]
+    fine_t: np.ndarray
+    fine_x: np.ndarray
+    state_lo: np.ndarray
+    state_hi: np.ndarray
+    reported_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    iterations: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    solver_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    impulses: tuple[tuple[int, float], ...] = ()
+    faults: tuple[TimedFault, ...] = ()
+    diverged: bool = False
+
+    @property
+    def steps(self) -> int:
+        return int(self.t.size)
+
+    def tracking_errors(self) -> np.ndarray:
+        """(N, 4) errors state − reference for x, y, z, ψ (ψ modulo 2π, in [−π, π))."""
+        err = self.x[:, [X, Y, Z, PSI]] - self.reference
+        err[:, 3] = (err[:, 3] + math.pi) % (2.0 * math.pi) - math.pi
+        return err
+
+    def rotor_bound_violations(self) -> int:
+        """Steps whose *commanded* rotor speeds left the true rotor box."""
+        c = self.omega_commanded
+        bad = (c < self.omega_min - ROTOR_TOLERANCE_RAD_S) | (c > self.omega_max + ROTOR_TOLERANCE_RAD_S)
+        return int(np.count_nonzero(np.any(bad | ~np.isfinite(c), axis=1)))
+
+    def state_bound_violations(self) -> int:
+        """Plant sub-step samples outside the untightened state constraints (7)."""
+        if self.fine_x.size == 0:
+            return 0
+        bad = ((self.fine_x < self.state_lo - STATE_TOLERANCE)
+               | (self.fine_x > self.state_hi + STATE_TOLERANCE) | ~np.isfinite(self.fine_x))
+        return int(np.count_nonzero(np.any(bad, axis=1)))
+
+    def summary(self) -> dict:
+        """The statistics of a run, JSON-serialisable (no NaN: missing values are None)."""
+        err = self.tracking_errors()
+        finite = np.all(np.isfinite(err), axis=1)
+        e = err[finite]
+        rmse = {a: _num(np.sqrt(np.mean(e[:, i] ** 2))) if e.size else None
+                for i, a in enumerate(AXES)}
+        max_abs = {a: _num(np.max(np.abs(e[:, i]))) if e.size else None for i, a in enumerate(AXES)}
+        pos = e[:, :3]
+        ms = self.solve_ms
+        statuses = {s: self.status.count(s) for s in sorted(set(self.status))}
+        fallbacks = sum(n for s, n in statuses.items() if SolveStatus(s).is_fallback)
+        return {
+            "scenario": self.scenario,
+            "controller": self.controller,
+            "steps": self.steps,
+            "ts_s": self.ts_s,
+            "duration_s": self.steps * self.ts_s,
+            "seed": self.seed,
+            "rmse": rmse,
+            "rmse_pos": _num(np.sqrt(np.mean(np.sum(pos**2, axis=1)))) if pos.size else None,
+            "max_abs_error": max_abs,
+            "rotor_bound_violations": self.rotor_bound_violations(),
+            "state_bound_violations": self.state_bound_violations(),
+            "fallbacks": fallbacks,
+            "status_counts": statuses,
+            "solve_ms": {
+                "median": _num(np.median(ms)) if ms.size else None,
+                "p90": _num(np.percentile(ms, 90)) if ms.size else None,
+                "p99": _num(np.percentile(ms, 99)) if ms.size else None,
+                "max": _num(np.max(ms)) if ms.size else None,
+            },
+            "controller_reported_ms_median": _num(np.median(self.reported_ms))
+            if self.reported_ms.size else None,
+            "solver_cpu_ms_median": _num(np.median(self.solver_cpu_ms))
+            if self.solver_cpu_ms.size else None,
+            "iterations_mean": _num(np.mean(self.iterations)) if self.iterations.size else None,
+            "min_z_m": _num(np.min(self.fine_x[:, Z])) if self.fine_x.size else None,
+            "max_tilt_rad": _num(np.max(np.abs(self.fine_x[:, [PHI, THETA]])))
+            if self.fine_x.size else None,
+            "faults": [list(f) for f in self.faults],
+            "diverged": self.diverged,
+        }
+
+
+def run_closed_loop(
+    controller: Controller,
+    reference: Reference,
+    scenario: Scenario | str,
+    duration_s: float | None = None,
+    seed: int = 0,
+    params: VehicleParams | None = None,
+    faults: Sequence[TimedFault] = (),
+    ts_s: float = 0.1,
+    progress: Callable[[int, int], None] | None = None,
+    initial_state: np.ndarray | None = None,
+    clock: Callable[[], float] = time.perf_counter,
+) -> SimulationResult:
+    """Fly ``controller`` along ``reference`` against the plant (19) of ``scenario``.
+
+    Parameters
+    ----------
+    duration_s : flight time (s); default the end of the reference.
+    seed : seed of the process noise.
+    params : the true vehicle (and the controller's nominal one); default VehicleParams().
+    faults : (t_s, rotor, fraction): from t_s on, rotor keeps ``fraction`` of its Ω_max; the
+        plant clips to it and the controller is told through ``params`` at that step.
+    ts_s : control period; must match the controller's ``ts_s`` attribute if it has one.
+    progress : called as ``progress(k, steps)`` after each step.
+    initial_state : start state; default hover at the reference's first point and heading.
+    clock : wall clock (s) for the step-time statistic.
+
+    The controller's ``horizon`` attribute (default 10) sizes the reference window; its optional
+    ``state_bounds()`` method gives the untightened constraints (7) the violations are counted
+    against (default: roll and pitch within ±π/2).
+    """
+    scen = Scenario.from_name(scenario) if isinstance(scenario, str) else scenario
+    plant = VehicleParams() if params is None else params
+    if not (math.isfinite(ts_s) and ts_s > 0.0):
+        raise ParamsError("ts_s", ts_s, "a finite number > 0")
+    ctrl_ts = getattr(controller, "ts_s", None)
+    if ctrl_ts is not None and abs(float(ctrl_ts) - ts_s) > 1e-12:
+        raise ParamsError("ts_s", ts_s, f"must equal the controller's sampling time {ctrl_ts}")
+    duration = reference.duration_s if duration_s is None else float(duration_s)
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ParamsError("duration_s", duration_s, "a finite number > 0 (s)")
+    timed = _check_faults(faults)
+    horizon = int(getattr(controller, "horizon", 10))
+    steps = max(1, round(duration / ts_s))
+    substeps = max(1, math.ceil(ts_s / MAX_SUBSTEP_S - 1e-9))
+    step_plant = plant_function(plant, ts_s, substeps)
+    state_lo, state_hi = controller_state_bounds(controller)
+    rng = np.random.default_rng(seed)
+    sigma = math.sqrt(scen.noise_variance)
+    ka = np.asarray(scen.friction_per_s, dtype=float)
+    wind = np.asarray(scen.wind_enu_m_s, dtype=float)
+    impulses = dict(scen.impulses)
+
+    if initial_state is None:
+        r0 = reference.sample([0.0])[0]
+        x = hover_state(r0[:3], r0[3])
+    else:
+        x = np.asarray(initial_state, dtype=float).reshape(NX).copy()
+    controller.reset()
+    rec = _Recorder(steps, substeps)
+    pending = list(timed)
+    diverged = False
+    for k in range(steps):
+        t = k * ts_s
+        declare = None
+        while pending and pending[0][0] <= t + 1e-9:
+            _, rotor, fraction = pending.pop(0)
+            plant = plant.with_fault(rotor, fraction)
+            declare = plant
+        if k in impulses:
+            x[DZ] += impulses[k]
+        window = reference.window(t, ts_s, horizon)
+        t0 = clock()
+        res = controller.step(t, x.copy(), window, declare)
+        wall_ms = 1e3 * (clock() - t0)
+        commanded = np.asarray(res.omega_rad_s, dtype=float).reshape(4)
+        applied = np.clip(np.nan_to_num(commanded, nan=0.0), plant.omega_min, plant.omega_max)
+        u = virtual_inputs(applied, plant)
+        noise = sigma * rng.standard_normal(3) if sigma > 0.0 else np.zeros(3)
+        x_next, traj = step_plant(x, u, ka, noise, wind)
+        timing = (wall_ms, res.solve_ms, res.iterations, float(res.info.get("solver_cpu_ms", 0.0)))
+        rec.add(k, t, x, window[0], applied, commanded, plant, u, timing, res.status.value,
+                np.asarray(traj).T)
+        x = np.asarray(x_next).reshape(NX)
+        if progress is not None:
+            progress(k + 1, steps)
+        if not np.all(np.isfinite(x)):
+            diverged = True
+            break
+    return rec.result(scen, getattr(controller, "name", type(controller).__name__), ts_s, seed,
+                      state_lo, state_hi, tuple(timed), diverged, substeps)
+
+
+class _Recorder:
+    """Preallocated arrays of one run."""
+
+    def __init__(self, steps: int, substeps: int):
+        self.n = 0
+        self.substeps = substeps
+        self.t = np.zeros(steps)
+        self.x = np.zeros((steps, NX))
+        self.ref = np.zeros((steps, 4))
+        self.omega = np.zeros((steps, 4))
+        self.cmd = np.zeros((steps, 4))
+        self.lo = np.zeros((steps, 4))
+        self.hi = np.zeros((steps, 4))
+        self.u = np.zeros((steps, 5))
+        self.ms = np.zeros(steps)
+        self.reported = np.zeros(steps)
+        self.iterations = np.zeros(steps, dtype=int)
+        self.cpu = np.zeros(steps)
+        self.status: list[str] = []
+        self.fine = np.zeros((steps * substeps, NX))
+
+    def add(self, k: int, t: float, x: np.ndarray, ref: np.ndarray, omega: np.ndarray,
+            cmd: np.ndarray, plant: VehicleParams, u: np.ndarray,
+            timing: tuple[float, float, int, float], status: str, traj: np.ndarray) -> None:
+        self.t[k], self.x[k], self.ref[k], self.omega[k], self.cmd[k] = t, x, ref, omega, cmd
+        self.lo[k], self.hi[k], self.u[k] = plant.omega_min, plant.omega_max, u
+        self.ms[k], self.reported[k], self.iterations[k], self.cpu[k] = timing
+        self.status.append(status)
+        self.fine[k * self.substeps:(k + 1) * self.substeps] = traj
+        self.n = k + 1
+
+    def result(self, scen: Scenario, name: str, ts_s: float, seed: int, lo: np.ndarray,
+               hi: np.ndarray, faults: tuple[TimedFault, ...], diverged: bool, substeps: int
+               ) -> SimulationResult:
+        n = self.n
+        fine_n = n * substeps
+        return SimulationResult(
+            scenario=scen.name, controller=name, ts_s=ts_s, seed=seed, t=self.t[:n],
+            x=self.x[:n], reference=self.ref[:n], omega=self.omega[:n],
+            omega_commanded=self.cmd[:n], omega_min=self.lo[:n], omega_max=self.hi[:n],
+            u_tilde=self.u[:n], solve_ms=self.ms[:n], status=self.status[:n],
+            reported_ms=self.reported[:n], iterations=self.iterations[:n],
+            solver_cpu_ms=self.cpu[:n],
+            fine_t=(np.arange(fine_n) + 1) * (ts_s / substeps), fine_x=self.fine[:fine_n],
+            state_lo=lo, state_hi=hi, impulses=scen.impulses, faults=faults, diverged=diverged,
+        )
+
+
+def _check_faults(faults: Sequence[TimedFault]) -> list[TimedFault]:
+    out = []
+    for item in faults:
+        t, rotor, fraction = item
+        if not (math.isfinite(t) and t >= 0.0):
+            raise ParamsError("fault time", t, "a finite number >= 0 (s)")
+        check_fault(rotor, fraction)
+        out.append((float(t), int(rotor), float(fraction)))
+    return sorted(out, key=lambda f: f[0])
+
+
+def controller_state_bounds(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
+    """The state bounds (12,) lo/hi a controller flies with, to count violations against:
+    its own ``state_bounds()`` if it has one, else (1a)-(1b) on roll and pitch."""
+    getter = getattr(controller, "state_bounds", None)
+    if callable(getter):
+        lo, hi = getter()
+        return np.asarray(lo, dtype=float).reshape(NX), np.asarray(hi, dtype=float).reshape(NX)
+    lo, hi = np.full(NX, -np.inf), np.full(NX, np.inf)
+    lo[[PHI, THETA]], hi[[PHI, THETA]] = -math.pi / 2, math.pi / 2
+    return lo, hi
+
+
+def _num(v: float) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+__all__ = ["SCENARIOS", "Scenario", "SimulationResult", "TimedFault", "plant_function",
+           "run_closed_loop"]

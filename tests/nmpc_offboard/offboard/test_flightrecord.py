@@ -1,0 +1,51 @@
+"""FlightRecord: per-step series that stay small over a long flight and read back as arrays."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+
+from nmpc_offboard.control.interface import ControlResult, SolveStatus
+from nmpc_offboard.estimation.config import Estimate
+from nmpc_offboard.model import hover_state, virtual_inputs
+from nmpc_offboard.offboard.flightrecord import FlightRecord
+from nmpc_offboard.params import VehicleParams
+
+P = VehicleParams()
+
+
+def _step(record: FlightRecord, k: int) -> None:
+    x = hover_state((0.01 * k, 0.0, 1.0))
+    omega = np.full(4, P.hover_omega_rad_s)
+    result = ControlResult(omega, virtual_inputs(omega, P), SolveStatus.OK, 0.5, 1, None)
+    record.add_step(0.1 * k, Estimate(100.0 + 0.1 * k, x, np.zeros(12), True, ""),
+                    np.array([0.0, 0.0, 1.0, 0.0]), result, 0.5 + 0.001 * k, False)
+
+
+def test_a_ten_minute_flight_at_10_hz_keeps_its_steps_in_well_under_a_megabyte():
+    record = FlightRecord(P)
+    for k in range(100):  # warm the allocator and the array growth
+        _step(record, k)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for k in range(100, 6100):  # 6 000 steps = 10 min at 10 Hz
+        _step(record, k)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 1_000_000  # ~130 B a step; a list of small arrays took ~540 B a step
+    assert record.steps == 6100
+
+
+def test_the_series_read_back_as_arrays_one_row_a_step():
+    record = FlightRecord(P)
+    for k in range(5):
+        _step(record, k)
+    refs = np.asarray(record.references).reshape(-1, 4)
+    errs = np.asarray(record.errors).reshape(-1, 4)
+    assert refs.shape == (5, 4) and np.allclose(refs[:, 2], 1.0)
+    assert np.allclose(errs[:, 0], 0.01 * np.arange(5))  # x of the estimate minus the reference
+    assert np.allclose(np.asarray(record.commanded).reshape(-1, 4), P.hover_omega_rad_s)
+    assert list(record.solve_ms[-2:]) == [0.503, 0.504] and len(record.times_s) == 5
+    s = record.summary("test")
+    assert s["steps"] == 5 and s["solve_ms"]["max"] == 0.504 and abs(s["rmse"]["x"] - 0.02449) < 1e-4
