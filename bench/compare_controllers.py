@@ -1,4 +1,4 @@
-"""The tracking table: NMPC vs the baselines the paper argues against (issue 3, item 6).
+"""The tracking table: NMPC vs the baselines the paper argues against.
 
 Flies every controller (NMPC, linear MPC at hover, cascaded PID) through every scenario of §5
 (deterministic, resistant, noisy, disturbance) on the paper's mission and on an aggressive one
@@ -93,7 +93,7 @@ def _fmt(value: float | None, digits: int = 3) -> str:
 
 
 def markdown(rows: list[dict]) -> str:
-    """One Markdown table per mission, then the acceptance check of issue 3."""
+    """One Markdown table per mission, then the acceptance check."""
     out = []
     for mission in dict.fromkeys(r["mission"] for r in rows):
         seconds = next(r["duration_s"] for r in rows if r["mission"] == mission)
@@ -114,7 +114,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def acceptance_lines(rows: list[dict]) -> list[str]:
-    """Issue 3: on the aggressive mission the NMPC's position RMSE beats both baselines."""
+    """The acceptance check: on the aggressive mission the NMPC's position RMSE beats both baselines."""
     lines = []
     for scenario in dict.fromkeys(r["scenario"] for r in rows if r["mission"] == AGGRESSIVE):
         by = {r["label"]: r["rmse_pos"] for r in rows

@@ -5,8 +5,7 @@ Run from the repository root: ``python bench/loop.py [--duration S] [--repeat N]
 SITL stub in lockstep, MCAP logging on) as a child process and reports
 
 - the real-time factor: simulated mission seconds / wall seconds of the whole demo process
-  (process start to exit, so start-up and any code generation are included), issue 7 target
-  ≥ 20×;
+  (process start to exit, so start-up and any code generation are included), target ≥ 20×;
 - the same for the offboard loop alone (``loop_real_time_factor``: the demo's ``offboard.sim_s``,
   the 20 s mission, over ``offboard.loop_wall_s``, from the stub's first HEARTBEAT through
   preflight, the mission and the hand-back), and what lies outside it

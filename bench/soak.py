@@ -19,7 +19,7 @@ the machine's load average are read from ``/proc``. At the end:
   loaded machine, or a hole: the exact counts tell which);
 * the loss the proxy actually applied in each direction, and the machine (nproc, load average).
 
-Targets of issue 8: overruns ≤ 1 % of steps, memory growth ≤ 10 MB, logs complete.
+Targets: overruns ≤ 1 % of steps, memory growth ≤ 10 MB, logs complete.
 
 Usage: ``python bench/soak.py [--duration 600] [--loss 0.05] [--latency 0] [--jitter 0]
 [--trajectory circle] [--out DIR] [--report FILE.md]``. Prints one JSON object and a verdict line;

@@ -41,7 +41,7 @@ from sitl_stub.vehicle import US_PER_S, Vehicle
 STEP_S = 0.002
 SAMPLE_S = 0.02
 NO_FAULTS = LinkFaults()
-LOSSY_LAGGY = LinkFaults(loss=0.05, latency_s=0.02, jitter_s=0.01)  # issue 8: 5 %, 20 ± 10 ms
+LOSSY_LAGGY = LinkFaults(loss=0.05, latency_s=0.02, jitter_s=0.01)  # 5 %, 20 ± 10 ms
 P = VehicleParams()
 _NMPC: dict[str, Nmpc] = {}
 

@@ -1,5 +1,5 @@
 """Records written later: a producer notes each write (its log time already taken) and flushes
-them, in call order, when it has time (issue 7: in lockstep, after its output has gone out, so
+them, in call order, when it has time (in lockstep, after its output has gone out, so
 the encoding overlaps the other process's turn). The controller's loop and the stub use it."""
 
 from __future__ import annotations

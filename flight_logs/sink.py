@@ -7,8 +7,8 @@ killed process loses at most that much.
 
 A producer with idle moments of its own (the lockstep loop waiting for the vehicle's next
 sample) can write the queue itself (:meth:`LogSink.write_some`) instead: a second thread
-drawing on the same GIL delays the control thread whenever both want it (issue 7: ~8 % of the
-lockstep demo's step). With ``owner_delay_s`` set, this thread leaves the records younger than
+drawing on the same GIL delays the control thread whenever both want it (~8 % of the
+lockstep demo's step, measured). With ``owner_delay_s`` set, this thread leaves the records younger than
 that to the owner and writes only what waited longer (a busy owner), so nothing waits long.
 Either way one lock keeps a single writer at a time and the queue's order.
 """

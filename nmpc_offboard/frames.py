@@ -48,8 +48,8 @@ def frd_to_flu(v_frd: Sequence[float]) -> np.ndarray:
 
 
 # The four conversions below are written out instead of going through scipy's Rotation: they run
-# for every telemetry sample on both sides of the link (≈ 20 µs each with Rotation, ≈ 2 µs here,
-# issue 7). tests/nmpc_offboard/test_frames.py checks them against Rotation on random attitudes.
+# for every telemetry sample on both sides of the link (≈ 20 µs each with Rotation, ≈ 2 µs
+# here). tests/nmpc_offboard/test_frames.py checks them against Rotation on random attitudes.
 GIMBAL_LOCK_EPS = 1e-7  # cos θ below this (θ within 1e-7 rad of ±π/2): roll is not observable, 0
 
 

@@ -2,7 +2,7 @@
 
 PX4 writes the frames of a burst into one buffer and sends it as one datagram up to about the
 MTU; one datagram per frame would cost the receiver a system call, a decode call and a log
-record per frame (issue 7: ~33 frames per 0.1 s lockstep step). A receiver must decode every
+record per frame (~33 frames per 0.1 s lockstep step). A receiver must decode every
 frame of a datagram (``MavlinkCodec.decode`` does).
 
 The vehicle flushes at each telemetry instant (``Vehicle.advance_to``), as PX4 sends what its

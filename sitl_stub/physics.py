@@ -7,7 +7,7 @@ process noise ω of (19a-c) is resampled every ``noise_period_s`` (zero-order ho
 evolves as a Gauss–Markov process; then one RK4 step of ``model.continuous_dynamics`` with
 everything held over the step.
 
-Fast path (issue 7): :meth:`Physics.advance` runs several steps with the command held. It does
+Fast path: :meth:`Physics.advance` runs several steps with the command held. It does
 the per-step bookkeeping above in Python (same order, same random draws) and integrates all
 the steps in ONE call of a CasADi function built from ``model.continuous_dynamics`` and
 ``model.rk4_step`` (no second copy of (19)): the same RK4 steps, ~10× cheaper than the NumPy

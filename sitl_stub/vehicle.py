@@ -14,7 +14,7 @@ Recording is deferred (``defer_recording``, the default): each record of a call 
 cheap tuple with its log time taken at once, and written to the recorder when the call's last
 datagram has gone out. In lockstep the controller and the stub take turns, so the stub's
 logging then runs while the controller works on the step (on the other core) instead of
-delaying the step's telemetry (issue 7). The records, their order and their log times are
+delaying the step's telemetry. The records, their order and their log times are
 those of immediate recording (``defer_recording=False``); only the writer's publish (wall)
 times are later, by at most one call.
 
@@ -103,7 +103,7 @@ class Vehicle:
         # Called with each datagram the moment it is full (before the step that produces it is
         # over) and at the end of each call, frames in the order of the returned lists: a
         # runner streams a lockstep step's telemetry, so the client decodes its first datagrams
-        # while the physics still runs (issue 7).
+        # while the physics still runs.
         self.on_datagram: Callable[[bytes], Any] | None = None
         self._packer = DatagramPacker(self._datagram_out, max_datagram_bytes)
         self._burst_depth = 0

@@ -64,7 +64,7 @@ def single_threaded_blas() -> None:
 
     The controller's matrices are tiny (≤ 12×12): a BLAS thread pool only adds hand-offs, and on
     a busy 2-core machine SciPy's ``linalg.inv`` of the EKF's 6×6 innovation covariance took
-    5-10 ms with the default pool instead of 9 µs (measured, issue 7). Child processes (the
+    5-10 ms with the default pool instead of 9 µs (measured). Child processes (the
     demo's stub) inherit the setting. No effect when NumPy was imported earlier (in-process use).
     """
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

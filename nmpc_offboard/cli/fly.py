@@ -221,10 +221,9 @@ def build_controller(args: argparse.Namespace, params: Any) -> Any:
 
 
 def fly_backend(args: argparse.Namespace) -> str:
-    """The backend asked for, else the fastest (rti-c), with or without a declared motor fault.
-
-    (Declared faults used to fly IPOPT: the real-time iteration lost a climb with a rotor at
-    75 %. It now converges the steps whose linearisation was wrong, see backends/rti.py.)"""
+    """The backend asked for, else the fastest (rti-c), with or without a declared motor fault
+    (the real-time iteration converges the steps whose linearisation was wrong, so a climb with
+    a rotor at 75 % holds; see control/solvers/rti.py)."""
     from nmpc_offboard.control.ocp import FLY_BACKEND
 
     return FLY_BACKEND if args.backend is None else str(args.backend)

@@ -68,8 +68,8 @@ def legacy_fly_defaults() -> dict[str, Any]:
 
     return {"backend": LEGACY_BACKEND,
             "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4,
-            "fault_detection": False,  # rotor-fault detection came later
-            "max_tilt": None,  # the paper's ±π/2 (fly's default is a tilt limit now)
+            "fault_detection": False,  # such logs flew without rotor-fault detection
+            "max_tilt": None,  # the paper's ±π/2 (fly's default is a tilt limit)
             "slew_weight": NmpcConfig().lambda_du}  # the paper's λ_Δu (fly's default is larger)
 
 

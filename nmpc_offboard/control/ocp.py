@@ -67,8 +67,8 @@ NBIAS = 3  # translational acceleration bias [a_x, a_y, a_z] (m/s²) of the offs
 BACKENDS: tuple[str, ...] = ("ipopt", "rti", "rti-c", "rti-hpipm-c", "rti-dense", "rti-dense-c",
                              "fatrop", "opti-cold")
 # What flying (`fly`, `demo`) uses unless told otherwise: the fastest backend that meets the
-# tracking bound of issue 7 (`nmpc-offboard bench`). NmpcConfig's own default stays "ipopt",
-# the reference (see README, "Fast backends and the benchmark").
+# tracking bound of 0.1 % of converged IPOPT's RMSE (`nmpc-offboard bench`, docs/performance.md).
+# NmpcConfig's own default stays "ipopt", the reference.
 FLY_BACKEND = "rti-c"
 DU_SCALINGS: tuple[str, ...] = ("range", "none")
 ANGLE_BOUND_RAD = math.pi / 2  # (1a)-(1b)

@@ -1,5 +1,5 @@
 """The NMPC benchmark: every backend on the same missions, against converged IPOPT and the
-paper-style baseline, in one process (issue 7, DESIGN.md §8).
+paper-style baseline, in one process (DESIGN.md §8).
 
 For each horizon H_p and backend, the closed loop of :mod:`nmpc_offboard.sim.closed_loop` flies the
 default mission (the paper's) and an aggressive one (a fast figure-eight); the step time is the

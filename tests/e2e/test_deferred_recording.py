@@ -1,4 +1,4 @@
-"""Deferred recording (issue 7): the stub writes a call's records after its datagrams went out,
+"""Deferred recording: the stub writes a call's records after its datagrams went out,
 the lockstep loop writes a tick's records after its setpoint went out; either way the log gets
 exactly the records of immediate recording (topics, payloads, log times, order)."""
 

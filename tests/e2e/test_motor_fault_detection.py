@@ -1,4 +1,4 @@
-"""A rotor degraded to 70 % mid-flight, detected from telemetry (issue 8, item 4): in real time on
+"""A rotor degraded to 70 % mid-flight, detected from telemetry : in real time on
 the virtual clock over a lossy link, and end to end in lockstep against the stub process.
 
 The mission climbs hard enough (1.5 m in 1 s, a minimum-jerk blend) that the rotors are asked

@@ -1,4 +1,4 @@
-"""Packed datagrams (issue 7): the stub packs each instant's frames, the controller decodes them all.
+"""Packed datagrams: the stub packs each instant's frames, the controller decodes them all.
 
 The stub side: frames keep their order, datagrams stay within the size, a lockstep step ends
 with its SYSTEM_TIME marker, and the raw ``/mavlink/tx`` log holds the datagrams. The

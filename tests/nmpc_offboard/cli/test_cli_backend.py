@@ -18,7 +18,7 @@ def test_flying_defaults_to_rti_c_and_simulate_to_ipopt():
     assert FLY_BACKEND == "rti-c" and FLY_BACKEND in BACKENDS
     fly_args = parser.parse_args(["fly", "--udp", "127.0.0.1:14550"])
     assert fly_backend(fly_args) == "rti-c"
-    # a declared motor fault flies rti-c too (it used to fall back to IPOPT), unless asked
+    # a declared motor fault flies rti-c too, unless another backend is asked for
     faulted = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75"])
     assert fly_backend(faulted) == "rti-c"
     asked = parser.parse_args(["fly", "--udp", "127.0.0.1:14550", "--motor-fault", "5:3:0.75",

@@ -61,7 +61,7 @@ def ipopt_solution(problem):
 
 @pytest.fixture(scope="module")
 def compiled_cache(tmp_path_factory):
-    """One cache directory for the session's compilations (each variant compiled once)."""
+    """One cache directory for the test run's compilations (each variant compiled once)."""
     if codegen.find_compiler() is None:
         pytest.skip("no C compiler (gcc/cc) on this machine: generated-C tests need one")
     return tmp_path_factory.mktemp("nmpc-cache")
@@ -69,7 +69,7 @@ def compiled_cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def compiled_backends(compiled_cache):
-    """(description, {qp: first compiled backend}, logged lines), built once per session."""
+    """(description, {qp: first compiled backend}, logged lines), built once per test run."""
     mp = pytest.MonkeyPatch()
     mp.setenv(codegen.CACHE_ENV, str(compiled_cache))
     mp.delenv("CC", raising=False)
