@@ -260,14 +260,7 @@ def run_closed_loop(
     """
     scen = Scenario.from_name(scenario) if isinstance(scenario, str) else scenario
     plant = VehicleParams() if params is None else params
-    if not (math.isfinite(ts_s) and ts_s > 0.0):
-        raise ParamsError("ts_s", ts_s, "a finite number > 0")
-    ctrl_ts = getattr(controller, "ts_s", None)
-    if ctrl_ts is not None and abs(float(ctrl_ts) - ts_s) > 1e-12:
-        raise ParamsError("ts_s", ts_s, f"must equal the controller's sampling time {ctrl_ts}")
-    duration = reference.duration_s if duration_s is None else float(duration_s)
-    if not (math.isfinite(duration) and duration > 0.0):
-        raise ParamsError("duration_s", duration_s, "a finite number > 0 (s)")
+    duration = _checked_duration(controller, reference, duration_s, ts_s)
     timed = _check_faults(faults)
     horizon = int(getattr(controller, "horizon", 10))
     steps = max(1, round(duration / ts_s))
@@ -280,22 +273,14 @@ def run_closed_loop(
     wind = np.asarray(scen.wind_enu_m_s, dtype=float)
     impulses = dict(scen.impulses)
 
-    if initial_state is None:
-        r0 = reference.sample([0.0])[0]
-        x = hover_state(r0[:3], r0[3])
-    else:
-        x = np.asarray(initial_state, dtype=float).reshape(NX).copy()
+    x = _initial_state(reference, initial_state)
     controller.reset()
     rec = _Recorder(steps, substeps)
     pending = list(timed)
     diverged = False
     for k in range(steps):
         t = k * ts_s
-        declare = None
-        while pending and pending[0][0] <= t + 1e-9:
-            _, rotor, fraction = pending.pop(0)
-            plant = plant.with_fault(rotor, fraction)
-            declare = plant
+        plant, declare = _faults_due(pending, t, plant)
         if k in impulses:
             x[DZ] += impulses[k]
         window = reference.window(t, ts_s, horizon)
@@ -318,6 +303,40 @@ def run_closed_loop(
             break
     return rec.result(scen, getattr(controller, "name", type(controller).__name__), ts_s, seed,
                       state_lo, state_hi, tuple(timed), diverged, substeps)
+
+
+def _checked_duration(controller: Controller, reference: Reference, duration_s: float | None,
+                      ts_s: float) -> float:
+    """The flight time, after checking the control period against the controller's."""
+    if not (math.isfinite(ts_s) and ts_s > 0.0):
+        raise ParamsError("ts_s", ts_s, "a finite number > 0")
+    ctrl_ts = getattr(controller, "ts_s", None)
+    if ctrl_ts is not None and abs(float(ctrl_ts) - ts_s) > 1e-12:
+        raise ParamsError("ts_s", ts_s, f"must equal the controller's sampling time {ctrl_ts}")
+    duration = reference.duration_s if duration_s is None else float(duration_s)
+    if not (math.isfinite(duration) and duration > 0.0):
+        raise ParamsError("duration_s", duration_s, "a finite number > 0 (s)")
+    return duration
+
+
+def _initial_state(reference: Reference, initial_state: np.ndarray | None) -> np.ndarray:
+    """The given start state, or hover at the reference's first point and heading."""
+    if initial_state is None:
+        r0 = reference.sample([0.0])[0]
+        return hover_state(r0[:3], r0[3])
+    return np.asarray(initial_state, dtype=float).reshape(NX).copy()
+
+
+def _faults_due(pending: list[TimedFault], t_s: float, plant: VehicleParams
+                ) -> tuple[VehicleParams, VehicleParams | None]:
+    """Apply the faults due by ``t_s`` (taken off ``pending``): the plant from now on, and the
+    parameters to declare to the controller at this step (None when nothing changed)."""
+    declare = None
+    while pending and pending[0][0] <= t_s + 1e-9:
+        _, rotor, fraction = pending.pop(0)
+        plant = plant.with_fault(rotor, fraction)
+        declare = plant
+    return plant, declare
 
 
 class _Recorder:

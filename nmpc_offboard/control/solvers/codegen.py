@@ -165,8 +165,7 @@ def compile_cached(
     if compiler is None:
         requested = (os.environ if env is None else env).get("CC")
         why = f"C compiler {requested!r} not found" if requested else "no C compiler (gcc, cc) found"
-        say(f"{name}: {why}; using the interpreted CasADi function (slower)")
-        return None, BuildInfo(None, False, 0.0, why)
+        return _interpreted(name, why, say)
     include, libdir = casadi_dirs()
     link = [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *(f"-l{lib}" for lib in libs), "-lm"]
     with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
@@ -187,38 +186,50 @@ def compile_cached(
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            why = f"cache directory {target.parent} not writable ({exc.strerror})"
-            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
-            return None, BuildInfo(None, False, 0.0, why)
+            return _interpreted(name, f"cache directory {target.parent} not writable ({exc.strerror})", say)
         say(f"compiling {name} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
             f"into {target} (once per model and configuration; this can take minutes)")
         partial = Path(tmp) / target.name
         cmd = [compiler, *cflags, f"-I{include}", str(src), "-o", str(partial), *link]
-        start = clock()
-        try:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S,
-                                  check=False)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            why = f"compiler failed to run: {exc}"
-            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
-            return None, BuildInfo(None, False, 0.0, why)
-        elapsed = clock() - start
-        if done.returncode != 0:
-            tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-            why = f"compiler exited with {done.returncode}: {tail}"
-            say(f"{name}: {why}; using the interpreted CasADi function (slower)")
-            return None, BuildInfo(None, True, elapsed, why)
-        # Atomic publish: a concurrent process sees either no library or a complete one.
-        fd, staging = tempfile.mkstemp(dir=target.parent, suffix=".so.part")
-        os.close(fd)
-        shutil.copyfile(partial, staging)
-        os.chmod(staging, 0o755)  # mkstemp makes it private; a library is readable like any other
-        os.replace(staging, target)
+        elapsed, why = _run_compiler(cmd, clock)
+        if why is not None:
+            return _interpreted(name, why, say, compiled=elapsed is not None, elapsed_s=elapsed or 0.0)
+        _publish(partial, target)
     say(f"compiled {name} in {elapsed:.1f} s")
     loaded = _load(name, target, say)
     if loaded is None:
         return None, BuildInfo(None, True, elapsed, "compiled library failed to load")
     return loaded, BuildInfo(target, True, elapsed, "compiled")
+
+
+def _interpreted(name: str, why: str, say: Log, compiled: bool = False, elapsed_s: float = 0.0
+                 ) -> tuple[None, BuildInfo]:
+    """No compiled library (say why, once): the caller falls back to the CasADi function."""
+    say(f"{name}: {why}; using the interpreted CasADi function (slower)")
+    return None, BuildInfo(None, compiled, elapsed_s, why)
+
+
+def _run_compiler(cmd: Sequence[str], clock: Callable[[], float]) -> tuple[float | None, str | None]:
+    """Run the compiler: (seconds it took or None if it did not run, why it failed or None)."""
+    start = clock()
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return None, f"compiler failed to run: {exc}"
+    elapsed = clock() - start
+    if done.returncode != 0:
+        tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
+        return elapsed, f"compiler exited with {done.returncode}: {tail}"
+    return elapsed, None
+
+
+def _publish(partial: Path, target: Path) -> None:
+    """Atomic publish: a concurrent process sees either no library or a complete one."""
+    fd, staging = tempfile.mkstemp(dir=target.parent, suffix=".so.part")
+    os.close(fd)
+    shutil.copyfile(partial, staging)
+    os.chmod(staging, 0o755)  # mkstemp makes it private; a library is readable like any other
+    os.replace(staging, target)
 
 
 def _cpu_model() -> str:
