@@ -34,7 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2  # noqa: E402
+from nmpc_offboard.mavlink.codec import MavlinkCodec  # noqa: E402
+from nmpc_offboard.mavlink.dialect import mavlink2  # noqa: E402
 from nmpc_offboard.mavlink.modes import PX4_MAIN_OFFBOARD, px4_custom_mode  # noqa: E402
 from nmpc_offboard.mavlink.setpoints import RatesThrust, SetpointScales  # noqa: E402
 from nmpc_offboard.mavlink.transport import UdpLink  # noqa: E402
@@ -84,7 +85,7 @@ class Gcs:
 def _rates(thrust_n: float) -> object:
     import numpy as np
 
-    from nmpc_offboard.mavlink.codec import rates_setpoint_msg
+    from nmpc_offboard.mavlink.setpoints import rates_setpoint_msg
 
     return rates_setpoint_msg(RatesThrust(np.zeros(3), thrust_n), SCALES)
 

@@ -13,8 +13,9 @@ import time
 
 import numpy as np
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2, rates_setpoint_msg, rotors_setpoint_msg
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, rates_setpoint_msg, rotors_setpoint_msg
 from sitl_stub.config import StubConfig
 from sitl_stub.recording import NullRecorder, open_recorder
 from sitl_stub.vehicle import Vehicle

@@ -29,7 +29,7 @@ from nmpc_offboard.arguments import (
     print_error,
 )
 from nmpc_offboard.errors import NmpcError
-from nmpc_offboard.mavlink.codec import load_signing_key
+from nmpc_offboard.mavlink.signing import load_signing_key
 from nmpc_offboard.mavlink.transport import UdpLink, parse_address
 from nmpc_offboard.model import STATE_NAMES
 from nmpc_offboard.params import load_params

@@ -12,9 +12,10 @@ from collections import Counter
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from nmpc_offboard.mavlink.codec import DecodedMessage, mavlink2, parse_setpoint
+from nmpc_offboard.mavlink.codec import DecodedMessage
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import px4_mode_parts
-from nmpc_offboard.mavlink.setpoints import SetpointScales
+from nmpc_offboard.mavlink.setpoints import SetpointScales, parse_setpoint
 from sitl_stub.autopilot import DEFAULT_TAKEOFF_ALTITUDE_M, FORCE_DISARM_MAGIC, Autopilot, Mode, Result
 from sitl_stub.physics import Physics
 from sitl_stub.telemetry import HOME_ALT_MM, NAMES_BY_ID, STREAMED, Snapshot, Telemetry

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
+from nmpc_offboard.mavlink.dialect import mavlink2
 
 KINDS_VEHICLE = ("random_bytes", "truncated", "bit_flip", "bad_header", "spliced", "non_finite",
                  "huge", "wrong_target", "unknown_id", "time_backwards", "time_forwards", "flood",

@@ -34,7 +34,7 @@ from nmpc_offboard.frames import (
     rotation_ned_frd_to_enu_flu,
     state_to_ned,
 )
-from nmpc_offboard.mavlink.codec import mavlink2
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.model import PHI, PSI, THETA, Z
 from sitl_stub.autopilot import Mode

@@ -36,7 +36,8 @@ import numpy as np
 
 from flight_logs.deferred import DeferredWrites
 from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx
-from nmpc_offboard.mavlink.codec import DecodedMessage, MavlinkCodec, mavlink2
+from nmpc_offboard.mavlink.codec import DecodedMessage, MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.setpoints import SetpointScales
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 from sitl_stub import commands

@@ -354,7 +354,8 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     ``on_ready`` is called once the controller is built, just before listening for the vehicle
     (the demo starts the vehicle then, so the NMPC build does not count against its timeouts).
     """
-    from nmpc_offboard.mavlink.codec import MavlinkCodec, load_signing_key
+    from nmpc_offboard.mavlink.codec import MavlinkCodec
+    from nmpc_offboard.mavlink.signing import load_signing_key
     from nmpc_offboard.mavlink.transport import SerialLink, TcpLink, UdpLink, parse_address
     from nmpc_offboard.offboard.loop import OffboardLoop
     from nmpc_offboard.offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire

@@ -10,7 +10,7 @@ Typical use::
     for m in codec.decode(datagram):          # one UDP datagram -> whole frames
         if m.name == "ODOMETRY": ...          # m.msg is the pymavlink message, m.frame its bytes
     link.send(codec.encode(codec.heartbeat_gcs()))
-    link.send(codec.encode(rates_setpoint_msg(RatesThrust(...), scales, target_system=1)))
+    link.send(codec.encode(rates_setpoint_msg(RatesThrust(...), scales, target_system=1)))  # setpoints
 
 Robust parsing: garbage bytes, bad CRCs, truncated frames and unknown message ids are counted in
 :attr:`MavlinkCodec.stats`, never raised; the scanner resynchronises byte by byte after a bad
@@ -28,35 +28,20 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2
-
-from nmpc_offboard.errors import ConfigFileError
 from nmpc_offboard.frames import NedTelemetry, rotation_from_quaternion_wxyz
-from nmpc_offboard.mavlink.setpoints import (
-    RatesThrust,
-    RotorSpeeds,
-    SetpointScales,
-    TorquesThrust,
-    rates_from_wire,
-    rates_to_wire,
-    rotors_from_wire,
-    rotors_to_wire,
-    torques_from_wire,
-    torques_to_wire,
+from nmpc_offboard.mavlink.dialect import MAVLink, mavlink2
+from nmpc_offboard.mavlink.signing import (
+    NEW_STREAM_MAX_AGE_TICKS,
+    SIGNING_KEY_LEN,
+    signing_ticks,
 )
-
-MAVLink = mavlink2.MAVLink
-MAVLinkMessage = mavlink2.MAVLink_message
 
 MAGIC_V1 = 0xFE
 MAGIC_V2 = 0xFD
@@ -65,16 +50,8 @@ HEADER_LEN_V2 = 10
 CRC_LEN = 2
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
-SIGNING_KEY_LEN = 32
 
-# Signing timestamps count 10 µs units since 2015-01-01 00:00:00 UTC (MAVLink 2 spec).
-SIGNING_EPOCH_UNIX_S = 1_420_070_400
-SIGNING_TICKS_PER_S = 100_000
-NEW_STREAM_MAX_AGE_TICKS = 60 * SIGNING_TICKS_PER_S
 
-# SET_ATTITUDE_TARGET type_mask: ignore the attitude, use rates and thrust.
-ATTITUDE_TARGET_IGNORE_ATTITUDE = 128
-ATTITUDE_TARGET_RATES_THRUST = ATTITUDE_TARGET_IGNORE_ATTITUDE
 
 
 
@@ -127,41 +104,6 @@ class CodecStats:
         keys = ("frames_ok", "frames_sent", "garbage_bytes", "bad_crc", "truncated", "unknown_ids",
                 "rejected_unsigned", "rejected_bad_signature", "rejected_replay")
         return {k: int(getattr(self, k)) for k in keys}
-
-
-def load_signing_key(path: str | Path) -> bytes:
-    """A 32-byte signing key from a file: 64 hex digits (whitespace ignored) or 32 raw bytes."""
-    p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise ConfigFileError(str(p), f"cannot read signing key ({exc.strerror or exc})") from None
-    return parse_signing_key(data, source=str(p))
-
-
-def parse_signing_key(data: bytes, source: str = "signing key") -> bytes:
-    """32 raw bytes, or their 64-digit hex form."""
-    text = data.strip()
-    if len(text) == 2 * SIGNING_KEY_LEN:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    if len(data) == SIGNING_KEY_LEN:
-        return bytes(data)
-    raise ConfigFileError(source, f"a signing key is 32 raw bytes or 64 hex digits, got {len(data)} bytes")
-
-
-def signing_ticks(unix_time_s: float) -> int:
-    """A MAVLink 2 signing timestamp (10 µs since 2015-01-01) of a Unix time."""
-    return max(0, int((unix_time_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S))
-
-
-def frame_signature(key: bytes, frame_without_signature: bytes, link_id: int, ticks: int) -> bytes:
-    """The 13-byte signature block of a frame: link id, 48-bit timestamp, 48-bit SHA-256 MAC."""
-    head = bytes([link_id & 0xFF]) + int(ticks).to_bytes(6, "little")
-    mac = hashlib.sha256(key + frame_without_signature + head).digest()[:6]
-    return head + mac
 
 
 class MavlinkCodec:
@@ -347,55 +289,6 @@ def _frame_length(buf: bytes, i: int) -> int | None:
     if len(buf) - i < 2:
         return None
     return HEADER_LEN_V1 + buf[i + 1] + CRC_LEN
-
-
-# ---- setpoint messages (DESIGN.md §6) ----------------------------------------------------------
-def rates_setpoint_msg(sp: RatesThrust, scales: SetpointScales, target_system: int = 1,
-                       target_component: int = 1, time_boot_ms: int = 0) -> Any:
-    """SET_ATTITUDE_TARGET, type_mask 128: body rates FRD + thrust 0..1 (q sent as identity)."""
-    rates_frd, thrust = rates_to_wire(sp, scales)
-    return mavlink2.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_TARGET_RATES_THRUST,
-        [1.0, 0.0, 0.0, 0.0], float(rates_frd[0]), float(rates_frd[1]), float(rates_frd[2]), thrust)
-
-
-def torques_setpoint_msg(sp: TorquesThrust, scales: SetpointScales, target_system: int = 1,
-                         target_component: int = 1, time_usec: int = 0) -> Any:
-    """SET_ACTUATOR_CONTROL_TARGET group 0: [τx, τy, τz (FRD, −1..1), T (0..1), 0, 0, 0, 0]."""
-    return mavlink2.MAVLink_set_actuator_control_target_message(
-        int(time_usec), 0, target_system, target_component, torques_to_wire(sp, scales))
-
-
-def rotors_setpoint_msg(sp: RotorSpeeds, scales: SetpointScales, time_usec: int = 0) -> Any:
-    """HIL_ACTUATOR_CONTROLS: controls[i−1] = Ω_i/Ω_max,i (it has no target fields)."""
-    return mavlink2.MAVLink_hil_actuator_controls_message(
-        int(time_usec), rotors_to_wire(sp, scales), mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0)
-
-
-def parse_setpoint(msg: Any, scales: SetpointScales) -> RatesThrust | TorquesThrust | RotorSpeeds | None:
-    """The physical setpoint (paper frames) of a setpoint message; None if not one of ours.
-
-    SET_ATTITUDE_TARGET counts only with the attitude ignored and rates + thrust used;
-    SET_ACTUATOR_CONTROL_TARGET only for group 0. No clamping: values may be out of range or
-    non-finite, the receiver validates.
-    """
-    name = msg.get_type()
-    if name == "SET_ATTITUDE_TARGET":
-        mask = int(msg.type_mask)
-        if not mask & ATTITUDE_TARGET_IGNORE_ATTITUDE or mask & (1 | 2 | 4 | 64):
-            return None
-        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-        return rates_from_wire(rates, msg.thrust, scales)
-    if name == "SET_ACTUATOR_CONTROL_TARGET":
-        if int(msg.group_mlx) != 0:
-            return None
-        return torques_from_wire(msg.controls, scales)
-    if name == "HIL_ACTUATOR_CONTROLS":
-        return rotors_from_wire(msg.controls, scales)
-    return None
-
-
-SETPOINT_MESSAGES = ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET", "HIL_ACTUATOR_CONTROLS")
 
 
 # ---- telemetry parsers -------------------------------------------------------------------------

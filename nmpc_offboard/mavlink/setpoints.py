@@ -9,6 +9,9 @@ meaning of a normalised number on the wire is defined exactly once:
   torques FRD, −1..1 of ℓbΩ_max², ℓbΩ_max², 2dΩ_max²; T 0..1 of T_max;
 * rotor speeds (HIL_ACTUATOR_CONTROLS): controls[i−1] = Ω_i / Ω_max,i (0..1), rotor i of (3).
 
+The messages that carry them are built and parsed here too (``*_setpoint_msg``,
+:func:`parse_setpoint`).
+
 The scales come from the NOMINAL parameters (before any motor fault): a fault changes what the
 vehicle can do, not the meaning of the numbers on the wire. Ω_max in the torque scales is the
 largest per-rotor maximum.
@@ -23,10 +26,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from nmpc_offboard.frames import flu_to_frd, frd_to_flu
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams
 
 ACTUATOR_CONTROLS_LEN = 8  # SET_ACTUATOR_CONTROL_TARGET.controls
@@ -141,3 +146,54 @@ def rotors_from_wire(controls: Sequence[float], scales: SetpointScales) -> Rotor
     if c.shape[0] < NUM_ROTORS:
         raise ValueError(f"need at least {NUM_ROTORS} rotor controls, got {c.shape[0]}")
     return RotorSpeeds(omega_rad_s=c[:NUM_ROTORS] * np.asarray(scales.omega_max_rad_s))
+
+
+# SET_ATTITUDE_TARGET type_mask: ignore the attitude, use rates and thrust.
+ATTITUDE_TARGET_IGNORE_ATTITUDE = 128
+ATTITUDE_TARGET_RATES_THRUST = ATTITUDE_TARGET_IGNORE_ATTITUDE
+
+
+# ---- setpoint messages (DESIGN.md §6) ----------------------------------------------------------
+def rates_setpoint_msg(sp: RatesThrust, scales: SetpointScales, target_system: int = 1,
+                       target_component: int = 1, time_boot_ms: int = 0) -> Any:
+    """SET_ATTITUDE_TARGET, type_mask 128: body rates FRD + thrust 0..1 (q sent as identity)."""
+    rates_frd, thrust = rates_to_wire(sp, scales)
+    return mavlink2.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_TARGET_RATES_THRUST,
+        [1.0, 0.0, 0.0, 0.0], float(rates_frd[0]), float(rates_frd[1]), float(rates_frd[2]), thrust)
+
+
+def torques_setpoint_msg(sp: TorquesThrust, scales: SetpointScales, target_system: int = 1,
+                         target_component: int = 1, time_usec: int = 0) -> Any:
+    """SET_ACTUATOR_CONTROL_TARGET group 0: [τx, τy, τz (FRD, −1..1), T (0..1), 0, 0, 0, 0]."""
+    return mavlink2.MAVLink_set_actuator_control_target_message(
+        int(time_usec), 0, target_system, target_component, torques_to_wire(sp, scales))
+
+
+def rotors_setpoint_msg(sp: RotorSpeeds, scales: SetpointScales, time_usec: int = 0) -> Any:
+    """HIL_ACTUATOR_CONTROLS: controls[i−1] = Ω_i/Ω_max,i (it has no target fields)."""
+    return mavlink2.MAVLink_hil_actuator_controls_message(
+        int(time_usec), rotors_to_wire(sp, scales), mavlink2.MAV_MODE_FLAG_SAFETY_ARMED, 0)
+
+
+def parse_setpoint(msg: Any, scales: SetpointScales) -> RatesThrust | TorquesThrust | RotorSpeeds | None:
+    """The physical setpoint (paper frames) of a setpoint message; None if not one of ours.
+
+    SET_ATTITUDE_TARGET counts only with the attitude ignored and rates + thrust used;
+    SET_ACTUATOR_CONTROL_TARGET only for group 0. No clamping: values may be out of range or
+    non-finite, the receiver validates.
+    """
+    name = msg.get_type()
+    if name == "SET_ATTITUDE_TARGET":
+        mask = int(msg.type_mask)
+        if not mask & ATTITUDE_TARGET_IGNORE_ATTITUDE or mask & (1 | 2 | 4 | 64):
+            return None
+        rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
+        return rates_from_wire(rates, msg.thrust, scales)
+    if name == "SET_ACTUATOR_CONTROL_TARGET":
+        if int(msg.group_mlx) != 0:
+            return None
+        return torques_from_wire(msg.controls, scales)
+    if name == "HIL_ACTUATOR_CONTROLS":
+        return rotors_from_wire(msg.controls, scales)
+    return None

@@ -10,13 +10,16 @@ from __future__ import annotations
 from typing import Any
 
 from nmpc_offboard.control.output import OutputMode, VehicleCommand
-from nmpc_offboard.mavlink.codec import (
-    MavlinkCodec,
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.setpoints import (
+    RatesThrust,
+    RotorSpeeds,
+    SetpointScales,
+    TorquesThrust,
     rates_setpoint_msg,
     rotors_setpoint_msg,
     torques_setpoint_msg,
 )
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, SetpointScales, TorquesThrust
 from nmpc_offboard.params import VehicleParams
 
 # The controller's own ids: a companion computer (MAV_COMP_ID_ONBOARD_COMPUTER) of its own system.

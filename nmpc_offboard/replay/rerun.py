@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from flight_logs.topics import SETPOINT_MESSAGES
 from nmpc_offboard.replay.source import (
     MAVLINK_RX,
     MAVLINK_TX,
@@ -45,7 +46,6 @@ from nmpc_offboard.replay.source import (
     run_role,
 )
 
-SETPOINT_MESSAGES = ("HIL_ACTUATOR_CONTROLS", "SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET")
 # Fields of a setpoint message that are not the command (compared as bytes, not as values).
 _NON_COMMAND_FIELDS = ("time_usec", "time_boot_ms", "target_system", "target_component")
 

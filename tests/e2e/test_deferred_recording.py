@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2, rotors_setpoint_msg
-from nmpc_offboard.mavlink.setpoints import RotorSpeeds
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.setpoints import RotorSpeeds, rotors_setpoint_msg
 from nmpc_offboard.offboard.flightrecord import MAX_DEFERRED_RECORDS, NMPC_SOLVER_STATS, TickRecorder
 from sitl_stub.config import StubConfig
 from sitl_stub.recording import GROUND_TRUTH_TOPIC

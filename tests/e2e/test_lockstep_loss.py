@@ -58,8 +58,8 @@ def test_lockstep_flight_completes_through_a_lossy_link():
 def test_a_setpoint_stamped_with_the_last_steps_start_repeats_that_step():
     import numpy as np
 
-    from nmpc_offboard.mavlink.codec import MavlinkCodec, rotors_setpoint_msg
-    from nmpc_offboard.mavlink.setpoints import RotorSpeeds
+    from nmpc_offboard.mavlink.codec import MavlinkCodec
+    from nmpc_offboard.mavlink.setpoints import RotorSpeeds, rotors_setpoint_msg
     from sitl_stub.config import StubConfig
     from sitl_stub.vehicle import Vehicle
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nmpc_offboard.mavlink.codec import mavlink2
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,

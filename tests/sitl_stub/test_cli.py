@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmpc_offboard.mavlink.codec import mavlink2, rates_setpoint_msg
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import px4_custom_mode
-from nmpc_offboard.mavlink.setpoints import RatesThrust, SetpointScales
+from nmpc_offboard.mavlink.setpoints import RatesThrust, SetpointScales, rates_setpoint_msg
 from nmpc_offboard.mavlink.transport import UdpLink
 from nmpc_offboard.params import VehicleParams
 from sitl_stub.cli import build_parser, config_from_args, main

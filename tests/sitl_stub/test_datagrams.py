@@ -14,8 +14,8 @@ import struct
 
 import pytest
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, rotors_setpoint_msg
-from nmpc_offboard.mavlink.setpoints import RotorSpeeds
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.setpoints import RotorSpeeds, rotors_setpoint_msg
 from nmpc_offboard.mavlink.transport import UdpLink
 from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator

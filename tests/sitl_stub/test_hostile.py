@@ -16,7 +16,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import PX4_MAIN_OFFBOARD
 from nmpc_offboard.mavlink.setpoints import RatesThrust
 from nmpc_offboard.params import VehicleParams

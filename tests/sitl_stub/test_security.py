@@ -19,14 +19,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmpc_offboard.mavlink.codec import (
-    MavlinkCodec,
-    mavlink2,
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.setpoints import (
+    RatesThrust,
+    RotorSpeeds,
+    SetpointScales,
+    TorquesThrust,
     rates_setpoint_msg,
     rotors_setpoint_msg,
     torques_setpoint_msg,
 )
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, SetpointScales, TorquesThrust
 from nmpc_offboard.mavlink.transport import UdpLink
 from nmpc_offboard.params import VehicleParams
 from sitl_stub.autopilot import Mode

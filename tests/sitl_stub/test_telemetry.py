@@ -9,15 +9,10 @@ import numpy as np
 import pytest
 
 from nmpc_offboard.frames import state_to_ned
-from nmpc_offboard.mavlink.codec import (
-    MavlinkCodec,
-    frame_signature,
-    mavlink2,
-    odometry_to_ned,
-    rates_setpoint_msg,
-    signing_ticks,
-)
-from nmpc_offboard.mavlink.setpoints import RatesThrust
+from nmpc_offboard.mavlink.codec import MavlinkCodec, odometry_to_ned
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.setpoints import RatesThrust, rates_setpoint_msg
+from nmpc_offboard.mavlink.signing import frame_signature, signing_ticks
 from nmpc_offboard.params import VehicleParams
 from sitl_stub.config import PhysicsConfig, SensorConfig, StubConfig
 from sitl_stub.vehicle import Vehicle

@@ -8,16 +8,18 @@ from typing import Any
 
 import numpy as np
 
-from nmpc_offboard.mavlink.codec import (
-    DecodedMessage,
-    MavlinkCodec,
-    mavlink2,
+from nmpc_offboard.mavlink.codec import DecodedMessage, MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.modes import px4_custom_mode
+from nmpc_offboard.mavlink.setpoints import (
+    RatesThrust,
+    RotorSpeeds,
+    SetpointScales,
+    TorquesThrust,
     rates_setpoint_msg,
     rotors_setpoint_msg,
     torques_setpoint_msg,
 )
-from nmpc_offboard.mavlink.modes import px4_custom_mode
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, SetpointScales, TorquesThrust
 from sitl_stub.vehicle import Vehicle
 
 GCS_SYSID, GCS_COMPID = 255, 190

@@ -9,22 +9,20 @@ import pytest
 
 from nmpc_offboard.errors import ConfigFileError
 from nmpc_offboard.frames import rotation_from_quaternion_wxyz, state_to_ned
-from nmpc_offboard.mavlink.codec import (
-    MAGIC_V2,
-    MavlinkCodec,
-    frame_signature,
-    load_signing_key,
-    mavlink2,
-    odometry_to_ned,
+from nmpc_offboard.mavlink.codec import MAGIC_V2, MavlinkCodec, odometry_to_ned
+from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.modes import px4_custom_mode, px4_mode_parts
+from nmpc_offboard.mavlink.setpoints import (
+    RatesThrust,
+    RotorSpeeds,
+    SetpointScales,
+    TorquesThrust,
     parse_setpoint,
-    parse_signing_key,
     rates_setpoint_msg,
     rotors_setpoint_msg,
-    signing_ticks,
     torques_setpoint_msg,
 )
-from nmpc_offboard.mavlink.modes import px4_custom_mode, px4_mode_parts
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, SetpointScales, TorquesThrust
+from nmpc_offboard.mavlink.signing import frame_signature, load_signing_key, parse_signing_key, signing_ticks
 from nmpc_offboard.model import DX, DY, PSI, X
 from nmpc_offboard.params import VehicleParams
 

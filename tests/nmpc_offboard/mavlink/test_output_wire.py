@@ -10,10 +10,10 @@ import pytest
 from nmpc_offboard.control.interface import ControlResult, SolveStatus
 from nmpc_offboard.control.output import OutputMode, command_from_result, hover_command, idle_command
 from nmpc_offboard.frames import body_rates_from_euler_rates, state_to_ned
-from nmpc_offboard.mavlink.codec import MavlinkCodec, parse_setpoint
+from nmpc_offboard.mavlink.codec import MavlinkCodec
 from nmpc_offboard.mavlink.commands import CommandState, CommandTracker
 from nmpc_offboard.mavlink.modes import px4_custom_mode, px4_mode_name
-from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, TorquesThrust
+from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, TorquesThrust, parse_setpoint
 from nmpc_offboard.mavlink.streams import AttitudeSample, sample_from_message
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, PHI, THETA, hover_state, virtual_inputs
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator

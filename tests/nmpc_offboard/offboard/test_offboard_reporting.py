@@ -3,7 +3,8 @@ ignored messages are counted on the status line and in the ``/link/stats`` log r
 
 from __future__ import annotations
 
-from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.offboard.flightrecord import LINK_STATS
 from nmpc_offboard.offboard.loop import quoted
 from nmpc_offboard.reference import hover_reference

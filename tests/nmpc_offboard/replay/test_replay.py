@@ -19,7 +19,8 @@ from flight_logs import FlightLogWriter
 from flight_logs import cli as flight_log_cli
 from flight_logs.reader import open_log
 from nmpc_offboard.cli.replay import replay_controller
-from nmpc_offboard.mavlink.codec import MAVLink, MavlinkCodec
+from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.mavlink.dialect import MAVLink
 from nmpc_offboard.replay.rerun import compare_setpoints
 from nmpc_offboard.replay.source import Frame, ReplayClock, ReplayLink, load_recorded_run
 from tests.support.processes import REPO_ROOT, child_env
@@ -273,8 +274,7 @@ def test_a_fresh_demo_flight_replays_bit_identical(tmp_path):
 
 
 def test_a_signed_recording_compares_equal_to_the_unsigned_replay_of_the_same_setpoint():
-    from nmpc_offboard.mavlink.codec import rotors_setpoint_msg
-    from nmpc_offboard.mavlink.setpoints import RotorSpeeds, SetpointScales
+    from nmpc_offboard.mavlink.setpoints import RotorSpeeds, SetpointScales, rotors_setpoint_msg
     from nmpc_offboard.params import VehicleParams
 
     scales = SetpointScales.from_params(VehicleParams())
