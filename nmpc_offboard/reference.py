@@ -69,7 +69,7 @@ class StepEvent:
     value: float
 
 
-def _smoothstep(s: np.ndarray) -> np.ndarray:
+def minimum_jerk(s: np.ndarray) -> np.ndarray:
     """Minimum-jerk blend 0 → 1 on s in [0, 1] (zero velocity and acceleration at both ends)."""
     s = np.clip(s, 0.0, 1.0)
     return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
@@ -96,7 +96,7 @@ def step_sequence(name: str, start: Sequence[float], events: Sequence[StepEvent]
                 out[:, ev.axis] += ev.value - before
                 continue
             lag = t - ev.t_s
-            frac = _smoothstep(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
+            frac = minimum_jerk(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
             out[:, ev.axis] += (ev.value - before) * frac
         return out
 

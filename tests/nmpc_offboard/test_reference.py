@@ -143,7 +143,7 @@ def test_ramped_figure_eight_starts_and_ends_at_rest_after_whole_laps():
 def test_step_windows_equal_the_blend_of_every_event(blend_s):
     """The sampler skips the blend of events wholly before or after the window: the same values
     to the bit as blending every event at every sample, for windows all over the mission."""
-    from nmpc_offboard.reference import StepEvent, _smoothstep, step_sequence
+    from nmpc_offboard.reference import StepEvent, minimum_jerk, step_sequence
 
     events = [StepEvent(0.0, 2, 1.0), StepEvent(2.0, 0, 1.0), StepEvent(4.0, 1, 1.0),
               StepEvent(6.0, 2, 2.0), StepEvent(14.0, 3, math.pi / 2)]
@@ -153,7 +153,7 @@ def test_step_windows_equal_the_blend_of_every_event(blend_s):
         out, current = np.zeros((t.size, 4)), np.zeros(4)
         for ev in events:
             lag = t - ev.t_s
-            frac = _smoothstep(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
+            frac = minimum_jerk(lag / blend_s) if blend_s > 0.0 else (lag >= 0.0).astype(float)
             out[:, ev.axis] += (ev.value - current[ev.axis]) * frac
             current[ev.axis] = ev.value
         return out
