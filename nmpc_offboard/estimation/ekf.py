@@ -31,13 +31,13 @@ from nmpc_offboard.estimation.config import (
     UpdateResult,
     UpdateStatus,
 )
-from nmpc_offboard.estimation.kalman import ModelEkf, chi2_quantile, covariance_problem
+from nmpc_offboard.estimation.health import HealthMonitor
+from nmpc_offboard.estimation.kalman import ModelEkf, chi2_quantile
 from nmpc_offboard.estimation.measurement import (
     GROUP_OF_INDEX,
     KINDS,
     REQUIRED,
     SELECTIONS,
-    UNOBSERVABLE_PAPER20,
     WRAPPED,
     InitialisationWindow,
     Measurement,
@@ -76,7 +76,6 @@ __all__ = [
 ]
 
 
-_HEALTHY = Health(True)  # immutable: one instance serves every healthy verdict
 # Counter keys per (kind, status) and per rejection status, built once: the f-strings cost
 # more than the counting.
 _COUNTER_KEY = {(kind, status): f"{kind}.{status.value}" for kind in KINDS for status in UpdateStatus}
@@ -118,9 +117,7 @@ class Estimator:
         self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
-        self._bounded = [i for i in range(NX)
-                         if not (self._config.paper20 and i in UNOBSERVABLE_PAPER20)]
-        self._cov_check: tuple[bytes, str] = (b"", "")
+        self._health = HealthMonitor(self._config)
         self._selections: dict[tuple[int, ...], _Selection] = {}
         self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
@@ -292,39 +289,10 @@ class Estimator:
 
     # ---- health -----------------------------------------------------------------------------
     def health_at(self, t_s: float | None) -> Health:
-        """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not."""
-        if not self._initialised:
-            missing = self._window.missing()
-            return Health(False, f"not initialised: waiting for {', '.join(missing) or 'data'}")
-        cfg = self._config
-        # Divergence is the more specific diagnosis: rejected measurements also age the group.
-        for kind, n in self._consecutive.items():
-            if n >= cfg.max_consecutive_rejections:
-                return Health(False, f"diverging: {n} {kind} measurements rejected in a row")
-        for group in self._required():
-            last = self._last_fused.get(group, self._anchor_s)
-            if last is None:
-                return Health(False, "no measurement fused since the reset")
-            if t_s is not None and t_s - last > cfg.max_measurement_age_s:
-                return Health(False, f"no {group} measurement fused for {t_s - last:.2f} s")
-        problem = self._covariance_problem()
-        if problem:
-            return Health(False, problem)
-        if self._mean_nis > cfg.max_mean_nis:
-            return Health(False, f"innovations inconsistent: mean NIS/dof {self._mean_nis:.1f} "
-                                 f"> {cfg.max_mean_nis}")
-        if self._settle_left > 0:
-            return Health(False, f"settling: {self._settle_left} more updates after (re)initialisation")
-        return _HEALTHY
-
-    def _covariance_problem(self) -> str:
-        """What is wrong with P ("" if nothing); cached on P's bytes, as the loop asks every
-        control step and the eigenvalue check dominates the cost."""
-        key = self._ekf.P.tobytes()
-        if self._cov_check[0] != key:
-            self._cov_check = (key, covariance_problem(self._ekf.P, self._bounded,
-                                                       self._config.max_covariance_trace))
-        return self._cov_check[1]
+        """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not (the
+        reasons and their order: :mod:`nmpc_offboard.estimation.health`)."""
+        waiting_for = None if self._initialised else self._window.missing()
+        return self._health.verdict(t_s, self._ekf.P, waiting_for)
 
     # ---- internals: screening and bookkeeping -------------------------------------------------
     def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
@@ -412,12 +380,8 @@ class Estimator:
         if keep_prior and getattr(self, "_initialised", False):
             self._prior = self._ekf.x.copy()
         self._initialised = False
-        self._anchor_s: float | None = None
         self._window = InitialisationWindow(self._required(), self._config.init_window_s)
-        self._last_fused: dict[str, float] = {}
-        self._consecutive: dict[str, int] = dict.fromkeys(KINDS, 0)
-        self._mean_nis = 1.0
-        self._settle_left = self._config.settle_updates
+        self._health.restart()
 
     def _collect(self, m: Measurement) -> UpdateResult:
         """Hold a measurement until the required groups are present, then initialise from them."""
@@ -430,9 +394,8 @@ class Estimator:
 
     def _mark_initialised(self, t_s: float | None, groups: Sequence[str]) -> None:
         self._initialised = True
-        self._anchor_s = t_s
         self._counters["initialisations"] += 1
-        self._last_fused = {} if t_s is None else dict.fromkeys(groups, float(t_s))
+        self._health.initialised(t_s, groups)
         self._prune_inputs()
 
     # ---- internals: prediction and update -----------------------------------------------------
@@ -474,23 +437,15 @@ class Estimator:
             if nis > sel.gate:
                 verdict = UpdateStatus.INNOVATION_GATE
         status = UpdateStatus.FUSED
-        if verdict is not None:
+        if verdict is None:
+            self._health.fused(kind, t_s, sel.groups, nis, dof)
+        else:
             self._restore(saved)
-            self._consecutive[kind] += 1
-            if self._consecutive[kind] <= self._config.max_consecutive_rejections:
+            if not self._health.rejected(kind):
                 return self._finish(kind, t_s, verdict, nis, dof, m.detail)
             status = self._recover(m)
             nis = None
-        else:
-            self._mean_nis += (nis / dof - self._mean_nis) / self._config.nis_window
-        self._consecutive[kind] = 0
-        if self._anchor_s is None:
-            self._anchor_s = t_s
-        last_fused = self._last_fused
-        for group in sel.groups:
-            last_fused[group] = t_s
-        if self._settle_left > 0:
-            self._settle_left -= 1
+            self._health.recovered(kind, t_s, sel.groups)
         self._prune_inputs()
         return self._finish(kind, t_s, status, nis, dof, m.detail)
 
@@ -537,6 +492,4 @@ class Estimator:
         self._ekf.P = P
         self._kalman_update(m, z)
         self._counters["recoveries"] += 1
-        self._mean_nis = 1.0
-        self._settle_left = self._config.settle_updates + 1
         return UpdateStatus.RECOVERED
