@@ -60,6 +60,7 @@ from nmpc_offboard.estimation.process import (
     process_model_function,
     propagate,
 )
+from nmpc_offboard.estimation.screening import CLOCK_WENT_BACK, TimeOrder, screen_values
 from nmpc_offboard.frames import unwrap_to
 from nmpc_offboard.model import NU_VIRTUAL, NX, continuous_dynamics, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
@@ -118,6 +119,7 @@ class Estimator:
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
         self._health = HealthMonitor(self._config)
+        self._order = TimeOrder(self._config)
         self._selections: dict[tuple[int, ...], _Selection] = {}
         self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
@@ -296,41 +298,18 @@ class Estimator:
 
     # ---- internals: screening and bookkeeping -------------------------------------------------
     def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
-        """Checks common to every measurement, before anything changes: shape, finiteness, time
-        order (with the clock-restart rule) and duplicates."""
-        if not finite(t_s):
-            return self._finish(kind, t_s, UpdateStatus.NOT_FINITE, detail=f"t_s = {t_s!r}")
-        t_s = float(t_s)
-        for v in values:
-            if v is not None and v.size == 0:
-                return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
-        for v in values:  # a few entries: Python's isfinite beats a NumPy reduction here
-            if v is not None and not all(map(math.isfinite, v.tolist())):
-                return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
-        if self._t_s is not None and t_s < self._t_s - TIME_EPS_S and not self._late_ok(kind, t_s):
-            self._out_of_order += 1
-            if self._out_of_order < self._config.clock_reset_after:
-                return self._finish(kind, t_s, UpdateStatus.OUT_OF_ORDER,
-                                    detail=f"{self._t_s - t_s:.4f} s older than the filter")
-            self._restart_clock(count=True)  # the vehicle clock went back: a reboot
-        self._out_of_order = 0
-        last = self._last_seen.get(kind)
-        if last is not None and abs(t_s - last) <= TIME_EPS_S:
-            return self._finish(kind, t_s, UpdateStatus.DUPLICATE)
-        return None
-
-    def _accept_time(self, kind: str, t_s: float) -> None:
-        """Record a measurement's time only once it passed every check: an implausible sample
-        stamped ahead must not advance the clock (it would make the real ones look late)."""
-        self._last_seen[kind] = t_s
-        self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
-
-    def _late_ok(self, kind: str, t_s: float) -> bool:
-        """A slightly late measurement may be carried forward (``late_tolerance_s``), if its own
-        kind is still in time order."""
-        last = self._last_seen.get(kind)
-        return (self._t_s is not None and self._t_s - t_s <= self._config.late_tolerance_s
-                and (last is None or t_s > last + TIME_EPS_S))
+        """The checks of :mod:`nmpc_offboard.estimation.screening`, before anything changes; a
+        vehicle clock that went back (a reboot) restarts the filter and lets the measurement on."""
+        rejection = screen_values(t_s, values)
+        if rejection is None:
+            t_s = float(t_s)
+            rejection = self._order.check(kind, t_s, self._t_s)
+            if rejection is CLOCK_WENT_BACK:
+                self._restart_clock(count=True)
+                return None
+        if rejection is None:
+            return None
+        return self._finish(kind, t_s, rejection[0], detail=rejection[1])
 
     def _carry_forward(self, m: Measurement) -> Measurement:
         """A late measurement as it would read at the filter time (see :func:`carried_forward`)."""
@@ -351,7 +330,9 @@ class Estimator:
         return UpdateResult._unchecked(kind, t_s, status, nis, dof, detail)
 
     def _ingest(self, m: Measurement) -> UpdateResult:
-        self._accept_time(m.kind, m.t_s)
+        # Times count only from here, once every check passed (see TimeOrder.accept).
+        self._order.accept(m.kind, m.t_s)
+        self._now_s = m.t_s if self._now_s is None else max(self._now_s, m.t_s)
         if self._initialised and self._t_s is not None and m.t_s - self._t_s > self._config.max_gap_s:
             self._counters["gap_reinitialisations"] += 1
             self._begin_initialisation(keep_prior=True)
@@ -372,9 +353,8 @@ class Estimator:
         self._begin_initialisation(keep_prior=getattr(self, "_initialised", False))
         self._t_s: float | None = None
         self._now_s: float | None = None
-        self._last_seen: dict[str, float] = {}
+        self._order.restart()
         self._inputs.restart()
-        self._out_of_order = 0
 
     def _begin_initialisation(self, keep_prior: bool) -> None:
         if keep_prior and getattr(self, "_initialised", False):
