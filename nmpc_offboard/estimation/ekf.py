@@ -6,12 +6,14 @@ measurements; its Jacobian comes from CasADi, as one Function of (x, ũ, dt) bui
 vehicle. Measurements arrive in the paper's frames (ENU world, Euler angles and Euler rates; the
 bridge converts MAVLink with :mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in
 seconds. The Kalman algebra (filterpy's ``ExtendedKalmanFilter``'s, written for this filter's
-structure) is :class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module adds what a flying
-filter needs around it: the input history, time ordering, screening of bad values, innovation
-gating, initialisation from the first measurements, divergence recovery and a health verdict the
-control loop respects. What a measurement is and how its values are checked lives in
-:mod:`nmpc_offboard.estimation.measurement`, the prediction through the input history in
-:mod:`nmpc_offboard.estimation.process`.
+structure) is :class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module is the policy a
+flying filter needs around it: the input history, initialisation from the first measurements,
+re-initialisation after a gap or a vehicle reboot, when to predict, when to undo an update and
+when to recover. Its parts live in modules of their own, under :mod:`nmpc_offboard.estimation`:
+what a measurement is and how its values are checked (``measurement``), the checks before the
+filter sees one (``screening``), the gated update and the recovery (``gating``), the health
+verdict the control loop respects (``health``), the prediction through the input history
+(``process``).
 
 Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no sockets, no clock.
 """
@@ -31,14 +33,13 @@ from nmpc_offboard.estimation.config import (
     UpdateResult,
     UpdateStatus,
 )
+from nmpc_offboard.estimation.gating import GatedUpdate
 from nmpc_offboard.estimation.health import HealthMonitor
-from nmpc_offboard.estimation.kalman import ModelEkf, chi2_quantile
+from nmpc_offboard.estimation.kalman import ModelEkf
 from nmpc_offboard.estimation.measurement import (
-    GROUP_OF_INDEX,
     KINDS,
     REQUIRED,
     SELECTIONS,
-    WRAPPED,
     InitialisationWindow,
     Measurement,
     Rejection,
@@ -61,7 +62,6 @@ from nmpc_offboard.estimation.process import (
     propagate,
 )
 from nmpc_offboard.estimation.screening import CLOCK_WENT_BACK, TimeOrder, screen_values
-from nmpc_offboard.frames import unwrap_to
 from nmpc_offboard.model import NU_VIRTUAL, NX, continuous_dynamics, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
@@ -83,20 +83,6 @@ _COUNTER_KEY = {(kind, status): f"{kind}.{status.value}" for kind in KINDS for s
 _REJECTED_KEY = {status: f"rejected.{status.value}" for status in UpdateStatus if status.rejected}
 
 
-class _Selection:
-    """Per state selection ``idx``: its columns as an index array, the wrapped angles in it
-    (position in z, state index), the state groups it refreshes, its dof and its χ² gate."""
-
-    __slots__ = ("columns", "dof", "gate", "groups", "wrapped")
-
-    def __init__(self, idx: tuple[int, ...], gate: float) -> None:
-        self.columns = np.array(idx, dtype=np.intp)
-        self.dof = len(idx)
-        self.gate = gate
-        self.groups = tuple(dict.fromkeys(GROUP_OF_INDEX[i] for i in idx))
-        self.wrapped = tuple((j, i) for j, i in enumerate(idx) if i in WRAPPED)
-
-
 class Estimator:
     """EKF of the quadcopter state (5a) from telemetry in the paper's frames.
 
@@ -115,12 +101,11 @@ class Estimator:
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
         self._ekf.prepare(SELECTIONS[self._config.measurements])
-        self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
+        self._update = GatedUpdate(self._ekf, self._config)
         self._health = HealthMonitor(self._config)
         self._order = TimeOrder(self._config)
-        self._selections: dict[tuple[int, ...], _Selection] = {}
         self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
@@ -302,14 +287,11 @@ class Estimator:
         vehicle clock that went back (a reboot) restarts the filter and lets the measurement on."""
         rejection = screen_values(t_s, values)
         if rejection is None:
-            t_s = float(t_s)
-            rejection = self._order.check(kind, t_s, self._t_s)
+            rejection = self._order.check(kind, float(t_s), self._t_s)
             if rejection is CLOCK_WENT_BACK:
                 self._restart_clock(count=True)
                 return None
-        if rejection is None:
-            return None
-        return self._finish(kind, t_s, rejection[0], detail=rejection[1])
+        return None if rejection is None else self._finish(kind, t_s, rejection[0], detail=rejection[1])
 
     def _carry_forward(self, m: Measurement) -> Measurement:
         """A late measurement as it would read at the filter time (see :func:`carried_forward`)."""
@@ -406,16 +388,9 @@ class Estimator:
         """Predict to the measurement, gate it, update; a gated measurement leaves no trace."""
         saved = self._snapshot()
         self._propagate(m.t_s)
-        sel = self._selection(m.idx)
+        sel = self._update.selection(m.idx)
         kind, t_s, dof = m.kind, m.t_s, sel.dof
-        z = self._unwrapped(m, sel)
-        verdict, nis = None, None
-        if kind == "position" and self._jump_m(z, sel) > self._config.position_jump_gate_m:
-            verdict = UpdateStatus.JUMP
-        else:
-            nis = self._kalman_update(m, z)
-            if nis > sel.gate:
-                verdict = UpdateStatus.INNOVATION_GATE
+        verdict, nis = self._update.apply(m, sel)
         status = UpdateStatus.FUSED
         if verdict is None:
             self._health.fused(kind, t_s, sel.groups, nis, dof)
@@ -423,53 +398,10 @@ class Estimator:
             self._restore(saved)
             if not self._health.rejected(kind):
                 return self._finish(kind, t_s, verdict, nis, dof, m.detail)
-            status = self._recover(m)
-            nis = None
+            self._propagate(t_s)  # again: the snapshot undid it
+            self._update.recover(m, sel)
+            self._counters["recoveries"] += 1
+            status, nis = UpdateStatus.RECOVERED, None
             self._health.recovered(kind, t_s, sel.groups)
         self._prune_inputs()
         return self._finish(kind, t_s, status, nis, dof, m.detail)
-
-    def _selection(self, idx: tuple[int, ...]) -> _Selection:
-        """What an update of the states ``idx`` needs besides the values, made once per selection."""
-        sel = self._selections.get(idx)
-        if sel is None:
-            sel = self._selections[idx] = _Selection(idx, self._gates[len(idx)])
-        return sel
-
-    def _unwrapped(self, m: Measurement, sel: _Selection) -> np.ndarray:
-        """z with the wrapped angles unwrapped against x̂ (erratum 9: heading stays continuous);
-        ``m.z`` itself when nothing wraps (it is never written into)."""
-        if not sel.wrapped:
-            return m.z
-        x = self._ekf.x
-        z = m.z.copy()
-        for j, i in sel.wrapped:
-            z[j] = unwrap_to(z[j], x[i])
-        return z
-
-    def _innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
-        sel = self._selection(m.idx)
-        z = self._unwrapped(m, sel)
-        return z, z - self._ekf.x[sel.columns]
-
-    def _jump_m(self, z: np.ndarray, sel: _Selection) -> float:
-        innovation = z - self._ekf.x[sel.columns]
-        return math.sqrt(float(innovation @ innovation))
-
-    def _kalman_update(self, m: Measurement, z: np.ndarray) -> float:
-        return self._ekf.update_selected(m.idx, z, m.std * m.std)
-
-    def _recover(self, m: Measurement) -> UpdateStatus:
-        """Divergence: forget what the filter believed about the measured states (decorrelate
-        them, variance of the innovation's size), then fuse the measurement."""
-        self._propagate(m.t_s)
-        z, innovation = self._innovation(m)
-        P = self._ekf.P.copy()  # a snapshot may hold the old P: it is replaced, not written into
-        for i, e, s in zip(m.idx, innovation, m.std, strict=True):
-            P[i, :] = 0.0
-            P[:, i] = 0.0
-            P[i, i] = 4.0 * e * e + s * s
-        self._ekf.P = P
-        self._kalman_update(m, z)
-        self._counters["recoveries"] += 1
-        return UpdateStatus.RECOVERED
