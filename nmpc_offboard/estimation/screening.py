@@ -41,7 +41,7 @@ def screen_values(t_s: object, values: Sequence[np.ndarray | None]) -> Rejection
     t_s : the measurement's vehicle time as the caller gave it (s); anything but a finite
         number is rejected as not finite.
     values : the measurement's vectors, as :func:`~nmpc_offboard.estimation.measurement.vector`
-        made them (empty when the shape was wrong); None for a part not given.
+        made them (empty when the shape is wrong); None for a part not given.
 
     Returns
     -------

@@ -18,7 +18,7 @@ GOOD_P = np.eye(mdl.NX) * 1e-3
 
 
 def _monitor(t_s: float = 0.0, **config: object) -> HealthMonitor:
-    """A monitor whose filter was initialised at ``t_s`` and settled (settle_updates = 0)."""
+    """A monitor of a filter initialised at ``t_s`` and settled (settle_updates = 0)."""
     monitor = HealthMonitor(EstimatorConfig(**{"settle_updates": 0, **config}))
     monitor.initialised(t_s, FULL)
     return monitor
