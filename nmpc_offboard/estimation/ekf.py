@@ -6,12 +6,14 @@ measurements; its Jacobian comes from CasADi, as one Function of (x, ũ, dt) bui
 vehicle. Measurements arrive in the paper's frames (ENU world, Euler angles and Euler rates; the
 bridge converts MAVLink with :mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in
 seconds. The Kalman algebra (filterpy's ``ExtendedKalmanFilter``'s, written for this filter's
-structure) is :class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module adds what a flying
-filter needs around it: the input history, time ordering, screening of bad values, innovation
-gating, initialisation from the first measurements, divergence recovery and a health verdict the
-control loop respects. What a measurement is and how its values are checked lives in
-:mod:`nmpc_offboard.estimation.measurement`, the prediction through the input history in
-:mod:`nmpc_offboard.estimation.process`.
+structure) is :class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module is the policy a
+flying filter needs around it: the input history, initialisation from the first measurements,
+re-initialisation after a gap or a vehicle reboot, when to predict, when to undo an update and
+when to recover. Its parts live in modules of their own, under :mod:`nmpc_offboard.estimation`:
+what a measurement is and how its values are checked (``measurement``), the checks before the
+filter sees one (``screening``), the gated update and the recovery (``gating``), the health
+verdict the control loop respects (``health``), the prediction through the input history
+(``process``).
 
 Not thread-safe: one owner (the offboard loop) calls it. Numeric only: no sockets, no clock.
 """
@@ -31,14 +33,13 @@ from nmpc_offboard.estimation.config import (
     UpdateResult,
     UpdateStatus,
 )
-from nmpc_offboard.estimation.kalman import ModelEkf, chi2_quantile, covariance_problem
+from nmpc_offboard.estimation.gating import GatedUpdate
+from nmpc_offboard.estimation.health import HealthMonitor
+from nmpc_offboard.estimation.kalman import ModelEkf
 from nmpc_offboard.estimation.measurement import (
-    GROUP_OF_INDEX,
     KINDS,
     REQUIRED,
     SELECTIONS,
-    UNOBSERVABLE_PAPER20,
-    WRAPPED,
     InitialisationWindow,
     Measurement,
     Rejection,
@@ -60,7 +61,7 @@ from nmpc_offboard.estimation.process import (
     process_model_function,
     propagate,
 )
-from nmpc_offboard.frames import unwrap_to
+from nmpc_offboard.estimation.screening import CLOCK_WENT_BACK, TimeOrder, screen_values
 from nmpc_offboard.model import NU_VIRTUAL, NX, continuous_dynamics, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
@@ -76,25 +77,10 @@ __all__ = [
 ]
 
 
-_HEALTHY = Health(True)  # immutable: one instance serves every healthy verdict
 # Counter keys per (kind, status) and per rejection status, built once: the f-strings cost
 # more than the counting.
 _COUNTER_KEY = {(kind, status): f"{kind}.{status.value}" for kind in KINDS for status in UpdateStatus}
 _REJECTED_KEY = {status: f"rejected.{status.value}" for status in UpdateStatus if status.rejected}
-
-
-class _Selection:
-    """Per state selection ``idx``: its columns as an index array, the wrapped angles in it
-    (position in z, state index), the state groups it refreshes, its dof and its χ² gate."""
-
-    __slots__ = ("columns", "dof", "gate", "groups", "wrapped")
-
-    def __init__(self, idx: tuple[int, ...], gate: float) -> None:
-        self.columns = np.array(idx, dtype=np.intp)
-        self.dof = len(idx)
-        self.gate = gate
-        self.groups = tuple(dict.fromkeys(GROUP_OF_INDEX[i] for i in idx))
-        self.wrapped = tuple((j, i) for j, i in enumerate(idx) if i in WRAPPED)
 
 
 class Estimator:
@@ -115,13 +101,11 @@ class Estimator:
         self._config = config if config is not None else EstimatorConfig()
         self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
         self._ekf.prepare(SELECTIONS[self._config.measurements])
-        self._gates = {dof: chi2_quantile(self._config.gate_probability, dof) for dof in range(1, 7)}
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
-        self._bounded = [i for i in range(NX)
-                         if not (self._config.paper20 and i in UNOBSERVABLE_PAPER20)]
-        self._cov_check: tuple[bytes, str] = (b"", "")
-        self._selections: dict[tuple[int, ...], _Selection] = {}
+        self._update = GatedUpdate(self._ekf, self._config)
+        self._health = HealthMonitor(self._config)
+        self._order = TimeOrder(self._config)
         self._counters = zero_counters()
         self._inputs = InputHistory(hover_virtual_input(self._params))
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
@@ -292,77 +276,22 @@ class Estimator:
 
     # ---- health -----------------------------------------------------------------------------
     def health_at(self, t_s: float | None) -> Health:
-        """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not."""
-        if not self._initialised:
-            missing = self._window.missing()
-            return Health(False, f"not initialised: waiting for {', '.join(missing) or 'data'}")
-        cfg = self._config
-        # Divergence is the more specific diagnosis: rejected measurements also age the group.
-        for kind, n in self._consecutive.items():
-            if n >= cfg.max_consecutive_rejections:
-                return Health(False, f"diverging: {n} {kind} measurements rejected in a row")
-        for group in self._required():
-            last = self._last_fused.get(group, self._anchor_s)
-            if last is None:
-                return Health(False, "no measurement fused since the reset")
-            if t_s is not None and t_s - last > cfg.max_measurement_age_s:
-                return Health(False, f"no {group} measurement fused for {t_s - last:.2f} s")
-        problem = self._covariance_problem()
-        if problem:
-            return Health(False, problem)
-        if self._mean_nis > cfg.max_mean_nis:
-            return Health(False, f"innovations inconsistent: mean NIS/dof {self._mean_nis:.1f} "
-                                 f"> {cfg.max_mean_nis}")
-        if self._settle_left > 0:
-            return Health(False, f"settling: {self._settle_left} more updates after (re)initialisation")
-        return _HEALTHY
-
-    def _covariance_problem(self) -> str:
-        """What is wrong with P ("" if nothing); cached on P's bytes, as the loop asks every
-        control step and the eigenvalue check dominates the cost."""
-        key = self._ekf.P.tobytes()
-        if self._cov_check[0] != key:
-            self._cov_check = (key, covariance_problem(self._ekf.P, self._bounded,
-                                                       self._config.max_covariance_trace))
-        return self._cov_check[1]
+        """Whether x̂ may be flown on at vehicle time ``t_s``, with the first reason if not (the
+        reasons and their order: :mod:`nmpc_offboard.estimation.health`)."""
+        waiting_for = None if self._initialised else self._window.missing()
+        return self._health.verdict(t_s, self._ekf.P, waiting_for)
 
     # ---- internals: screening and bookkeeping -------------------------------------------------
     def _screen(self, kind: str, t_s: float, *values: np.ndarray | None) -> UpdateResult | None:
-        """Checks common to every measurement, before anything changes: shape, finiteness, time
-        order (with the clock-restart rule) and duplicates."""
-        if not finite(t_s):
-            return self._finish(kind, t_s, UpdateStatus.NOT_FINITE, detail=f"t_s = {t_s!r}")
-        t_s = float(t_s)
-        for v in values:
-            if v is not None and v.size == 0:
-                return self._finish(kind, t_s, UpdateStatus.WRONG_SHAPE)
-        for v in values:  # a few entries: Python's isfinite beats a NumPy reduction here
-            if v is not None and not all(map(math.isfinite, v.tolist())):
-                return self._finish(kind, t_s, UpdateStatus.NOT_FINITE)
-        if self._t_s is not None and t_s < self._t_s - TIME_EPS_S and not self._late_ok(kind, t_s):
-            self._out_of_order += 1
-            if self._out_of_order < self._config.clock_reset_after:
-                return self._finish(kind, t_s, UpdateStatus.OUT_OF_ORDER,
-                                    detail=f"{self._t_s - t_s:.4f} s older than the filter")
-            self._restart_clock(count=True)  # the vehicle clock went back: a reboot
-        self._out_of_order = 0
-        last = self._last_seen.get(kind)
-        if last is not None and abs(t_s - last) <= TIME_EPS_S:
-            return self._finish(kind, t_s, UpdateStatus.DUPLICATE)
-        return None
-
-    def _accept_time(self, kind: str, t_s: float) -> None:
-        """Record a measurement's time only once it passed every check: an implausible sample
-        stamped ahead must not advance the clock (it would make the real ones look late)."""
-        self._last_seen[kind] = t_s
-        self._now_s = t_s if self._now_s is None else max(self._now_s, t_s)
-
-    def _late_ok(self, kind: str, t_s: float) -> bool:
-        """A slightly late measurement may be carried forward (``late_tolerance_s``), if its own
-        kind is still in time order."""
-        last = self._last_seen.get(kind)
-        return (self._t_s is not None and self._t_s - t_s <= self._config.late_tolerance_s
-                and (last is None or t_s > last + TIME_EPS_S))
+        """The checks of :mod:`nmpc_offboard.estimation.screening`, before anything changes; a
+        vehicle clock that went back (a reboot) restarts the filter and lets the measurement on."""
+        rejection = screen_values(t_s, values)
+        if rejection is None:
+            rejection = self._order.check(kind, float(t_s), self._t_s)
+            if rejection is CLOCK_WENT_BACK:
+                self._restart_clock(count=True)
+                return None
+        return None if rejection is None else self._finish(kind, t_s, rejection[0], detail=rejection[1])
 
     def _carry_forward(self, m: Measurement) -> Measurement:
         """A late measurement as it would read at the filter time (see :func:`carried_forward`)."""
@@ -383,7 +312,9 @@ class Estimator:
         return UpdateResult._unchecked(kind, t_s, status, nis, dof, detail)
 
     def _ingest(self, m: Measurement) -> UpdateResult:
-        self._accept_time(m.kind, m.t_s)
+        # Times count only from here, once every check passed (see TimeOrder.accept).
+        self._order.accept(m.kind, m.t_s)
+        self._now_s = m.t_s if self._now_s is None else max(self._now_s, m.t_s)
         if self._initialised and self._t_s is not None and m.t_s - self._t_s > self._config.max_gap_s:
             self._counters["gap_reinitialisations"] += 1
             self._begin_initialisation(keep_prior=True)
@@ -404,20 +335,15 @@ class Estimator:
         self._begin_initialisation(keep_prior=getattr(self, "_initialised", False))
         self._t_s: float | None = None
         self._now_s: float | None = None
-        self._last_seen: dict[str, float] = {}
+        self._order.restart()
         self._inputs.restart()
-        self._out_of_order = 0
 
     def _begin_initialisation(self, keep_prior: bool) -> None:
         if keep_prior and getattr(self, "_initialised", False):
             self._prior = self._ekf.x.copy()
         self._initialised = False
-        self._anchor_s: float | None = None
         self._window = InitialisationWindow(self._required(), self._config.init_window_s)
-        self._last_fused: dict[str, float] = {}
-        self._consecutive: dict[str, int] = dict.fromkeys(KINDS, 0)
-        self._mean_nis = 1.0
-        self._settle_left = self._config.settle_updates
+        self._health.restart()
 
     def _collect(self, m: Measurement) -> UpdateResult:
         """Hold a measurement until the required groups are present, then initialise from them."""
@@ -430,9 +356,8 @@ class Estimator:
 
     def _mark_initialised(self, t_s: float | None, groups: Sequence[str]) -> None:
         self._initialised = True
-        self._anchor_s = t_s
         self._counters["initialisations"] += 1
-        self._last_fused = {} if t_s is None else dict.fromkeys(groups, float(t_s))
+        self._health.initialised(t_s, groups)
         self._prune_inputs()
 
     # ---- internals: prediction and update -----------------------------------------------------
@@ -463,80 +388,20 @@ class Estimator:
         """Predict to the measurement, gate it, update; a gated measurement leaves no trace."""
         saved = self._snapshot()
         self._propagate(m.t_s)
-        sel = self._selection(m.idx)
+        sel = self._update.selection(m.idx)
         kind, t_s, dof = m.kind, m.t_s, sel.dof
-        z = self._unwrapped(m, sel)
-        verdict, nis = None, None
-        if kind == "position" and self._jump_m(z, sel) > self._config.position_jump_gate_m:
-            verdict = UpdateStatus.JUMP
-        else:
-            nis = self._kalman_update(m, z)
-            if nis > sel.gate:
-                verdict = UpdateStatus.INNOVATION_GATE
+        verdict, nis = self._update.apply(m, sel)
         status = UpdateStatus.FUSED
-        if verdict is not None:
-            self._restore(saved)
-            self._consecutive[kind] += 1
-            if self._consecutive[kind] <= self._config.max_consecutive_rejections:
-                return self._finish(kind, t_s, verdict, nis, dof, m.detail)
-            status = self._recover(m)
-            nis = None
+        if verdict is None:
+            self._health.fused(kind, t_s, sel.groups, nis, dof)
         else:
-            self._mean_nis += (nis / dof - self._mean_nis) / self._config.nis_window
-        self._consecutive[kind] = 0
-        if self._anchor_s is None:
-            self._anchor_s = t_s
-        last_fused = self._last_fused
-        for group in sel.groups:
-            last_fused[group] = t_s
-        if self._settle_left > 0:
-            self._settle_left -= 1
+            self._restore(saved)
+            if not self._health.rejected(kind):
+                return self._finish(kind, t_s, verdict, nis, dof, m.detail)
+            self._propagate(t_s)  # again: the snapshot undid it
+            self._update.recover(m, sel)
+            self._counters["recoveries"] += 1
+            status, nis = UpdateStatus.RECOVERED, None
+            self._health.recovered(kind, t_s, sel.groups)
         self._prune_inputs()
         return self._finish(kind, t_s, status, nis, dof, m.detail)
-
-    def _selection(self, idx: tuple[int, ...]) -> _Selection:
-        """What an update of the states ``idx`` needs besides the values, made once per selection."""
-        sel = self._selections.get(idx)
-        if sel is None:
-            sel = self._selections[idx] = _Selection(idx, self._gates[len(idx)])
-        return sel
-
-    def _unwrapped(self, m: Measurement, sel: _Selection) -> np.ndarray:
-        """z with the wrapped angles unwrapped against x̂ (erratum 9: heading stays continuous);
-        ``m.z`` itself when nothing wraps (it is never written into)."""
-        if not sel.wrapped:
-            return m.z
-        x = self._ekf.x
-        z = m.z.copy()
-        for j, i in sel.wrapped:
-            z[j] = unwrap_to(z[j], x[i])
-        return z
-
-    def _innovation(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
-        sel = self._selection(m.idx)
-        z = self._unwrapped(m, sel)
-        return z, z - self._ekf.x[sel.columns]
-
-    def _jump_m(self, z: np.ndarray, sel: _Selection) -> float:
-        innovation = z - self._ekf.x[sel.columns]
-        return math.sqrt(float(innovation @ innovation))
-
-    def _kalman_update(self, m: Measurement, z: np.ndarray) -> float:
-        return self._ekf.update_selected(m.idx, z, m.std * m.std)
-
-    def _recover(self, m: Measurement) -> UpdateStatus:
-        """Divergence: forget what the filter believed about the measured states (decorrelate
-        them, variance of the innovation's size), then fuse the measurement."""
-        self._propagate(m.t_s)
-        z, innovation = self._innovation(m)
-        P = self._ekf.P.copy()  # a snapshot may hold the old P: it is replaced, not written into
-        for i, e, s in zip(m.idx, innovation, m.std, strict=True):
-            P[i, :] = 0.0
-            P[:, i] = 0.0
-            P[i, i] = 4.0 * e * e + s * s
-        self._ekf.P = P
-        self._kalman_update(m, z)
-        self._counters["recoveries"] += 1
-        self._mean_nis = 1.0
-        self._settle_left = self._config.settle_updates + 1
-        return UpdateStatus.RECOVERED
