@@ -320,6 +320,8 @@ class Estimator:
             self._begin_initialisation(keep_prior=True)
         if not self._initialised:
             return self._collect(m)
+        if self._t_s is None:  # reset to a state without a time: it holds at the first measurement
+            self._t_s = m.t_s
         if m.t_s < self._t_s - TIME_EPS_S:
             m = self._carry_forward(m)
         return self._fuse(m)

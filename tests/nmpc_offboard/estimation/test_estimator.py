@@ -289,6 +289,17 @@ def test_a_failed_reset_leaves_the_filter_as_it_was():
     est.reset()
     assert not est.initialised and "not initialised" in est.health_reason
 
+
+def test_a_reset_to_a_state_without_a_time_starts_at_the_next_measurement():
+    est = Estimator()
+    x0 = mdl.hover_state([1.0, 2.0, 3.0], 0.2)
+    est.reset(x0)
+    assert est.initialised and est.time_s is None
+    r = est.update_position(5.0, [1.0, 2.0, 3.0])
+    assert r.status is UpdateStatus.FUSED and est.time_s == pytest.approx(5.0)
+    np.testing.assert_allclose(est.state[[mdl.X, mdl.Y, mdl.Z]], [1.0, 2.0, 3.0], atol=1e-6)
+    assert np.isfinite(est.predict_to(5.1).state).all()
+
 def test_a_gated_update_and_an_uncommitted_prediction_leave_x_and_P_bit_identical():
     est, x, t = _converged_flight()
     before = (est.state, est.covariance, est.time_s)
