@@ -42,15 +42,18 @@ def virtual_inputs(omega_rad_s: ArrayLike, params: VehicleParams) -> ArrayLike:
     """The map (3): rotor speeds Ω1..Ω4 → ũ = [U1, U2, U3, U4, Ω_r].
 
     Rows U1..U4 are ``params.mixer @ Ω²`` (erratum 1: (3), not (17), fixes the signs);
-    Ω_r = −Ω1 + Ω2 − Ω3 + Ω4 is the net rotor speed of the gyroscopic terms.
+    Ω_r = c · Ω is the net rotor speed of the gyroscopic terms, c = ±1 by spin direction
+    (``params.omega_r_coefficients``): −Ω1 + Ω2 − Ω3 + Ω4 for the layout of (3). Summed left to
+    right like that expression, so the paper's layout gives its values bit for bit.
     """
+    c = params.omega_r_coefficients
     if _is_symbolic(omega_rad_s):
         w = omega_rad_s
         u14 = ca.mtimes(ca.DM(params.mixer), w**2)
-        return ca.vertcat(u14, -w[0] + w[1] - w[2] + w[3])
+        return ca.vertcat(u14, c[0] * w[0] + c[1] * w[1] + c[2] * w[2] + c[3] * w[3])
     w = np.asarray(omega_rad_s, dtype=float)
     u14 = params.mixer @ np.square(w)
-    return np.concatenate([u14, [-w[0] + w[1] - w[2] + w[3]]])
+    return np.concatenate([u14, [c[0] * w[0] + c[1] * w[1] + c[2] * w[2] + c[3] * w[3]]])
 
 
 def omega_squared_from_forces(u14: ArrayLike, params: VehicleParams) -> np.ndarray:

@@ -4,6 +4,19 @@ Defaults are Bouabdallah's OS4 quadrotor, whose notation (a1..a5, b1..b3) the pa
 uses (DESIGN.md §3). Everything derived from the base values (the a/b coefficients, the mixer
 matrix of (3), the hover speed) is a property, never stored, so a changed value can never leave a
 stale derived one behind.
+
+**Rotor geometry.** The paper's (3) is the "+" layout (rotor 1 front, 2 left, 3 rear, 4 right at
+the arm length ℓ; 1 and 3 counter-clockwise). Any other quadrotor is described by the positions of
+its four rotors in the body frame and their spin directions; M of (3) and the Ω_r combination are
+derived from them. The rows keep the paper's units so that (2) stays as printed: U1 = Σ T_i (N),
+U2 = τ_x/ℓ and U3 = τ_y/ℓ (N, so that b1·U2 = τ_x/Ixx with b1 = ℓ/Ixx), U4 = τ_z (N·m), with
+T_i = bΩ_i² the thrust of rotor i at (x_i, y_i) (FLU, m), τ_x = Σ y_i T_i, τ_y = −Σ x_i T_i
+(r × F for a force along +z), and τ_z = −Σ s_i dΩ_i², s_i = +1 for a rotor turning
+counter-clockwise seen from above (its drag turns the body clockwise, −z in FLU). ℓ is then only
+the reference length of U2, U3; any ℓ > 0 gives the same torques. The signs s_i are those of
+PX4's CA_ROTORn_KM ("positive for a rotor with CCW rotation": moment = CT·(r × axis) −
+CT·KM·axis with axis = (0, 0, −1) in FRD, ActuatorEffectivenessRotors.cpp). With the default
+layout every entry of M is the paper's to the bit.
 """
 
 from __future__ import annotations
@@ -26,6 +39,13 @@ else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
 NUM_ROTORS = 4
+# The file key for rotor positions in PX4's body frame FRD (CA_ROTORn_PX, CA_ROTORn_PY).
+FRD_POSITIONS_KEY = "rotor_positions_frd_m"
+# Spin of the rotors of (3): 1 and 3 counter-clockwise (+1, PX4's KM > 0), 2 and 4 clockwise.
+PAPER_ROTOR_SPIN: tuple[int, int, int, int] = (1, -1, 1, -1)
+# Below this reciprocal condition number of the normalised M the rotors cannot produce the four
+# virtual inputs independently (e.g. all four on one line).
+_MIN_RCOND = 1e-6
 
 # Per-field documentation: (unit, allowed range as text). Used in error messages and `--help`.
 _POSITIVE = "a finite number > 0"
@@ -34,18 +54,24 @@ _NON_NEGATIVE = "a finite number >= 0"
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Physical parameters of a "+" quadcopter (rotor layout of (3), DESIGN.md §2).
+    """Physical parameters of a quadcopter; by default the "+" layout of (3) (DESIGN.md §2).
 
     Attributes
     ----------
     mass_kg : m, total mass.
-    arm_length_m : ℓ, distance from the centre to each rotor axis.
+    arm_length_m : ℓ of (2)/(3). Without ``rotor_positions_flu_m`` the distance from the centre
+        to each rotor axis of the "+" layout; with them only the reference length of U2, U3.
     ixx_kg_m2, iyy_kg_m2, izz_kg_m2 : principal moments of inertia (body FLU axes).
     jr_kg_m2 : J_r, rotor + propeller moment of inertia (gyroscopic term of (2a)-(2b)).
     thrust_coeff_n_s2 : b, thrust per squared rotor speed, N/(rad/s)^2.
     drag_coeff_nm_s2 : d, reaction torque per squared rotor speed, N·m/(rad/s)^2.
     gravity_m_s2 : g.
     omega_min_rad_s, omega_max_rad_s : per-rotor speed bounds of (4), rotors 1..4.
+    rotor_positions_flu_m : (x, y) of rotors 1..4 in the body frame FLU (x forward, y left), m;
+        ``None`` is the "+" layout at ℓ. Rotor axes are vertical (+z), the rotor plane holds the
+        centre of gravity (a height offset gives no torque from vertical thrust).
+    rotor_spin : +1 for a rotor turning counter-clockwise seen from above, −1 clockwise, rotors
+        1..4 (the sign of PX4's CA_ROTORn_KM); two of each, as hover without yaw torque needs.
     """
 
     mass_kg: float = 0.65
@@ -59,6 +85,8 @@ class VehicleParams:
     gravity_m_s2: float = 9.81
     omega_min_rad_s: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     omega_max_rad_s: tuple[float, float, float, float] = (400.0, 400.0, 400.0, 400.0)
+    rotor_positions_flu_m: tuple[tuple[float, float], ...] | None = None
+    rotor_spin: tuple[int, int, int, int] = PAPER_ROTOR_SPIN
 
     def __post_init__(self) -> None:
         for name in (
@@ -84,6 +112,17 @@ class VehicleParams:
                     lo[i],
                     f"must not exceed omega_max_rad_s[{i}] = {hi[i]}",
                 )
+        if self.rotor_positions_flu_m is not None:
+            object.__setattr__(self, "rotor_positions_flu_m",
+                               _positions("rotor_positions_flu_m", self.rotor_positions_flu_m))
+        object.__setattr__(self, "rotor_spin", _spins(self.rotor_spin))
+        row_max = np.max(np.abs(self.mixer), axis=1, keepdims=True)
+        sv = np.linalg.svd(self.mixer / np.where(row_max > 0.0, row_max, 1.0), compute_uv=False)
+        if sv[-1] < _MIN_RCOND * sv[0]:
+            raise ParamsError(
+                "rotor_positions_flu_m", self.rotor_positions_flu_m,
+                f"rotors that produce thrust, roll, pitch and yaw independently (M of (3) is "
+                f"singular with spins {list(self.rotor_spin)}; e.g. rotors on one line)")
 
     # ---- derived coefficients of (2) -------------------------------------------------------
     @property
@@ -120,17 +159,45 @@ class VehicleParams:
 
     # ---- derived quantities -----------------------------------------------------------------
     @property
+    def rotor_xy_flu_m(self) -> tuple[tuple[float, float], ...]:
+        """(x, y) of rotors 1..4 in FLU, m: the given positions or the "+" layout of (3) at ℓ."""
+        if self.rotor_positions_flu_m is not None:
+            return self.rotor_positions_flu_m
+        ell = self.arm_length_m
+        return ((ell, 0.0), (0.0, ell), (-ell, 0.0), (0.0, -ell))
+
+    @property
     def mixer(self) -> np.ndarray:
-        """M of (3) (erratum 1: (3) is authoritative): [U1, U2, U3, U4] = M · Ω²."""
-        b, d = self.thrust_coeff_n_s2, self.drag_coeff_nm_s2
+        """M of (3) (erratum 1: (3) is authoritative): [U1, U2, U3, U4] = M · Ω².
+
+        Derived from the rotor geometry (module docstring); ``+ 0.0`` turns the −0.0 of a rotor
+        on an axis into 0.0, so the default layout gives the paper's matrix bit for bit.
+        """
+        b, d, ell = self.thrust_coeff_n_s2, self.drag_coeff_nm_s2, self.arm_length_m
+        xy = self.rotor_xy_flu_m
         return np.array(
             [
                 [b, b, b, b],
-                [0.0, b, 0.0, -b],
-                [-b, 0.0, b, 0.0],
-                [-d, d, -d, d],
+                [b * (y / ell) + 0.0 for _, y in xy],  # τ_x / ℓ
+                [b * (-x / ell) + 0.0 for x, _ in xy],  # τ_y / ℓ
+                [-float(s) * d for s in self.rotor_spin],  # τ_z
             ]
         )
+
+    @property
+    def omega_r_coefficients(self) -> tuple[float, float, float, float]:
+        """c with Ω_r = c · Ω (the gyroscopic rotor speed of (2)): −1 for a counter-clockwise
+        rotor, +1 for a clockwise one, so the paper's layout gives Ω_r = −Ω1 + Ω2 − Ω3 + Ω4."""
+        c = [-float(s) for s in self.rotor_spin]
+        return (c[0], c[1], c[2], c[3])
+
+    @property
+    def is_paper_layout(self) -> bool:
+        """True when M and Ω_r are those of (3) exactly: the closed forms that exploit the "+"
+        layout (allocation, interval projection) apply."""
+        b, d = self.thrust_coeff_n_s2, self.drag_coeff_nm_s2
+        paper = np.array([[b, b, b, b], [0.0, b, 0.0, -b], [-b, 0.0, b, 0.0], [-d, d, -d, d]])
+        return self.rotor_spin == PAPER_ROTOR_SPIN and bool(np.array_equal(self.mixer, paper))
 
     @property
     def hover_omega_rad_s(self) -> float:
@@ -182,6 +249,11 @@ class VehicleParams:
         out = dataclasses.asdict(self)
         out["omega_min_rad_s"] = list(self.omega_min_rad_s)
         out["omega_max_rad_s"] = list(self.omega_max_rad_s)
+        out["rotor_spin"] = list(self.rotor_spin)
+        if self.rotor_positions_flu_m is None:
+            del out["rotor_positions_flu_m"]  # the "+" layout at ℓ (TOML has no null)
+        else:
+            out["rotor_positions_flu_m"] = [list(p) for p in self.rotor_positions_flu_m]
         return out
 
 
@@ -196,9 +268,13 @@ def check_fault(rotor: int, fraction: float) -> None:
 def params_from_mapping(data: Mapping[str, Any], source: str | None = None) -> VehicleParams:
     """Build parameters from a mapping; unknown keys are rejected, missing ones take defaults.
 
-    A scalar for ``omega_min_rad_s`` / ``omega_max_rad_s`` applies to all four rotors.
+    A scalar for ``omega_min_rad_s`` / ``omega_max_rad_s`` applies to all four rotors. Rotor
+    positions may be given in FLU (``rotor_positions_flu_m``, our body frame) or, copied from
+    PX4's CA_ROTORn_PX/PY, in FRD (``rotor_positions_frd_m``: y is negated), not both. A file
+    that gives positions but no ``arm_length_m`` takes ℓ = the mean distance of the rotors from
+    the centre (ℓ only scales U2, U3 then; the torques do not depend on it).
     """
-    known = {f.name for f in dataclasses.fields(VehicleParams)}
+    known = {f.name for f in dataclasses.fields(VehicleParams)} | {FRD_POSITIONS_KEY}
     for key in data:
         if key not in known:
             raise ParamsError(key, data[key], f"unknown key; known keys: {', '.join(sorted(known))}",
@@ -210,6 +286,21 @@ def params_from_mapping(data: Mapping[str, Any], source: str | None = None) -> V
         elif key in values and isinstance(values[key], list):
             values[key] = tuple(values[key])
     try:
+        if FRD_POSITIONS_KEY in values:
+            if "rotor_positions_flu_m" in values:
+                raise ParamsError(FRD_POSITIONS_KEY, values[FRD_POSITIONS_KEY],
+                                  "give rotor positions once: rotor_positions_flu_m or "
+                                  "rotor_positions_frd_m, not both")
+            frd = _positions(FRD_POSITIONS_KEY, values.pop(FRD_POSITIONS_KEY))
+            values["rotor_positions_flu_m"] = tuple((x, -y + 0.0) for x, y in frd)
+        positions = values.get("rotor_positions_flu_m")
+        if isinstance(positions, list):
+            positions = values["rotor_positions_flu_m"] = _positions("rotor_positions_flu_m",
+                                                                     positions)
+        if positions is not None and "arm_length_m" not in values:
+            values["arm_length_m"] = sum(math.hypot(x, y) for x, y in positions) / NUM_ROTORS
+        if isinstance(values.get("rotor_spin"), list):
+            values["rotor_spin"] = tuple(values["rotor_spin"])
         return VehicleParams(**values)
     except ParamsError as exc:
         raise ParamsError(exc.field, exc.value, exc.allowed, source) from None
@@ -265,4 +356,40 @@ def _rotor_tuple(name: str, value: object) -> tuple[float, float, float, float]:
         if not _is_finite_number(v) or float(v) < 0.0:
             raise ParamsError(f"{name}[{i}]", v, _NON_NEGATIVE)
         out.append(float(v))
+    return (out[0], out[1], out[2], out[3])
+
+
+def _positions(name: str, value: object) -> tuple[tuple[float, float], ...]:
+    """Four (x, y) pairs of finite numbers (m), as a tuple of tuples of floats."""
+    allowed = "four [x, y] pairs in m, rotors 1..4"
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (tuple, list)) or len(value) != NUM_ROTORS:
+        raise ParamsError(name, value, allowed)
+    out = []
+    for i, pair in enumerate(value):
+        if not isinstance(pair, (tuple, list)) or len(pair) != 2 \
+                or not all(_is_finite_number(v) for v in pair):
+            raise ParamsError(f"{name}[{i}]", pair, f"{allowed}: [x, y] as finite numbers")
+        out.append((float(pair[0]), float(pair[1])))
+    if any(math.hypot(x, y) == 0.0 for x, y in out):
+        raise ParamsError(name, value, f"{allowed}, none at the centre (0, 0)")
+    return tuple(out)
+
+
+def _spins(value: object) -> tuple[int, int, int, int]:
+    """Four spin signs ±1 (PX4's KM sign), two of each."""
+    allowed = ("four values +1 (counter-clockwise seen from above, PX4 CA_ROTORn_KM > 0) or -1 "
+               "(clockwise, KM < 0), two of each")
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (tuple, list)) or len(value) != NUM_ROTORS:
+        raise ParamsError("rotor_spin", value, allowed)
+    out = []
+    for i, v in enumerate(value):
+        if not _is_finite_number(v) or float(v) not in (1.0, -1.0):
+            raise ParamsError(f"rotor_spin[{i}]", v, allowed)
+        out.append(int(v))
+    if out.count(1) != 2:
+        raise ParamsError("rotor_spin", value, allowed)
     return (out[0], out[1], out[2], out[3])

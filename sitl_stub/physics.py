@@ -76,10 +76,12 @@ class _Coefficients:
     mass_kg: float
     gravity_m_s2: float
     mixer: np.ndarray
+    omega_r_coefficients: tuple[float, float, float, float]
 
     @classmethod
     def of(cls, p: VehicleParams) -> _Coefficients:
-        return cls(p.a1, p.a2, p.a3, p.a4, p.a5, p.b1, p.b2, p.b3, p.mass_kg, p.gravity_m_s2, p.mixer)
+        return cls(p.a1, p.a2, p.a3, p.a4, p.a5, p.b1, p.b2, p.b3, p.mass_kg, p.gravity_m_s2, p.mixer,
+                   p.omega_r_coefficients)
 
 
 @dataclass(frozen=True)
