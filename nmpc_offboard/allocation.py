@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from nmpc_offboard.allocation_general import allocate_squared
 from nmpc_offboard.model import virtual_inputs
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams
 
@@ -72,6 +73,8 @@ class AllocationResult:
 
 def mixer_inverse(params: VehicleParams) -> np.ndarray:
     """M⁻¹ of (3) in closed form (Ω² = M⁻¹ [U1..U4]); exact zeros where the layout has them."""
+    if not params.is_paper_layout:
+        return np.linalg.inv(params.mixer)
     qb, hb, qd = 0.25 / params.thrust_coeff_n_s2, 0.5 / params.thrust_coeff_n_s2, \
         0.25 / params.drag_coeff_nm_s2
     return np.array(
@@ -124,8 +127,11 @@ def allocate(
     b, d = params.thrust_coeff_n_s2, params.drag_coeff_nm_s2
     finite = all(math.isfinite(v) for v in u.tolist())
     target = u if finite else np.array([params.hover_thrust_n, 0.0, 0.0, 0.0])
-    s, changed = _allocate_squared(float(target[0]) / b, float(target[1]) / b,
-                                   float(target[2]) / b, float(target[3]) / d, lo, hi)
+    if params.is_paper_layout:
+        s, changed = _allocate_squared(float(target[0]) / b, float(target[1]) / b,
+                                       float(target[2]) / b, float(target[3]) / d, lo, hi)
+    else:  # another layout (X, H, ...): the same priority, solved for its own M
+        s, changed = allocate_squared(params.mixer, target, lo, hi)
     omega = np.minimum(np.maximum(np.sqrt(np.asarray(s)), wlo), whi)
     achieved = np.asarray(virtual_inputs(omega, params), dtype=float)
     shortfall = u - achieved[:4]
