@@ -16,7 +16,8 @@ are signed, not [0, x_max].
   planar polygon (their sums), each a box cut by a 45°-rotated box, whose projections are
   closed-form. The Ω_r bound in that direction is sound but not claimed tight (Ω_r is not a
   function of U1..U4): the tighter of the rotor-hull image and (Ω2²−Ω1²)/(Ω1+Ω2) + (Ω4²−Ω3²)/
-  (Ω3+Ω4) evaluated over the boxes.
+  (Ω3+Ω4) evaluated over the boxes. Another layout (X, H, asymmetric: ``params.is_paper_layout``
+  false) has the rows of its own M and the exact projection of :mod:`nmpc_offboard.rotor_polytope`.
 
 Rotor bounds may differ per step (a fault from step k changes only the steps ≥ k). The exact
 feasible set of [U1..U4] (not only its bounding box) is :func:`feasible_polytope`, 8 linear
@@ -38,6 +39,7 @@ from nmpc_offboard.codac_env import cd, codac_rounding
 from nmpc_offboard.errors import InfeasibleError
 from nmpc_offboard.model import NU_VIRTUAL, VIRTUAL_INPUT_NAMES
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams, check_fault
+from nmpc_offboard.rotor_polytope import sharpen_box
 
 _NDOM = NUM_ROTORS + NU_VIRTUAL  # [Ω1..Ω4, U1..U4, Ω_r]
 _ROUND_REL = 1e-12  # outward inflation of the analytic projection (floating-point rounding)
@@ -158,12 +160,15 @@ class VirtualInputContractor:
             # would contradict the rows above by 1e-16 and empty degenerate boxes).
             t, r, p, y = u[0] / (4.0 * b), u[1] / (2.0 * b), u[2] / (2.0 * b), u[3] / (4.0 * d)
             rows += [s[0] - (t - p - y), s[1] - (t + r + y), s[2] - (t + p - y), s[3] - (t - r + y)]
+            self._paper_layout = params.is_paper_layout
+            if not self._paper_layout:  # another layout: its own M and Ω_r; backward is exact
+                rows = _layout_rows(params, w, s, u)  # through rotor_polytope.sharpen_box
             self._f = cd.AnalyticFunction([v], cd.vec(*rows))  # 9 outputs: below codac's limit of 10
             # One HC4 pass suffices: forward it is already the exact hull, backward the exact
             # projection below finishes the job (a CtcFixpoint only doubled the time). No
             # centered form: each variable occurs once per row, so it cannot help, and it costs
             # 2.7x the time (measured).
-            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * 9), False)
+            self._ctc = cd.CtcInverse(self._f, cd.IntervalVector([[0.0, 0.0]] * len(rows)), False)
 
     def contract_step(self, omega_lo: Sequence[float], omega_hi: Sequence[float],
                       u_lo: Sequence[float] | None = None, u_hi: Sequence[float] | None = None
@@ -199,15 +204,17 @@ class VirtualInputContractor:
             hi = np.array(box.ub(), dtype=float).reshape(_NDOM)
         if u_lo is None and u_hi is None:
             return lo, hi  # forward: the interval image is already the exact hull
+        if not self._paper_layout:
+            return sharpen_box(self.params.mixer, self.params.omega_r_coefficients, lo, hi)
         return _sharpen(self.params, lo, hi)
 
 
-_CONTRACTORS: dict[tuple[float, float], VirtualInputContractor] = {}
+_CONTRACTORS: dict[tuple[float, float, bytes], VirtualInputContractor] = {}
 
 
 def contractor_for(params: VehicleParams) -> VirtualInputContractor:
-    """A cached contractor for these (b, d) (building one costs about a millisecond)."""
-    key = (params.thrust_coeff_n_s2, params.drag_coeff_nm_s2)
+    """A cached contractor for these (b, d) and layout (building one costs about a millisecond)."""
+    key = (params.thrust_coeff_n_s2, params.drag_coeff_nm_s2, params.mixer.tobytes())
     ctc = _CONTRACTORS.get(key)
     if ctc is None:
         ctc = _CONTRACTORS[key] = VirtualInputContractor(params)
@@ -370,6 +377,16 @@ def max_torque_free_thrust_n(params: VehicleParams, hold_yaw: bool = True) -> fl
     u_hi = [inf, 0.0, 0.0, 0.0 if hold_yaw else inf, inf]
     res = contractor_for(params).contract_step(params.omega_min, params.omega_max, u_lo, u_hi)
     return 0.0 if res is None else max(0.0, float(res[1][NUM_ROTORS]))
+
+def _layout_rows(params: VehicleParams, w: list[Any], s: list[Any], u: list[Any]) -> list[Any]:
+    """The rows of (3) for any layout: U_j = Σ_i M_ji Ω_i², Ω_r = c · Ω (forward they give the
+    exact hull, as for the "+" layout: each Ω_i occurs once per row, monotone)."""
+    m, c = params.mixer, params.omega_r_coefficients
+    rows = [sum((float(m[j, i]) * s[i] for i in range(1, NUM_ROTORS)), float(m[j, 0]) * s[0])
+            - u[j] for j in range(4)]
+    rows.append(sum((c[i] * w[i] for i in range(1, NUM_ROTORS)), c[0] * w[0]) - u[4])
+    return rows
+
 
 # ---- exact backward projection -------------------------------------------------------------
 
