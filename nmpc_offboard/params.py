@@ -116,6 +116,8 @@ class VehicleParams:
             object.__setattr__(self, "rotor_positions_flu_m",
                                _positions("rotor_positions_flu_m", self.rotor_positions_flu_m))
         object.__setattr__(self, "rotor_spin", _spins(self.rotor_spin))
+        if self.rotor_positions_flu_m is None and self.rotor_spin == PAPER_ROTOR_SPIN:
+            return  # the layout of (3): M is invertible for any ℓ, b, d > 0
         row_max = np.max(np.abs(self.mixer), axis=1, keepdims=True)
         sv = np.linalg.svd(self.mixer / np.where(row_max > 0.0, row_max, 1.0), compute_uv=False)
         if sv[-1] < _MIN_RCOND * sv[0]:
