@@ -5,10 +5,14 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog, minimize
 
-from nmpc_offboard.allocation import _allocate_squared, allocate
 from nmpc_offboard.allocation_general import allocate_squared
 from nmpc_offboard.model import virtual_inputs
 from nmpc_offboard.params import VehicleParams, params_from_mapping
+
+try:  # the lower level before and after its move into nmpc_offboard.control
+    from nmpc_offboard.control.allocation import _allocate_squared, allocate
+except ImportError:
+    from nmpc_offboard.allocation import _allocate_squared, allocate
 
 OMEGA_MAX = 1000.0
 S_MAX = OMEGA_MAX**2

@@ -1,10 +1,12 @@
 """PX4's thrust scales: the hover-thrust scale, THR_MDL_FAC's curve and PX4's inverse of it."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import nmpc_offboard
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.params import load_params
 from nmpc_offboard.thrust import (
@@ -13,8 +15,8 @@ from nmpc_offboard.thrust import (
     signal_from_pwm,
     signal_from_relative_thrust,
 )
-from tests.conftest import REPO_ROOT
 
+REPO_ROOT = Path(nmpc_offboard.__file__).resolve().parent.parent
 G = 9.81
 
 

@@ -6,19 +6,26 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
-import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 
-from nmpc_offboard import intervals
+import nmpc_offboard
 from nmpc_offboard.cli import main
-from nmpc_offboard.codec import mavlink2, px4_custom_mode, rates_setpoint_msg
 from nmpc_offboard.params import FRD_POSITIONS_KEY, VehicleParams, load_params
-from nmpc_offboard.setpoints import RatesThrust, SetpointScales
-from nmpc_offboard.transport import UdpLink
-from tests.conftest import REPO_ROOT, free_udp_port, stub
-from tests.sitl_helpers import UdpClient
+from tests.support.px4_sitl import MavlinkSocket
 
+try:  # Algorithm 1's module before and after the package layout (intervals/contractors.py)
+    from nmpc_offboard.intervals import contractors as intervals
+except ImportError:
+    from nmpc_offboard import intervals  # type: ignore[no-redef]
+
+REPO_ROOT = Path(nmpc_offboard.__file__).resolve().parent.parent
 VEHICLES = REPO_ROOT / "docs" / "vehicles"
 SIH = VEHICLES / "px4_sih_quadx.toml"
 X500 = VEHICLES / "px4_x500.toml"
@@ -83,33 +90,72 @@ def test_paper_mission_start_on_the_x500(capsys):
     assert s["rmse_pos"] < 0.02
 
 
+def _free_port() -> int:
+    with MavlinkSocket(0) as probe:
+        return probe.sock.getsockname()[1]
+
+
+def _wait_for(link: MavlinkSocket, name: str, timeout_s: float, latest: dict, predicate=None):
+    """The first ``name`` within ``timeout_s`` (simulated time is lockstep: wall-time bound)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for m in link.recv(0.05):
+            latest[m.get_type()] = m
+            if m.get_type() == name and (predicate is None or predicate(m)):
+                return m
+    raise AssertionError(f"no {name} from the stub within {timeout_s} s")
+
+
 @pytest.mark.sitl
 def test_stub_process_hovers_the_sih_quad_x():
     """``sitl-stub --params px4_sih_quadx.toml`` in lockstep: arm, OFFBOARD with body rates +
-    thrust (the stub's rate loop allocates with the X's M), hold 1 m."""
+    thrust (SET_ATTITUDE_TARGET, type_mask 128, thrust 0..1 of 4bΩ_max²; the stub's rate loop
+    allocates with the X's M), hold 1 m. Only pymavlink and a socket: no codec module."""
     p = load_params(SIH)
-    scales = SetpointScales.from_params(p)
-    port = free_udp_port()
-    with UdpLink.listen(("127.0.0.1", port)) as link, \
-            stub("--udp", f"127.0.0.1:{port}", "--lockstep", "--params", str(SIH)):
-        gcs = UdpClient(link)
-        gcs.wait_for("HEARTBEAT", 20.0)
-        gcs.wait_for("LOCAL_POSITION_NED", 5.0)
-        gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1]))
-        assert gcs.wait_for("COMMAND_ACK", 5.0).result == mavlink2.MAV_RESULT_ACCEPTED
-        t_ms = gcs.latest["SYSTEM_TIME"].time_boot_ms if "SYSTEM_TIME" in gcs.latest else 0
-        heights, tilts = [], []
-        for step in range(60):
-            if step == 3:
-                gcs.send(gcs.codec.command_long(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, [1, 6, 0]))
-            lp = gcs.latest["LOCAL_POSITION_NED"]
-            thrust = p.hover_thrust_n * (1.0 + 0.6 * (1.0 + lp.z) + 0.6 * lp.vz)
-            gcs.send(rates_setpoint_msg(RatesThrust(np.zeros(3), thrust), scales))
-            marker = gcs.wait_for("SYSTEM_TIME", 5.0, lambda m, t=t_ms: m.time_boot_ms > t)
-            t_ms = marker.time_boot_ms
-            heights.append(-gcs.latest["LOCAL_POSITION_NED"].z)
-            att = gcs.latest["ATTITUDE"]
-            tilts.append(max(abs(att.roll), abs(att.pitch)))
-        assert gcs.latest["HEARTBEAT"].custom_mode == px4_custom_mode(6)
-        assert max(abs(h - 1.0) for h in heights[-10:]) < 0.1
-        assert max(tilts) < 0.05
+    port = _free_port()
+    env = dict(os.environ, MAVLINK20="1",
+               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
+    latest: dict = {}
+    with MavlinkSocket(port) as link:
+        proc = subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{port}",
+                                 "--lockstep", "--params", str(SIH)], cwd=REPO_ROOT, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            _wait_for(link, "HEARTBEAT", 20.0, latest)
+            _wait_for(link, "LOCAL_POSITION_NED", 5.0, latest)
+            vehicle = link.peer
+            assert vehicle is not None
+
+            def command(cmd: int, *params: float) -> int:
+                args = [*params, *([0.0] * (7 - len(params)))]
+                link.send(mavlink2.MAVLink_command_long_message(1, 1, cmd, 0, *args), vehicle)
+                return _wait_for(link, "COMMAND_ACK", 5.0, latest, lambda m: m.command == cmd).result
+
+            assert command(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink2.MAV_RESULT_ACCEPTED
+            t_ms = latest["SYSTEM_TIME"].time_boot_ms if "SYSTEM_TIME" in latest else 0
+            heights, tilts = [], []
+            for step in range(60):
+                if step == 3:  # between steps: the lockstep stub waits for the next setpoint
+                    assert command(mavlink2.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink2.MAV_RESULT_ACCEPTED
+                lp = latest["LOCAL_POSITION_NED"]
+                thrust_n = p.hover_thrust_n * (1.0 + 0.6 * (1.0 + lp.z) + 0.6 * lp.vz)
+                link.send(mavlink2.MAVLink_set_attitude_target_message(
+                    t_ms, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+                    thrust_n / p.max_thrust_n), vehicle)
+                marker = _wait_for(link, "SYSTEM_TIME", 5.0, latest,
+                                   lambda m, t=t_ms: m.time_boot_ms > t)
+                t_ms = marker.time_boot_ms
+                heights.append(-latest["LOCAL_POSITION_NED"].z)
+                att = latest["ATTITUDE"]
+                tilts.append(max(abs(att.roll), abs(att.pitch)))
+            assert latest["HEARTBEAT"].custom_mode == 6 << 16  # PX4's OFFBOARD
+            assert max(abs(h - 1.0) for h in heights[-10:]) < 0.1
+            assert max(tilts) < 0.05
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+            try:
+                proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate()

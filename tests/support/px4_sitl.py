@@ -158,6 +158,12 @@ class MavlinkSocket:
     def close(self) -> None:
         self.sock.close()
 
+    def __enter__(self) -> MavlinkSocket:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 class Px4Sitl:
     """One PX4 SITL process with SIH, as a context manager (see the module docstring).
