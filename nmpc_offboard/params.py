@@ -176,6 +176,10 @@ class VehicleParams:
         on an axis into 0.0, so the default layout gives the paper's matrix bit for bit.
         """
         b, d, ell = self.thrust_coeff_n_s2, self.drag_coeff_nm_s2, self.arm_length_m
+        if self.rotor_positions_flu_m is None and self.rotor_spin == PAPER_ROTOR_SPIN:
+            # (3) as printed: what the derivation below gives for this layout, bit for bit
+            # (tests/test_rotor_geometry.py), at half the cost (the model reads M every call).
+            return np.array([[b, b, b, b], [0.0, b, 0.0, -b], [-b, 0.0, b, 0.0], [-d, d, -d, d]])
         xy = self.rotor_xy_flu_m
         return np.array(
             [
@@ -197,9 +201,13 @@ class VehicleParams:
     def is_paper_layout(self) -> bool:
         """True when M and Ω_r are those of (3) exactly: the closed forms that exploit the "+"
         layout (allocation, interval projection) apply."""
+        if self.rotor_spin != PAPER_ROTOR_SPIN:
+            return False
+        if self.rotor_positions_flu_m is None:
+            return True
         b, d = self.thrust_coeff_n_s2, self.drag_coeff_nm_s2
         paper = np.array([[b, b, b, b], [0.0, b, 0.0, -b], [-b, 0.0, b, 0.0], [-d, d, -d, d]])
-        return self.rotor_spin == PAPER_ROTOR_SPIN and bool(np.array_equal(self.mixer, paper))
+        return bool(np.array_equal(self.mixer, paper))
 
     @property
     def hover_omega_rad_s(self) -> float:

@@ -37,6 +37,11 @@ def test_default_geometry_reproduces_the_previous_mixer_to_the_bit():
     old = previous_mixer(p.thrust_coeff_n_s2, p.drag_coeff_nm_s2)
     assert p.mixer.tobytes() == old.tobytes()  # same bits, including the signs of the zeros
     assert p.omega_r_coefficients == (-1.0, 1.0, -1.0, 1.0)
+    # The same from the geometry: the "+" layout at ℓ = 0.23 m given as rotor positions goes
+    # through the general derivation (r × F over ℓ, spins for yaw), not the shortcut.
+    derived = VehicleParams(rotor_positions_flu_m=p.rotor_xy_flu_m)
+    assert derived.rotor_positions_flu_m is not None
+    assert derived.mixer.tobytes() == old.tobytes()
 
 
 def test_default_virtual_inputs_are_bit_identical_to_the_paper_expression():
