@@ -213,7 +213,8 @@ class Autopilot:
             return allocate(sp.virtual_inputs(self.params), self.params)
         if isinstance(sp, RatesThrust):
             w = omega_rad_s
-            omega_r = -w[0] + w[1] - w[2] + w[3]
+            c = self.params.omega_r_coefficients  # ±1 by spin: −Ω1+Ω2−Ω3+Ω4 for the paper's layout
+            omega_r = c[0] * w[0] + c[1] * w[1] + c[2] * w[2] + c[3] * w[3]
             u14 = rate_control(x, sp.body_rates_flu_rad_s, sp.thrust_n, omega_r, self.params,
                                self.config.rate_gain_per_s)
             return allocate(u14, self.params)

@@ -17,7 +17,7 @@ are signed, not [0, x_max].
   closed-form. The Ω_r bound in that direction is sound but not claimed tight (Ω_r is not a
   function of U1..U4): the tighter of the rotor-hull image and (Ω2²−Ω1²)/(Ω1+Ω2) + (Ω4²−Ω3²)/
   (Ω3+Ω4) evaluated over the boxes. Another layout (X, H, asymmetric: ``params.is_paper_layout``
-  false) has the rows of its own M and the exact projection of :mod:`nmpc_offboard.rotor_polytope`.
+  false) has the rows of its own M and the exact projection of :mod:`nmpc_offboard.intervals.polytope`.
 
 Rotor bounds may differ per step (a fault from step k changes only the steps ≥ k). The exact
 feasible set of [U1..U4] (not only its bounding box) is :func:`feasible_polytope`, 8 linear
@@ -37,9 +37,9 @@ import numpy as np
 from nmpc_offboard.allocation import COMPONENT_NAMES, allocate, mixer_inverse
 from nmpc_offboard.errors import InfeasibleError
 from nmpc_offboard.intervals.codac_env import cd, codac_rounding
+from nmpc_offboard.intervals.polytope import sharpen_box
 from nmpc_offboard.model import NU_VIRTUAL, VIRTUAL_INPUT_NAMES
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams, check_fault
-from nmpc_offboard.rotor_polytope import sharpen_box
 
 _NDOM = NUM_ROTORS + NU_VIRTUAL  # [Ω1..Ω4, U1..U4, Ω_r]
 _ROUND_REL = 1e-12  # outward inflation of the analytic projection (floating-point rounding)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
+from nmpc_offboard.intervals.polytope import polytope_ranges
 from nmpc_offboard.model import virtual_inputs
 from nmpc_offboard.params import VehicleParams, params_from_mapping
-from nmpc_offboard.rotor_polytope import polytope_ranges
 
 try:  # Algorithm 1's module before and after the package layout (intervals/contractors.py)
     from nmpc_offboard.intervals import contractors as intervals
