@@ -57,6 +57,7 @@ class LogMessage:
 
 @dataclass(frozen=True)
 class AttachmentInfo:
+    """An attachment of a log: its name, media type, log time and bytes."""
     name: str
     media_type: str
     log_time_ns: int

@@ -81,6 +81,7 @@ class Result(Enum):
 
 @dataclass
 class SetpointCounters:
+    """How many setpoints the autopilot took as they were, clamped into range, or rejected."""
     accepted: int = 0
     clamped: int = 0
     rejected: int = 0  # non-finite or malformed

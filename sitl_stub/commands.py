@@ -51,6 +51,7 @@ CommandHandler = Callable[[Vehicle, Params], tuple[Result, list[Any]]]
 
 
 def addressed_to(v: Vehicle, target_system: int, target_component: int | None) -> bool:
+    """Whether a command's target ids name this vehicle (0 is broadcast)."""
     sys_ok = target_system in (0, v.system_id)
     comp_ok = target_component is None or target_component in (0, v.component_id)
     return sys_ok and comp_ok
@@ -58,6 +59,7 @@ def addressed_to(v: Vehicle, target_system: int, target_component: int | None) -
 
 # ---- COMMAND_LONG / COMMAND_INT ----------------------------------------------------------------
 def handle_command(v: Vehicle, m: DecodedMessage) -> list[Any]:
+    """Answer a COMMAND_LONG addressed to this vehicle: the COMMAND_ACK and any messages it asked for."""
     msg = m.msg
     if not addressed_to(v, int(msg.target_system), int(msg.target_component)):
         v.counters["ignored_other_target"] += 1

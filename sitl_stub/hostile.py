@@ -34,6 +34,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 from nmpc_offboard.mavlink.dialect import mavlink2
+from nmpc_offboard.mavlink.modes import px4_custom_mode
 
 KINDS_VEHICLE = ("random_bytes", "truncated", "bit_flip", "bad_header", "spliced", "non_finite",
                  "huge", "wrong_target", "unknown_id", "time_backwards", "time_forwards", "flood",
@@ -149,7 +150,7 @@ class HostileTraffic:
                                                               148, 0, 0, 0, 0, 0, 0),
             ))
         return self._pick((
-            lambda: mavlink2.MAVLink_heartbeat_message(2, 12, 129, px4_mode(6), 4, 3),
+            lambda: mavlink2.MAVLink_heartbeat_message(2, 12, 129, px4_custom_mode(6), 4, 3),
             lambda: mavlink2.MAVLink_attitude_quaternion_message(t, 1, 0, 0, 0, 0, 0, 0),
             lambda: mavlink2.MAVLink_local_position_ned_message(t, 0, 0, -1, 0, 0, 0),
             lambda: mavlink2.MAVLink_system_time_message(0, t),
@@ -279,12 +280,12 @@ class HostileTraffic:
                                                                      5.0, 5.0, 5.0, 1.0),
                 lambda: mavlink2.MAVLink_set_actuator_control_target_message(
                     t * 1000, 0, *tgt, [1, 1, 1, 1, 0, 0, 0, 0]),
-                lambda: mavlink2.MAVLink_set_mode_message(other, 1, px4_mode(4, 6)),
+                lambda: mavlink2.MAVLink_set_mode_message(other, 1, px4_custom_mode(4, 6)),
             ))
             return Hostile("wrong_target", self._encode(msg), True)
         # A second "vehicle": any message from another system id must be ignored.
         msg = self._pick((
-            lambda: mavlink2.MAVLink_heartbeat_message(2, 12, 1, px4_mode(4, 6), 4, 3),
+            lambda: mavlink2.MAVLink_heartbeat_message(2, 12, 1, px4_custom_mode(4, 6), 4, 3),
             lambda: mavlink2.MAVLink_command_ack_message(176, 0, 0, 0, GCS_SYSID, 191),
             lambda: mavlink2.MAVLink_local_position_ned_message(t, 50, 50, -50, 9, 9, 9),
             lambda: mavlink2.MAVLink_attitude_quaternion_message(t, 0.7, 0.7, 0, 0, 3, 3, 3),
@@ -344,7 +345,3 @@ class HostileTraffic:
             lambda: mavlink2.MAVLink_log_request_data_message(self.sysid, self.compid, 0xFFFF, 0, 0xFFFFFFFF),
         ))
         return Hostile("strings", self._encode(msg), True)
-
-
-def px4_mode(main: int, sub: int = 0) -> int:
-    return (main & 0xFF) << 16 | (sub & 0xFF) << 24

@@ -354,6 +354,7 @@ def _parse_cut(text: str) -> tuple[float, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The proxy's command line: the two endpoints and the fault settings."""
     p = OneLineArgumentParser(prog="python -m sitl_stub.linkproxy",
                                 description="A lossy loopback UDP relay between a vehicle and its "
                                 "offboard controller (loss, latency, jitter, duplication, reordering, "
@@ -381,6 +382,7 @@ def _error(text: str) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the proxy until SIGINT/SIGTERM; exit code 0, or 2 with one line on stderr for bad input."""
     try:
         args = build_parser().parse_args(argv)
         faults = LinkFaults(args.loss, args.latency, args.jitter, args.duplicate, args.reorder,

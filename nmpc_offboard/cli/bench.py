@@ -19,6 +19,7 @@ from nmpc_offboard.cli import UsageError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``bench`` and its options to the subcommands."""
     from nmpc_offboard.control.ocp import BACKENDS
     from nmpc_offboard.sim.bench import DEFAULT_BACKENDS, DEFAULT_HORIZONS, MISSIONS
     from nmpc_offboard.sim.closed_loop import SCENARIOS
@@ -46,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and print its rows (or one JSON object); exit code 0."""
     from nmpc_offboard.errors import ParamsError
     from nmpc_offboard.sim.bench import (
         DEFAULT_BACKENDS,

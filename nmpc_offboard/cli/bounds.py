@@ -23,6 +23,7 @@ _UNITS = {"U1": "N", "U2": "N", "U3": "N", "U4": "N·m", "Omega_r": "rad/s"}
 
 
 def register(sub: Any) -> None:
+    """Add ``bounds`` and its options to the subcommands."""
     p = sub.add_parser("bounds", help="contracted virtual-input bounds (Algorithm 1)",
                        description="Contract the virtual-input boxes of Algorithm 1 over the "
                        "horizon from the per-rotor speed bounds.")
@@ -127,6 +128,7 @@ def _fmt(x: float | None) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print the contracted virtual-input boxes of Algorithm 1 (or one JSON object); exit code 0."""
     horizon = _horizon(args.horizon)
     params = _params(args)
     rep = bounds_report(params, horizon)

@@ -27,6 +27,7 @@ PROGRESS_MIN_STEPS = 100  # shorter runs finish before progress would help
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``simulate`` and its options to the subcommands."""
     from nmpc_offboard.reference import REFERENCE_NAMES
     from nmpc_offboard.sim.closed_loop import SCENARIOS
 
@@ -69,6 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fly the in-process closed loop and print its summary (or one JSON object); exit code 0."""
     from nmpc_offboard.params import load_params
     from nmpc_offboard.reference import load_reference_csv, paper_mission, reference_from_name
     from nmpc_offboard.sim.closed_loop import run_closed_loop

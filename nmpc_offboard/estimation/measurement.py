@@ -168,6 +168,7 @@ class InitialisationWindow:
 
 
 def zero_counters() -> dict[str, int]:
+    """Every counter the estimator reports, at zero (so a report always has the same keys)."""
     out = {f"{kind}.{status.value}": 0 for kind in KINDS for status in UpdateStatus}
     out.update({f"rejected.{s.value}": 0 for s in UpdateStatus if s.rejected})
     out.update(dict.fromkeys(("rejected", "initialisations", "recoveries", "clock_resets",
@@ -176,6 +177,7 @@ def zero_counters() -> dict[str, int]:
 
 
 def finite(value: object) -> bool:
+    """Whether ``value`` converts to a finite float (False for None, text, NaN and infinities)."""
     try:
         return math.isfinite(float(value))  # type: ignore[arg-type]
     except (TypeError, ValueError):

@@ -24,6 +24,7 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
 
 
 class CommandState(enum.Enum):
+    """Where a command stands: waiting for its acknowledgement, accepted, refused, or timed out."""
     PENDING = "pending"
     ACCEPTED = "accepted"
     REJECTED = "rejected"  # a final refusal (DENIED, UNSUPPORTED, FAILED, ...)

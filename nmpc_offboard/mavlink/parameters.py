@@ -147,6 +147,7 @@ def decode_param_value(msg: Any, encoding: ParamEncoding) -> ParamValue:
 
 
 class ReadStatus(enum.Enum):
+    """Where a parameter read stands: waiting, answered, given up, or answered with an unusable value."""
     PENDING = "pending"
     OK = "ok"
     NO_ANSWER = "no answer"

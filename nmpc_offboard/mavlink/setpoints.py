@@ -114,6 +114,7 @@ def rates_to_wire(sp: RatesThrust, scales: SetpointScales) -> tuple[np.ndarray, 
 
 def rates_from_wire(rates_frd_rad_s: Sequence[float], thrust_norm: float,
                     scales: SetpointScales) -> RatesThrust:
+    """The body rates (FLU) and thrust (N) of SET_ATTITUDE_TARGET's FRD rates and normalised thrust."""
     return RatesThrust(body_rates_flu_rad_s=frd_to_flu(rates_frd_rad_s),
                        thrust_n=float(thrust_norm) * scales.thrust_max_n)
 
@@ -127,6 +128,7 @@ def torques_to_wire(sp: TorquesThrust, scales: SetpointScales) -> list[float]:
 
 
 def torques_from_wire(controls: Sequence[float], scales: SetpointScales) -> TorquesThrust:
+    """The torques (FLU, N·m) and thrust (N) of SET_ACTUATOR_CONTROL_TARGET's normalised controls."""
     c = np.asarray(controls, dtype=float)
     if c.shape[0] < 4:
         raise ValueError(f"need at least 4 actuator controls, got {c.shape[0]}")
@@ -142,6 +144,7 @@ def rotors_to_wire(sp: RotorSpeeds, scales: SetpointScales) -> list[float]:
 
 
 def rotors_from_wire(controls: Sequence[float], scales: SetpointScales) -> RotorSpeeds:
+    """The rotor speeds (rad/s) of HIL_ACTUATOR_CONTROLS's normalised controls."""
     c = np.asarray(controls, dtype=float)
     if c.shape[0] < NUM_ROTORS:
         raise ValueError(f"need at least {NUM_ROTORS} rotor controls, got {c.shape[0]}")

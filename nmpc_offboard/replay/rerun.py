@@ -71,6 +71,7 @@ class SetpointComparison:
 
 @dataclass(frozen=True)
 class ReplayResult:
+    """What a re-run of the controller gave: the setpoint comparison and how the replayed run went."""
     comparison: SetpointComparison
     lockstep: bool
     exit_reason: str | None
@@ -183,6 +184,7 @@ def compare_setpoints(recorded_frames: Sequence[bytes],
 # ---- re-sending the vehicle's traffic ----------------------------------------------------------------
 @dataclass(frozen=True)
 class ResendResult:
+    """What a re-send of a log's vehicle traffic did: frames and bytes sent, time, interruption."""
     source_topic: str
     frames: int
     frames_sent: int

@@ -91,6 +91,7 @@ def read_frames(log: Any, topics: Sequence[str]) -> list[Frame]:
 
 
 def run_role(path: Path, metadata: dict[str, dict[str, str]]) -> str:
+    """The role in a log's run metadata (``controller`` or ``stub``); :class:`ReplayError` without."""
     run = metadata.get(RUN_METADATA)
     if run is None or "role" not in run:
         raise ReplayError(f"{path}: no '{RUN_METADATA}' metadata with a role: not a flight log "

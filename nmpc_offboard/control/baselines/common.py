@@ -19,12 +19,15 @@ BOUND_TOL_REL = 1e-6  # accepted QP bound violation, relative to max Ω_max²
 
 
 def check_positive(name: str, value: object, allow_zero: bool = False) -> None:
+    """Raise :class:`ParamsError` naming ``name`` unless ``value`` is a finite number > 0
+    (>= 0 with ``allow_zero``)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or value < 0.0 or (value == 0.0 and not allow_zero):
         raise ParamsError(name, value, "a finite number >= 0" if allow_zero else "a finite number > 0")
 
 
 def check_fields_positive(config: object, allow_zero: tuple[str, ...] = ()) -> None:
+    """Check every numeric field of a settings dataclass with :func:`check_positive`."""
     for f in fields(config):  # type: ignore[arg-type]
         value = getattr(config, f.name)
         if isinstance(value, float) or (isinstance(value, int) and not isinstance(value, bool)):
@@ -50,6 +53,7 @@ def checked_inputs(x_hat: np.ndarray, reference: np.ndarray, rows: int
 
 def hover_command(params: VehicleParams, status: SolveStatus, reason: str, fallbacks: int
                    ) -> ControlResult:
+    """The fallback of a baseline: four rotors at the hover allocation, with the reason in ``info``."""
     alloc = allocate(model.hover_virtual_input(params)[:4], params)
     omega = np.array(alloc.omega_rad_s)
     return ControlResult(omega_rad_s=omega, u_tilde=model.virtual_inputs(omega, params), status=status,
