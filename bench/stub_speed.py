@@ -13,11 +13,12 @@ import time
 
 import numpy as np
 
+from flight_logs.recorder import NullRecorder
 from nmpc_offboard.mavlink.codec import MavlinkCodec
 from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.setpoints import RatesThrust, RotorSpeeds, rates_setpoint_msg, rotors_setpoint_msg
 from sitl_stub.config import StubConfig
-from sitl_stub.recording import NullRecorder, open_recorder
+from sitl_stub.recording import open_recorder
 from sitl_stub.vehicle import Vehicle
 
 

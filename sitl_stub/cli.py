@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from flight_logs.recorder import NullRecorder, Recorder
 from nmpc_offboard.arguments import (
     OneLineArgumentParser,
     UsageError,
@@ -44,7 +45,7 @@ from sitl_stub.config import (
     SensorConfig,
     StubConfig,
 )
-from sitl_stub.recording import NullRecorder, Recorder, close_recorder, open_recorder
+from sitl_stub.recording import close_recorder, open_recorder
 from sitl_stub.vehicle import Vehicle
 
 PROG = "sitl-stub"

@@ -1,7 +1,8 @@
-"""The stub's side of flight recording: a recorder interface and the ground-truth payload.
+"""The stub's side of flight recording: opening and closing its log, and the ground-truth payload.
 
-The MCAP writer lives in ``flight_logs`` (imported lazily, only when ``--log`` is given); this
-module only shapes what the stub hands it. Topic ``/sim/ground_truth``::
+The recorder interface and the MCAP writer live in ``flight_logs`` (:class:`flight_logs.Recorder`,
+:class:`flight_logs.NullRecorder` without ``--log``); this module only shapes what the stub hands
+them. Topic ``/sim/ground_truth``::
 
     {"stamp": {"sec", "nsec"}, "x": [12 floats, state order (5a), ENU/FLU],
      "omega_rad_s": [4], "mode": str, "armed": bool, "landed": bool,
@@ -13,42 +14,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from flight_logs.recorder import Recorder
 from flight_logs.topics import SIM_GROUND_TRUTH, SIM_POSE
 from nmpc_offboard.errors import ConfigFileError
 
 # the true state, and its pose as foxglove.PoseInFrame (ENU world / FLU body)
 GROUND_TRUTH_TOPIC, SIM_POSE_TOPIC = SIM_GROUND_TRUTH, SIM_POSE
-
-
-class Recorder(Protocol):
-    def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
-                      decoded: dict | None, msg_name: str | None) -> None: ...
-
-    def write_json(self, topic: str, payload: dict, log_time_ns: int,
-                   schema_name: str | None = None) -> None: ...
-
-    def close(self) -> None: ...
-
-
-class NullRecorder:
-    """Records nothing (the default without ``--log``)."""
-
-    enabled = False
-
-    def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
-                      decoded: dict | None, msg_name: str | None) -> None:
-        return None
-
-    def write_json(self, topic: str, payload: dict, log_time_ns: int,
-                   schema_name: str | None = None) -> None:
-        return None
-
-    def close(self) -> None:
-        return None
 
 
 def open_recorder(out_dir: str | Path, metadata: dict[str, Any], attachments: dict[str, bytes],

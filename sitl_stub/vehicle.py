@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from flight_logs.deferred import DeferredWrites
+from flight_logs.recorder import NullRecorder, Recorder
 from nmpc_offboard.frames import quaternion_wxyz_from_rotation, rotation_from_euler_zyx
 from nmpc_offboard.mavlink.codec import DecodedMessage, MavlinkCodec
 from nmpc_offboard.mavlink.dialect import mavlink2
@@ -45,13 +46,7 @@ from sitl_stub.autopilot import Autopilot, Mode
 from sitl_stub.config import StubConfig
 from sitl_stub.datagrams import MAX_DATAGRAM_BYTES, DatagramPacker
 from sitl_stub.physics import Physics
-from sitl_stub.recording import (
-    GROUND_TRUTH_TOPIC,
-    SIM_POSE_TOPIC,
-    NullRecorder,
-    Recorder,
-    ground_truth_payload,
-)
+from sitl_stub.recording import GROUND_TRUTH_TOPIC, SIM_POSE_TOPIC, ground_truth_payload
 from sitl_stub.telemetry import Snapshot, Telemetry
 
 US_PER_S = 1_000_000
