@@ -245,6 +245,7 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
 
 def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
     from nmpc_offboard.control.output import OutputMode
+    from nmpc_offboard.intervals.rotor_faults import MotorFault
     from nmpc_offboard.offboard.loop import OffboardConfig
 
     duration = args.duration if args.duration is not None else float(reference.duration_s)
@@ -252,7 +253,8 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
                           telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
-                          motor_faults=tuple(parse_timed_fault(f, '--motor-fault') for f in args.motor_fault),
+                          motor_faults=tuple(MotorFault(*parse_timed_fault(f, '--motor-fault'))
+                                             for f in args.motor_fault),
                           detect_motor_faults=bool(getattr(args, "fault_detection", True)))
 
 

@@ -50,6 +50,10 @@ class ControlResult:
     predicted_states : (H_p + 1, 12) predicted trajectory, or None.
     saturated : the lower level had to saturate a demand outside the feasible set.
     info : free-form extra statistics (cost, residuals, ...), JSON-serialisable.
+    omega_plan_rad_s : (H_p, 4) planned rotor speeds Ω1..Ω4 of steps k..k+H_p−1 (row 0 is
+        ``omega_rad_s``), or None when the controller keeps no plan. After an overrun the
+        offboard loop flies the row of the current period; the flight log records it with the
+        prediction.
     """
 
     omega_rad_s: np.ndarray
@@ -60,6 +64,7 @@ class ControlResult:
     predicted_states: np.ndarray | None = None
     saturated: bool = False
     info: dict = field(default_factory=dict)
+    omega_plan_rad_s: np.ndarray | None = None
 
 
 class Controller(Protocol):

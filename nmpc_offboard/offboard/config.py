@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 from nmpc_offboard.control.output import OutputMode, VehicleCommand
 from nmpc_offboard.errors import ParamsError
-from nmpc_offboard.params import check_fault
+from nmpc_offboard.intervals.rotor_faults import MotorFault
 
 
 class Link(Protocol):
@@ -116,9 +116,8 @@ class OffboardConfig:
     max_overrun_fraction: float = 0.5
     max_tracking_error_m: float = 3.0
     setpoint_copies: int = 3  # real time: each setpoint is sent this many times a period
-    # Declared motor faults (mission time s, rotor 1..4, remaining share of Ω_max), applied to
-    # the controller's rotor limits from that time on (issue 8: a degraded motor, declared).
-    motor_faults: tuple[tuple[float, int, float], ...] = ()
+    # Declared motor faults, applied to the controller's rotor limits from their mission time on.
+    motor_faults: tuple[MotorFault, ...] = ()
     # Detect a degraded rotor from the vehicle's rotor-speed reports (nmpc_offboard.estimation.motor_health)
     # and re-contract its bounds as for a declared fault; rotors output mode only (in the other
     # modes the vehicle's own loops set the rotor speeds, so reports and commands differ anyway).
@@ -130,9 +129,8 @@ class OffboardConfig:
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
         for fault in self.motor_faults:
-            if len(fault) != 3 or not (math.isfinite(fault[0]) and fault[0] >= 0.0):
-                raise ParamsError("motor_faults", fault, "(time s >= 0, rotor 1..4, fraction 0..1)")
-            check_fault(fault[1], fault[2])
+            if not isinstance(fault, MotorFault):
+                raise ParamsError("motor_faults", fault, "MotorFault(t_s >= 0, rotor 1..4, fraction 0..1)")
         if not isinstance(self.setpoint_copies, int) or not 1 <= self.setpoint_copies <= 10:
             raise ValueError(f"setpoint_copies must be an integer 1..10, got {self.setpoint_copies!r}")
 

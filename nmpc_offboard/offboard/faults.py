@@ -26,15 +26,15 @@ class MotorFaultMixin:
         """The vehicle parameters with every declared motor fault due by ``t_mission_s`` and
         every detected one (None while there is none: the controller keeps its own). A newly
         active declared fault is reported once, with what has to be given up."""
-        due = [f for f in self.config.motor_faults if f[0] <= t_mission_s]
+        due = [f for f in self.config.motor_faults if f.t_s <= t_mission_s]
         if not due and not self._detected_rad_s:
             return None
         params = faulted_params(self.params, due, self._detected_rad_s)
         for fault in due[len(self._faults_reported):]:
             consequences = fault_consequences(params)
-            self._faults_reported.append({"t_s": fault[0], "rotor": fault[1], "fraction": fault[2],
+            self._faults_reported.append({"t_s": fault.t_s, "rotor": fault.rotor, "fraction": fault.fraction,
                                           "source": "declared", **consequences})
-            self.log.log("warning", f"motor fault declared: rotor {fault[1]} at {fault[2]:.0%} of "
+            self.log.log("warning", f"motor fault declared: rotor {fault.rotor} at {fault.fraction:.0%} of "
                          f"Ω_max; {describe_consequences(consequences)}", self._log_ns())
         return params
 
@@ -58,7 +58,7 @@ class MotorFaultMixin:
         gets the contracted bounds; the summary, the log and the status line say so."""
         self._detected_rad_s[d.rotor] = d.ceiling_rad_s
         t0 = self._t_flight_s or 0.0
-        due = [f for f in self.config.motor_faults if f[0] <= self._t_ctrl_s - t0]
+        due = [f for f in self.config.motor_faults if f.t_s <= self._t_ctrl_s - t0]
         consequences = fault_consequences(faulted_params(self.params, due, self._detected_rad_s))
         entry = {"t_s": d.t_s - t0, "rotor": d.rotor, "fraction": d.fraction, "source": "detected",
                  **d.as_dict(), "first_evidence_t_s": d.first_evidence_t_s - t0,

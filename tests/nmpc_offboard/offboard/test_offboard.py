@@ -7,6 +7,7 @@ import pytest
 
 from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.errors import LinkError
+from nmpc_offboard.intervals.rotor_faults import MotorFault
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.offboard.loop import ExitReason, OffboardConfig, OffboardLoop, Phase
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator
@@ -363,7 +364,7 @@ class _ParamsRecordingController(FakeController):
 def test_a_declared_motor_fault_reaches_the_controller_and_is_reported():
     clock = FakeClock()
     vehicle = FakeVehicle(clock, lockstep=True)
-    config = OffboardConfig(arm=True, lockstep=True, duration_s=2.0, motor_faults=((1.0, 3, 0.0),))
+    config = OffboardConfig(arm=True, lockstep=True, duration_s=2.0, motor_faults=(MotorFault(1.0, 3, 0.0),))
     controller = _ParamsRecordingController(PARAMS, clock)
     recorder = ListRecorder()
     loop = OffboardLoop(config, FakeLink(vehicle, clock), FakeWire(), TelemetryEstimator(),
@@ -385,7 +386,7 @@ def test_a_declared_motor_fault_reaches_the_controller_and_is_reported():
 
 def test_a_bad_motor_fault_declaration_is_rejected():
     with pytest.raises(ValueError, match="rotor"):
-        OffboardConfig(motor_faults=((1.0, 5, 0.5),))
+        OffboardConfig(motor_faults=(MotorFault(1.0, 5, 0.5),))
 
 
 class _DeschededController(FakeController):
