@@ -132,7 +132,7 @@ class CommandMixin:
         pred = result.predicted_states
         next_state = pred[min(j + 1, len(pred) - 1)] if pred is not None and len(pred) > 1 else None
         omega = result.omega_rad_s
-        plan = result.info.get("omega_plan_rad_s") if isinstance(result.info, dict) else None
+        plan = result.omega_plan_rad_s
         if plan is not None and len(plan) > 0:
             omega = np.asarray(plan[min(j, len(plan) - 1)], dtype=float)
         return command_from_plan(mode, omega, self.params, next_state, kind="shifted")

@@ -296,7 +296,7 @@ class TickRecorder:
                     quats[0].tolist(), FRAME_WORLD, log_ns)
         self._guard(w, NMPC_REFERENCE, {"stamp": stamp, "ref": _finite_list(ref)}, log_ns)
         if pred is not None:
-            plan = result.info.get("omega_plan_rad_s") if isinstance(result.info, dict) else None
+            plan = result.omega_plan_rad_s
             omega_plan = plan if plan is not None else [list(map(float, result.omega_rad_s))]
             self._guard(w, NMPC_PREDICTION, {"stamp": stamp, "dt_s": dt_s, "x": _finite_list(pred),
                                              "omega_rad_s": _finite_list(omega_plan)}, log_ns)

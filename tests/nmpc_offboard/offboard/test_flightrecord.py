@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tracemalloc
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -49,3 +50,26 @@ def test_the_series_read_back_as_arrays_one_row_a_step():
     assert list(record.solve_ms[-2:]) == [0.503, 0.504] and len(record.times_s) == 5
     s = record.summary("test")
     assert s["steps"] == 5 and s["solve_ms"]["max"] == 0.504 and abs(s["rmse"]["x"] - 0.02449) < 1e-4
+
+
+def _prediction_omega(result: ControlResult) -> list:
+    from nmpc_offboard.offboard.flightrecord import NMPC_PREDICTION, TickRecorder
+    from tests.support.fake_vehicle import ListRecorder
+
+    recorder = ListRecorder()
+    x = hover_state((0.0, 0.0, 1.0))
+    TickRecorder(recorder).step(7, Estimate(1.0, x, np.zeros(12), True, ""), np.zeros((11, 4)), result,
+                                0.1, SimpleNamespace(kind="control"))
+    [payload] = [p for t, p, _ in recorder.json if t == NMPC_PREDICTION]
+    return payload["omega_rad_s"]
+
+
+def test_the_prediction_record_carries_the_plan_or_else_the_applied_input():
+    omega = np.full(4, P.hover_omega_rad_s)
+    pred = np.tile(hover_state((0.0, 0.0, 1.0)), (11, 1))
+    without = ControlResult(omega, virtual_inputs(omega, P), SolveStatus.OK, 0.5, 1, pred)
+    assert _prediction_omega(without) == [omega.tolist()]
+    plan = np.outer(np.arange(10.0), np.ones(4)) + 200.0
+    with_plan = ControlResult(omega, virtual_inputs(omega, P), SolveStatus.OK, 0.5, 1, pred,
+                              omega_plan_rad_s=plan)
+    assert _prediction_omega(with_plan) == plan.tolist()
