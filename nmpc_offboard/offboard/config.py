@@ -2,7 +2,8 @@
 
 :class:`Link`, :class:`Wire` and :class:`Clock` are the injected I/O (the transport, the codec's
 builders, host time); :class:`OffboardConfig` the settings; :class:`Phase` and
-:class:`ExitReason` the states of one run of :class:`nmpc_offboard.offboard.loop.OffboardLoop`.
+:class:`ExitReason` the states of one run of :class:`nmpc_offboard.offboard.loop.OffboardLoop`,
+:class:`TickOutcome` what became of one of its flying periods.
 """
 
 from __future__ import annotations
@@ -62,6 +63,15 @@ class Phase(enum.Enum):
     FLYING = "flying"
     HANDBACK = "handing back"
     DONE = "done"
+
+
+class TickOutcome(enum.Enum):
+    """What became of one flying period, as the safety monitor counts it."""
+
+    OK = "ok"  # the controller's command, computed within the period
+    OVERRUN = "overrun"  # the step took longer than the period: the previous plan flew
+    SKIPPED = "skipped"  # the loop missed the period entirely
+    HOVER = "hover"  # a bad estimate: a hover command flew
 
 
 class ExitReason(enum.Enum):
