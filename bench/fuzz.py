@@ -341,8 +341,8 @@ def fuzz_controller_virtual(count: int, rate_hz: float, seed: int) -> dict:
             return out
         return wrapper
 
-    OffboardLoop._receive = timed("max_rx_s", OffboardLoop._receive)  # type: ignore[method-assign]
-    OffboardLoop._on_tick = timed("max_tick_s", OffboardLoop._on_tick)  # type: ignore[method-assign]
+    OffboardLoop.receive = timed("max_rx_s", OffboardLoop.receive)  # type: ignore[method-assign]
+    OffboardLoop.tick = timed("max_tick_s", OffboardLoop.tick)  # type: ignore[method-assign]
     t0 = time.monotonic()
     f = fly_virtual(hover_reference(duration_s=duration_s), duration_s, monitor=monitor, seed=seed)
     wall_s = time.monotonic() - t0

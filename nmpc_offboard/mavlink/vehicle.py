@@ -2,15 +2,14 @@
 
 Messages arrive decoded (pymavlink-style objects: ``get_type()``, ``get_srcSystem()`` and fields
 as attributes); this module reads fields by name and never imports pymavlink, so tests can feed
-it simple stand-ins. PX4 custom modes are ``main << 16 | sub << 24`` (DESIGN.md §6).
+it simple stand-ins. What ``custom_mode`` means depends on the autopilot
+(:mod:`nmpc_offboard.offboard.autopilot`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any
-
-from nmpc_offboard.mavlink.modes import PX4_MAIN_OFFBOARD, px4_mode_name, px4_mode_parts
 
 # MAVLink constants used here (common dialect values; kept numeric so this module needs no codec).
 MAV_TYPE_GCS = 6
@@ -29,7 +28,8 @@ def is_vehicle_heartbeat(msg: Any) -> bool:
 
 @dataclass
 class VehicleStatus:
-    """The latest mode, arming and landed state reported by the vehicle."""
+    """The latest mode (``custom_mode``, as the autopilot encodes it), arming and landed state
+    reported by the vehicle."""
 
     system_id: int | None = None
     component_id: int | None = None
@@ -38,14 +38,6 @@ class VehicleStatus:
     landed: bool | None = None
     heartbeats: int = 0
     last_statustext: str = ""
-
-    @property
-    def mode_name(self) -> str:
-        return px4_mode_name(self.custom_mode) if self.heartbeats else "UNKNOWN"
-
-    @property
-    def in_offboard(self) -> bool:
-        return self.heartbeats > 0 and px4_mode_parts(self.custom_mode)[0] == PX4_MAIN_OFFBOARD
 
     def update(self, msg: Any) -> None:
         """Take in a message from the vehicle (ignores the ones that do not concern status)."""

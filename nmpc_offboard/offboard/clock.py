@@ -1,152 +1,72 @@
-"""The offboard loop's waiting and clocks: the first HEARTBEAT, the next tick (real time or
-lockstep), catching up after a stall, and the vehicle clock as the loop knows it.
+"""The vehicle's clock as the offboard loop knows it, and the control time.
 
-A mixin of :class:`~nmpc_offboard.offboard.loop.OffboardLoop` (see :mod:`nmpc_offboard.offboard.link`
-for why not a collaborator object): waiting is receiving (``_receive``, patched on the loop by
-tests and benches), and a tick moves the control time every other part reads. It holds no state:
-it writes the loop's ``_tick``, ``_t_ctrl_s``, ``_stalled``, ``_last_rx_host_s``,
-``_last_tick_host_s`` and the skipped-tick counters; the lockstep markers and the clock offset it
-reads are kept by the receiver (:mod:`nmpc_offboard.offboard.link`).
+Estimation runs on the vehicle's clock (``time_boot_ms``/``time_usec``, DESIGN.md §2), deadlines
+on the host's. :class:`VehicleClock` relates the two from the telemetry: the offset (the running
+minimum of host − vehicle time: the least delayed frame is the best estimate), the newest
+end-of-step marker of a lockstep vehicle, and the control time of the current tick. It also
+says which timestamps not to believe: one forged far-future frame would otherwise move the
+offset or a marker for good.
 """
 
 from __future__ import annotations
 
 import math
 
-from nmpc_offboard.errors import LinkError
-from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS, Phase
+from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS
 
 # A vehicle timestamp further ahead of the vehicle clock as we know it is not believed (in
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
-# Datagrams taken at most from the socket before the link is called lost (see _catch_up): more
-# than a second of the vehicle's telemetry and a 500/s flood together.
-CATCH_UP_DATAGRAMS = 2000
 
 
-class ClockMixin:
-    """Waiting for the vehicle and for ticks, and the control clock (no state of its own)."""
+class VehicleClock:
+    """Host ↔ vehicle time, the end-of-step markers and the control time of one run.
 
-    def _wait_for_vehicle(self) -> None:
-        deadline = self._host_start_s + self.config.heartbeat_timeout_s
-        while self.vehicle.heartbeats == 0:
-            left = deadline - self.clock.monotonic_s()
-            if left <= 0:
-                who = "" if self.config.target_system is None else f" (system {self.config.target_system})"
-                raise LinkError(
-                    f"no HEARTBEAT from a vehicle{who} on {self.address} within "
-                    f"{self.config.heartbeat_timeout_s:g} s; is it running and sending to this address?")
-            self._receive(min(left, 0.2))
-        self._last_rx_host_s = self._heard_host_s = self.clock.monotonic_s()
-        self.log.log("info", f"vehicle system {self.target_system} heard on {self.address}, "
-                     f"mode {self.vehicle.mode_name}", self._log_ns())
+    Parameters
+    ----------
+    host_start_s : host monotonic time the run began; until the first vehicle timestamp the
+        vehicle clock is taken as host time since then.
+    """
 
-    def _wait_tick(self) -> bool:
-        """Receive until the next tick is due; False when the link is lost."""
-        period = self.config.period_s
-        if self.config.lockstep:
-            return self._wait_lockstep(period)
-        due = self._host_start_s + (self._tick + 1) * period
-        now = self.clock.monotonic_s()
-        if now > due + period:  # more than a whole period late: skip the missed ticks
-            missed = int((now - self._host_start_s) / period) - self._tick
-            self._tick += missed
-            if self.phase is Phase.FLYING:
-                self.record.skipped_ticks += missed
-                self._recent.extend(["skipped"] * missed)
-            due = self._host_start_s + (self._tick + 1) * period
-        while True:
-            now = self.clock.monotonic_s()
-            if now - self._last_rx_host_s > self.config.telemetry_timeout_s and not self._catch_up():
-                return False
-            if now >= due:
-                break
-            self._resend_setpoint(now)
-            self._receive(min(due - now, self._next_resend_host_s - now, 0.05))
-        self._tick += 1
-        self._t_ctrl_s = self._vehicle_now_s(self.clock.monotonic_s())
-        return True
+    def __init__(self, host_start_s: float):
+        self.host_start_s = host_start_s
+        self.offset_s: float | None = None  # min(host − vehicle) over telemetry
+        self.t_s = 0.0  # control time: the current tick's instant on the vehicle's clock
+        self.markers_s: dict[str, float] = {}  # newest vehicle time of each end-of-step marker
+        self.stepped_host_s = -math.inf  # host time a marker last advanced (the vehicle stepped)
 
-    def _wait_lockstep(self, period: float) -> bool:
-        """Lockstep: wait for telemetry stamped at least one period after the last tick."""
-        first = self._tick == 0
-        target = self._t_ctrl_s + period - 1e-6
-        settle_until: float | None = None
-        while True:
-            have = [self._marker_t.get(k, -math.inf) for k in LOCKSTEP_MARKERS]
-            now = self.clock.monotonic_s()
-            if first or min(have) >= target:
-                break
-            if now - self._last_rx_host_s > self.config.telemetry_timeout_s and not self._catch_up():
-                return False
-            stepped_s = max(self._last_progress_host_s, self._last_tick_host_s)
-            # twice the link timeout: a vehicle that died is reported as a lost link first
-            if now - stepped_s > 2.0 * self.config.telemetry_timeout_s:
-                self._stalled = True  # heard (heartbeats) but not stepping
-                return False
-            if min(have) > self._t_ctrl_s:  # the vehicle advanced, but by less than a period
-                settle_until = settle_until or now + self.config.lockstep_settle_s
-                if now >= settle_until:
-                    break
-            elif now - self._setpoint_sent_host_s >= self.config.lockstep_repeat_s:
-                self._repeat_lockstep_setpoint(now)  # nothing of the step came: lost on the way
-            self._receive_or_write_log(0.05)
-        self._last_tick_host_s = self.clock.monotonic_s()
-        have_t = min(self._marker_t.get(k, -math.inf) for k in LOCKSTEP_MARKERS)
-        self._t_ctrl_s = max(self._t_ctrl_s, have_t) if math.isfinite(have_t) else self._t_ctrl_s
-        self._tick += 1
-        return True
+    def now_s(self, host_s: float) -> float:
+        """The vehicle time at host time ``host_s`` (host time since the start before telemetry)."""
+        if self.offset_s is None:
+            return host_s - self.host_start_s
+        return host_s - self.offset_s
 
-    def _catch_up(self) -> bool:
-        """Before calling the link lost, take what is waiting in the socket; True if the vehicle
-        was heard in it.
+    def observe(self, name: str, t_vehicle_s: float, now_host_s: float) -> bool:
+        """Take in a (believed) timestamp of message ``name`` received at ``now_host_s``; True
+        for the run's first one, when the vehicle clock stops being host time."""
+        first = self.offset_s is None
+        offset = now_host_s - t_vehicle_s
+        if self.offset_s is None or offset < self.offset_s:
+            self.offset_s = offset
+        if name in LOCKSTEP_MARKERS:
+            if t_vehicle_s > self.markers_s.get(name, -math.inf):
+                self.stepped_host_s = now_host_s
+            self.markers_s[name] = max(self.markers_s.get(name, -math.inf), t_vehicle_s)
+        return first
 
-        A process descheduled for most of a second (a loaded machine) wakes up with the silence
-        over the timeout and the vehicle's telemetry of that second queued behind hostile or
-        foreign datagrams: that is a late loop, not a lost link. At most ``CATCH_UP_DATAGRAMS``
-        are taken (a flood must not hold the loop here)."""
-        heard_s = self._last_rx_host_s
-        for _ in range(CATCH_UP_DATAGRAMS):
-            if not self._receive(0.0):
-                return False
-            if self._last_rx_host_s != heard_s:
-                return True
-        return False
+    @property
+    def step_end_s(self) -> float:
+        """The vehicle time every end-of-step marker has reached (−inf before all came)."""
+        return min(self.markers_s.get(k, -math.inf) for k in LOCKSTEP_MARKERS)
 
-    def _vehicle_now_s(self, host_s: float) -> float:
-        if self._clock_offset_s is None:
-            return host_s - self._host_start_s
-        return host_s - self._clock_offset_s
+    @property
+    def newest_s(self) -> float:
+        """The newest vehicle time known from the markers or the control time."""
+        return max(self.t_s, *self.markers_s.values()) if self.markers_s else self.t_s
 
-    def _plausible_vehicle_time(self, t_vehicle_s: float, now_host_s: float) -> bool:
-        """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of the vehicle clock as
-        we know it (lockstep: the newest step marker or control time, plus two periods; else host
-        time mapped by the clock offset). One such frame would otherwise move the control clock
-        ahead for good (the offset is a running minimum; markers a running maximum)."""
-        if self.config.lockstep:
-            known = max(self._t_ctrl_s, *self._marker_t.values()) if self._marker_t else self._t_ctrl_s
-            known += 2.0 * self.config.period_s
-        elif self._clock_offset_s is None:
-            return True
-        else:
-            known = self._vehicle_now_s(now_host_s)
-        return t_vehicle_s <= known + MAX_VEHICLE_TIME_LEAD_S
-
-    def _log_ns(self) -> int:
-        if self.config.lockstep:
-            return max(0, round(self._t_ctrl_s * 1e9))
-        return self.clock.wall_ns()
-
-    def _stalled_message(self) -> str:
-        stalled_s = 2 * self.config.telemetry_timeout_s
-        return (f"the lockstep vehicle (system {self.target_system} on {self.address}) stopped "
-                f"advancing: no end-of-step SYSTEM_TIME for {stalled_s:g} s although "
-                f"it is heard; are the setpoints rejected (check --signing-key on both sides) or is "
-                f"it not in lockstep?")
-
-    def _link_lost_message(self) -> str:
-        silent = self.clock.monotonic_s() - self._last_rx_host_s
-        return (f"link lost: nothing from system {self.target_system} on {self.address} "
-                f"for {silent:.1f} s (timeout {self.config.telemetry_timeout_s:g} s); stopped "
-                f"commanding, the vehicle's offboard-loss failsafe takes over")
+    @staticmethod
+    def plausible(t_vehicle_s: float, known_s: float | None) -> bool:
+        """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of ``known_s``, the
+        vehicle time as known (None: nothing known yet, anything goes)."""
+        return known_s is None or t_vehicle_s <= known_s + MAX_VEHICLE_TIME_LEAD_S

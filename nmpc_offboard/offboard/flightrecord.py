@@ -175,7 +175,7 @@ class TickRecorder:
     With ``defer`` each call only notes its arguments (log time included, taken by the caller
     when the event happens) and :meth:`flush` writes them, in call order: the lockstep loop
     flushes right after it has sent the setpoint, so building and encoding the records runs
-    while the vehicle computes its step instead of before (issue 7). The file gets the same
+    while the vehicle computes its step instead of before. The file gets the same
     records in the same order with the same log times; only the writer's publish (wall) times
     are later, by at most one period, so real time (where a replay releases the received frames
     at their publish times) records at once. At most ``MAX_DEFERRED_RECORDS`` wait.

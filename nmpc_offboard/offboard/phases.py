@@ -1,145 +1,201 @@
-"""The offboard loop's phase machine: preflight, the OFFBOARD/arm handshake with COMMAND_ACK
-retries, flying, the vehicle leaving OFFBOARD, and the hand-back to AUTO.LOITER/LAND.
+"""The offboard loop's phase machine: preflight, the handshake with COMMAND_ACK retries, flying,
+the vehicle leaving our mode, and the hand-back.
 
-A mixin of :class:`~nmpc_offboard.offboard.loop.OffboardLoop` (see :mod:`nmpc_offboard.offboard.link`
-for why not a collaborator object): the safety checks, the receiver and the tick all begin a
-hand-back or end the run, and entering a phase resets the controller and reports on the status
-line. It holds no state: it reads and writes the loop's ``phase``, ``commands``, ``_submitted``,
-``_handback_cmd``, ``_exit``, ``_message``, the phase and flight start times, the ground height
-(``_ground_z_m``) and the OFFBOARD watch (``_offboard_seen``, ``_non_offboard_beats``).
+:class:`PhaseMachine` owns the phase, its timers, the commands it submits (to a
+:class:`~nmpc_offboard.mavlink.commands.CommandTracker`, which the loop sends from and feeds the
+acknowledgements to) and how the run ends. The autopilot's modes come from an
+:class:`~nmpc_offboard.offboard.autopilot.AutopilotProfile`. Each method that may change the
+phase returns the phase entered (None: none, or the run ended quietly), so the loop can do what
+entering a phase means outside the machine: reset the controller, log, show the status line.
 """
 
 from __future__ import annotations
-
-import math
 
 from nmpc_offboard.mavlink.commands import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     Command,
     CommandState,
+    CommandTracker,
 )
-from nmpc_offboard.mavlink.modes import (
-    PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD,
-    PX4_SUB_AUTO_LAND,
-    PX4_SUB_AUTO_LOITER,
-)
-from nmpc_offboard.mavlink.vehicle import MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_MODE_FLAG_SAFETY_ARMED
-from nmpc_offboard.model import Z
-from nmpc_offboard.offboard.config import ExitReason, Phase
+from nmpc_offboard.mavlink.vehicle import VehicleStatus
+from nmpc_offboard.offboard.autopilot import AutopilotProfile, ModeRequest
+from nmpc_offboard.offboard.config import ExitReason, OffboardConfig, Phase
 from nmpc_offboard.offboard.report import quoted
 
+# The phases in which this loop has asked the vehicle to obey it: a hand-back is owed.
+_TOOK_CONTROL = (Phase.REQUEST_OFFBOARD, Phase.ARMING, Phase.FLYING)
 
-class PhaseMixin:
-    """The phases of one run (:class:`~nmpc_offboard.offboard.config.Phase`); no state of its own."""
 
-    def _advance_phase(self) -> None:
-        t = self._t_ctrl_s
+class PhaseMachine:
+    """The phases of one run (:class:`~nmpc_offboard.offboard.config.Phase`).
+
+    Parameters
+    ----------
+    config : ``arm`` (the loop does the handshake, else a pilot does), the preflight times,
+        ``duration_s`` and ``handback``.
+    profile : the autopilot's modes.
+    commands : where the handshake's commands are submitted.
+    """
+
+    def __init__(self, config: OffboardConfig, profile: AutopilotProfile, commands: CommandTracker):
+        self.config = config
+        self.profile = profile
+        self.commands = commands
+        self.phase = Phase.WAIT_VEHICLE
+        self.phase_t_s = 0.0  # control time the phase began
+        self.flight_t_s: float | None = None  # control time FLYING began
+        self.exit: ExitReason | None = None
+        self.message = ""
+        self._stop: ExitReason | None = None
+        self._submitted: dict[int, Command] = {}
+        self._handback_cmd: Command | None = None
+        self._fly_mode_seen = False  # FLYING: a HEARTBEAT showed our mode and armed
+        self._other_mode_beats = 0
+
+    @property
+    def awaits_estimate(self) -> bool:
+        """Preflight ends once the estimator has an estimate."""
+        return self.phase is Phase.PREFLIGHT
+
+    @property
+    def mission_s(self) -> float:
+        """Control time of the mission's start (0 before the flight)."""
+        return self.flight_t_s or 0.0
+
+    def flown_s(self, t_s: float) -> float:
+        """Mission time flown by control time ``t_s`` (0 before the flight)."""
+        return 0.0 if self.flight_t_s is None else t_s - self.flight_t_s
+
+    def enter(self, phase: Phase, t_s: float, vehicle: VehicleStatus) -> Phase:
+        self.phase = phase
+        self.phase_t_s = t_s
+        if phase is Phase.FLYING:
+            self.flight_t_s = t_s
+            self._fly_mode_seen = self.profile.in_fly_mode(vehicle)
+            self._other_mode_beats = 0
+        return phase
+
+    def restart_timer(self, t_s: float) -> None:
+        """The control clock switched from host to vehicle time: the phase began at ``t_s``."""
+        self.phase_t_s = t_s
+
+    def request_stop(self, reason: ExitReason) -> None:
+        """Hand back at the next tick (safe to call from a signal handler)."""
+        if self._stop is None:
+            self._stop = reason
+
+    def honour_stop(self, t_s: float, vehicle: VehicleStatus) -> Phase | None:
+        if self._stop is None or self.phase in (Phase.HANDBACK, Phase.DONE):
+            return None
+        return self.begin_handback(self._stop, "stop requested", t_s, vehicle)
+
+    def advance(self, t_s: float, vehicle: VehicleStatus, estimate_ready: bool) -> Phase | None:
+        """One tick of the machine at control time ``t_s``; ``estimate_ready`` in preflight."""
         phase = self.phase
         if phase is Phase.PREFLIGHT:
-            estimate = self.estimator.estimate(t)
-            ready = estimate is not None
-            if ready and not self.vehicle.armed and estimate.healthy and math.isfinite(estimate.state[Z]):
-                self._ground_z_m = float(estimate.state[Z])
-            if ready and t - self._phase_t_s >= self.config.preflight_stream_s:
-                if self.config.arm:
-                    self._submit_mode(PX4_MAIN_OFFBOARD, 0, "set mode OFFBOARD")
-                    self._enter(Phase.REQUEST_OFFBOARD)
-                else:
-                    self._enter(Phase.WAIT_PILOT)
-            elif not ready and t - self._phase_t_s >= self.config.preflight_timeout_s:
-                self._finish(ExitReason.NO_TELEMETRY,
-                             f"no usable attitude/position telemetry from system {self.target_system} "
-                             f"within {self.config.preflight_timeout_s:g} s")
-        elif phase is Phase.REQUEST_OFFBOARD:
-            self._await_command(MAV_CMD_DO_SET_MODE, self.vehicle.in_offboard, Phase.ARMING)
-            if self.phase is Phase.ARMING:
+            return self._preflight(t_s, vehicle, estimate_ready)
+        if phase is Phase.REQUEST_OFFBOARD:
+            entered = self._await_command(MAV_CMD_DO_SET_MODE, self.profile.in_fly_mode(vehicle),
+                                          Phase.ARMING, t_s, vehicle)
+            if entered is Phase.ARMING:
                 self._submit("arm", MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
-        elif phase is Phase.ARMING:
-            self._await_command(MAV_CMD_COMPONENT_ARM_DISARM, self.vehicle.armed, Phase.FLYING)
-        elif phase is Phase.WAIT_PILOT:
-            if self.vehicle.armed and self.vehicle.in_offboard:
-                self._enter(Phase.FLYING)
+            return entered
+        if phase is Phase.ARMING:
+            return self._await_command(MAV_CMD_COMPONENT_ARM_DISARM, vehicle.armed, Phase.FLYING,
+                                       t_s, vehicle)
+        if phase is Phase.WAIT_PILOT:
+            if vehicle.armed and self.profile.in_fly_mode(vehicle):
+                return self.enter(Phase.FLYING, t_s, vehicle)
         elif phase is Phase.FLYING:
-            flown_s = t - (self._t_flight_s or t)
+            flown_s = t_s - (self.flight_t_s or t_s)
             if self.config.duration_s is not None and flown_s >= self.config.duration_s - 1e-6:
-                self._begin_handback(ExitReason.COMPLETED, "mission complete")
+                return self.begin_handback(ExitReason.COMPLETED, "mission complete", t_s, vehicle)
         elif phase is Phase.HANDBACK:
-            self._advance_handback()
+            return self._handback(t_s, vehicle)
+        return None
 
-    def _await_command(self, command_id: int, confirmed: bool, next_phase: Phase) -> None:
+    def _preflight(self, t_s: float, vehicle: VehicleStatus, ready: bool) -> Phase | None:
+        waited_s = t_s - self.phase_t_s
+        if ready and waited_s >= self.config.preflight_stream_s:
+            if not self.config.arm:
+                return self.enter(Phase.WAIT_PILOT, t_s, vehicle)
+            self._submit_mode(self.profile.fly, vehicle, f"set mode {self.profile.fly.name}")
+            return self.enter(Phase.REQUEST_OFFBOARD, t_s, vehicle)
+        if not ready and waited_s >= self.config.preflight_timeout_s:
+            self.finish(ExitReason.NO_TELEMETRY,
+                        f"no usable attitude/position telemetry from system {vehicle.system_id} "
+                        f"within {self.config.preflight_timeout_s:g} s")
+        return None
+
+    def _await_command(self, command_id: int, confirmed: bool, next_phase: Phase, t_s: float,
+                       vehicle: VehicleStatus) -> Phase | None:
         pending = self.commands.pending(command_id)
         cmd = self._submitted[command_id]
         if confirmed or cmd.state is CommandState.ACCEPTED:
             self.commands.cancel(command_id)
-            self._enter(next_phase)
-        elif pending is None:
-            self._finish(ExitReason.HANDSHAKE_FAILED,
-                         f"vehicle did not accept {cmd.name}: {cmd.result_name} after "
-                         f"{cmd.attempts} attempt(s)")
+            return self.enter(next_phase, t_s, vehicle)
+        if pending is None:
+            self.finish(ExitReason.HANDSHAKE_FAILED, f"vehicle did not accept {cmd.name}: "
+                        f"{cmd.result_name} after {cmd.attempts} attempt(s)")
+        return None
 
-    def _enter(self, phase: Phase) -> None:
-        self.phase = phase
-        self._phase_t_s = self._t_ctrl_s
-        if phase is Phase.FLYING:
-            self._t_flight_s = self._t_ctrl_s
-            self.record.flight_start_vehicle_s = self._t_ctrl_s
-            self._offboard_seen = self.vehicle.in_offboard
-            self._non_offboard_beats = 0
-            self.controller.reset()
-        self.log.log("info", f"phase: {phase.value}", self._log_ns())
-        self._status(final=True)
-
-    def _finish(self, reason: ExitReason, message: str) -> None:
-        self._exit = reason
-        self._message = message
+    def finish(self, reason: ExitReason, message: str) -> None:
+        """End the run at once (nothing more is sent)."""
+        self.exit = reason
+        self.message = message
         self.phase = Phase.DONE
 
-    def _begin_handback(self, reason: ExitReason, why: str) -> None:
-        took_control = self.phase in (Phase.REQUEST_OFFBOARD, Phase.ARMING, Phase.FLYING)
-        self._exit = reason
-        self._message = why
-        if not (took_control or self.vehicle.in_offboard):
+    def begin_handback(self, reason: ExitReason, why: str, t_s: float,
+                       vehicle: VehicleStatus) -> Phase | None:
+        """End the run with ``reason``: ask for the hand-back mode if this loop took control (or
+        the vehicle is in our mode), else end at once."""
+        took_control = self.phase in _TOOK_CONTROL
+        self.exit = reason
+        self.message = why
+        if not (took_control or self.profile.in_fly_mode(vehicle)):
             self.phase = Phase.DONE
-            return
-        sub = PX4_SUB_AUTO_LOITER if self.config.handback == "loiter" else PX4_SUB_AUTO_LAND
-        target = f"AUTO.{self.config.handback.upper()}"
-        self._handback_cmd = self._submit_mode(PX4_MAIN_AUTO, sub, f"hand back ({target})")
-        self._message = f"{why}; requested {target}"
-        self._enter(Phase.HANDBACK)
+            return None
+        target = self.profile.handback[self.config.handback]
+        self._handback_cmd = self._submit_mode(target, vehicle, f"hand back ({target.name})")
+        self.message = f"{why}; requested {target.name}"
+        return self.enter(Phase.HANDBACK, t_s, vehicle)
 
-    def _advance_handback(self) -> None:
+    def _handback(self, t_s: float, vehicle: VehicleStatus) -> Phase | None:
         cmd = self._handback_cmd
         if cmd is None or cmd.state is CommandState.ACCEPTED:
-            self._enter(Phase.DONE)
-        elif cmd.attempts > 0 and not self.vehicle.in_offboard:
-            self._message += f" (vehicle now in {self.vehicle.mode_name})"
-            self._enter(Phase.DONE)
-        elif cmd.done:
-            self._message += f" (hand-back not acknowledged: {cmd.result_name}; vehicle still in OFFBOARD)"
-            self._enter(Phase.DONE)
+            return self.enter(Phase.DONE, t_s, vehicle)
+        if cmd.attempts > 0 and not self.profile.in_fly_mode(vehicle):
+            self.message += f" (vehicle now in {self.profile.mode_name(vehicle)})"
+            return self.enter(Phase.DONE, t_s, vehicle)
+        if cmd.done:
+            self.message += (f" (hand-back not acknowledged: {cmd.result_name}; vehicle still in "
+                             f"{self.profile.fly.name})")
+            return self.enter(Phase.DONE, t_s, vehicle)
+        return None
 
-    def _on_vehicle_heartbeat(self) -> None:
+    def on_heartbeat(self, vehicle: VehicleStatus) -> None:
+        """While flying, a vehicle out of our mode or disarmed ends the run (two such beats
+        before it was first seen in our mode: the mode switch may still be on its way)."""
         if self.phase is not Phase.FLYING:
             return
-        if self.vehicle.in_offboard and self.vehicle.armed:
-            self._offboard_seen = True
-            self._non_offboard_beats = 0
+        if self.profile.in_fly_mode(vehicle) and vehicle.armed:
+            self._fly_mode_seen = True
+            self._other_mode_beats = 0
             return
-        self._non_offboard_beats += 1
-        if self._offboard_seen or self._non_offboard_beats >= 2:
-            state = "disarmed" if not self.vehicle.armed else f"mode {self.vehicle.mode_name}"
-            said = self.vehicle.last_statustext
+        self._other_mode_beats += 1
+        if self._fly_mode_seen or self._other_mode_beats >= 2:
+            state = "disarmed" if not vehicle.armed else f"mode {self.profile.mode_name(vehicle)}"
+            said = vehicle.last_statustext
             text = f"; vehicle says: {quoted(said)}" if said else ""
-            self._finish(ExitReason.LEFT_OFFBOARD,
-                         f"vehicle left OFFBOARD ({state}); stopped commanding{text}")
+            self.finish(ExitReason.LEFT_OFFBOARD,
+                        f"vehicle left {self.profile.fly.name} ({state}); stopped commanding{text}")
 
     def _submit(self, name: str, command_id: int, params: tuple[float, ...]) -> Command:
         cmd = self.commands.submit(name, command_id, params)
         self._submitted[command_id] = cmd
         return cmd
 
-    def _submit_mode(self, main: int, sub: int, name: str) -> Command:
-        base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if self.vehicle.armed else 0)
-        return self._submit(name, MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub)))
+    def _submit_mode(self, request: ModeRequest, vehicle: VehicleStatus, name: str) -> Command:
+        return self._submit(name, MAV_CMD_DO_SET_MODE, self.profile.set_mode_params(request, vehicle.armed))
+

@@ -118,22 +118,22 @@ def _hostile_frames(codec: MavlinkCodec, good_frame: bytes) -> list[bytes]:
     return [bytes(bad_crc), too_long, unknown, b"\x00\xfe\xfdgarbage", stranger]
 
 
-def _loop(link) -> tuple[OffboardLoop, ListRecorder, list[str]]:
+def _loop(link) -> tuple[OffboardLoop, ListRecorder]:
     clock = FakeClock()
     recorder = ListRecorder()
     wire = OffboardWire(MavlinkCodec(255, 191), P)
     loop = OffboardLoop(OffboardConfig(lockstep=True, target_system=1), link, wire,
                         TelemetryEstimator(), FakeController(P, clock), HoldReference(), P,
                         recorder, clock)
-    names: list[str] = []
-    dispatch = loop._dispatch
+    return loop, recorder
 
-    def spy(dm, now):
-        names.append(dm.name)
-        dispatch(dm, now)
 
-    loop._dispatch = spy  # type: ignore[method-assign]
-    return loop, recorder, names
+def _handed_over(loop: OffboardLoop) -> list[str]:
+    """The names of the messages one receive of the loop's frame source hands over (what
+    :meth:`OffboardLoop.receive` dispatches)."""
+    inbound = loop.port.receive(1.0)
+    assert inbound is not None
+    return [dm.name for dm in inbound.messages]
 
 
 def _stub_datagrams() -> tuple[list[bytes], MavlinkCodec]:
@@ -152,10 +152,9 @@ def test_every_frame_of_a_packed_datagram_is_dispatched_despite_a_hostile_frame_
     tampered = b"".join(frames[:mid] + hostile + frames[mid:])
     expected = [m.name for m in codec.decode(b"".join(frames))]
     with UdpLink.listen(("127.0.0.1", 0)) as gcs, UdpLink.connect(gcs.local_address) as vehicle:
-        loop, recorder, names = _loop(gcs)
+        loop, recorder = _loop(gcs)
         vehicle.send(tampered)
-        assert loop._receive(1.0)
-        assert names == expected  # the stranger's valid HEARTBEAT is ignored, not dispatched
+        assert _handed_over(loop) == expected  # the stranger's valid HEARTBEAT is ignored, not dispatched
         assert loop.record.ignored_messages == 1
         loop.log.flush()  # lockstep: a tick writes its records once its setpoint is out
         rx = [r for r in recorder.mavlink if r[0] == "rx"]
@@ -173,17 +172,15 @@ def test_only_a_packed_datagram_of_the_vehicle_moves_a_listening_links_peer():
     with UdpLink.listen(("127.0.0.1", 0)) as gcs, UdpLink.connect(gcs.local_address) as vehicle, \
             UdpLink.connect(gcs.local_address) as stranger, \
             UdpLink.connect(gcs.local_address) as restarted:
-        loop, _, names = _loop(gcs)
+        loop, _ = _loop(gcs)
         vehicle.send(datagrams[0])
-        assert loop._receive(1.0) and gcs.peer == vehicle.local_address
+        assert loop.receive(1.0) and gcs.peer == vehicle.local_address
         for data in (foreign + b"\x00garbage", b"".join(_hostile_frames(codec, frames[1]))):
             stranger.send(data)
-            assert loop._receive(1.0)
+            assert _handed_over(loop) == []
             assert gcs.peer == vehicle.local_address  # not moved by the stranger
-        count = len(names)
         restarted.send(b"\x00garbage" + frames[0] + b"".join(_hostile_frames(codec, frames[1])))
-        assert loop._receive(1.0)
-        assert len(names) == count + 1
+        assert len(_handed_over(loop)) == 1
         assert gcs.peer == restarted.local_address  # a valid frame of the vehicle vouches for it
 
 

@@ -8,6 +8,10 @@ from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.mavlink.vehicle import VehicleStatus
 from nmpc_offboard.offboard.autopilot import PX4_STUB, AutopilotProfile, ModeRequest
+from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
+from nmpc_offboard.offboard.telemetry import TelemetryEstimator
+from nmpc_offboard.params import VehicleParams
+from tests.support import fake_vehicle as fake
 
 # An ArduPilot-like profile (DESIGN.md §6a): GUIDED is custom mode 4, the mode number itself.
 GUIDED_ONLY = AutopilotProfile(
@@ -38,3 +42,12 @@ def test_the_stub_obeys_every_output_mode_and_another_profile_may_not():
     GUIDED_ONLY.check_output(OutputMode.RATES)
     with pytest.raises(ValueError, match="output.*rates"):
         GUIDED_ONLY.check_output(OutputMode.ROTORS)
+
+
+def test_the_loop_refuses_an_output_mode_its_autopilot_would_not_obey():
+    clock = fake.FakeClock()
+    params = VehicleParams()
+    with pytest.raises(ValueError, match="GUIDED-mode autopilot"):
+        OffboardLoop(OffboardConfig(output=OutputMode.ROTORS), fake.FakeLink(fake.FakeVehicle(clock), clock),
+                     fake.FakeWire(), TelemetryEstimator(), fake.FakeController(params), fake.HoldReference(),
+                     params, None, clock, profile=GUIDED_ONLY)

@@ -78,9 +78,9 @@ def test_controller_survives_any_seed_and_rate_of_hostile_traffic(seed, rate):
 
 
 def test_far_future_vehicle_timestamps_do_not_end_the_flight():
-    # Was a bug: one SYSTEM_TIME/telemetry frame with a far-future time_boot_ms from the vehicle's
-    # id moved the loop's control clock ~49 days ahead and ended the flight at once. Fixed in
-    # OffboardLoop._plausible_vehicle_time (such frames are ignored and counted).
+    # One SYSTEM_TIME/telemetry frame with a far-future time_boot_ms from the vehicle's id would
+    # move the control clock ~49 days ahead and end the flight at once; the tick source's
+    # plausibility check (TickSource.plausible) ignores and counts such frames.
     f = fly_in_process(3.0, hostile=hostile(4, ("time_forwards", "time_backwards")), rate=0.05)
     assert f.summary["exit_reason"] == "completed", f.summary["message"]
     assert np.linalg.norm(position(f) - TARGET) < 0.05

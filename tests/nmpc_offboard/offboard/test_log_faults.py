@@ -22,6 +22,7 @@ from flight_logs.errors import LogWriteError
 from flight_logs.writer import FlightLogWriter
 from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator
+from nmpc_offboard.offboard.ticks import LockstepTicks
 from nmpc_offboard.params import VehicleParams
 from tests.support.fake_vehicle import (
     FakeClock,
@@ -205,13 +206,13 @@ def test_the_loop_with_a_real_writer_on_a_full_disk_completes_and_reports_enospc
     full_disk(200)  # the fake link's frames are objects, not bytes: the run metadata fills it
     recorder = FlightLogWriter.create(tmp_path, chunk_size=4096, flush_interval_s=0.02)
     loop, _statuses, warnings = _loop_with(recorder, duration_s=3.0)
-    orig_tick = loop._on_tick
+    orig_tick = loop.tick
 
     def slowed_tick() -> None:  # give the writer thread real time to reach the full disk
         orig_tick()
         time.sleep(0.005)
 
-    loop._on_tick = slowed_tick  # type: ignore[method-assign]
+    loop.tick = slowed_tick  # type: ignore[method-assign]
     summary = loop.run()
     assert summary["exit_reason"] == "completed"
     assert summary["log_error"] is not None and ENOSPC_TEXT in summary["log_error"]
@@ -281,16 +282,16 @@ def test_lockstep_waiting_writes_the_log_until_a_datagram_arrives() -> None:
     """While nothing has arrived the loop writes a batch of queued records, looks at the socket
     again, and blocks only when nothing is left to write."""
     loop, _, _ = _loop_with(FailingRecorder(after_calls=10**9))
+    ticks = loop.ticks
+    assert isinstance(ticks, LockstepTicks)
     calls: list[tuple] = []
     arrivals = iter([False, False, True])
-    loop._receive = lambda t: calls.append(("rx", t)) or next(arrivals)
     loop.log.write_idle = lambda: calls.append(("write",)) or 4
-    assert loop._receive_or_write_log(0.05) is True
+    assert ticks.receive_or_write_log(lambda t: calls.append(("rx", t)) or next(arrivals), loop.port, 0.05)
     assert calls == [("rx", 0.0), ("write",), ("rx", 0.0), ("write",), ("rx", 0.0)]
     calls.clear()
-    loop._receive = lambda t: calls.append(("rx", t)) or False
     loop.log.write_idle = lambda: calls.append(("write",)) or 0  # nothing queued
-    assert loop._receive_or_write_log(0.05) is False
+    assert ticks.receive_or_write_log(lambda t: calls.append(("rx", t)) or False, loop.port, 0.05) is False
     assert calls == [("rx", 0.0), ("write",), ("rx", 0.05)]
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from nmpc_offboard.mavlink.codec import MavlinkCodec, mavlink2
 from nmpc_offboard.offboard.flightrecord import LINK_STATS
-from nmpc_offboard.offboard.loop import quoted
+from nmpc_offboard.offboard.report import quoted
 from nmpc_offboard.reference import hover_reference
 from sitl_stub.autopilot import Mode
 from sitl_stub.config import StubConfig

@@ -1,0 +1,44 @@
+"""VehicleClock: host ↔ vehicle time from the telemetry, the end-of-step markers, plausibility."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from nmpc_offboard.offboard.clock import MAX_VEHICLE_TIME_LEAD_S, VehicleClock
+
+
+def test_before_any_timestamp_the_vehicle_clock_is_host_time_since_the_start():
+    clock = VehicleClock(host_start_s=100.0)
+    assert clock.offset_s is None and clock.now_s(102.5) == pytest.approx(2.5)
+
+
+def test_the_offset_is_the_least_delayed_frame_and_only_the_first_timestamp_says_so():
+    clock = VehicleClock(host_start_s=100.0)
+    assert clock.observe("ATTITUDE_QUATERNION", 10.0, 105.0) is True
+    assert clock.offset_s == pytest.approx(95.0)
+    assert clock.observe("ATTITUDE_QUATERNION", 10.5, 105.7) is False  # delayed more: kept
+    assert clock.offset_s == pytest.approx(95.0)
+    clock.observe("LOCAL_POSITION_NED", 11.0, 105.9)  # delayed less: the better estimate
+    assert clock.offset_s == pytest.approx(94.9)
+    assert clock.now_s(106.0) == pytest.approx(11.1)
+
+
+def test_step_markers_advance_only_forwards_and_note_when_the_vehicle_stepped():
+    clock = VehicleClock(host_start_s=0.0)
+    assert clock.step_end_s == -math.inf and clock.newest_s == 0.0
+    clock.observe("SYSTEM_TIME", 0.1, 1.0)
+    assert clock.step_end_s == pytest.approx(0.1) and clock.stepped_host_s == 1.0
+    clock.observe("SYSTEM_TIME", 0.05, 2.0)  # an older marker (reordered): no step
+    assert clock.step_end_s == pytest.approx(0.1) and clock.stepped_host_s == 1.0
+    clock.observe("ATTITUDE_QUATERNION", 0.3, 3.0)  # not a marker
+    assert clock.step_end_s == pytest.approx(0.1)
+    clock.t_s = 0.2
+    assert clock.newest_s == pytest.approx(0.2)
+
+
+def test_a_timestamp_too_far_ahead_of_the_known_time_is_not_believed():
+    assert VehicleClock.plausible(1e9, None)  # nothing known yet
+    assert VehicleClock.plausible(10.0 + MAX_VEHICLE_TIME_LEAD_S, 10.0)
+    assert not VehicleClock.plausible(10.0 + MAX_VEHICLE_TIME_LEAD_S + 1e-3, 10.0)
