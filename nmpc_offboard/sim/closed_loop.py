@@ -30,6 +30,7 @@ import numpy as np
 
 from nmpc_offboard.control.interface import Controller, SolveStatus
 from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.intervals.rotor_faults import MotorFault
 from nmpc_offboard.model import (
     DZ,
     NX,
@@ -44,7 +45,7 @@ from nmpc_offboard.model import (
     uncertain_dynamics_function,
     virtual_inputs,
 )
-from nmpc_offboard.params import VehicleParams, check_fault
+from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import Reference
 
 MAX_SUBSTEP_S = 0.002
@@ -369,14 +370,9 @@ class _Recorder:
 
 
 def _check_faults(faults: Sequence[TimedFault]) -> list[TimedFault]:
-    out = []
-    for item in faults:
-        t, rotor, fraction = item
-        if not (math.isfinite(t) and t >= 0.0):
-            raise ParamsError("fault time", t, "a finite number >= 0 (s)")
-        check_fault(rotor, fraction)
-        out.append((float(t), int(rotor), float(fraction)))
-    return sorted(out, key=lambda f: f[0])
+    """The faults validated (as :class:`MotorFault`), in time order."""
+    checked = [MotorFault(*item) for item in faults]
+    return sorted(((float(f.t_s), int(f.rotor), float(f.fraction)) for f in checked), key=lambda f: f[0])
 
 
 def controller_state_bounds(controller: Controller) -> tuple[np.ndarray, np.ndarray]:
