@@ -27,7 +27,8 @@ USED_STREAMS = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_ST
 
 @dataclass(frozen=True)
 class Inbound:
-    """What one receive handed over: the vehicle's messages, received at host time ``host_s``."""
+    """What one receive handed over: the vehicle's messages, received at host time ``host_s``
+    (none: garbage, strangers, or part of a stream frame)."""
 
     messages: Sequence[Any]
     host_s: float

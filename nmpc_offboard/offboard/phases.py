@@ -68,6 +68,8 @@ class PhaseMachine:
         return 0.0 if self.flight_t_s is None else t_s - self.flight_t_s
 
     def enter(self, phase: Phase, t_s: float, vehicle: VehicleStatus) -> Phase:
+        """Begin ``phase`` at control time ``t_s``; FLYING also starts the mission and the watch
+        on the vehicle's mode."""
         self.phase = phase
         self.phase_t_s = t_s
         if phase is Phase.FLYING:
@@ -86,6 +88,7 @@ class PhaseMachine:
             self._stop = reason
 
     def honour_stop(self, t_s: float, vehicle: VehicleStatus) -> Phase | None:
+        """Hand back now if a stop was requested (and the run is not already ending)."""
         if self._stop is None or self.phase in (Phase.HANDBACK, Phase.DONE):
             return None
         return self.begin_handback(self._stop, "stop requested", t_s, vehicle)

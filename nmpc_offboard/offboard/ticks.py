@@ -15,6 +15,7 @@ late loop by first reading what waits in the socket.
 
 from __future__ import annotations
 
+import abc
 import enum
 import math
 from collections.abc import Callable
@@ -47,7 +48,7 @@ class TickWait(enum.Enum):
         return ExitReason.VEHICLE_STALLED if self is TickWait.STALLED else ExitReason.LINK_LOST
 
 
-class TickSource:
+class TickSource(abc.ABC):
     """What both timings share: the tick count, catching up, the end-of-wait messages."""
 
     defers_records = False  # the tick's log records wait until its setpoint is out
@@ -79,6 +80,7 @@ class TickSource:
         port.heard_host_s = self.host.monotonic_s()
         return port.heard_host_s
 
+    @abc.abstractmethod
     def start(self) -> None:
         """The handshake begins: the control clock starts."""
 
@@ -86,9 +88,9 @@ class TickSource:
         """Give up the ticks already missed entirely; how many (they count as flown late)."""
         return 0
 
+    @abc.abstractmethod
     def wait(self, receive: Receive, port: LinkPort, stream: SetpointStream) -> TickWait:
         """Receive until the next tick is due; the control time is then the tick's."""
-        raise NotImplementedError
 
     def log_ns(self) -> int:
         """The log time of what happens now."""
@@ -111,9 +113,9 @@ class TickSource:
         """How far back a rotor report may reflect an older command (uncertain timing)."""
         return 0.0
 
+    @abc.abstractmethod
     def plausible(self, t_vehicle_s: float, now_host_s: float) -> bool:
         """Whether a vehicle timestamp received at ``now_host_s`` may be believed."""
-        raise NotImplementedError
 
     def link_lost(self, receive: Receive, port: LinkPort, now_host_s: float) -> bool:
         """Nothing heard for the timeout, and nothing of the vehicle waiting in the socket."""
@@ -219,6 +221,9 @@ class LockstepTicks(TickSource):
     def __init__(self, config: OffboardConfig, host: Clock, clock: VehicleClock):
         super().__init__(config, host, clock)
         self.last_tick_host_s = -math.inf
+
+    def start(self) -> None:
+        pass  # the control time is the vehicle's from its first step on
 
     def wait(self, receive: Receive, port: LinkPort, stream: SetpointStream) -> TickWait:
         """Wait for the markers of the step after the last tick; a vehicle that advanced by less
