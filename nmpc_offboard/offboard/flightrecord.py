@@ -175,7 +175,7 @@ class TickRecorder:
     With ``defer`` each call only notes its arguments (log time included, taken by the caller
     when the event happens) and :meth:`flush` writes them, in call order: the lockstep loop
     flushes right after it has sent the setpoint, so building and encoding the records runs
-    while the vehicle computes its step instead of before (issue 7). The file gets the same
+    while the vehicle computes its step instead of before. The file gets the same
     records in the same order with the same log times; only the writer's publish (wall) times
     are later, by at most one period, so real time (where a replay releases the received frames
     at their publish times) records at once. At most ``MAX_DEFERRED_RECORDS`` wait.
@@ -296,7 +296,7 @@ class TickRecorder:
                     quats[0].tolist(), FRAME_WORLD, log_ns)
         self._guard(w, NMPC_REFERENCE, {"stamp": stamp, "ref": _finite_list(ref)}, log_ns)
         if pred is not None:
-            plan = result.info.get("omega_plan_rad_s") if isinstance(result.info, dict) else None
+            plan = result.omega_plan_rad_s
             omega_plan = plan if plan is not None else [list(map(float, result.omega_rad_s))]
             self._guard(w, NMPC_PREDICTION, {"stamp": stamp, "dt_s": dt_s, "x": _finite_list(pred),
                                              "omega_rad_s": _finite_list(omega_plan)}, log_ns)
