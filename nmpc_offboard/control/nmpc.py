@@ -196,7 +196,7 @@ class Nmpc:
         return self._command(w[0], status, wall_ms, sol.iterations, states,
                              {**info, "solver_status": sol.status, "cost": sol.cost,
                               "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed,
-                              "solver_cpu_ms": sol.cpu_ms})
+                              "solver_cpu_ms": sol.cpu_ms}, plan_rad_s=np.sqrt(w))
 
     @property
     def bias_m_s2(self) -> np.ndarray:
@@ -293,7 +293,8 @@ class Nmpc:
                              {"fallback_reason": reason})
 
     def _command(self, w0: np.ndarray, status: SolveStatus, wall_ms: float, iterations: int,
-                 states: np.ndarray | None, info: dict) -> ControlResult:
+                 states: np.ndarray | None, info: dict, plan_rad_s: np.ndarray | None = None
+                 ) -> ControlResult:
         """Lower level (§4.3, (18)): the rotor speeds for ũ = M·W, then ũ by (3); remember ũ
         for the next slew term.
 
@@ -314,7 +315,7 @@ class Nmpc:
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
                              iterations=iterations, predicted_states=states,
-                             saturated=alloc.saturated, info=info)
+                             saturated=alloc.saturated, info=info, omega_plan_rad_s=plan_rad_s)
 
 
 def _free_state_bounds(like: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

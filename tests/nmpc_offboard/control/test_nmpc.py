@@ -90,6 +90,17 @@ def test_hover_reference_at_hover_returns_the_hover_command(nmpc):
     assert res.info["cost"] == pytest.approx(0.0, abs=1e-8)
 
 
+def test_a_solved_step_carries_its_rotor_plan_for_the_overrun_fallback(nmpc):
+    nmpc.reset()
+    res = nmpc.step(0.0, hover_state((0.0, 0.0, 1.0), 0.0), window([1.0, 0.0, 1.5, 0.0]))
+    assert res.status is SolveStatus.OK
+    plan = res.omega_plan_rad_s
+    assert plan.shape == (H, 4) and np.all(np.isfinite(plan))
+    assert plan[0] == pytest.approx(res.omega_rad_s, abs=1e-6)  # row 0 is what is applied now
+    assert np.all(plan >= P.omega_min - 1e-9) and np.all(plan <= P.omega_max + 1e-9)
+    assert np.abs(plan[1] - plan[0]).max() > 1e-3  # a step plans changing inputs, not one held
+
+
 def test_large_step_stays_in_the_exact_rotor_set(nmpc):
     nmpc.reset()
     res = nmpc.step(0.0, hover_state((0, 0, 1)), window([3.0, -3.0, 4.0, 1.0]))
