@@ -1,2 +1,2 @@
-"""Benchmarks and long runs (``python bench/NAME.py``); a package so that their shared harness
-(:mod:`bench.virtual_link`) can be imported by the scripts and the tests alike."""
+"""Benchmarks and long runs (``python bench/NAME.py``); they share the tests' harness in
+:mod:`tests.support` (the virtual-clock flights, the process helpers)."""

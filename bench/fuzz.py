@@ -13,7 +13,7 @@
 
 Usage: ``python bench/fuzz.py [--count N] [--rate HZ] [--only stub|controller]
 [--without-time-forwards]``; ``--only virtual`` runs the controller's receive path on the
-virtual clock of ``bench/virtual_link.py`` instead (load-independent). Prints one JSON object
+virtual clock of ``tests/support/virtual_link.py`` instead (load-independent). Prints one JSON object
 per endpoint and a summary line each.
 """
 
@@ -313,14 +313,15 @@ def fuzz_controller(count: int, rate_hz: float, seed: int, with_time_forwards: b
 
 
 def fuzz_controller_virtual(count: int, rate_hz: float, seed: int) -> dict:
-    """The controller's receive path on the virtual clock (``bench/virtual_link.py``): the real
+    """The controller's receive path on the virtual clock (``tests/support/virtual_link.py``): the real
     loop, codec, EKF and NMPC against the stub's free-running vehicle, every hostile kind at
     ``rate_hz`` of vehicle time, impersonated frames stamped with the exact vehicle clock. No
     dependence on the machine's load; the wall time of every receive and tick is measured."""
-    from bench.virtual_link import fly_virtual
+    from flight_logs.recorder import NullRecorder
     from nmpc_offboard.model import X, Y, Z
     from nmpc_offboard.offboard.loop import OffboardLoop
     from nmpc_offboard.reference import hover_reference
+    from tests.support.virtual_link import fly_virtual
 
     per_sample = max(1, round(rate_hz * 0.02))  # the monitor runs every 20 ms of vehicle time
     duration_s = count / rate_hz + 4.0
@@ -345,7 +346,8 @@ def fuzz_controller_virtual(count: int, rate_hz: float, seed: int) -> dict:
     OffboardLoop.receive = timed("max_rx_s", OffboardLoop.receive)  # type: ignore[method-assign]
     OffboardLoop.tick = timed("max_tick_s", OffboardLoop.tick)  # type: ignore[method-assign]
     t0 = time.monotonic()
-    f = fly_virtual(hover_reference(duration_s=duration_s), duration_s, monitor=monitor, seed=seed)
+    f = fly_virtual(hover_reference(duration_s=duration_s), duration_s, monitor=monitor, seed=seed,
+                    recorder=NullRecorder())
     wall_s = time.monotonic() - t0
     s = f.summary
     x = f.link.samples[-1].x

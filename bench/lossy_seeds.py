@@ -2,7 +2,7 @@
 seed by seed.
 
 The test flies one seed of the fault schedule (5 % loss both ways, 20 ± 10 ms latency) on the
-virtual clock of ``bench/virtual_link.py`` (control computation takes no virtual time, so only
+virtual clock of ``tests/support/virtual_link.py`` (control computation takes no virtual time, so only
 the link's effect is measured). This script flies several seeds per configuration (backend,
 tilt limit) and prints per seed whether the flight stayed within bounds — the mission completed,
 |φ|, |θ| < π/2 on the vehicle's true state, within 0.2 m of the step's end (the test's
@@ -27,11 +27,12 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from bench.virtual_link import LOSSY_LAGGY as LOSSY  # noqa: E402
-from bench.virtual_link import P, fly_virtual  # noqa: E402
+from flight_logs.recorder import NullRecorder  # noqa: E402
 from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig  # noqa: E402
 from nmpc_offboard.model import PHI, THETA, X, Y, Z  # noqa: E402
 from nmpc_offboard.reference import step_reference  # noqa: E402
+from tests.support.virtual_link import LOSSY_LAGGY as LOSSY  # noqa: E402
+from tests.support.virtual_link import P, fly_virtual  # noqa: E402
 
 STEP_END = np.asarray(step_reference().window(1e6, 0.1, 0)[0][:3])  # where the step ends (x, y, z)
 
@@ -50,7 +51,7 @@ def fly_seed(controller: Nmpc, seed: int) -> dict:
     """One flight of the step mission through the lossy link with schedule ``seed``."""
     reference = step_reference(duration_s=DURATION_S)
     controller.reset()
-    f = fly_virtual(reference, DURATION_S, LOSSY, seed=seed, controller=controller)
+    f = fly_virtual(reference, DURATION_S, LOSSY, seed=seed, controller=controller, recorder=NullRecorder())
     s = f.summary
     xs = np.array([smp.x for smp in f.link.samples])
     max_tilt = float(np.max(np.abs(xs[:, [PHI, THETA]]))) if xs.size else math.nan

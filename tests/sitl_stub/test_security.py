@@ -37,6 +37,7 @@ from sitl_stub.config import StubConfig
 from sitl_stub.hostile import PATHS, HostileTraffic
 from sitl_stub.recording import open_recorder
 from sitl_stub.vehicle import Vehicle
+from tests.support.clock import FakeClock
 from tests.support.processes import free_udp_port, stub
 from tests.support.sitl_helpers import GCS_COMPID, GCS_SYSID, UdpClient
 
@@ -45,15 +46,6 @@ OTHER_KEY = bytes(range(101, 133))
 P = VehicleParams()
 SCALES = SetpointScales.from_params(P)
 UNIX_NOW_S = 1.75e9  # injected clock of both codecs (deterministic signing timestamps)
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t_s = UNIX_NOW_S
-
-    def __call__(self) -> float:
-        self.t_s += 1e-3
-        return self.t_s
 
 
 def attack_messages() -> list:
@@ -72,7 +64,7 @@ def attack_messages() -> list:
 
 
 def signed_vehicle() -> Vehicle:
-    v = Vehicle(StubConfig(signing_key=KEY), codec_clock_s=Clock())
+    v = Vehicle(StubConfig(signing_key=KEY), codec_clock_s=FakeClock(UNIX_NOW_S, tick_s=1e-3))
     v.start()
     return v
 
@@ -105,7 +97,7 @@ def tampered(frame: bytes) -> bytes:
 def test_every_unauthenticated_setpoint_and_command_is_rejected_and_counted(attacker):
     v = signed_vehicle()
     key = {"unsigned": None, "other_key": OTHER_KEY}.get(attacker, KEY)
-    codec = MavlinkCodec(GCS_SYSID, GCS_COMPID, signing_key=key, clock_s=Clock())
+    codec = MavlinkCodec(GCS_SYSID, GCS_COMPID, signing_key=key, clock_s=FakeClock(UNIX_NOW_S, tick_s=1e-3))
     n = 0
     for _ in range(20):
         for msg in attack_messages():
@@ -124,7 +116,7 @@ def test_every_unauthenticated_setpoint_and_command_is_rejected_and_counted(atta
 
 def test_replayed_genuine_frames_are_rejected_and_counted():
     v = signed_vehicle()
-    codec = MavlinkCodec(GCS_SYSID, GCS_COMPID, signing_key=KEY, clock_s=Clock())
+    codec = MavlinkCodec(GCS_SYSID, GCS_COMPID, signing_key=KEY, clock_s=FakeClock(UNIX_NOW_S, tick_s=1e-3))
     frames = [codec.encode(m) for m in attack_messages()]
     for f in frames:
         v.receive(f)  # genuine: obeyed once
@@ -142,7 +134,7 @@ def test_replayed_genuine_frames_are_rejected_and_counted():
 
 def test_a_forged_far_future_timestamp_does_not_lock_out_the_genuine_sender():
     v = signed_vehicle()
-    clock = Clock()
+    clock = FakeClock(UNIX_NOW_S, tick_s=1e-3)
     gcs = MavlinkCodec(GCS_SYSID, GCS_COMPID, signing_key=KEY, clock_s=clock)
     naive = mavlink2.MAVLink(None)  # pymavlink's own check, for contrast
     naive.signing.secret_key = KEY

@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from bench.virtual_link import P, shared_nmpc
 from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.estimation.config import EstimatorConfig
 from nmpc_offboard.estimation.ekf import Estimator
@@ -26,6 +25,7 @@ from sitl_stub.config import StubConfig
 from sitl_stub.hostile import Hostile
 from sitl_stub.vehicle import Vehicle
 from tests.support.fake_vehicle import FakeClock, HoldReference, ListRecorder
+from tests.support.virtual_link import P, shared_nmpc
 
 
 @dataclass

@@ -18,6 +18,7 @@ from nmpc_offboard.frames import state_to_ned
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.model import NX, PSI, X, Y, Z, hover_state, virtual_inputs
 from nmpc_offboard.params import VehicleParams
+from tests.support.clock import FakeClock
 
 
 class FakeMsg:
@@ -51,17 +52,6 @@ class Decoded:
 
     def to_dict(self) -> dict:
         return self.msg.to_dict()
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t_s = 100.0
-
-    def monotonic_s(self) -> float:
-        return self.t_s
-
-    def wall_ns(self) -> int:
-        return int(self.t_s * 1e9)
 
 
 class FakeWire:

@@ -24,13 +24,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.virtual_link import LOSSY_LAGGY as LOSSY
 from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, FLY_SLEW_WEIGHT
 from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
 from nmpc_offboard.model import PHI, THETA, X, Y, Z
 from nmpc_offboard.reference import hover_reference, step_reference
 from sitl_stub.autopilot import Mode
 from tests.support.bridge_harness import P
+from tests.support.virtual_link import LOSSY_LAGGY as LOSSY
 from tests.support.virtual_link import VirtualLink, fly_virtual, make_loop
 
 STEP_END = np.array([1.0, 0.0, 1.0])
