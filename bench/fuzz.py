@@ -41,7 +41,8 @@ from nmpc_offboard.mavlink.setpoints import RatesThrust, SetpointScales  # noqa:
 from nmpc_offboard.mavlink.transport import UdpLink  # noqa: E402
 from nmpc_offboard.params import VehicleParams  # noqa: E402
 from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic  # noqa: E402
-from sitl_stub.linkproxy import UP, LinkFaults, LinkProxy  # noqa: E402
+from sitl_stub.link_faults import UP, LinkFaults  # noqa: E402
+from sitl_stub.linkproxy import LinkProxy  # noqa: E402
 from tests.support.processes import child_env, children_cpu_s, end_process  # noqa: E402
 
 P = VehicleParams()

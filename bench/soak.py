@@ -50,7 +50,8 @@ sys.path.insert(0, str(ROOT))
 from flight_logs.reader import open_log  # noqa: E402
 from flight_logs.recover import recover  # noqa: E402
 from nmpc_offboard.mavlink.transport import UdpLink  # noqa: E402
-from sitl_stub.linkproxy import LinkFaults, LinkProxy  # noqa: E402
+from sitl_stub.link_faults import LinkFaults  # noqa: E402
+from sitl_stub.linkproxy import LinkProxy  # noqa: E402
 from tests.support.processes import child_env, children_cpu_s, end_process  # noqa: E402
 
 WARMUP_S = 30.0  # after the flight starts: NMPC caches, allocator arenas, log channels settle

@@ -43,81 +43,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
-import numpy as np
-
 from nmpc_offboard.arguments import OneLineArgumentParser
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.mavlink.transport import Address, UdpLink, parse_address
+from sitl_stub.link_faults import DIRECTION_NAMES, DOWN, UP, FaultSchedule, LinkFaults
 
-UP, DOWN = 0, 1  # UP: vehicle → controller (listen → target); DOWN: controller → vehicle
-DIRECTION_NAMES = ("up", "down")
+NO_FAULTS = LinkFaults()  # a perfect link
 POLL_S = 0.02  # longest sleep of the proxy thread: bounds the shutdown latency
-
-
-@dataclass(frozen=True)
-class LinkFaults:
-    """What the link does to each datagram (probabilities 0..1, times in seconds)."""
-
-    loss: float = 0.0
-    latency_s: float = 0.0
-    jitter_s: float = 0.0  # delay = latency_s + U(−jitter_s, +jitter_s), never below 0
-    duplicate: float = 0.0  # probability of a second copy (its own independent delay)
-    reorder: float = 0.0  # probability that a datagram is held back by reorder_delay_s
-    reorder_delay_s: float = 0.02
-
-    def __post_init__(self) -> None:
-        for name in ("loss", "duplicate", "reorder"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= 1.0):
-                raise ValueError(f"link fault {name} = {v!r}: expected a probability in [0, 1]")
-        for name in ("latency_s", "jitter_s", "reorder_delay_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0.0 <= v <= 60.0):
-                raise ValueError(f"link fault {name} = {v!r}: expected seconds in [0, 60]")
-
-
-@dataclass(frozen=True)
-class Fate:
-    """The copies of one datagram (their delays in s; none: lost) and whether it was held back."""
-
-    delays_s: tuple[float, ...]
-    held_back: bool
-
-
-class FaultSchedule:
-    """The seeded fate of every datagram: ``delays(direction, n)`` → one delay per copy.
-
-    An empty list means dropped. Each direction has its own generator, so the schedule of one
-    direction does not depend on how the traffic of the two interleaves.
-    """
-
-    def __init__(self, faults: LinkFaults, seed: int = 0):
-        self.faults = faults
-        self._rngs = [np.random.default_rng([int(seed), d]) for d in (UP, DOWN)]
-        self._next = [0, 0]
-
-    def fate(self, direction: int) -> Fate:
-        """What happens to the next datagram of ``direction``."""
-        self._next[direction] += 1
-        f, rng = self.faults, self._rngs[direction]
-        # A fixed number of draws per datagram keeps the stream aligned whatever the outcome.
-        lost, dup, reord, j1, j2 = rng.random(5)
-        if lost < f.loss:
-            return Fate((), False)
-        held = bool(reord < f.reorder)
-        out = [self._delay(j1, held)]
-        if dup < f.duplicate:
-            out.append(self._delay(j2, False))
-        return Fate(tuple(out), held)
-
-    def delays(self, direction: int) -> list[float]:
-        """Delays (s) of the copies of the next datagram of ``direction``; empty: dropped."""
-        return list(self.fate(direction).delays_s)
-
-    def _delay(self, u: float, held_back: bool) -> float:
-        f = self.faults
-        d = f.latency_s + (2.0 * u - 1.0) * f.jitter_s
-        return max(0.0, d) + (f.reorder_delay_s if held_back else 0.0)
 
 
 @dataclass
@@ -176,7 +108,7 @@ class LinkProxy:
     """
 
     def __init__(self, target: Address, listen: Address = ("127.0.0.1", 0),
-                 faults: LinkFaults = LinkFaults(), seed: int = 0, max_queue: int = 10_000,
+                 faults: LinkFaults = NO_FAULTS, seed: int = 0, max_queue: int = 10_000,
                  faults_down: LinkFaults | None = None,
                  clock_s: Callable[[], float] = time.monotonic,
                  tap: Callable[[int, bytes], None] | None = None):

@@ -10,7 +10,8 @@ import sys
 
 import pytest
 
-from sitl_stub.linkproxy import LinkFaults, LinkProxy
+from sitl_stub.link_faults import LinkFaults
+from sitl_stub.linkproxy import LinkProxy
 from tests.support.processes import REPO_ROOT, child_env, end_process, free_udp_port
 
 pytestmark = pytest.mark.sitl

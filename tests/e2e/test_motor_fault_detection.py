@@ -27,7 +27,7 @@ from nmpc_offboard.reference import Reference
 from nmpc_offboard.replay.source import load_recorded_run
 from nmpc_offboard.sim.truth import read_ground_truth
 from sitl_stub.config import MotorFault, PhysicsConfig, StubConfig
-from sitl_stub.linkproxy import LinkFaults
+from sitl_stub.link_faults import LinkFaults
 from sitl_stub.vehicle import Vehicle
 from tests.support.fake_vehicle import FakeClock
 from tests.support.processes import REPO_ROOT, child_env, end_process, free_udp_port

@@ -14,7 +14,8 @@ import pytest
 
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.mavlink.transport import UdpLink
-from sitl_stub.linkproxy import DOWN, UP, FaultSchedule, LinkFaults, LinkProxy
+from sitl_stub.link_faults import DOWN, UP, FaultSchedule, LinkFaults
+from sitl_stub.linkproxy import LinkProxy
 from tests.support.processes import child_env
 
 PACKET = struct.Struct("<Id")  # sequence number, send time (monotonic s)

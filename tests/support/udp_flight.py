@@ -22,7 +22,8 @@ from nmpc_offboard.mavlink.transport import UdpLink
 from sitl_stub.autopilot import Mode
 from sitl_stub.clock import run_realtime
 from sitl_stub.config import StubConfig
-from sitl_stub.linkproxy import LinkFaults, LinkProxy
+from sitl_stub.link_faults import LinkFaults
+from sitl_stub.linkproxy import LinkProxy
 from sitl_stub.vehicle import Vehicle
 from tests.support.processes import REPO_ROOT, child_env, free_udp_port
 

@@ -35,7 +35,7 @@ from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.reference import Reference
 from sitl_stub.autopilot import Mode
 from sitl_stub.config import StubConfig
-from sitl_stub.linkproxy import DOWN, UP, FaultSchedule, LinkFaults
+from sitl_stub.link_faults import DOWN, UP, FaultSchedule, LinkFaults
 from sitl_stub.vehicle import US_PER_S, Vehicle
 from tests.support.clock import FakeClock
 from tests.support.fake_vehicle import ListRecorder

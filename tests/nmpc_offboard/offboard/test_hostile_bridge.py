@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from nmpc_offboard.model import X, Y, Z
 from sitl_stub.hostile import KINDS_CONTROLLER, HostileTraffic
-from sitl_stub.linkproxy import UP
+from sitl_stub.link_faults import UP
 from tests.sitl_stub.test_hostile import rejections
 from tests.support.bridge_harness import fly_in_process
 

@@ -10,7 +10,7 @@ from nmpc_offboard.offboard.report import quoted
 from nmpc_offboard.reference import hover_reference
 from sitl_stub.autopilot import Mode
 from sitl_stub.config import StubConfig
-from sitl_stub.linkproxy import UP
+from sitl_stub.link_faults import UP
 from sitl_stub.vehicle import Vehicle
 from tests.support.fake_vehicle import FakeClock
 from tests.support.virtual_link import VirtualLink, make_loop
