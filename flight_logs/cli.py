@@ -39,6 +39,7 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``flight-log`` command line: one subcommand per job (``replay`` is parsed by the controller's side)."""
     parser = OneLineArgumentParser(prog=PROG, description="Inspect, plot, export, recover and "
                                    "replay MCAP flight logs of nmpc-offboard and sitl-stub.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -70,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_info(args: argparse.Namespace) -> int:
+    """Print what a log holds (channels, counts, times, metadata) as text or one JSON object."""
     from flight_logs.info import describe, format_text
     from flight_logs.reader import open_log
 
@@ -83,6 +85,7 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_plot(args: argparse.Namespace) -> int:
+    """Write the PNG figures of one or more logs."""
     from flight_logs.plot import plot_logs
     from flight_logs.reader import open_log
 
@@ -100,6 +103,7 @@ def run_plot(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
+    """Write a topic of a log as CSV (to a file or stdout)."""
     from flight_logs.export import write_csv
     from flight_logs.reader import open_log
 
@@ -117,6 +121,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_recover(args: argparse.Namespace) -> int:
+    """Rewrite a log cut short (a killed process) into a readable file with every complete chunk."""
     from flight_logs.recover import recover
 
     report = recover(args.file, args.output)
@@ -147,6 +152,7 @@ COMMANDS = {"info": run_info, "plot": run_plot, "export": run_export, "recover":
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``flight-log`` entry point: exit 0, or 2 with one line on stderr for bad input, 130 on Ctrl-C."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     try:
         if args_list and args_list[0] == "replay":

@@ -51,11 +51,13 @@ def close_recorder(recorder: Recorder) -> str | None:
 
 
 def stamp(t_ns: int) -> dict[str, int]:
+    """A log time in integer nanoseconds as the ``{sec, nsec}`` object of the JSON channels."""
     return {"sec": int(t_ns // 1_000_000_000), "nsec": int(t_ns % 1_000_000_000)}
 
 
 def ground_truth_payload(t_ns: int, x: np.ndarray, omega_rad_s: np.ndarray, mode: str,
                          armed: bool, landed: bool, disturbance: list[float]) -> dict[str, Any]:
+    """The ``/sim/ground_truth`` record of one instant (see the module docstring for its fields)."""
     return {
         "stamp": stamp(t_ns),
         "x": _finite_list(x),

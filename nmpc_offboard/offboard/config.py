@@ -55,6 +55,7 @@ class Clock(Protocol):
 
 
 class Phase(enum.Enum):
+    """The phases of one run, in order (the value is what the status line says)."""
     WAIT_VEHICLE = "waiting for vehicle"
     PREFLIGHT = "streaming"
     REQUEST_OFFBOARD = "requesting OFFBOARD"
@@ -75,6 +76,7 @@ class TickOutcome(enum.Enum):
 
 
 class ExitReason(enum.Enum):
+    """How a run ended (the value is the summary's ``exit_reason``); :attr:`ok` for a clean end."""
     COMPLETED = "completed"  # the mission (or --duration) ended, control handed back
     INTERRUPTED = "interrupted"  # SIGINT/SIGTERM, control handed back
     LINK_LOST = "link_lost"  # no telemetry for the timeout; stopped commanding
