@@ -39,7 +39,7 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``flight-log`` command line: one subcommand per job (``replay`` is parsed by the controller's side)."""
+    """The ``flight-log`` command line, one subcommand per job (``replay`` parses its own)."""
     parser = OneLineArgumentParser(prog=PROG, description="Inspect, plot, export, recover and "
                                    "replay MCAP flight logs of nmpc-offboard and sitl-stub.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
