@@ -1,8 +1,12 @@
 """``FlightLogWriter``: one MCAP file per process run, written by a background thread.
 
-The calling thread (the control loop) only converts a payload to JSON bytes and appends it to a
-deque: it never waits on disk. A bounded queue counts drops instead of blocking when the disk
-falls behind. See :mod:`flight_logs.topics` for the channel layout.
+The calling thread (the control loop) only converts a payload to JSON bytes
+(:class:`~flight_logs.encoder.RecordEncoder`) and appends it to a deque: it never waits on disk.
+A bounded queue counts drops instead of blocking when the disk falls behind. See
+:mod:`flight_logs.topics` for the channel layout.
+
+A :attr:`FlightLogWriter.mirror` (the live view's sink) gets every channel and message the file
+gets, as the same bytes: what is watched live is what is logged, at no second encoding.
 """
 
 from __future__ import annotations
@@ -15,31 +19,22 @@ import re
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER
 
-from flight_logs import schemas, sink, topics
-from flight_logs.encoding import (
-    check_time_ns,
-    encode_json,
-    encode_payload,
-    metadata_value,
-    stamp_from_ns,
-    to_json_value,
-)
+from flight_logs import sink, topics
+from flight_logs.encoder import Mirror, RecordEncoder
+from flight_logs.encoding import encode_json, metadata_value
 from flight_logs.errors import LogWriteError, PayloadError, UsageError
 from flight_logs.runinfo import media_type_for, run_metadata
 
 _ROLE = re.compile(r"^[A-Za-z0-9_]+$")
-_MSG_NAME = re.compile(r"^[A-Z0-9_]+$")
 _CLOSE_TIMEOUT_S = 30.0
 DEFAULT_MAX_QUEUED = 100_000
-_TIME_LIMIT_NS = 2**64
 
 
 def log_file_name(role: str, start_time_ns: int, pid: int, attempt: int = 0) -> str:
@@ -63,29 +58,27 @@ def _open_new_file(out_dir: Path, role: str, start_time_ns: int) -> tuple[Path, 
     raise LogWriteError(out_dir, "no free file name after 100 attempts")
 
 
-class FlightLogWriter:
+class FlightLogWriter(RecordEncoder):
     """Records one process run into an MCAP file; satisfies :class:`flight_logs.Recorder`.
 
     Create it with :meth:`create`. All ``log_time_ns`` are the caller's clock (the vehicle's in
     lockstep simulation, wall clock otherwise); publish times are the wall clock at enqueue.
     """
 
+    mirror: Mirror | None = None  # gets each channel and message too (set before the first write)
+
     def __init__(self, path: Path, stream: IO[bytes], chunk_size: int, flush_interval_s: float,
                  max_queued: int, on_error: Callable[[str], None] | None = None) -> None:
+        super().__init__()
         self.path = path
         self._stream = stream
         self._queue: collections.deque[tuple[Any, ...]] = collections.deque()
         self._max_queued = max_queued
-        self._known_topics: set[str] = set()
-        # Per (direction, message name): the raw and decoded topics, validated once.
-        self._routes: dict[tuple[str, Any, bool], tuple[str, str | None]] = {}
         self._lock = threading.Lock()
         self._closed = False
         self._queued = 0
         self._dropped = 0
         self._bytes_queued = 0
-        self._enqueue_ns = 0
-        self._calls = 0
         library = f"flight_logs; {LIBRARY_IDENTIFIER}"
         try:
             self._sink = sink.LogSink(stream, self._queue, chunk_size, flush_interval_s, library,
@@ -128,121 +121,6 @@ class FlightLogWriter:
         for name, data in (attachments or {}).items():
             log.add_attachment(name, data, media_type_for(name))
         return log
-
-    # -- producers' API -------------------------------------------------------------------------
-
-    def write_mavlink(self, direction: str, data: bytes, log_time_ns: int,
-                      decoded: Mapping[str, Any] | None = None, msg_name: str | None = None) -> None:
-        """Record one datagram's exact bytes on ``/mavlink/<direction>``, and its decoded fields.
-
-        ``decoded`` (pymavlink's ``msg.to_dict()``) goes to ``/mavlink/<direction>/<msg_name>`` as
-        JSON; ``msg_name`` defaults to ``decoded["mavpackettype"]``.
-        """
-        t0 = time.perf_counter_ns()
-        if not isinstance(data, bytes | bytearray | memoryview):
-            raise PayloadError(f"data must be bytes, got {type(data).__name__}")
-        if log_time_ns.__class__ is not int or not 0 <= log_time_ns < _TIME_LIMIT_NS:
-            log_time_ns = check_time_ns(log_time_ns)
-        name = None
-        if decoded is not None:
-            name = msg_name if msg_name is not None else decoded.get("mavpackettype")
-        route = self._routes.get((direction, name, decoded is not None))
-        if route is None:  # validate everything before queueing anything
-            route = self._route(direction, name, decoded is not None)
-        raw_topic, topic = route
-        if decoded is not None:
-            payload = _with_stamp(decoded, log_time_ns)
-            data_json = encode_payload(payload)
-        publish_ns = time.time_ns()
-        if raw_topic not in self._known_topics:
-            self._declare(raw_topic, topics.MAVLINK_ENCODING, None, None,
-                          {"mavlink_version": "2", "dialect": "common"})
-        self._put(raw_topic, log_time_ns, publish_ns, bytes(data))
-        if decoded is not None:
-            if topic not in self._known_topics:
-                schema_name = f"mavlink.{name}"
-                self._declare(topic, schemas.MESSAGE_ENCODING, schema_name,
-                              schemas.derive_schema(to_json_value(payload), schema_name), {})
-            self._put(topic, log_time_ns, publish_ns, data_json)
-        self._account(t0)
-
-    def _route(self, direction: str, name: Any, with_decoded: bool) -> tuple[str, str | None]:
-        """The topics of a (direction, message name) seen for the first time, validated."""
-        if direction not in topics.DIRECTIONS:
-            raise PayloadError(f"direction must be one of {topics.DIRECTIONS}, got {direction!r}")
-        topic = None
-        if with_decoded:
-            if not isinstance(name, str) or not _MSG_NAME.match(name):
-                raise PayloadError(f"msg_name must be a MAVLink message name like 'HEARTBEAT', "
-                                   f"got {name!r}")
-            topic = topics.mavlink_decoded_topic(direction, name)
-        route = (topics.mavlink_topic(direction), topic)
-        self._routes[(direction, name, with_decoded)] = route
-        return route
-
-    def write_json(self, topic: str, payload: Mapping[str, Any], log_time_ns: int,
-                   schema_name: str | None = None, schema: Mapping[str, Any] | None = None) -> None:
-        """Record ``payload`` as JSON on ``topic``; ``stamp`` is added from the log time if absent.
-
-        The channel's schema is ``schema`` if given, else the documented schema of a known topic
-        (:data:`flight_logs.schemas.TOPIC_SCHEMAS`), else one derived from this first payload.
-        """
-        t0 = time.perf_counter_ns()
-        if not isinstance(topic, str) or not topic:
-            raise PayloadError(f"topic must be a non-empty string, got {topic!r}")
-        log_time_ns = check_time_ns(log_time_ns)
-        body = _with_stamp(payload, log_time_ns)
-        data = encode_payload(body)
-        if topic not in self._known_topics:
-            self._declare_json(topic, to_json_value(body), schema_name, schema)
-        self._put(topic, log_time_ns, time.time_ns(), data)
-        self._account(t0)
-
-    def write_pose(self, topic: str, position_m: Sequence[float], q_wxyz: Sequence[float],
-                   frame_id: str, log_time_ns: int) -> None:
-        """Record a ``foxglove.PoseInFrame`` (position in m, quaternion w, x, y, z)."""
-        t0 = time.perf_counter_ns()
-        log_time_ns = check_time_ns(log_time_ns)
-        body = {"timestamp": stamp_from_ns(log_time_ns), "frame_id": str(frame_id),
-                "pose": _pose(position_m, q_wxyz)}
-        self._write_foxglove(topic, schemas.POSE_IN_FRAME, body, log_time_ns)
-        self._account(t0)
-
-    def write_poses(self, topic: str, positions: Any, quaternions: Any, frame_id: str,
-                    log_time_ns: int) -> None:
-        """Record a ``foxglove.PosesInFrame``: N positions (N×3, m) and N quaternions (N×4, wxyz)
-        or one quaternion (4,) shared by all poses — e.g. the NMPC's predicted path."""
-        t0 = time.perf_counter_ns()
-        log_time_ns = check_time_ns(log_time_ns)
-        try:
-            p = np.asarray(positions, dtype=float).reshape(-1, 3)
-            q = np.asarray(quaternions, dtype=float)
-            q = np.broadcast_to(q, (len(p), 4)) if q.shape == (4,) else q.reshape(-1, 4)
-        except (TypeError, ValueError) as exc:
-            raise PayloadError(f"write_poses: positions must be N×3, quaternions N×4 or 4 ({exc})") from None
-        if len(q) != len(p):
-            raise PayloadError(f"write_poses: {len(p)} positions but {len(q)} quaternions")
-        if not (np.isfinite(p).all() and np.isfinite(q).all()):
-            raise PayloadError("write_poses: positions and quaternions must be finite")
-        body = {"timestamp": stamp_from_ns(log_time_ns), "frame_id": str(frame_id),
-                "poses": [{"position": {"x": x, "y": y, "z": z},
-                           "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
-                          for (x, y, z), (qw, qx, qy, qz) in zip(p.tolist(), q.tolist(), strict=True)]}
-        self._write_foxglove(topic, schemas.POSES_IN_FRAME, body, log_time_ns)
-        self._account(t0)
-
-    def write_log(self, level: str, message: str, name: str, log_time_ns: int) -> None:
-        """Record a ``foxglove.Log`` line on ``/log``; ``level`` is debug/info/warning/error/fatal."""
-        t0 = time.perf_counter_ns()
-        log_time_ns = check_time_ns(log_time_ns)
-        level_id = schemas.LOG_LEVELS.get(str(level).lower())
-        if level_id is None:
-            raise PayloadError(f"log level must be one of debug, info, warning, error, fatal; "
-                               f"got {level!r}")
-        body = {"timestamp": stamp_from_ns(log_time_ns), "level": level_id, "message": str(message),
-                "name": str(name), "file": "", "line": 0}
-        self._write_foxglove(topics.LOG, schemas.LOG, body, log_time_ns)
-        self._account(t0)
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Add a metadata record (values that are not strings are JSON-encoded)."""
@@ -350,22 +228,6 @@ class FlightLogWriter:
 
     # -- internals ------------------------------------------------------------------------------
 
-    def _write_foxglove(self, topic: str, schema_name: str, body: dict[str, Any], log_time_ns: int) -> None:
-        if topic not in self._known_topics:
-            self._declare(topic, schemas.MESSAGE_ENCODING, schema_name,
-                          schemas.FOXGLOVE_SCHEMAS[schema_name], {})
-        self._put(topic, log_time_ns, time.time_ns(), encode_payload(body))
-
-    def _declare_json(self, topic: str, body: dict[str, Any], schema_name: str | None,
-                      schema: Mapping[str, Any] | None) -> None:
-        if schema is None and topic in schemas.TOPIC_SCHEMAS:
-            known_name, known = schemas.TOPIC_SCHEMAS[topic]
-            schema_name, schema = schema_name or known_name, known
-        name = schema_name or schemas.schema_title(topic)
-        if schema is None:
-            schema = schemas.derive_schema(body, name)
-        self._declare(topic, schemas.MESSAGE_ENCODING, name, schema, {})
-
     def _declare(self, topic: str, encoding: str, schema_name: str | None,
                  schema: Mapping[str, Any] | None, metadata: dict[str, str]) -> None:
         """Queue the channel before its first message; the topic is marked known only after,
@@ -376,8 +238,12 @@ class FlightLogWriter:
                 return
             self._queue.append((sink.CHANNEL, topic, encoding, schema_name, schema_bytes, metadata))
             self._known_topics.add(topic)
+        if self.mirror is not None:
+            self.mirror.declare(topic, encoding, schema_name, schema_bytes, metadata)
 
     def _put(self, topic: str, log_time_ns: int, publish_ns: int, data: bytes) -> None:
+        if self.mirror is not None:  # whatever becomes of the file's copy
+            self.mirror.put(topic, log_time_ns, publish_ns, data)
         with self._lock:  # uncontended: ~0.1 µs; keeps the bound and counters exact across threads
             if self._closed or len(self._queue) >= self._max_queued:
                 self._dropped += 1
@@ -390,26 +256,3 @@ class FlightLogWriter:
         """Metadata and attachments are never dropped (they are rare and small)."""
         if not self._closed:
             self._queue.append(item)
-
-    def _account(self, t0_ns: int) -> None:
-        self._enqueue_ns += time.perf_counter_ns() - t0_ns
-        self._calls += 1
-
-
-def _with_stamp(payload: Mapping[str, Any], log_time_ns: int) -> Mapping[str, Any]:
-    """The payload with ``stamp`` = its log time unless the producer set one (shallow copy)."""
-    if not isinstance(payload, Mapping):
-        raise PayloadError(f"payload must be a dict, got {type(payload).__name__}")
-    return payload if "stamp" in payload else {**payload, "stamp": stamp_from_ns(log_time_ns)}
-
-
-def _pose(position_m: Sequence[float], q_wxyz: Sequence[float]) -> dict[str, Any]:
-    try:
-        x, y, z = (float(v) for v in position_m)
-        qw, qx, qy, qz = (float(v) for v in q_wxyz)
-    except (TypeError, ValueError) as exc:
-        raise PayloadError(f"a pose needs 3 position and 4 quaternion (w, x, y, z) numbers ({exc})") from None
-    # Foxglove's pose fields are plain numbers: a NaN pose is refused rather than logged.
-    if not all(math.isfinite(v) for v in (x, y, z, qw, qx, qy, qz)):
-        raise PayloadError(f"position and quaternion must be finite, got {(x, y, z)}, {(qw, qx, qy, qz)}")
-    return {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
