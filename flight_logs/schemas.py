@@ -102,6 +102,10 @@ TOPIC_SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
         "nmpc_offboard.SolverStats",
         {"stamp": TIME, "status": {"type": "string"}, "solve_ms": NUMBER_OR_NULL,
          "iterations": {"type": ["integer", "null"]}}, ["stamp", "status"])),
+    topics.NMPC_STATE_BOUNDS: ("nmpc_offboard.StateBounds", _object(
+        "nmpc_offboard.StateBounds",
+        {"stamp": TIME, "lo": _matrix(topics.STATE_SIZE), "hi": _matrix(topics.STATE_SIZE)},
+        ["stamp", "lo", "hi"])),
     topics.SIM_GROUND_TRUTH: ("sitl_stub.GroundTruth", _object(
         "sitl_stub.GroundTruth",
         {"stamp": TIME, "x": _vector(topics.STATE_SIZE), "omega_rad_s": _vector(4),

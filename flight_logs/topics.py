@@ -26,6 +26,10 @@ Decoded MAVLink
     ``foxglove.PosesInFrame`` of the predicted positions, frame :data:`FRAME_WORLD`.
 ``/nmpc/solver_stats`` (controller)
     ``{"stamp", "status": str, "solve_ms": float, "iterations": int}``.
+``/nmpc/state_bounds`` (controller)
+    ``{"stamp", "lo": [[12 floats] × H_p], "hi": [[12 floats] × H_p]}``: the bounds on the
+    predicted states X_1..X_H the NMPC is posed with (interval-tightened when set), ``null``
+    where a side is free; written at the first step, when they change and once a second.
 ``/sim/ground_truth`` (stub)
     ``{"stamp", "x": [12 floats, order (5a)], "omega_rad_s": [4 floats], "mode": str, ...}``.
 ``/sim/pose`` (stub)
@@ -52,6 +56,7 @@ NMPC_REFERENCE = "/nmpc/reference"
 NMPC_PREDICTION = "/nmpc/prediction"
 NMPC_PREDICTED_PATH = "/nmpc/predicted_path"
 NMPC_SOLVER_STATS = "/nmpc/solver_stats"
+NMPC_STATE_BOUNDS = "/nmpc/state_bounds"
 SIM_GROUND_TRUTH = "/sim/ground_truth"
 SIM_POSE = "/sim/pose"
 LOG = "/log"

@@ -50,6 +50,10 @@ class ControlResult:
     predicted_states : (H_p + 1, 12) predicted trajectory, or None.
     saturated : the lower level had to saturate a demand outside the feasible set.
     info : free-form extra statistics (cost, residuals, ...), JSON-serialisable.
+    state_bounds : (lo, hi), each (H_p, 12): the bounds on the predicted states X_1..X_H the
+        step was posed with (interval-tightened ones when set; ±inf where free), or None for
+        controllers without state bounds. The arrays are replaced, never changed in place,
+        when the bounds change, so a recorder can tell a change by identity.
     """
 
     omega_rad_s: np.ndarray
@@ -60,6 +64,7 @@ class ControlResult:
     predicted_states: np.ndarray | None = None
     saturated: bool = False
     info: dict = field(default_factory=dict)
+    state_bounds: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class Controller(Protocol):

@@ -314,7 +314,8 @@ class Nmpc:
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
                              iterations=iterations, predicted_states=states,
-                             saturated=alloc.saturated, info=info)
+                             saturated=alloc.saturated, info=info,
+                             state_bounds=(self._x_lo, self._x_hi))
 
 
 def _free_state_bounds(like: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,9 +3,9 @@
 :class:`FlightRecord` accumulates one entry per control step (estimate, reference, command,
 solve time) and the link counters, and turns them into the summary object (the fields of
 ``simulate --json``, measured against the estimate: the controller does not know the truth).
-:class:`TickRecorder` writes the estimate, reference, prediction and solver statistics and the
-raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7), at once or, deferred, when
-the loop says (:meth:`TickRecorder.flush`).
+:class:`TickRecorder` writes the estimate, reference, prediction, state bounds and solver
+statistics and the raw and decoded frames to a ``flight_logs`` recorder (DESIGN.md §7), at once
+or, deferred, when the loop says (:meth:`TickRecorder.flush`).
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from flight_logs.topics import (  # the channel layout of DESIGN.md §7
     NMPC_PREDICTION,
     NMPC_REFERENCE,
     NMPC_SOLVER_STATS,
+    NMPC_STATE_BOUNDS,
 )
 from nmpc_offboard.control.interface import ControlResult
 from nmpc_offboard.estimation.config import Estimate
@@ -167,6 +168,9 @@ def _pose_quaternions(states: np.ndarray) -> np.ndarray:
 
 # Deferred records kept at most before they are written anyway (a flood between two flushes).
 MAX_DEFERRED_RECORDS = 512
+# The state bounds are written when they change and at least this often (log time), so a
+# viewer that joins a flight late gets them too.
+STATE_BOUNDS_REPEAT_NS = 1_000_000_000
 
 
 class TickRecorder:
@@ -186,6 +190,7 @@ class TickRecorder:
         self.errors = 0
         self._deferred = DeferredWrites(defer, MAX_DEFERRED_RECORDS, self._count_error)
         self._note = self._deferred.note
+        self._bounds: tuple[Any, Any, int] | None = None  # (lo, hi, log time) last written
         self._share_writing()
 
     @property
@@ -277,7 +282,8 @@ class TickRecorder:
 
     def step(self, log_ns: int, estimate: Estimate, ref: np.ndarray, result: ControlResult,
              dt_s: float, command: Any) -> None:
-        """The tick's estimate, reference, prediction and solver statistics (4-6 records)."""
+        """The tick's estimate, reference, prediction, state bounds and solver statistics (4-7
+        records)."""
         self._note(self._step, log_ns, estimate, ref, result, dt_s, command)
 
     def _step(self, log_ns: int, estimate: Estimate, ref: np.ndarray, result: ControlResult,
@@ -302,7 +308,20 @@ class TickRecorder:
                                              "omega_rad_s": _finite_list(omega_plan)}, log_ns)
             self._guard(self.recorder.write_poses, NMPC_PREDICTED_PATH, states[1:, [X, Y, Z]], quats[1:],
                         FRAME_WORLD, log_ns)
+        bounds = getattr(result, "state_bounds", None)
+        if bounds is not None:
+            self._state_bounds(log_ns, *bounds)
         self._guard(w, NMPC_SOLVER_STATS, {"stamp": stamp, "status": result.status.value,
                                            "solve_ms": float(result.solve_ms),
                                            "iterations": int(result.iterations),
                                            "command": command.kind}, log_ns)
+
+    def _state_bounds(self, log_ns: int, lo: np.ndarray, hi: np.ndarray) -> None:
+        """``/nmpc/state_bounds`` when the controller's bounds are new (new arrays, see
+        :attr:`ControlResult.state_bounds`) or STATE_BOUNDS_REPEAT_NS after the last."""
+        last = self._bounds
+        if last is not None and lo is last[0] and hi is last[1] and log_ns - last[2] < STATE_BOUNDS_REPEAT_NS:
+            return
+        self._bounds = (lo, hi, log_ns)
+        self._guard(self.recorder.write_json, NMPC_STATE_BOUNDS,
+                    {"stamp": _stamp(log_ns), "lo": _finite_list(lo), "hi": _finite_list(hi)}, log_ns)

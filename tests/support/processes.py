@@ -34,6 +34,13 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now (e.g. for a live view's server)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def end_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> tuple[str, str]:
     """End a child: SIGTERM (the CLIs hand back and write their summaries on it), SIGKILL if it
     is still there after ``timeout_s``; returns its remaining (stdout, stderr)."""

@@ -1,4 +1,5 @@
-"""FlightRecord: per-step series that stay small over a long flight and read back as arrays."""
+"""FlightRecord: per-step series that stay small over a long flight and read back as arrays;
+TickRecorder: the state bounds record."""
 
 from __future__ import annotations
 
@@ -6,10 +7,12 @@ import tracemalloc
 
 import numpy as np
 
+from flight_logs.topics import NMPC_SOLVER_STATS, NMPC_STATE_BOUNDS
 from nmpc_offboard.control.interface import ControlResult, SolveStatus
+from nmpc_offboard.control.output import OutputMode, command_from_result
 from nmpc_offboard.estimation.config import Estimate
-from nmpc_offboard.model import hover_state, virtual_inputs
-from nmpc_offboard.offboard.flightrecord import FlightRecord
+from nmpc_offboard.model import PHI, Z, hover_state, virtual_inputs
+from nmpc_offboard.offboard.flightrecord import FlightRecord, TickRecorder
 from nmpc_offboard.params import VehicleParams
 
 P = VehicleParams()
@@ -49,3 +52,51 @@ def test_the_series_read_back_as_arrays_one_row_a_step():
     assert list(record.solve_ms[-2:]) == [0.503, 0.504] and len(record.times_s) == 5
     s = record.summary("test")
     assert s["steps"] == 5 and s["solve_ms"]["max"] == 0.504 and abs(s["rmse"]["x"] - 0.02449) < 1e-4
+
+
+class _Json:
+    """A recorder double that keeps what ``write_json`` gets, by topic."""
+
+    def __init__(self) -> None:
+        self.json: dict[str, list[tuple[int, dict]]] = {}
+
+    def write_json(self, topic, payload, log_time_ns, schema_name=None, schema=None):
+        self.json.setdefault(topic, []).append((log_time_ns, payload))
+
+    def write_pose(self, *args): ...
+
+    def write_poses(self, *args): ...
+
+
+def _bounded_step(log: TickRecorder, log_ns: int, bounds) -> None:
+    omega = np.full(4, P.hover_omega_rad_s)
+    pred = np.tile(hover_state((0.0, 0.0, 1.0)), (3, 1))
+    result = ControlResult(omega, virtual_inputs(omega, P), SolveStatus.OK, 0.5, 1, pred,
+                           state_bounds=bounds)
+    command = command_from_result(OutputMode.ROTORS, result, P)
+    log.step(log_ns, Estimate(1.0, pred[0], np.zeros(12), True, ""), np.zeros((3, 4)), result, 0.1,
+             command)
+
+
+def test_the_state_bounds_are_written_when_new_and_once_a_second_with_free_sides_as_null():
+    recorder = _Json()
+    log = TickRecorder(recorder)
+    lo, hi = np.full((2, 12), -np.inf), np.full((2, 12), np.inf)
+    lo[:, PHI], hi[:, PHI] = -0.5, 0.5
+    for k in range(12):  # 10 Hz in log time: new at k = 0, repeated at k = 10 (1 s later)
+        _bounded_step(log, k * 100_000_000, (lo, hi))
+    tighter = (lo + 0.1, hi - 0.1)
+    _bounded_step(log, 1_200_000_000, tighter)
+    written = recorder.json[NMPC_STATE_BOUNDS]
+    assert [t for t, _ in written] == [0, 1_000_000_000, 1_200_000_000]
+    first = written[0][1]
+    assert first["lo"][0][PHI] == -0.5 and first["hi"][1][PHI] == 0.5
+    assert first["lo"][0][Z] is None and first["hi"][0][Z] is None  # free sides
+    assert np.isclose(written[2][1]["hi"][0][PHI], 0.4)
+    assert len(recorder.json[NMPC_SOLVER_STATS]) == 13  # one a step, as before
+
+
+def test_controllers_without_state_bounds_write_none():
+    recorder = _Json()
+    _bounded_step(TickRecorder(recorder), 0, None)
+    assert NMPC_STATE_BOUNDS not in recorder.json
