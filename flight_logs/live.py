@@ -132,8 +132,8 @@ def _channel_schema(encoding: str, schema_name: str | None, schema: bytes | None
 class LiveSink(threading.Thread):
     """Publishes queued messages on SDK channels; a :class:`~flight_logs.encoder.Mirror`.
 
-    :meth:`declare` and :meth:`put` come from producers (they only store and append); the
-    thread (or the owner, :meth:`publish_queued`) opens a channel at its first message and
+    :meth:`declare` and :meth:`put` come from producers: the first opens (advertises) the
+    channel, the second only appends; the thread (or the owner, :meth:`publish_queued`)
     publishes. An exception while publishing is counted (``errors``), never raised.
     """
 
@@ -150,6 +150,7 @@ class LiveSink(threading.Thread):
             for topic in d.topics:
                 self._derivations.setdefault(topic, []).append(d)
         self._publish_lock = threading.Lock()  # one publisher at a time: this thread or the owner
+        self._open_lock = threading.Lock()
         self._stop_requested = threading.Event()
         self.owner_delay_s: float | None = None
         self.published = 0
@@ -160,8 +161,16 @@ class LiveSink(threading.Thread):
 
     def declare(self, topic: str, encoding: str, schema_name: str | None, schema: bytes | None,
                 metadata: dict[str, str]) -> None:
-        """A channel of the log, before its first message (kept until that message comes)."""
-        self._declared.setdefault(topic, (encoding, schema_name, schema, dict(metadata)))
+        """A channel of the log, before its first message: advertised to the clients at once
+        (~6 µs, once a topic), so they can subscribe before its messages come."""
+        with self._open_lock:
+            if topic in self._declared:
+                return
+            self._declared[topic] = (encoding, schema_name, schema, dict(metadata))
+            try:
+                self._open(topic)
+            except Exception as exc:  # e.g. a schema the SDK refuses: counted, never raised
+                self._count_error(topic, exc)
 
     def put(self, topic: str, log_time_ns: int, publish_ns: int, data: bytes) -> None:
         """One message's bytes, to publish soon; never blocks (drops the oldest when full)."""
@@ -220,10 +229,13 @@ class LiveSink(threading.Thread):
                 if derivation.wants(topic):
                     derivation.observe(topic, orjson.loads(data), log_time_ns)
         except Exception as exc:  # a bad record or a broken derivation must not stop the view
-            self.errors += 1
-            if self.first_error is None:
-                self.first_error = f"{topic}: {type(exc).__name__}: {exc}"
+            self._count_error(topic, exc)
         return True
+
+    def _count_error(self, topic: str, exc: Exception) -> None:
+        self.errors += 1
+        if self.first_error is None:
+            self.first_error = f"{topic}: {type(exc).__name__}: {exc}"
 
     def _open(self, topic: str) -> foxglove.Channel | None:
         declared = self._declared.get(topic)

@@ -9,6 +9,7 @@ and the MAVLink layer from this package, shares them (nothing imports the ``cli`
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Callable
 from typing import NoReturn
@@ -18,6 +19,10 @@ from nmpc_offboard.errors import NmpcError
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+# The live view's default endpoint: loopback (nothing is served beyond this machine unless a host
+# is named) on Foxglove's default port.
+FOXGLOVE_HOST = "127.0.0.1"
+FOXGLOVE_PORT = 8765
 
 
 class UsageError(NmpcError, ValueError):
@@ -97,3 +102,55 @@ def parse_timed_fault(text: str, option: str = "--fault") -> tuple[float, int, f
         raise UsageError(f"{option} {text!r}: expected T:ROTOR:FRACTION with ROTOR 1..4 and "
                          "FRACTION 0..1, e.g. 8:3:0.75") from None
     return t, rotor, fraction
+
+
+def parse_endpoint(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` → (host, port); the host defaults to loopback, an IPv6 host is written in
+    brackets (``[::1]:8765``), port 0 asks for any free port."""
+    spec = str(text).strip()
+    host, sep, port_text = spec.rpartition(":")
+    if not sep:
+        host = FOXGLOVE_HOST
+    elif spec.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        host = ""  # an IPv6 address without brackets: its port cannot be told apart
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not host or not 0 <= port <= 65535:
+        raise UsageError(f"--foxglove {text!r}: expected [HOST:]PORT with PORT 0..65535, e.g. 8765 "
+                         "or 0.0.0.0:8765 (an IPv6 host in brackets: [::1]:8765)")
+    return host, port
+
+
+def _endpoint_type(text: str) -> tuple[str, int]:
+    try:
+        return parse_endpoint(text)
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix(f"--foxglove {text!r}: ")) from None
+
+
+def add_foxglove_option(parser: argparse.ArgumentParser, what: str, wait: bool = False) -> None:
+    """``--foxglove [HOST:]PORT`` (the live view; alone: 127.0.0.1:8765) and, with ``wait``,
+    ``--foxglove-wait S`` (hold the run until a client subscribes: a lockstep flight is over
+    before a person has connected)."""
+    parser.add_argument("--foxglove", metavar="[HOST:]PORT", nargs="?", type=_endpoint_type, default=None,
+                        const=(FOXGLOVE_HOST, FOXGLOVE_PORT),
+                        help=f"serve {what} live to Foxglove (WebSocket) on HOST:PORT (default "
+                        f"{FOXGLOVE_HOST}:{FOXGLOVE_PORT}; loopback unless a host is given)")
+    if wait:
+        parser.add_argument("--foxglove-wait", metavar="S", type=_wait_seconds, default=0.0,
+                            help="with --foxglove: before flying, wait up to S seconds for a Foxglove "
+                            "client to subscribe (default 0: do not wait)")
+
+
+def _wait_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number of seconds >= 0")
+    return value

@@ -24,6 +24,7 @@ from typing import Any
 from nmpc_offboard.arguments import (
     OneLineArgumentParser,
     UsageError,
+    add_foxglove_option,
     add_params_option,
     parse_timed_fault,
     print_error,
@@ -139,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "with setpoints)")
     timing.add_argument("--log", metavar="DIR", default=None,
                         help="write an MCAP flight log (every frame, ground truth) into DIR")
+    add_foxglove_option(timing, "the vehicle (its log's channels: ground truth, frames)")
     return p
 
 
@@ -235,6 +237,32 @@ def _write_ready_file(path: str, host: str, port: int) -> None:
     os.replace(tmp, path)
 
 
+def open_live_view(endpoint: tuple[str, int] | None) -> Any:
+    """The live view of ``--foxglove`` (the log's channels; the 3-D scene is the controller's),
+    or None; a port that cannot be served is a usage error."""
+    if endpoint is None:
+        return None
+    from flight_logs.live import LiveView, LiveViewError
+
+    try:
+        view = LiveView(*endpoint, name=PROG)
+    except LiveViewError as exc:
+        raise UsageError(f"--foxglove {endpoint[0]}:{endpoint[1]}: {exc.reason}") from None
+    print(f"{PROG}: live view on ws://{view.endpoint}", file=sys.stderr, flush=True)
+    return view
+
+
+def close_live_view(view: Any) -> dict | None:
+    """Stop the live view; its counters (None without one). Never raises."""
+    if view is None:
+        return None
+    try:
+        view.close()
+    except Exception as exc:  # the report is due whatever the SDK does at shutdown
+        return {**view.stats(), "close_error": f"{type(exc).__name__}: {exc}"}
+    return view.stats()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     stop = {"flag": False}
 
@@ -255,9 +283,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: warning: flight log failed, the vehicle continues without it: {message}",
               file=sys.stderr, flush=True)
 
+    view = None
     try:
         if args.log is not None:
             recorder = open_recorder(args.log, *run_metadata(args, config), on_error=on_log_error)
+        view = open_live_view(args.foxglove)
+        if view is not None:
+            recorder = view.recorder(recorder)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, on_signal)
         ph = config.physics
@@ -279,6 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_realtime(vehicle, link, args.speed, args.duration, lambda: stop["flag"])
         closed = close_recorder(recorder)
         stats = {**vehicle.stats(), "log_error": log_error[0] if log_error else closed}
+        if view is not None:
+            stats["foxglove"] = close_live_view(view)
         print(f"{PROG}: stopped at t = {vehicle.t_s:.3f} s; {json.dumps(stats)}", file=sys.stderr)
         return EXIT_OK
     except NmpcError as exc:
@@ -287,4 +321,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_OK
     finally:
         close_recorder(recorder)  # again after an error: closing twice is a no-op
+        close_live_view(view)
         link.close()

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from nmpc_offboard.arguments import add_foxglove_option
 from nmpc_offboard.cli import UsageError, add_backend_option
 from nmpc_offboard.cli.fly import (
     EKF_ACCEL_VAR_M2_S4,
@@ -57,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_backend_option(p)
     add_max_tilt_option(p)
     add_slew_weight_option(p)
+    add_foxglove_option(p, "the controller's view of the flight (its log's channels and a 3-D scene)",
+                        wait=True)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress and status lines")
     p.add_argument("--json", action="store_true", help="print summary.json's object on stdout")
@@ -77,7 +80,8 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         motor_fault=[], backend=args.backend,
         estimator="ekf",
         measurements="full", accel_noise=args.accel_noise, angular_noise=EKF_ANGULAR_VAR_RAD2_S4,
-        params=None, log=str(out_dir), quiet=args.quiet, json=False)
+        params=None, log=str(out_dir), quiet=args.quiet, json=False,
+        foxglove=getattr(args, "foxglove", None), foxglove_wait=getattr(args, "foxglove_wait", 0.0))
 
 
 def stub_command(port: int, scenario: str, log_dir: Path, seed: int, flight_start_s: float,

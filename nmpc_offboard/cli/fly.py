@@ -24,6 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from nmpc_offboard.arguments import add_foxglove_option
 from nmpc_offboard.cli import (
     UsageError,
     add_backend_option,
@@ -31,6 +32,7 @@ from nmpc_offboard.cli import (
     parse_timed_fault,
     show_build_log,
 )
+from nmpc_offboard.cli.live import close_live_view, live_recorder, open_live_view, wait_for_viewer
 from nmpc_offboard.control.output import OUTPUT_MODES
 
 ESTIMATORS = ("ekf", "telemetry")
@@ -161,6 +163,7 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     add_params_option(p)
     out = p.add_argument_group("output")
     out.add_argument("--log", metavar="DIR", default=None, help="record an MCAP flight log into DIR")
+    add_foxglove_option(out, "the flight (the log's channels and a 3-D scene)", wait=True)
     out.add_argument("--quiet", action="store_true", help="no live status line")
     out.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -389,8 +392,14 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
         link = SerialLink(serial_device, int(args.baud))
         address = link.address
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID, signing_key=key)
-    recorder = open_recorder(args.log, args, params)
+    live = open_live_view(getattr(args, "foxglove", None), params, args.quiet)
     try:
+        recorder = live_recorder(live, open_recorder(args.log, args, params))
+    except BaseException:
+        close_live_view(live)
+        raise
+    try:
+        wait_for_viewer(live, getattr(args, "foxglove_wait", 0.0), args.quiet)
         wire = OffboardWire(codec, params, stream=bool(getattr(link, "is_stream", False)))
         loop = OffboardLoop(config, link, wire, estimator, controller, reference,
                             params, recorder, SystemClock(), on_status=status_printer(args.quiet),
@@ -409,7 +418,10 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
         summary["reference"] = getattr(reference, "name", None)
     finally:
         close_error = close_recorder(recorder)
+        live_stats = close_live_view(live)
         link.close()
+    if live_stats is not None:
+        summary["foxglove"] = live_stats
     if close_error is not None and summary.get("log_error") is None:
         summary["log_error"] = close_error  # failed while finishing the file
         warn(f"flight log incomplete: {close_error}")
@@ -430,6 +442,10 @@ def print_summary(s: dict, stream: Any) -> None:
           f"rotor-bound violations {s['rotor_bound_violations']}", file=stream)
     print(f"  step time median {f(ms['median'], ' ms')}, p99 {f(ms['p99'], ' ms')}, "
           f"max {f(ms['max'], ' ms')}; frames rx {s['frames_rx']}, tx {s['frames_tx']}", file=stream)
+    live = s.get("foxglove")
+    if live:
+        print(f"  live view ws://{live['endpoint']}: {live['published']} messages published, "
+              f"{live['dropped']} dropped (queue full)", file=stream)
     for fault in s.get("motor_faults", []):
         given_up = ", ".join(fault.get("given_up", [])) or "nothing"
         print(f"  motor fault ({fault.get('source', 'declared')}): rotor {fault['rotor']} at "

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from flight_logs import NullRecorder
-from nmpc_offboard.arguments import run_command
+from nmpc_offboard.arguments import add_foxglove_option, run_command
 from nmpc_offboard.cli.fly import (
     _check,
     add_fly_arguments,
@@ -48,6 +48,7 @@ from nmpc_offboard.replay.source import (
     ReplayError,
     ReplayLink,
     load_recorded_run,
+    logged_params,
     tick_grid_origin_ns,
 )
 
@@ -163,15 +164,17 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Re-run the controller on a controller log and compare the "
-                "setpoints (exit 0 identical, 1 different), or re-send the vehicle-side traffic of a "
-                "controller or stub log over UDP.")
+                "setpoints (exit 0 identical, 1 different), re-send the vehicle-side traffic of a "
+                "controller or stub log over UDP, or play a log to Foxglove.")
     p.add_argument("file", metavar="FILE", help="an MCAP log of nmpc-offboard fly/demo --log (or, with "
                    "--mavlink, of sitl-stub --log)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--mavlink", metavar="udpout:HOST:PORT", default=None,
                    help="re-send the recorded vehicle traffic there instead of re-running")
+    add_foxglove_option(p, "the log (at its recorded pace times --speed) instead of re-running",
+                        wait=True)
     p.add_argument("--speed", metavar="X", type=float, default=None,
-                   help="with --mavlink: X times the recorded pace (default 1)")
+                   help="with --mavlink or --foxglove: X times the recorded pace (default 1)")
     return p
 
 
@@ -188,10 +191,40 @@ def _print_replay(path: str, r: ReplayResult, as_json: bool) -> None:
           f"{'' if r.log_complete else '; the log ends before the flight did (compared what it holds)'}")
 
 
+def play_to_foxglove(args: argparse.Namespace) -> int:
+    """``--foxglove``: play the log to a live view (with the vehicle's scene) at its pace."""
+    from flight_logs.playback import play_log
+    from flight_logs.reader import open_log
+    from nmpc_offboard.cli.live import close_live_view, open_live_view, wait_for_viewer
+
+    if args.mavlink is not None:
+        raise ReplayError("--foxglove and --mavlink are exclusive: play to Foxglove or re-send the traffic")
+    speed = 1.0 if args.speed is None else args.speed
+    if not (math.isfinite(speed) and speed > 0):
+        raise ReplayError(f"--speed {args.speed}: expected a number > 0")
+    with open_log(args.file) as log:
+        view = open_live_view(args.foxglove, logged_params(log), quiet=False, name=PROG)
+        try:
+            result = play_log(log, view.sink, speed,
+                              ready=lambda: wait_for_viewer(view, args.foxglove_wait, quiet=False, name=PROG))
+        finally:
+            stats = close_live_view(view)
+    summary = {**result.as_dict(), "foxglove": stats}
+    if args.json:
+        print(json.dumps(summary, allow_nan=False))
+    else:
+        print(f"{args.file}: played {result.messages} messages ({result.log_duration_s:.2f} s of log) "
+              f"to ws://{stats['endpoint']} at {speed:g}x in {result.wall_s:.2f} s; "
+              f"{stats['dropped']} dropped{' (interrupted)' if result.interrupted else ''}")
+    return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.foxglove is not None:
+        return play_to_foxglove(args)
     if args.mavlink is None:
         if args.speed is not None:
-            raise ReplayError("--speed needs --mavlink udpout:HOST:PORT")
+            raise ReplayError("--speed needs --mavlink udpout:HOST:PORT or --foxglove [HOST:]PORT")
         result = replay_controller(load_recorded_run(args.file))
         _print_replay(args.file, result, args.json)
         return EXIT_OK if result.comparison.identical else EXIT_DIFFERENT

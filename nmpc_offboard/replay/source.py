@@ -33,6 +33,7 @@ RUN_METADATA = "run"
 RUN_ENDED_LINE = "offboard run ended"  # the loop's last /log line (OffboardLoop.run)
 ROLE_CONTROLLER = "controller"
 PARAMS_ATTACHMENT = "params.json"
+STUB_CONFIG_ATTACHMENT = "stub_config.json"
 REFERENCE_ATTACHMENT = "reference.csv"
 _MIN_TIMEOUT_S = 1e-3
 
@@ -145,6 +146,26 @@ def _json_attachment(path: Path, attachments: dict[str, bytes], name: str) -> di
     if not isinstance(value, dict):
         raise ReplayError(f"{path}: attachment {name} is not a JSON object")
     return value
+
+
+def logged_params(log: Any) -> Any:
+    """The vehicle parameters a log was recorded with: the controller's ``params.json``, the
+    stub's ``stub_config.json`` (its ``params``), else the defaults with the run's Ω_max
+    (what the 3-D scene of a playback needs: the rotor geometry and limits)."""
+    from nmpc_offboard.params import VehicleParams, params_from_mapping
+
+    attachments = {a.name: a.data for a in log.attachments()}
+    for name, key in ((PARAMS_ATTACHMENT, None), (STUB_CONFIG_ATTACHMENT, "params")):
+        data = _json_attachment(log.path, attachments, name)
+        if data is not None and (key is None or isinstance(data.get(key), dict)):
+            return params_from_mapping(data if key is None else data[key], source=f"{log.path} ({name})")
+    omega_max = log.metadata().get(RUN_METADATA, {}).get("omega_max_rad_s")
+    if omega_max is None:
+        return VehicleParams()
+    try:
+        return params_from_mapping({"omega_max_rad_s": json.loads(omega_max)})
+    except (TypeError, ValueError, NmpcError):
+        return VehicleParams()
 
 
 def tick_grid_origin_ns(tick_publish_ns: Sequence[int], period_s: float, before_ns: int) -> int:

@@ -1,0 +1,146 @@
+"""The scene as a live channel: a :class:`flight_logs.live.Derivation` publishing
+``foxglove.SceneUpdate`` messages on :data:`SCENE_TOPIC`.
+
+:class:`VehicleScene` keeps the latest records it needs (:class:`~nmpc_offboard.live.scene.SceneInputs`)
+and, at the last record of each control step (``/nmpc/solver_stats``; ``/sim/pose`` for a stub's
+log), publishes the step's scene. It runs where the view publishes (its thread, or the
+controller in its idle waits), never on the control path; while nobody watches the scene it
+decodes only the rare records it must remember (the state bounds).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from foxglove import Context
+from foxglove.channels import SceneUpdateChannel
+from foxglove.messages import (
+    Color,
+    CubePrimitive,
+    CylinderPrimitive,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    Point3,
+    Pose,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    TextPrimitive,
+    Timestamp,
+    Vector3,
+)
+
+from flight_logs.topics import (
+    ESTIMATOR_POSE,
+    FRAME_WORLD,
+    NMPC_PREDICTION,
+    NMPC_REFERENCE,
+    NMPC_SOLVER_STATS,
+    NMPC_STATE_BOUNDS,
+    SIM_GROUND_TRUTH,
+    SIM_POSE,
+)
+from nmpc_offboard.live.scene import Box, Disc, Entity, Label, Polyline, Rgba, SceneInputs, describe
+from nmpc_offboard.params import VehicleParams
+
+SCENE_TOPIC = "/scene"
+# The records that end a step: the scene is published then, with everything of that step.
+STEP_END_TOPICS = frozenset({NMPC_SOLVER_STATS, SIM_POSE})
+_REMEMBERED = frozenset({NMPC_STATE_BOUNDS})  # rare: kept even while nobody watches
+
+
+def _pose(centre_m: tuple[float, float, float], q_wxyz: tuple[float, float, float, float]) -> Pose:
+    w, x, y, z = q_wxyz
+    return Pose(position=Vector3(x=centre_m[0], y=centre_m[1], z=centre_m[2]),
+                orientation=Quaternion(x=x, y=y, z=z, w=w))
+
+
+def _color(rgba: Rgba) -> Color:
+    return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
+
+
+def _cube(b: Box) -> CubePrimitive:
+    return CubePrimitive(pose=_pose(b.centre_m, b.q_wxyz),
+                         size=Vector3(x=b.size_m[0], y=b.size_m[1], z=b.size_m[2]), color=_color(b.rgba))
+
+
+def _cylinder(d: Disc) -> CylinderPrimitive:
+    return CylinderPrimitive(pose=_pose(d.centre_m, d.q_wxyz),
+                             size=Vector3(x=d.diameter_m, y=d.diameter_m, z=d.height_m),
+                             bottom_scale=1.0, top_scale=1.0, color=_color(d.rgba))
+
+
+def _line(p: Polyline) -> LinePrimitive:
+    kind = LinePrimitiveLineType.LineLoop if p.loop else LinePrimitiveLineType.LineStrip
+    return LinePrimitive(type=kind, pose=_pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+                         thickness=p.thickness_m, points=[Point3(x=a, y=b, z=c) for a, b, c in p.points_m],
+                         color=_color(p.rgba), colors=[_color(c) for c in p.point_rgba] or None)
+
+
+def _text(label: Label) -> TextPrimitive:
+    return TextPrimitive(pose=_pose(label.anchor_m, (1.0, 0.0, 0.0, 0.0)), billboard=True,
+                         font_size=label.size_m, color=_color(label.rgba), text=label.text)
+
+
+def scene_update(entities: list[Entity], log_time_ns: int, frame_id: str = FRAME_WORLD) -> SceneUpdate:
+    """The SDK message of a described scene at ``log_time_ns``."""
+    stamp = Timestamp(sec=log_time_ns // 1_000_000_000, nsec=log_time_ns % 1_000_000_000)
+    return SceneUpdate(entities=[
+        SceneEntity(timestamp=stamp, frame_id=frame_id, id=e.id,
+                    cubes=[_cube(b) for b in e.boxes], cylinders=[_cylinder(d) for d in e.discs],
+                    lines=[_line(p) for p in e.lines], texts=[_text(t) for t in e.labels])
+        for e in entities])
+
+
+def _pose_of(payload: dict) -> tuple[list[float], list[float]]:
+    """(position, q wxyz) of a ``foxglove.PoseInFrame`` payload."""
+    pose = payload["pose"]
+    p, q = pose["position"], pose["orientation"]
+    return [p["x"], p["y"], p["z"]], [q["w"], q["x"], q["y"], q["z"]]
+
+
+class VehicleScene:
+    """The 3-D scene of a controller's (or a stub's) records; a :class:`flight_logs.live.Derivation`."""
+
+    topics = frozenset({ESTIMATOR_POSE, NMPC_REFERENCE, NMPC_PREDICTION, NMPC_STATE_BOUNDS,
+                        SIM_POSE, SIM_GROUND_TRUTH}) | STEP_END_TOPICS
+
+    def __init__(self, params: VehicleParams) -> None:
+        self.params = params
+        self.inputs = SceneInputs()
+        self.published = 0
+        self._channel: SceneUpdateChannel | None = None
+
+    def start(self, context: Context) -> None:
+        self._channel = SceneUpdateChannel(SCENE_TOPIC, context=context)
+
+    def watched(self) -> bool:
+        """Whether a client subscribes to the scene."""
+        return self._channel is not None and self._channel.has_sinks()
+
+    def wants(self, topic: str) -> bool:
+        return topic in _REMEMBERED or self.watched()
+
+    def observe(self, topic: str, payload: Any, log_time_ns: int) -> None:
+        """Take one record; publish the scene when it ends a step."""
+        self.remember(topic, payload)
+        if topic in STEP_END_TOPICS and self._channel is not None and self.watched():
+            self._channel.log(scene_update(describe(self.inputs, self.params), log_time_ns),
+                              log_time=log_time_ns)
+            self.published += 1
+
+    def remember(self, topic: str, payload: Any) -> None:
+        """Keep what ``payload`` of ``topic`` tells the scene (see :class:`SceneInputs`)."""
+        inputs = self.inputs
+        if topic in (ESTIMATOR_POSE, SIM_POSE):
+            inputs.pose = _pose_of(payload)
+        elif topic == NMPC_PREDICTION:
+            inputs.predicted = payload.get("x")
+            plan = payload.get("omega_rad_s") or []
+            inputs.omega_rad_s = plan[0] if plan else None
+        elif topic == NMPC_REFERENCE:
+            inputs.reference = payload.get("ref")
+        elif topic == NMPC_STATE_BOUNDS:
+            inputs.bounds = (payload["lo"], payload["hi"])
+        elif topic == SIM_GROUND_TRUTH:
+            inputs.omega_rad_s = payload.get("omega_rad_s")
