@@ -41,7 +41,7 @@ DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
 DEFAULT_MAX_QUEUED = 4096  # ~80 control steps of every channel; a backstop, not a buffer
 _POLL_S = 0.02
 _BATCH = 16  # entries published between voluntary GIL releases of the thread
-_STOP_TIMEOUT_S = 5.0
+_STOP_TIMEOUT_S = 2.0  # for the publisher to finish, and for the server to stop
 
 
 class LiveViewError(FlightLogError, OSError):
@@ -295,6 +295,7 @@ class LiveView:
         self.sink = LiveSink(self.context, max_queued, derivations)
         self.sink.start()
         self._closed = False
+        self._server_stopped: bool | None = None  # None while serving
 
     @property
     def endpoint(self) -> str:
@@ -316,16 +317,25 @@ class LiveView:
     def stats(self) -> dict[str, Any]:
         """The sink's counters, the endpoint and the subscriptions seen (for the run's summary)."""
         return {"endpoint": self.endpoint, "subscriptions": self._subscriptions.count,
-                **self.sink.stats()}
+                **self.sink.stats(), "server_stopped": self._server_stopped}
 
     def close(self) -> None:
-        """Publish what is queued, then stop the server (its clients are disconnected). Idempotent."""
+        """Publish what is queued, then stop the server (its clients are disconnected). Idempotent.
+
+        The SDK's ``stop`` waits for every client to take its close; one that stopped reading
+        never does. So it runs on a helper thread for at most ``_STOP_TIMEOUT_S``: the run ends
+        either way (``server_stopped`` in :meth:`stats` says which), and the process's exit
+        ends what is left of the server.
+        """
         if self._closed:
             return
         self._closed = True
         self.sink.stop()
         self.sink.join(_STOP_TIMEOUT_S)
-        self.server.stop()
+        stopper = threading.Thread(target=self.server.stop, name="foxglove-server-stop", daemon=True)
+        stopper.start()
+        stopper.join(_STOP_TIMEOUT_S)
+        self._server_stopped = not stopper.is_alive()
 
     def __enter__(self) -> LiveView:
         return self

@@ -31,9 +31,11 @@ RUN_TIMEOUT_S = 240.0
 CONNECT_TIMEOUT_S = 120.0  # the demo builds the NMPC before it serves (a first build compiles)
 
 
-def _demo(out: Path, duration_s: float, port: int | None) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "nmpc_offboard", "demo", "--duration", str(duration_s), "--no-plots",
-           "--quiet", "--json", "--out", str(out)]
+def _demo(out: Path, duration_s: float | None, port: int | None) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "nmpc_offboard", "demo", "--no-plots", "--quiet", "--json",
+           "--out", str(out)]
+    if duration_s is not None:
+        cmd += ["--duration", str(duration_s)]
     if port is not None:
         cmd += ["--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", str(CONNECT_TIMEOUT_S)]
     return subprocess.Popen(cmd, cwd=REPO_ROOT, env=child_env(), stdout=subprocess.PIPE,
@@ -99,13 +101,14 @@ def _stalled_and_vanishing_clients(port: int) -> tuple[FoxgloveClient, FoxgloveC
 
 
 def test_a_client_that_stops_reading_or_vanishes_changes_nothing_of_the_flight(tmp_path: Path) -> None:
-    baseline = _demo(tmp_path / "plain", 6.0, None)
+    # The whole mission: megabytes for the stalled client, more than the socket buffers hold.
+    baseline = _demo(tmp_path / "plain", None, None)
     try:
         plain = _summary(baseline)
     finally:
         end_process(baseline)
     port = free_tcp_port()
-    proc = _demo(tmp_path / "watched", 6.0, port)
+    proc = _demo(tmp_path / "watched", None, port)
     try:
         stalled, gone = _stalled_and_vanishing_clients(port)
         watched = _summary(proc)
@@ -116,7 +119,9 @@ def test_a_client_that_stops_reading_or_vanishes_changes_nothing_of_the_flight(t
     for key in ("steps", "exit_reason", "frames_tx", "fallbacks", "overruns"):
         assert watched["offboard"][key] == plain["offboard"][key], key
     assert watched["rmse_pos"] == plain["rmse_pos"]  # lockstep: the same flight to the bit
-    assert watched["offboard"]["foxglove"]["dropped"] == 0  # the SDK's per-client backlog took it
+    live = watched["offboard"]["foxglove"]
+    assert live["dropped"] == 0  # the SDK's per-client backlog took it
+    assert live["server_stopped"] in (True, False)  # a stalled client may hold the server's stop, not the run
 
 
 def _one_line_exit_2(cmd: list[str], timeout_s: float = 120.0) -> str:

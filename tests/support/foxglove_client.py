@@ -128,7 +128,7 @@ def connect_when_up(port: int, timeout_s: float = 30.0, wanted: Collection[str] 
         try:
             sock.connect((host, port))
             ws = connect(f"ws://{host}:{port}", sock=sock, subprotocols=list(SUBPROTOCOLS),
-                         max_queue=max_queue, compression=None, open_timeout=10)
+                         max_queue=max_queue, compression=None, open_timeout=10, ping_interval=None)
             ws.__enter__()  # the client owns the connection from here; FoxgloveClient.close ends it
             return FoxgloveClient(ws, wanted)
         except (ConnectionRefusedError, TimeoutError):
