@@ -14,7 +14,8 @@ The step is the wall time between two control steps while flying (the publish ti
 controller log's ``/nmpc/solver_stats``, one record a step, as ``bench/loop.py`` measures it).
 Alternating the three within a round spreads the shared machine's load over them alike; the
 result gives each round's medians and the ratios of the medians over all rounds' steps
-(``reading / off``, ``stalled / off``), the target being within 5 %.
+(``reading / off``, ``stalled / off``), the target being within 5 %, and the CPU seconds of
+each run's demo and stub processes (start-up included), which the machine's load moves less.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ if str(REPO_ROOT) not in sys.path:  # this checkout's packages and test harness
 
 from bench.loop import step_intervals_ms  # noqa: E402
 from tests.support.foxglove_client import FoxgloveClient, connect_when_up  # noqa: E402
-from tests.support.processes import child_env, end_process, free_tcp_port  # noqa: E402
+from tests.support.processes import child_env, children_cpu_s, end_process, free_tcp_port  # noqa: E402
 
 MODES = ("off", "reading", "stalled")
 RUN_TIMEOUT_S = 300.0
@@ -75,6 +76,7 @@ def run_once(mode: str, duration_s: float | None) -> dict:
             port = free_tcp_port()
             cmd += ["--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", str(CONNECT_TIMEOUT_S)]
             thread = threading.Thread(target=_watch, args=(port, mode, watcher), daemon=True)
+        cpu0 = children_cpu_s()
         child = subprocess.Popen(cmd, cwd=REPO_ROOT, env=child_env(), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True)
         if thread is not None:
@@ -83,6 +85,7 @@ def run_once(mode: str, duration_s: float | None) -> dict:
             stdout, stderr = child.communicate(timeout=RUN_TIMEOUT_S)
         finally:
             end_process(child)
+        cpu_s = children_cpu_s() - cpu0  # the demo and its stub, start-up included
         if thread is not None:
             thread.join(30.0)
         client: FoxgloveClient | None = watcher.pop("client", None)
@@ -94,6 +97,7 @@ def run_once(mode: str, duration_s: float | None) -> dict:
         steps = step_intervals_ms(summary["logs"]["controller"])
     return {"mode": mode, "steps_ms": steps, "median_ms": statistics.median(steps),
             "steps": summary["offboard"]["steps"], "foxglove": summary["offboard"].get("foxglove"),
+            "cpu_s": cpu_s,
             "client": watcher, "load_avg_1m": os.getloadavg()[0]}
 
 
@@ -109,8 +113,8 @@ def main() -> int:
         for mode in order:
             run = run_once(mode, args.duration)
             runs[mode].append(run)
-            print(f"round {r + 1} {mode:8s} median step {run['median_ms']:.3f} ms over {run['steps']} steps"
-                  f"  (load {run['load_avg_1m']:.2f})", file=sys.stderr, flush=True)
+            print(f"round {r + 1} {mode:8s} median step {run['median_ms']:.3f} ms over {run['steps']} steps,"
+                  f" {run['cpu_s']:.2f} s CPU  (load {run['load_avg_1m']:.2f})", file=sys.stderr, flush=True)
     pooled = {m: statistics.median([s for run in runs[m] for s in run["steps_ms"]]) for m in MODES}
     result = {
         "started": started,
@@ -119,6 +123,8 @@ def main() -> int:
         "ratio_reading_over_off": pooled["reading"] / pooled["off"],
         "ratio_stalled_over_off": pooled["stalled"] / pooled["off"],
         "round_medians_ms": {m: [run["median_ms"] for run in runs[m]] for m in MODES},
+        "cpu_s_median": {m: statistics.median(run["cpu_s"] for run in runs[m]) for m in MODES},
+        "load_avg_1m": {m: [run["load_avg_1m"] for run in runs[m]] for m in MODES},
         "steps": {m: sorted({run["steps"] for run in runs[m]}) for m in MODES},
         "dropped": {m: [run["foxglove"]["dropped"] for run in runs[m] if run["foxglove"]] for m in MODES},
         "client": {m: [run["client"] for run in runs[m]] for m in MODES if m != "off"},

@@ -33,7 +33,7 @@ import foxglove
 import orjson
 
 from flight_logs.errors import FlightLogError, UsageError
-from flight_logs.tee import LiveRecorder, LiveTee
+from flight_logs.tee import LiveRecorder
 from flight_logs.writer import FlightLogWriter
 
 DEFAULT_HOST = "127.0.0.1"  # loopback unless the user names a host
@@ -101,7 +101,8 @@ class LiveQueue:
 
     def take(self, due_before_ns: int | None = None) -> tuple[Any, ...] | None:
         """The oldest entry, or None when empty or (with ``due_before_ns``) when the oldest
-        was queued at or after that time. The caller is the only consumer while it takes."""
+        entry's enqueue time is not before that time. The caller is the only consumer while it
+        takes."""
         items = self._items
         try:
             head = items[0]
@@ -303,12 +304,10 @@ class LiveView:
         return f"{self.host}:{self.port}"
 
     def recorder(self, logged: Any = None) -> Any:
-        """The recorder a producer writes through: ``logged`` (a :class:`FlightLogWriter`)
-        teed to this view, or, with anything else (no log: None or a null recorder), a
-        :class:`LiveRecorder` that only feeds the view."""
-        if isinstance(logged, FlightLogWriter):
-            return LiveTee(logged, self.sink)
-        return LiveRecorder(self.sink)
+        """The recorder a producer writes through: a :class:`LiveRecorder` teeing ``logged`` (a
+        :class:`FlightLogWriter`) to this view, or, given anything else (no log: None or a null
+        recorder), feeding the view alone."""
+        return LiveRecorder(self.sink, logged if isinstance(logged, FlightLogWriter) else None)
 
     def wait_for_subscriber(self, timeout_s: float) -> bool:
         """Wait until a client has subscribed to a channel, at most ``timeout_s``; whether one has."""
@@ -346,4 +345,4 @@ class LiveView:
 
 
 __all__ = ["DEFAULT_HOST", "DEFAULT_MAX_QUEUED", "DEFAULT_PORT", "Derivation", "LiveQueue",
-           "LiveRecorder", "LiveSink", "LiveTee", "LiveView", "LiveViewError"]
+           "LiveRecorder", "LiveSink", "LiveView", "LiveViewError"]

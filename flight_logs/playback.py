@@ -11,8 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 from flight_logs.encoder import Mirror
 from flight_logs.encoding import encode_json
@@ -31,9 +30,6 @@ class PlaybackResult:
     speed: float
     wall_s: float
     interrupted: bool
-
-    def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 def play_log(log: FlightLog, sink: Mirror, speed: float = 1.0, ready: Callable[[], None] | None = None,

@@ -1,17 +1,17 @@
-"""The recorders a producer writes through while a live view runs (:mod:`flight_logs.live`).
+"""The recorder a producer writes through while a live view runs (:mod:`flight_logs.live`).
 
-:class:`LiveTee` is the MCAP writer with the view beside it, :class:`LiveRecorder` the view
-alone (no ``--log``). Both hand the view's sink the encoded channels and messages of
-:class:`~flight_logs.encoder.RecordEncoder`, so live and logged bytes are the same. The sink is
-anything with the :class:`~flight_logs.encoder.Mirror` calls, ``publish_queued(max_items)`` and
-an ``owner_delay_s`` attribute (:class:`flight_logs.live.LiveSink`).
+:class:`LiveRecorder` feeds the view's sink the encoded channels and messages of
+:class:`~flight_logs.encoder.RecordEncoder`: beside an MCAP writer (a tee: the writer's own
+methods, whose :attr:`~flight_logs.writer.FlightLogWriter.mirror` is the sink, so live and
+logged bytes are the same and encoded once) or alone (no ``--log``). The sink is anything with
+the :class:`~flight_logs.encoder.Mirror` calls, ``publish_queued(max_items)`` and an
+``owner_delay_s`` attribute (:class:`flight_logs.live.LiveSink`).
 """
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Mapping
-from types import TracebackType
 from typing import Any
 
 from flight_logs.encoder import RecordEncoder
@@ -20,15 +20,28 @@ from flight_logs.writer import FlightLogWriter
 
 
 class LiveRecorder(RecordEncoder):
-    """A :class:`~flight_logs.recorder.Recorder` that feeds a live view only (no log file)."""
+    """A :class:`~flight_logs.recorder.Recorder` feeding a live view, with ``writer``'s log or
+    without one.
 
-    path = None
-    error = None
+    With a writer the write methods are the writer's, bound (no extra call per record). Idle
+    writing (``write_queued``, ``owner_delay_s``) serves both: the live view first (a viewer
+    waits for it), then the file (whose thread writes what waits longer anyway).
+    """
 
-    def __init__(self, sink: Any) -> None:
+    def __init__(self, sink: Any, writer: FlightLogWriter | None = None) -> None:
         super().__init__()
         self._sink = sink
+        self.writer = writer
         self._lock = threading.Lock()
+        if writer is not None:
+            writer.mirror = sink
+            self.write_mavlink = writer.write_mavlink  # type: ignore[method-assign]
+            self.write_json = writer.write_json  # type: ignore[method-assign]
+            self.write_pose = writer.write_pose  # type: ignore[method-assign]
+            self.write_poses = writer.write_poses  # type: ignore[method-assign]
+            self.write_log = writer.write_log  # type: ignore[method-assign]
+
+    # -- without a writer: the encoder's channels and messages go to the sink -------------------
 
     def _declare(self, topic: str, encoding: str, schema_name: str | None,
                  schema: Mapping[str, Any] | None, metadata: dict[str, str]) -> None:
@@ -42,87 +55,54 @@ class LiveRecorder(RecordEncoder):
     def _put(self, topic: str, log_time_ns: int, publish_ns: int, data: bytes) -> None:
         self._sink.put(topic, log_time_ns, publish_ns, data)
 
+    # -- the rest of the Recorder ---------------------------------------------------------------
+
+    @property
+    def path(self) -> Any:
+        """The log file, None without a writer."""
+        return None if self.writer is None else self.writer.path
+
+    @property
+    def error(self) -> str | None:
+        """Why the log failed (the writer's), None while it works or without one."""
+        return None if self.writer is None else self.writer.error
+
     def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        """Nothing to do: the live protocol has no metadata records."""
+        """To the log (the live protocol has no metadata records)."""
+        if self.writer is not None:
+            self.writer.add_metadata(name, data)
 
     def add_attachment(self, name: str, data: bytes, media_type: str) -> None:
-        """Nothing to do: the live protocol has no attachments."""
+        """To the log (the live protocol has no attachments)."""
+        if self.writer is not None:
+            self.writer.add_attachment(name, data, media_type)
 
     def stats(self) -> dict[str, Any]:
-        return self._sink.stats()
+        """The log's counters with a writer, the view's without."""
+        return self._sink.stats() if self.writer is None else self.writer.stats()
 
     def write_queued(self, max_items: int = 8) -> int:
-        """Publish up to ``max_items`` queued messages now (the producer is idle); how many."""
-        return self._sink.publish_queued(max_items)
+        """Publish, else write to the log, up to ``max_items`` queued entries now; how many."""
+        done = self._sink.publish_queued(max_items)
+        return done if done or self.writer is None else self.writer.write_queued(max_items)
 
     @property
     def owner_delay_s(self) -> float | None:
-        """See :attr:`FlightLogWriter.owner_delay_s`; the same policy for the sink's thread."""
+        """See :attr:`FlightLogWriter.owner_delay_s`: the same policy for the view's thread."""
         return self._sink.owner_delay_s
 
     @owner_delay_s.setter
     def owner_delay_s(self, delay_s: float | None) -> None:
+        if self.writer is not None:
+            self.writer.owner_delay_s = delay_s  # validates it
         self._sink.owner_delay_s = delay_s
 
     def flush(self) -> None:
-        """Nothing to do: messages go out as soon as they are published."""
+        """Flush the log; live messages go out as they are published."""
+        if self.writer is not None:
+            self.writer.flush()
 
     def close(self) -> None:
-        """Nothing to do: the :class:`LiveView` owns the sink."""
-
-
-class LiveTee:
-    """The MCAP writer with a live view beside it; a :class:`~flight_logs.recorder.Recorder`.
-
-    The write methods are the writer's own (bound, not wrapped: no extra call per record); its
-    :attr:`~FlightLogWriter.mirror` hands the sink the same channels and bytes. Idle writing
-    (``write_queued``, ``owner_delay_s``) serves both: the live view first (a viewer waits for
-    it), then the file (whose thread writes what waits longer anyway).
-    """
-
-    def __init__(self, writer: FlightLogWriter, sink: Any) -> None:
-        writer.mirror = sink
-        self.writer = writer
-        self._sink = sink
-        self.write_mavlink = writer.write_mavlink
-        self.write_json = writer.write_json
-        self.write_pose = writer.write_pose
-        self.write_poses = writer.write_poses
-        self.write_log = writer.write_log
-        self.add_metadata = writer.add_metadata
-        self.add_attachment = writer.add_attachment
-        self.stats = writer.stats
-        self.flush = writer.flush
-
-    @property
-    def path(self) -> Any:
-        return self.writer.path
-
-    @property
-    def error(self) -> str | None:
-        return self.writer.error
-
-    def write_queued(self, max_items: int = 8) -> int:
-        """Publish, else write, up to ``max_items`` queued records now; how many."""
-        done = self._sink.publish_queued(max_items)
-        return done if done else self.writer.write_queued(max_items)
-
-    @property
-    def owner_delay_s(self) -> float | None:
-        return self.writer.owner_delay_s
-
-    @owner_delay_s.setter
-    def owner_delay_s(self, delay_s: float | None) -> None:
-        self.writer.owner_delay_s = delay_s
-        self._sink.owner_delay_s = self.writer.owner_delay_s
-
-    def close(self) -> None:
-        """Close the log file (the :class:`LiveView` is closed by its owner)."""
-        self.writer.close()
-
-    def __enter__(self) -> LiveTee:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
+        """Close the log file, if any (the :class:`~flight_logs.live.LiveView` is closed by its owner)."""
+        if self.writer is not None:
+            self.writer.close()

@@ -9,6 +9,7 @@ them from the options recorded in the log.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -209,7 +210,7 @@ def play_to_foxglove(args: argparse.Namespace) -> int:
                               ready=lambda: wait_for_viewer(view, args.foxglove_wait, quiet=False, name=PROG))
         finally:
             stats = close_live_view(view)
-    summary = {**result.as_dict(), "foxglove": stats}
+    summary = {**dataclasses.asdict(result), "foxglove": stats}
     if args.json:
         print(json.dumps(summary, allow_nan=False))
     else:

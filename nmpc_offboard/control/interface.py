@@ -51,7 +51,7 @@ class ControlResult:
     saturated : the lower level had to saturate a demand outside the feasible set.
     info : free-form extra statistics (cost, residuals, ...), JSON-serialisable.
     state_bounds : (lo, hi), each (H_p, 12): the bounds on the predicted states X_1..X_H the
-        step was posed with (interval-tightened ones when set; ±inf where free), or None for
+        step is posed with (interval-tightened ones when set; ±inf where free), or None for
         controllers without state bounds. The arrays are replaced, never changed in place,
         when the bounds change, so a recorder can tell a change by identity.
     """

@@ -40,7 +40,7 @@ from flight_logs.topics import (
     SIM_GROUND_TRUTH,
     SIM_POSE,
 )
-from nmpc_offboard.live.scene import Box, Disc, Entity, Label, Polyline, Rgba, SceneInputs, describe
+from nmpc_offboard.live.scene import Entity, Label, Polyline, Rgba, SceneInputs, Solid, describe
 from nmpc_offboard.params import VehicleParams
 
 SCENE_TOPIC = "/scene"
@@ -59,15 +59,17 @@ def _color(rgba: Rgba) -> Color:
     return Color(r=rgba[0], g=rgba[1], b=rgba[2], a=rgba[3])
 
 
-def _cube(b: Box) -> CubePrimitive:
-    return CubePrimitive(pose=_pose(b.centre_m, b.q_wxyz),
-                         size=Vector3(x=b.size_m[0], y=b.size_m[1], z=b.size_m[2]), color=_color(b.rgba))
+def _size(s: Solid) -> Vector3:
+    return Vector3(x=s.size_m[0], y=s.size_m[1], z=s.size_m[2])
 
 
-def _cylinder(d: Disc) -> CylinderPrimitive:
-    return CylinderPrimitive(pose=_pose(d.centre_m, d.q_wxyz),
-                             size=Vector3(x=d.diameter_m, y=d.diameter_m, z=d.height_m),
-                             bottom_scale=1.0, top_scale=1.0, color=_color(d.rgba))
+def _cube(s: Solid) -> CubePrimitive:
+    return CubePrimitive(pose=_pose(s.centre_m, s.q_wxyz), size=_size(s), color=_color(s.rgba))
+
+
+def _cylinder(s: Solid) -> CylinderPrimitive:
+    return CylinderPrimitive(pose=_pose(s.centre_m, s.q_wxyz), size=_size(s), bottom_scale=1.0,
+                             top_scale=1.0, color=_color(s.rgba))
 
 
 def _line(p: Polyline) -> LinePrimitive:
@@ -87,7 +89,8 @@ def scene_update(entities: list[Entity], log_time_ns: int, frame_id: str = FRAME
     stamp = Timestamp(sec=log_time_ns // 1_000_000_000, nsec=log_time_ns % 1_000_000_000)
     return SceneUpdate(entities=[
         SceneEntity(timestamp=stamp, frame_id=frame_id, id=e.id,
-                    cubes=[_cube(b) for b in e.boxes], cylinders=[_cylinder(d) for d in e.discs],
+                    cubes=[_cube(s) for s in e.solids if s.shape == "cube"],
+                    cylinders=[_cylinder(s) for s in e.solids if s.shape == "cylinder"],
                     lines=[_line(p) for p in e.lines], texts=[_text(t) for t in e.labels])
         for e in entities])
 

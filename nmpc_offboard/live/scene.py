@@ -44,23 +44,14 @@ LABEL_RGBA: Rgba = (1.0, 1.0, 1.0, 1.0)
 
 
 @dataclass(frozen=True)
-class Box:
-    """A cuboid: centre (m), orientation (wxyz), edge lengths (m) along its own axes."""
+class Solid:
+    """A cuboid (``shape`` "cube") or a cylinder along its own z axis ("cylinder", ``size_m`` =
+    diameter, diameter, height): centre (m), orientation (wxyz), size (m) along its own axes."""
 
+    shape: str
     centre_m: Vector
     q_wxyz: tuple[float, float, float, float]
     size_m: Vector
-    rgba: Rgba
-
-
-@dataclass(frozen=True)
-class Disc:
-    """A cylinder whose axis is its own z: centre, orientation, diameter and height (m)."""
-
-    centre_m: Vector
-    q_wxyz: tuple[float, float, float, float]
-    diameter_m: float
-    height_m: float
     rgba: Rgba
 
 
@@ -90,8 +81,7 @@ class Entity:
     """One thing of the scene, replaced as a whole at each update (by ``id``)."""
 
     id: str
-    boxes: tuple[Box, ...] = ()
-    discs: tuple[Disc, ...] = ()
+    solids: tuple[Solid, ...] = ()
     lines: tuple[Polyline, ...] = ()
     labels: tuple[Label, ...] = ()
 
@@ -139,25 +129,28 @@ def vehicle_entity(position_m: Sequence[float], q_wxyz: Sequence[float], omega_r
     R = rotation_from_quaternion_wxyz(q)
     arm = params.arm_length_m
     span = 2.0 * arm + ROTOR_DIAMETER_PER_ARM * arm
-    boxes = (Box(_vec(p), q, (span, ARM_WIDTH_M, ARM_WIDTH_M), BODY_RGBA),
-             Box(_vec(p), q, (ARM_WIDTH_M, span, ARM_WIDTH_M), BODY_RGBA))
+    solids = [Solid("cube", _vec(p), q, (span, ARM_WIDTH_M, ARM_WIDTH_M), BODY_RGBA),
+              Solid("cube", _vec(p), q, (ARM_WIDTH_M, span, ARM_WIDTH_M), BODY_RGBA)]
     omega_max = np.asarray(params.omega_max_rad_s, dtype=float)
     shares = (np.full(4, np.nan) if omega_rad_s is None else
               np.asarray(omega_rad_s, dtype=float).reshape(4) / omega_max)
-    discs, labels = [], []
+    labels = []
+    diameter = ROTOR_DIAMETER_PER_ARM * arm
     for i, direction in enumerate(ROTOR_DIRECTIONS_FLU):
         centre = p + R @ (arm * np.asarray(direction))
-        discs.append(Disc(_vec(centre), q, ROTOR_DIAMETER_PER_ARM * arm, ARM_WIDTH_M, share_rgba(shares[i])))
+        solids.append(Solid("cylinder", _vec(centre), q, (diameter, diameter, ARM_WIDTH_M),
+                            share_rgba(shares[i])))
         text = f"Ω{i + 1} ?" if not math.isfinite(shares[i]) else f"Ω{i + 1} {100.0 * shares[i]:.0f}%"
         labels.append(Label(_vec(centre + np.array([0.0, 0.0, 0.6 * arm])), text))
-    return Entity("vehicle", boxes=boxes, discs=tuple(discs), labels=tuple(labels))
+    return Entity("vehicle", solids=tuple(solids), labels=tuple(labels))
 
 
 def reference_entity(reference: Sequence[Sequence[float]]) -> Entity:
     """The reference window: its positions joined, and a marker at the present row."""
     rows = [(float(r[0]), float(r[1]), float(r[2])) for r in reference]
-    marker = Box(rows[0], (1.0, 0.0, 0.0, 0.0), (0.04, 0.04, 0.04), REFERENCE_RGBA) if rows else None
-    return Entity("reference", boxes=(marker,) if marker else (),
+    size = (0.04, 0.04, 0.04)
+    marker = (Solid("cube", rows[0], (1.0, 0.0, 0.0, 0.0), size, REFERENCE_RGBA),) if rows else ()
+    return Entity("reference", solids=marker,
                   lines=(Polyline(tuple(rows), REFERENCE_RGBA),))
 
 
@@ -189,7 +182,7 @@ def prediction_entity(predicted: Sequence[Sequence[float]],
 
 
 def position_box(lo: Sequence[float | None], hi: Sequence[float | None], around_m: Sequence[float]
-                 ) -> Box | None:
+                 ) -> Solid | None:
     """The box of the bounds on x, y, z (a free side drawn POSITION_EXTENT_M from ``around_m``);
     None when every position is free."""
     if all(lo[i] is None and hi[i] is None for i in (X, Y, Z)):
@@ -200,7 +193,7 @@ def position_box(lo: Sequence[float | None], hi: Sequence[float | None], around_
         b = hi[i] if hi[i] is not None else float(around_m[axis]) + POSITION_EXTENT_M
         centre.append(0.5 * (a + b))
         size.append(max(b - a, 0.0))
-    return Box(_vec(centre), (1.0, 0.0, 0.0, 0.0), _vec(size), BOUNDS_RGBA)
+    return Solid("cube", _vec(centre), (1.0, 0.0, 0.0, 0.0), _vec(size), BOUNDS_RGBA)
 
 
 def tilt_outline(lo: Sequence[float | None], hi: Sequence[float | None], position_m: Sequence[float],
@@ -241,7 +234,7 @@ def bounds_entity(bounds: tuple[Sequence[Sequence[float | None]], Sequence[Seque
         p = np.asarray(position_m, dtype=float)
         lines = [Polyline(outline, colour, thickness_m=0.008, loop=True),
                  Polyline((_vec(p), _vec(p + length * R[:, 2])), colour, thickness_m=0.008)]
-    return Entity("bounds", boxes=(box,) if box else (), lines=tuple(lines))
+    return Entity("bounds", solids=(box,) if box else (), lines=tuple(lines))
 
 
 def describe(inputs: SceneInputs, params: VehicleParams) -> list[Entity]:

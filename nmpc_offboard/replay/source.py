@@ -149,7 +149,7 @@ def _json_attachment(path: Path, attachments: dict[str, bytes], name: str) -> di
 
 
 def logged_params(log: Any) -> Any:
-    """The vehicle parameters a log was recorded with: the controller's ``params.json``, the
+    """The vehicle parameters a log records: the controller's ``params.json``, the
     stub's ``stub_config.json`` (its ``params``), else the defaults with the run's Ω_max
     (what the 3-D scene of a playback needs: the rotor geometry and limits)."""
     from nmpc_offboard.params import VehicleParams, params_from_mapping

@@ -14,7 +14,7 @@ from flight_logs.errors import UsageError
 from flight_logs.live import LiveQueue, LiveView, LiveViewError
 from flight_logs.playback import play_log
 from flight_logs.reader import open_log
-from flight_logs.tee import LiveRecorder, LiveTee
+from flight_logs.tee import LiveRecorder
 from flight_logs.topics import NMPC_SOLVER_STATS
 from flight_logs.writer import FlightLogWriter
 from tests.support.foxglove_client import connect_when_up
@@ -89,7 +89,7 @@ def test_a_client_gets_the_logged_bytes_of_every_channel_and_the_file_is_unchang
     with LiveView("127.0.0.1", 0, "test") as view:
         writer = FlightLogWriter.create(tmp_path)
         recorder = view.recorder(writer)
-        assert isinstance(recorder, LiveTee) and recorder.path == writer.path
+        assert recorder.writer is writer and recorder.path == writer.path
         client = connect_when_up(view.port, 10)
         recorder.write_json(NMPC_SOLVER_STATS, {"status": "ok", "solve_ms": 1.0, "iterations": 1}, 5)
         assert client.pump(lambda c: bool(c.subscriptions), 10)
@@ -113,7 +113,7 @@ def test_a_client_gets_the_logged_bytes_of_every_channel_and_the_file_is_unchang
 def test_without_a_log_the_view_alone_is_the_recorder_and_the_owner_can_publish_in_its_waits():
     with LiveView("127.0.0.1", 0) as view:
         recorder = view.recorder(None)
-        assert isinstance(recorder, LiveRecorder) and recorder.path is None
+        assert isinstance(recorder, LiveRecorder) and recorder.writer is None and recorder.path is None
         recorder.owner_delay_s = 60.0  # the thread leaves the recent entries to the producer
         for k in range(10):
             recorder.write_log("info", f"line {k}", "test", 1_000 + k)

@@ -10,15 +10,7 @@ import foxglove
 import numpy as np
 import pytest
 
-from flight_logs.topics import (
-    ESTIMATOR_POSE,
-    NMPC_PREDICTION,
-    NMPC_REFERENCE,
-    NMPC_SOLVER_STATS,
-    NMPC_STATE_BOUNDS,
-    SIM_GROUND_TRUTH,
-    SIM_POSE,
-)
+from flight_logs import topics
 from nmpc_offboard.frames import rotation_from_euler_zyx
 from nmpc_offboard.live.layout import layout_text
 from nmpc_offboard.live.publish import SCENE_TOPIC, VehicleScene, scene_update
@@ -64,11 +56,12 @@ def test_the_rotors_sit_at_the_arm_tips_of_the_plus_layout_coloured_by_their_own
     q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
     inputs = SceneInputs(pose=([1.0, 2.0, 3.0], q), omega_rad_s=[200.0, 200.0, 200.0, 200.0])
     vehicle = _by_id(describe(inputs, P))["vehicle"]
-    centres = np.array([d.centre_m for d in vehicle.discs])
+    rotors = [s for s in vehicle.solids if s.shape == "cylinder"]
+    centres = np.array([d.centre_m for d in rotors])
     arm = P.arm_length_m
     expected = [[1.0, 2.0 + arm, 3.0], [1.0 - arm, 2.0, 3.0], [1.0, 2.0 - arm, 3.0], [1.0 + arm, 2.0, 3.0]]
     assert np.allclose(centres, expected)
-    assert [d.rgba for d in vehicle.discs] == [share_rgba(0.5)] * 3 + [share_rgba(1.0)]  # rotor 4: 200 of 200
+    assert [d.rgba for d in rotors] == [share_rgba(0.5)] * 3 + [share_rgba(1.0)]  # rotor 4: 200 of 200
     assert [t.text for t in vehicle.labels] == ["Ω1 50%", "Ω2 50%", "Ω3 50%", "Ω4 100%"]
 
 
@@ -105,10 +98,10 @@ def test_a_floor_is_drawn_as_a_box_from_it_upwards_and_free_positions_as_none():
     inputs = SceneInputs(pose=([0.0, 0.0, 1.0], (1.0, 0.0, 0.0, 0.0)),
                          predicted=np.tile(hover_state((0.0, 0.0, 1.0)), (3, 1)).tolist(),
                          bounds=_bounds(2, 0.5, z_floor_m=0.2))
-    box = _by_id(describe(inputs, P))["bounds"].boxes[0]
+    box = _by_id(describe(inputs, P))["bounds"].solids[0]
     assert box.centre_m[2] - box.size_m[2] / 2 == pytest.approx(0.2)
     inputs.bounds = _bounds(2, 0.5)
-    assert _by_id(describe(inputs, P))["bounds"].boxes == ()
+    assert _by_id(describe(inputs, P))["bounds"].solids == ()
 
 
 def _pose_payload(x: float, y: float, z: float) -> dict:
@@ -120,21 +113,22 @@ def test_the_scene_remembers_the_records_of_a_step_and_publishes_at_its_end():
     ctx = foxglove.Context()
     scene = VehicleScene(P)
     scene.start(ctx)
-    assert scene.wants(NMPC_STATE_BOUNDS) and not scene.wants(NMPC_PREDICTION)  # nobody watches
+    assert scene.wants(topics.NMPC_STATE_BOUNDS) and not scene.wants(topics.NMPC_PREDICTION)  # nobody watches
     pred = np.tile(hover_state((1.0, 2.0, 3.0)), (3, 1))
-    scene.observe(ESTIMATOR_POSE, _pose_payload(1.0, 2.0, 3.0), 10)
-    scene.observe(NMPC_REFERENCE, {"ref": [[1.0, 2.0, 3.0, 0.0]] * 3}, 10)
-    scene.observe(NMPC_PREDICTION, {"x": pred.tolist(), "omega_rad_s": [[100.0, 200.0, 300.0, 50.0]]}, 10)
-    scene.observe(NMPC_STATE_BOUNDS, {"lo": _bounds(2, 0.5)[0], "hi": _bounds(2, 0.5)[1]}, 10)
-    scene.observe(NMPC_SOLVER_STATS, {"status": "ok"}, 10)
+    scene.observe(topics.ESTIMATOR_POSE, _pose_payload(1.0, 2.0, 3.0), 10)
+    scene.observe(topics.NMPC_REFERENCE, {"ref": [[1.0, 2.0, 3.0, 0.0]] * 3}, 10)
+    plan = [[100.0, 200.0, 300.0, 50.0]]
+    scene.observe(topics.NMPC_PREDICTION, {"x": pred.tolist(), "omega_rad_s": plan}, 10)
+    scene.observe(topics.NMPC_STATE_BOUNDS, {"lo": _bounds(2, 0.5)[0], "hi": _bounds(2, 0.5)[1]}, 10)
+    scene.observe(topics.NMPC_SOLVER_STATS, {"status": "ok"}, 10)
     assert scene.published == 0  # nobody subscribes: nothing is built
     inputs = scene.inputs
     assert inputs.pose[0] == [1.0, 2.0, 3.0] and inputs.omega_rad_s == [100.0, 200.0, 300.0, 50.0]
     assert [e.id for e in describe(inputs, P)] == ["vehicle", "bounds", "reference", "prediction"]
     message = scene_update(describe(inputs, P), 10)
     assert len(message.encode()) > 500  # the SDK took every primitive
-    scene.observe(SIM_POSE, _pose_payload(0.0, 0.0, 0.5), 20)  # a stub's records too
-    scene.observe(SIM_GROUND_TRUTH, {"x": [0.0] * 12, "omega_rad_s": [1.0, 2.0, 3.0, 4.0]}, 20)
+    scene.observe(topics.SIM_POSE, _pose_payload(0.0, 0.0, 0.5), 20)  # a stub's records too
+    scene.observe(topics.SIM_GROUND_TRUTH, {"x": [0.0] * 12, "omega_rad_s": [1.0, 2.0, 3.0, 4.0]}, 20)
     assert scene.inputs.pose[0] == [0.0, 0.0, 0.5] and scene.inputs.omega_rad_s == [1.0, 2.0, 3.0, 4.0]
     assert SCENE_TOPIC == "/scene"
 
