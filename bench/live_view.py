@@ -74,7 +74,10 @@ def run_once(mode: str, duration_s: float | None) -> dict:
         thread = None
         if mode != "off":
             port = free_tcp_port()
-            cmd += ["--foxglove", f"127.0.0.1:{port}", "--foxglove-wait", str(CONNECT_TIMEOUT_S)]
+            # No --foxglove-wait: every mode starts its flight the same way (a pause before it
+            # changes the first steps' times); the client connects as soon as the port is open,
+            # a few steps into the flight at worst.
+            cmd += ["--foxglove", f"127.0.0.1:{port}"]
             thread = threading.Thread(target=_watch, args=(port, mode, watcher), daemon=True)
         cpu0 = children_cpu_s()
         child = subprocess.Popen(cmd, cwd=REPO_ROOT, env=child_env(), stdout=subprocess.PIPE,

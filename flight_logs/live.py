@@ -336,6 +336,15 @@ class LiveView:
         stopper.join(_STOP_TIMEOUT_S)
         self._server_stopped = not stopper.is_alive()
 
+    def finish(self) -> dict[str, Any]:
+        """:meth:`close`, then :meth:`stats`; never raises (the run is over, its report is due
+        whatever the SDK does at shutdown: a failure is ``close_error``)."""
+        try:
+            self.close()
+        except Exception as exc:
+            return {**self.stats(), "close_error": f"{type(exc).__name__}: {exc}"}
+        return self.stats()
+
     def __enter__(self) -> LiveView:
         return self
 

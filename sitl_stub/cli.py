@@ -252,17 +252,6 @@ def open_live_view(endpoint: tuple[str, int] | None) -> Any:
     return view
 
 
-def close_live_view(view: Any) -> dict | None:
-    """Stop the live view; its counters (None without one). Never raises."""
-    if view is None:
-        return None
-    try:
-        view.close()
-    except Exception as exc:  # the report is due whatever the SDK does at shutdown
-        return {**view.stats(), "close_error": f"{type(exc).__name__}: {exc}"}
-    return view.stats()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     stop = {"flag": False}
 
@@ -312,7 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         closed = close_recorder(recorder)
         stats = {**vehicle.stats(), "log_error": log_error[0] if log_error else closed}
         if view is not None:
-            stats["foxglove"] = close_live_view(view)
+            stats["foxglove"] = view.finish()
         print(f"{PROG}: stopped at t = {vehicle.t_s:.3f} s; {json.dumps(stats)}", file=sys.stderr)
         return EXIT_OK
     except NmpcError as exc:
@@ -321,5 +310,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_OK
     finally:
         close_recorder(recorder)  # again after an error: closing twice is a no-op
-        close_live_view(view)
+        if view is not None:
+            view.finish()  # again after an error: closing twice is a no-op
         link.close()

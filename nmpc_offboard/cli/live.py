@@ -50,11 +50,5 @@ def wait_for_viewer(view: Any, timeout_s: float, quiet: bool, name: str = PROG) 
 
 def close_live_view(view: Any) -> dict | None:
     """Publish what is queued, stop the server; the view's counters for the summary (None
-    without a view). Never raises: the run is over and its summary must still come out."""
-    if view is None:
-        return None
-    try:
-        view.close()
-    except Exception as exc:  # the SDK's own failure at shutdown must not hide the summary
-        return {**view.stats(), "close_error": f"{type(exc).__name__}: {exc}"}
-    return view.stats()
+    without a view). Never raises."""
+    return None if view is None else view.finish()
