@@ -44,6 +44,10 @@ def test_the_contracts_hold_on_the_tree(tree_copy: Path) -> None:
     ("nmpc_offboard/mavlink/codec.py", "import nmpc_offboard.offboard.loop", "is layered"),
     ("sitl_stub/physics.py", "import nmpc_offboard.control.nmpc", "The SITL stub takes only"),
     ("flight_logs/reader.py", "import nmpc_offboard.params", "flight_logs is a leaf"),
+    ("nmpc_offboard/control/ocp.py", "import nmpc_offboard.live.scene", "Numerics never touch MAVLink"),
+    ("nmpc_offboard/estimation/ekf.py", "import foxglove", "Numerics never touch MAVLink"),
+    ("sitl_stub/vehicle.py", "import nmpc_offboard.live.publish", "The SITL stub takes only"),
+    ("nmpc_offboard/live/scene.py", "import nmpc_offboard.offboard.loop", "is layered"),
 ])
 def test_a_violating_import_breaks_its_contract(tree_copy: Path, tmp_path: Path, module: str, line: str,
                                                 contract: str) -> None:
