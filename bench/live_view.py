@@ -13,9 +13,10 @@ against the SITL stub in lockstep, MCAP logging on) three times, in turn:
 The step is the wall time between two control steps while flying (the publish times of the
 controller log's ``/nmpc/solver_stats``, one record a step, as ``bench/loop.py`` measures it).
 Alternating the three within a round spreads the shared machine's load over them alike; the
-result gives each round's medians and the ratios of the medians over all rounds' steps
-(``reading / off``, ``stalled / off``), the target being within 5 %, and the CPU seconds of
-each run's demo and stub processes (start-up included), which the machine's load moves less.
+result gives each round's medians, the ratios of the medians over all rounds' steps
+(``reading / off``, ``stalled / off``; the target: within 5 %), each round's ratios, the ratio
+of each mode's best round, and the CPU seconds of each run's demo and stub processes (start-up
+included), which the machine's load moves less.
 """
 
 from __future__ import annotations
@@ -119,13 +120,19 @@ def main() -> int:
             print(f"round {r + 1} {mode:8s} median step {run['median_ms']:.3f} ms over {run['steps']} steps,"
                   f" {run['cpu_s']:.2f} s CPU  (load {run['load_avg_1m']:.2f})", file=sys.stderr, flush=True)
     pooled = {m: statistics.median([s for run in runs[m] for s in run["steps_ms"]]) for m in MODES}
+    medians = {m: [run["median_ms"] for run in runs[m]] for m in MODES}
     result = {
         "started": started,
         "rounds": args.rounds,
         "median_step_ms": pooled,
         "ratio_reading_over_off": pooled["reading"] / pooled["off"],
         "ratio_stalled_over_off": pooled["stalled"] / pooled["off"],
-        "round_medians_ms": {m: [run["median_ms"] for run in runs[m]] for m in MODES},
+        "round_medians_ms": medians,
+        # Within a round the three runs share the machine's load most closely: each round's
+        # ratio, and the ratio of each mode's best (least disturbed) round.
+        "round_ratios": {m: [w / o for w, o in zip(medians[m], medians["off"], strict=True)]
+                         for m in MODES[1:]},
+        "ratio_of_best_rounds": {m: min(medians[m]) / min(medians["off"]) for m in MODES[1:]},
         "cpu_s_median": {m: statistics.median(run["cpu_s"] for run in runs[m]) for m in MODES},
         "load_avg_1m": {m: [run["load_avg_1m"] for run in runs[m]] for m in MODES},
         "steps": {m: sorted({run["steps"] for run in runs[m]}) for m in MODES},
