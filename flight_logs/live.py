@@ -13,10 +13,10 @@ A producer with idle moments of its own (the lockstep loop waiting for the vehic
 there instead (:meth:`LiveSink.publish_queued`, through the recorder's ``write_queued``): a
 thread drawing on the GIL while the control thread computes would delay it. With
 ``owner_delay_s`` set the thread leaves it the recent entries, as the MCAP writer's thread does
-(:mod:`flight_logs.sink`).
+(:mod:`flight_logs.sink`), and it gives the GIL up every few entries.
 
-:class:`Derivation` objects see decoded payloads of the topics they name, on the publishing
-side, and may publish channels of their own (the controller's 3-D scene). This package knows
+:class:`Derivation` objects see the records of the topics they name, on the publishing side,
+and may publish channels of their own (the controller's 3-D scene). This package knows
 nothing of vehicles; the derivations come from the producer.
 """
 
@@ -30,7 +30,6 @@ from types import TracebackType
 from typing import Any, Protocol
 
 import foxglove
-import orjson
 
 from flight_logs.errors import FlightLogError, UsageError
 from flight_logs.tee import LiveRecorder
@@ -40,7 +39,9 @@ DEFAULT_HOST = "127.0.0.1"  # loopback unless the user names a host
 DEFAULT_PORT = 8765  # Foxglove's default for a WebSocket connection
 DEFAULT_MAX_QUEUED = 4096  # ~80 control steps of every channel; a backstop, not a buffer
 _POLL_S = 0.02
-_BATCH = 16  # entries published between voluntary GIL releases of the thread
+# Entries published between voluntary GIL releases of the thread (~5 µs each with a client):
+# the control thread, when it wants the GIL, waits for one batch at most.
+_BATCH = 4
 _STOP_TIMEOUT_S = 2.0  # for the publisher to finish, and for the server to stop
 
 
@@ -55,12 +56,12 @@ class LiveViewError(FlightLogError, OSError):
 
 
 class Derivation(Protocol):
-    """Something built from the published records, on the publishing thread.
+    """Something built from the published records, on the publishing side.
 
-    ``topics``: the JSON topics whose payloads it reads. :meth:`start` creates its channels in
-    the view's SDK context; :meth:`wants` says whether it needs this record now (decoding costs
-    time: a scene nobody watches needs only what it must remember); :meth:`observe` takes the
-    decoded payload.
+    ``topics``: the JSON topics whose records it reads. :meth:`start` creates its channels in
+    the view's SDK context; :meth:`observe` takes one record's JSON bytes as published. It runs
+    where publishing runs (the thread, or the producer in its waits), holding the GIL: it must
+    be quick, so it keeps bytes and decodes only what it publishes.
     """
 
     topics: frozenset[str]
@@ -68,10 +69,7 @@ class Derivation(Protocol):
     def start(self, context: foxglove.Context) -> None:
         ...
 
-    def wants(self, topic: str) -> bool:
-        ...
-
-    def observe(self, topic: str, payload: Any, log_time_ns: int) -> None:
+    def observe(self, topic: str, data: bytes, log_time_ns: int) -> None:
         ...
 
 
@@ -227,8 +225,7 @@ class LiveSink(threading.Thread):
                 channel.log(data, log_time=log_time_ns)
                 self.published += 1
             for derivation in self._derivations.get(topic, ()):
-                if derivation.wants(topic):
-                    derivation.observe(topic, orjson.loads(data), log_time_ns)
+                derivation.observe(topic, data, log_time_ns)
         except Exception as exc:  # a bad record or a broken derivation must not stop the view
             self._count_error(topic, exc)
         return True

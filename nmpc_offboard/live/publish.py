@@ -1,17 +1,20 @@
 """The scene as a live channel: a :class:`flight_logs.live.Derivation` publishing
 ``foxglove.SceneUpdate`` messages on :data:`SCENE_TOPIC`.
 
-:class:`VehicleScene` keeps the latest records it needs (:class:`~nmpc_offboard.live.scene.SceneInputs`)
-and, at the last record of each control step (``/nmpc/solver_stats``; ``/sim/pose`` for a stub's
-log), publishes the step's scene. It runs where the view publishes (its thread, or the
-controller in its idle waits), never on the control path; while nobody watches the scene it
-decodes only the rare records it must remember (the state bounds).
+:class:`VehicleScene` keeps the latest record of each topic it needs, as bytes, and at the last
+record of a control step (``/nmpc/solver_stats``; ``/sim/pose`` for a stub's log) publishes the
+step's scene (:class:`~nmpc_offboard.live.scene.SceneInputs` decoded from them), while a client
+watches it and at most every SCENE_PERIOD_S of wall time: a lockstep flight runs its steps ten
+times faster than a screen shows them, and building a scene costs a few hundred µs of the GIL
+the control thread shares. It runs where the view publishes, never on the control path.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import time
+from collections.abc import Callable
 
+import orjson
 from foxglove import Context
 from foxglove.channels import SceneUpdateChannel
 from foxglove.messages import (
@@ -46,7 +49,7 @@ from nmpc_offboard.params import VehicleParams
 SCENE_TOPIC = "/scene"
 # The records that end a step: the scene is published then, with everything of that step.
 STEP_END_TOPICS = frozenset({NMPC_SOLVER_STATS, SIM_POSE})
-_REMEMBERED = frozenset({NMPC_STATE_BOUNDS})  # rare: kept even while nobody watches
+SCENE_PERIOD_S = 0.05  # at most 20 scenes a second of wall time (a real-time flight: every step)
 
 
 def _pose(centre_m: tuple[float, float, float], q_wxyz: tuple[float, float, float, float]) -> Pose:
@@ -108,9 +111,13 @@ class VehicleScene:
     topics = frozenset({ESTIMATOR_POSE, NMPC_REFERENCE, NMPC_PREDICTION, NMPC_STATE_BOUNDS,
                         SIM_POSE, SIM_GROUND_TRUTH}) | STEP_END_TOPICS
 
-    def __init__(self, params: VehicleParams) -> None:
+    def __init__(self, params: VehicleParams, period_s: float = SCENE_PERIOD_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.params = params
-        self.inputs = SceneInputs()
+        self.period_s = period_s
+        self._clock = clock
+        self._records: dict[str, bytes] = {}  # the latest record of each topic, undecoded
+        self._next_s = -float("inf")
         self.published = 0
         self._channel: SceneUpdateChannel | None = None
 
@@ -121,29 +128,35 @@ class VehicleScene:
         """Whether a client subscribes to the scene."""
         return self._channel is not None and self._channel.has_sinks()
 
-    def wants(self, topic: str) -> bool:
-        return topic in _REMEMBERED or self.watched()
+    def observe(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        """Keep one record; publish the scene when it ends a step, is watched and is due."""
+        self._records[topic] = data
+        if topic not in STEP_END_TOPICS or self._channel is None:
+            return
+        now_s = self._clock()
+        if now_s < self._next_s or not self.watched():
+            return
+        self._next_s = now_s + self.period_s
+        self._channel.log(scene_update(describe(self.inputs(), self.params), log_time_ns),
+                          log_time=log_time_ns)
+        self.published += 1
 
-    def observe(self, topic: str, payload: Any, log_time_ns: int) -> None:
-        """Take one record; publish the scene when it ends a step."""
-        self.remember(topic, payload)
-        if topic in STEP_END_TOPICS and self._channel is not None and self.watched():
-            self._channel.log(scene_update(describe(self.inputs, self.params), log_time_ns),
-                              log_time=log_time_ns)
-            self.published += 1
-
-    def remember(self, topic: str, payload: Any) -> None:
-        """Keep what ``payload`` of ``topic`` tells the scene (see :class:`SceneInputs`)."""
-        inputs = self.inputs
-        if topic in (ESTIMATOR_POSE, SIM_POSE):
-            inputs.pose = _pose_of(payload)
-        elif topic == NMPC_PREDICTION:
-            inputs.predicted = payload.get("x")
-            plan = payload.get("omega_rad_s") or []
+    def inputs(self) -> SceneInputs:
+        """The scene's inputs, decoded from the latest records (see :class:`SceneInputs`)."""
+        records = {topic: orjson.loads(data) for topic, data in self._records.items()}
+        inputs = SceneInputs()
+        pose = records.get(ESTIMATOR_POSE) or records.get(SIM_POSE)
+        if pose is not None:
+            inputs.pose = _pose_of(pose)
+        prediction = records.get(NMPC_PREDICTION)
+        if prediction is not None:
+            inputs.predicted = prediction.get("x")
+            plan = prediction.get("omega_rad_s") or []
             inputs.omega_rad_s = plan[0] if plan else None
-        elif topic == NMPC_REFERENCE:
-            inputs.reference = payload.get("ref")
-        elif topic == NMPC_STATE_BOUNDS:
-            inputs.bounds = (payload["lo"], payload["hi"])
-        elif topic == SIM_GROUND_TRUTH:
-            inputs.omega_rad_s = payload.get("omega_rad_s")
+        elif SIM_GROUND_TRUTH in records:
+            inputs.omega_rad_s = records[SIM_GROUND_TRUTH].get("omega_rad_s")
+        if NMPC_REFERENCE in records:
+            inputs.reference = records[NMPC_REFERENCE].get("ref")
+        if NMPC_STATE_BOUNDS in records:
+            inputs.bounds = (records[NMPC_STATE_BOUNDS]["lo"], records[NMPC_STATE_BOUNDS]["hi"])
+        return inputs

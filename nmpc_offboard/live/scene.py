@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nmpc_offboard.frames import rotation_from_euler_zyx, rotation_from_quaternion_wxyz
+from nmpc_offboard.frames import rotation_from_quaternion_wxyz
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.params import VehicleParams
 
@@ -32,7 +32,7 @@ ARM_WIDTH_M = 0.02
 PATH_THICKNESS_M = 0.015
 BOUND_TOUCH_REL = 1e-3  # a predicted state this close to a bound (of the bound's range) is on it
 POSITION_EXTENT_M = 5.0  # a free side of a position bound is drawn this far from the vehicle
-TILT_OUTLINE_POINTS = 12  # per side of the (φ, θ) box
+TILT_OUTLINE_POINTS = 6  # per side of the (φ, θ) box
 
 REFERENCE_RGBA: Rgba = (1.0, 0.55, 0.0, 1.0)
 PREDICTION_RGBA: Rgba = (0.1, 0.8, 0.3, 1.0)
@@ -126,22 +126,20 @@ def vehicle_entity(position_m: Sequence[float], q_wxyz: Sequence[float], omega_r
     labelled with it in per cent."""
     p = np.asarray(position_m, dtype=float)
     q = tuple(float(v) for v in q_wxyz)
-    R = rotation_from_quaternion_wxyz(q)
     arm = params.arm_length_m
+    centres = (p + arm * np.asarray(ROTOR_DIRECTIONS_FLU) @ rotation_from_quaternion_wxyz(q).T).tolist()
     span = 2.0 * arm + ROTOR_DIAMETER_PER_ARM * arm
-    solids = [Solid("cube", _vec(p), q, (span, ARM_WIDTH_M, ARM_WIDTH_M), BODY_RGBA),
-              Solid("cube", _vec(p), q, (ARM_WIDTH_M, span, ARM_WIDTH_M), BODY_RGBA)]
-    omega_max = np.asarray(params.omega_max_rad_s, dtype=float)
-    shares = (np.full(4, np.nan) if omega_rad_s is None else
-              np.asarray(omega_rad_s, dtype=float).reshape(4) / omega_max)
-    labels = []
+    centre = _vec(p)
+    solids = [Solid("cube", centre, q, (span, ARM_WIDTH_M, ARM_WIDTH_M), BODY_RGBA),
+              Solid("cube", centre, q, (ARM_WIDTH_M, span, ARM_WIDTH_M), BODY_RGBA)]
+    shares = ([math.nan] * 4 if omega_rad_s is None else
+              [float(w) / float(m) for w, m in zip(omega_rad_s, params.omega_max_rad_s, strict=True)])
     diameter = ROTOR_DIAMETER_PER_ARM * arm
-    for i, direction in enumerate(ROTOR_DIRECTIONS_FLU):
-        centre = p + R @ (arm * np.asarray(direction))
-        solids.append(Solid("cylinder", _vec(centre), q, (diameter, diameter, ARM_WIDTH_M),
-                            share_rgba(shares[i])))
-        text = f"Ω{i + 1} ?" if not math.isfinite(shares[i]) else f"Ω{i + 1} {100.0 * shares[i]:.0f}%"
-        labels.append(Label(_vec(centre + np.array([0.0, 0.0, 0.6 * arm])), text))
+    labels = []
+    for i, ((x, y, z), share) in enumerate(zip(centres, shares, strict=True)):
+        solids.append(Solid("cylinder", (x, y, z), q, (diameter, diameter, ARM_WIDTH_M), share_rgba(share)))
+        text = f"Ω{i + 1} ?" if not math.isfinite(share) else f"Ω{i + 1} {100.0 * share:.0f}%"
+        labels.append(Label((x, y, z + 0.6 * arm), text))
     return Entity("vehicle", solids=tuple(solids), labels=tuple(labels))
 
 
@@ -154,31 +152,37 @@ def reference_entity(reference: Sequence[Sequence[float]]) -> Entity:
                   lines=(Polyline(tuple(rows), REFERENCE_RGBA),))
 
 
-def on_bound(state: Sequence[float], lo: Sequence[float | None], hi: Sequence[float | None]) -> bool:
-    """Whether a predicted state sits on (or beyond) one of its bounds."""
-    for v, a, b in zip(state, lo, hi, strict=False):
-        if v is None:
-            continue
-        width = abs(b - a) if a is not None and b is not None else 1.0
-        tol = BOUND_TOUCH_REL * max(width, 1e-9)
-        if (a is not None and v <= a + tol) or (b is not None and v >= b - tol):
-            return True
-    return False
+def _bound_arrays(bounds: tuple[Sequence[Sequence[float | None]], Sequence[Sequence[float | None]]]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) as float arrays, a free side as ∓inf."""
+    def side(rows: Sequence[Sequence[float | None]], free: float) -> np.ndarray:
+        return np.array([[free if v is None else v for v in row] for row in rows], dtype=float)
+
+    return side(bounds[0], -np.inf), side(bounds[1], np.inf)
+
+
+def on_bound(states: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Per row of ``states`` (N × n, with lo and hi of the same shape): whether a component sits
+    on (or beyond) its bound, within BOUND_TOUCH_REL of the bound's range (of 1 when a side is
+    free)."""
+    width = np.where(np.isfinite(lo) & np.isfinite(hi), np.abs(hi - lo), 1.0)
+    tol = BOUND_TOUCH_REL * np.maximum(width, 1e-9)
+    return np.any((states <= lo + tol) | (states >= hi - tol), axis=-1)
 
 
 def prediction_entity(predicted: Sequence[Sequence[float]],
                       bounds: tuple[Sequence[Sequence[float | None]], Sequence[Sequence[float | None]]] | None
                       ) -> Entity:
     """The predicted horizon X_0..X_H as a path; a point on one of its step's bounds is red."""
-    rows = list(predicted)
-    points = tuple((float(x[X]), float(x[Y]), float(x[Z])) for x in rows)
-    colours = []
-    for i, x in enumerate(rows):
-        touching = False
-        if bounds is not None and i >= 1 and i - 1 < len(bounds[0]):  # bounds are for X_1..X_H
-            touching = on_bound(x, bounds[0][i - 1], bounds[1][i - 1])
-        colours.append(ON_BOUND_RGBA if touching else PREDICTION_RGBA)
-    return Entity("prediction", lines=(Polyline(points, PREDICTION_RGBA, point_rgba=tuple(colours)),))
+    x = np.asarray(predicted, dtype=float).reshape(-1, 12)
+    points = tuple(map(tuple, x[:, [X, Y, Z]].tolist()))
+    touching = np.zeros(len(x), dtype=bool)
+    if bounds is not None and len(x) > 1:  # the bounds are for X_1..X_H
+        lo, hi = _bound_arrays(bounds)
+        n = min(len(x) - 1, len(lo))
+        touching[1:n + 1] = on_bound(x[1:n + 1], lo[:n], hi[:n])
+    colours = tuple(ON_BOUND_RGBA if t else PREDICTION_RGBA for t in touching)
+    return Entity("prediction", lines=(Polyline(points, PREDICTION_RGBA, point_rgba=colours),))
 
 
 def position_box(lo: Sequence[float | None], hi: Sequence[float | None], around_m: Sequence[float]
@@ -205,14 +209,17 @@ def tilt_outline(lo: Sequence[float | None], hi: Sequence[float | None], positio
     if any(b is None for b in bounds):
         return ()
     phi_lo, phi_hi, th_lo, th_hi = (float(b) for b in bounds)
-    n = TILT_OUTLINE_POINTS
-    edge = ([(phi_lo + (phi_hi - phi_lo) * k / n, th_lo) for k in range(n)]
-            + [(phi_hi, th_lo + (th_hi - th_lo) * k / n) for k in range(n)]
-            + [(phi_hi - (phi_hi - phi_lo) * k / n, th_hi) for k in range(n)]
-            + [(phi_lo, th_hi - (th_hi - th_lo) * k / n) for k in range(n)])
-    p = np.asarray(position_m, dtype=float)
-    return tuple(_vec(p + length_m * rotation_from_euler_zyx(phi, theta, yaw_rad)[:, 2])
-                 for phi, theta in edge)
+    t = np.arange(TILT_OUTLINE_POINTS) / TILT_OUTLINE_POINTS
+    phi = np.concatenate([phi_lo + (phi_hi - phi_lo) * t, np.full_like(t, phi_hi),
+                          phi_hi - (phi_hi - phi_lo) * t, np.full_like(t, phi_lo)])
+    theta = np.concatenate([np.full_like(t, th_lo), th_lo + (th_hi - th_lo) * t,
+                            np.full_like(t, th_hi), th_hi - (th_hi - th_lo) * t])
+    # The third column of R = Rz(ψ)·Ry(θ)·Rx(φ) (frames.rotation_from_euler_zyx), for all at once.
+    sp, cp, st, ct = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta)
+    sy, cy = math.sin(yaw_rad), math.cos(yaw_rad)
+    axes = np.stack([cy * st * cp + sy * sp, sy * st * cp - cy * sp, ct * cp], axis=1)
+    points = np.asarray(position_m, dtype=float) + length_m * axes
+    return tuple(map(tuple, points.tolist()))
 
 
 def bounds_entity(bounds: tuple[Sequence[Sequence[float | None]], Sequence[Sequence[float | None]]],
@@ -228,8 +235,9 @@ def bounds_entity(bounds: tuple[Sequence[Sequence[float | None]], Sequence[Seque
     outline = tilt_outline(lo, hi, position_m, yaw, length)
     lines = []
     if outline:
-        touching = predicted_now is not None and on_bound(
-            [predicted_now[PHI], predicted_now[THETA]], [lo[PHI], lo[THETA]], [hi[PHI], hi[THETA]])
+        tilt_lo, tilt_hi = _bound_arrays(([[lo[PHI], lo[THETA]]], [[hi[PHI], hi[THETA]]]))
+        touching = predicted_now is not None and bool(
+            on_bound(np.array([[predicted_now[PHI], predicted_now[THETA]]]), tilt_lo, tilt_hi)[0])
         colour = ON_BOUND_RGBA if touching else TILT_RGBA
         p = np.asarray(position_m, dtype=float)
         lines = [Polyline(outline, colour, thickness_m=0.008, loop=True),

@@ -82,7 +82,7 @@ def test_a_client_of_a_lockstep_demo_decodes_what_the_log_holds_value_for_value(
     assert all(len(p["poses"]) == 11 and p["frame_id"] == "world" for p in poses)  # X_0..X_10
     scene = next(c for c in client.channels.values() if c.topic == "/scene")
     assert (scene.schema_name, scene.encoding) == ("foxglove.SceneUpdate", "protobuf")
-    assert len(client.received("/scene")) >= steps - 2
+    assert client.received("/scene")  # at most 20 a second of wall time: a few in a lockstep flight
     live = summary["offboard"]["foxglove"]
     assert live["dropped"] == 0 and live["errors"] == 0 and live["subscriptions"] >= len(COMPARED)
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import foxglove
 import numpy as np
 import pytest
 
 from flight_logs import topics
+from flight_logs.live import LiveView
 from nmpc_offboard.frames import rotation_from_euler_zyx
 from nmpc_offboard.live.layout import layout_text
 from nmpc_offboard.live.publish import SCENE_TOPIC, VehicleScene, scene_update
@@ -25,6 +27,7 @@ from nmpc_offboard.live.scene import (
 )
 from nmpc_offboard.model import PHI, THETA, X, Z, hover_state
 from nmpc_offboard.params import VehicleParams
+from tests.support.foxglove_client import connect_when_up
 from tests.support.processes import REPO_ROOT
 
 P = VehicleParams(omega_max_rad_s=(400.0, 400.0, 400.0, 200.0))
@@ -80,15 +83,17 @@ def test_the_predicted_path_is_the_predicted_positions_red_where_a_state_is_on_i
 
 
 def test_on_bound_ignores_free_sides_and_is_relative_to_the_range():
-    assert not on_bound([0.0, 5.0], [None, None], [None, None])
-    assert on_bound([0.4999], [-0.5], [0.5]) and not on_bound([0.49], [-0.5], [0.5])
-    assert on_bound([-3.0], [-2.0], [None])  # beyond counts too
+    inf = np.inf
+    lo, hi = np.array([[-0.5, -inf]]), np.array([[0.5, inf]])
+    assert not on_bound(np.array([[0.0, 5.0]]), lo, hi)[0]  # a free side never touches
+    assert on_bound(np.array([[0.4999, 0.0]]), lo, hi)[0] and not on_bound(np.array([[0.49, 0.0]]), lo, hi)[0]
+    assert on_bound(np.array([[0.0, -3.0]]), np.array([[-inf, -2.0]]), np.array([[inf, inf]]))[0]  # beyond
 
 
 def test_the_tilt_outline_is_where_the_thrust_axis_points_at_the_box_corners():
     tilt = 0.5
     outline = np.array(tilt_outline(_bounds(1, tilt)[0][0], _bounds(1, tilt)[1][0], [0, 0, 0], 0.3, 1.0))
-    assert len(outline) == 48 and np.allclose(np.linalg.norm(outline, axis=1), 1.0)
+    assert len(outline) == 24 and np.allclose(np.linalg.norm(outline, axis=1), 1.0)
     corner = rotation_from_euler_zyx(-tilt, -tilt, 0.3)[:, 2]
     assert np.allclose(outline[0], corner)
     assert tilt_outline([None] * 12, [None] * 12, [0, 0, 0], 0.0, 1.0) == ()
@@ -109,28 +114,61 @@ def _pose_payload(x: float, y: float, z: float) -> dict:
             "pose": {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}}
 
 
-def test_the_scene_remembers_the_records_of_a_step_and_publishes_at_its_end():
+def _record(payload: dict) -> bytes:
+    return json.dumps(payload).encode()
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now_s = 100.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def test_the_scene_decodes_the_latest_records_of_a_step_and_publishes_at_most_every_period():
     ctx = foxglove.Context()
-    scene = VehicleScene(P)
+    clock = _Clock()
+    scene = VehicleScene(P, period_s=0.05, clock=clock)
     scene.start(ctx)
-    assert scene.wants(topics.NMPC_STATE_BOUNDS) and not scene.wants(topics.NMPC_PREDICTION)  # nobody watches
     pred = np.tile(hover_state((1.0, 2.0, 3.0)), (3, 1))
-    scene.observe(topics.ESTIMATOR_POSE, _pose_payload(1.0, 2.0, 3.0), 10)
-    scene.observe(topics.NMPC_REFERENCE, {"ref": [[1.0, 2.0, 3.0, 0.0]] * 3}, 10)
+    scene.observe(topics.ESTIMATOR_POSE, _record(_pose_payload(1.0, 2.0, 3.0)), 10)
+    scene.observe(topics.NMPC_REFERENCE, _record({"ref": [[1.0, 2.0, 3.0, 0.0]] * 3}), 10)
     plan = [[100.0, 200.0, 300.0, 50.0]]
-    scene.observe(topics.NMPC_PREDICTION, {"x": pred.tolist(), "omega_rad_s": plan}, 10)
-    scene.observe(topics.NMPC_STATE_BOUNDS, {"lo": _bounds(2, 0.5)[0], "hi": _bounds(2, 0.5)[1]}, 10)
-    scene.observe(topics.NMPC_SOLVER_STATS, {"status": "ok"}, 10)
+    scene.observe(topics.NMPC_PREDICTION, _record({"x": pred.tolist(), "omega_rad_s": plan}), 10)
+    scene.observe(topics.NMPC_STATE_BOUNDS, _record({"lo": _bounds(2, 0.5)[0], "hi": _bounds(2, 0.5)[1]}), 10)
+    scene.observe(topics.NMPC_SOLVER_STATS, _record({"status": "ok"}), 10)
     assert scene.published == 0  # nobody subscribes: nothing is built
-    inputs = scene.inputs
+    inputs = scene.inputs()
     assert inputs.pose[0] == [1.0, 2.0, 3.0] and inputs.omega_rad_s == [100.0, 200.0, 300.0, 50.0]
     assert [e.id for e in describe(inputs, P)] == ["vehicle", "bounds", "reference", "prediction"]
-    message = scene_update(describe(inputs, P), 10)
-    assert len(message.encode()) > 500  # the SDK took every primitive
-    scene.observe(topics.SIM_POSE, _pose_payload(0.0, 0.0, 0.5), 20)  # a stub's records too
-    scene.observe(topics.SIM_GROUND_TRUTH, {"x": [0.0] * 12, "omega_rad_s": [1.0, 2.0, 3.0, 4.0]}, 20)
-    assert scene.inputs.pose[0] == [0.0, 0.0, 0.5] and scene.inputs.omega_rad_s == [1.0, 2.0, 3.0, 4.0]
-    assert SCENE_TOPIC == "/scene"
+    assert len(scene_update(describe(inputs, P), 10).encode()) > 500  # the SDK took every primitive
+    with LiveView("127.0.0.1", 0, derivations=[]) as view:  # a subscriber, for the pacing
+        watched = VehicleScene(P, period_s=0.05, clock=clock)
+        watched.start(view.context)
+        client = connect_when_up(view.port, 10, wanted={SCENE_TOPIC})
+        assert client.pump(lambda c: bool(c.subscriptions), 10)
+        deadline = time.monotonic() + 10
+        while not watched.watched() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for k in range(10):  # ten steps in 0.1 s of wall time: two scenes
+            clock.now_s = 100.0 + 0.01 * k
+            watched.observe(topics.ESTIMATOR_POSE, _record(_pose_payload(0.0, 0.0, 0.1 * k)), k)
+            watched.observe(topics.NMPC_SOLVER_STATS, _record({"status": "ok"}), k)
+        assert watched.published == 2
+        assert client.pump(lambda c: len(c.received(SCENE_TOPIC)) == 2, 10)
+        assert [t for t, _ in client.received(SCENE_TOPIC)] == [0, 5]
+        client.close()
+
+
+def test_a_stub_log_gives_the_true_pose_and_rotor_speeds():
+    scene = VehicleScene(P)
+    scene.observe(topics.SIM_POSE, _record(_pose_payload(0.0, 0.0, 0.5)), 20)
+    truth = {"x": [0.0] * 12, "omega_rad_s": [1.0, 2.0, 3.0, 4.0]}
+    scene.observe(topics.SIM_GROUND_TRUTH, _record(truth), 20)
+    inputs = scene.inputs()
+    assert inputs.pose[0] == [0.0, 0.0, 0.5] and inputs.omega_rad_s == [1.0, 2.0, 3.0, 4.0]
+    assert inputs.predicted is None and inputs.bounds is None
 
 
 def test_the_committed_layout_is_the_generated_one_and_shows_the_scene_and_the_log_channels():
