@@ -5,8 +5,10 @@ round runs ``python -m nmpc_offboard demo --quiet --json --no-plots`` (the full 
 against the SITL stub in lockstep, MCAP logging on) three times, in turn:
 
 - ``off``: without ``--foxglove``;
-- ``reading``: with ``--foxglove`` and a WebSocket client that subscribes to every channel (the
-  log's and the 3-D scene) and reads all the time;
+- ``reading``: with ``--foxglove`` and a WebSocket client that subscribes to the channels the
+  layout ``docs/foxglove-layout.json`` shows (what Foxglove with it subscribes to: the scene,
+  the poses, the predicted path, the estimate, the reference, the solver statistics, the log;
+  ``--subscribe all``: every channel, the raw and decoded MAVLink too) and reads all the time;
 - ``stalled``: the same client, which stops reading once the flight streams (a small receive
   buffer and one frame of read-ahead, so the server's sends back up at once).
 
@@ -37,6 +39,7 @@ if str(REPO_ROOT) not in sys.path:  # this checkout's packages and test harness
     sys.path.insert(0, str(REPO_ROOT))
 
 from bench.loop import step_intervals_ms  # noqa: E402
+from nmpc_offboard.live.layout import layout_topics  # noqa: E402
 from tests.support.foxglove_client import FoxgloveClient, connect_when_up  # noqa: E402
 from tests.support.processes import child_env, children_cpu_s, end_process, free_tcp_port  # noqa: E402
 
@@ -46,14 +49,15 @@ CONNECT_TIMEOUT_S = 120.0
 STREAMING_TOPIC = "/nmpc/solver_stats"  # advertised with the flight's first step
 
 
-def _watch(port: int, mode: str, out: dict) -> None:
+def _watch(port: int, mode: str, wanted: frozenset[str] | None, out: dict) -> None:
     """The client of one run: reads until the server closes, or stops once the flight streams."""
     try:
         if mode == "reading":
-            client = connect_when_up(port, CONNECT_TIMEOUT_S)
+            client = connect_when_up(port, CONNECT_TIMEOUT_S, wanted=wanted)
             client.pump(timeout_s=RUN_TIMEOUT_S)
         else:
-            client = connect_when_up(port, CONNECT_TIMEOUT_S, receive_buffer_bytes=4096, max_queue=1)
+            client = connect_when_up(port, CONNECT_TIMEOUT_S, wanted=wanted, receive_buffer_bytes=4096,
+                                     max_queue=1)
             client.pump(lambda c: STREAMING_TOPIC in c.topics(), CONNECT_TIMEOUT_S)
             out["stalled_after"] = len(client.messages)
             out["client"] = client  # closed by the caller once the run is over
@@ -64,7 +68,7 @@ def _watch(port: int, mode: str, out: dict) -> None:
         out["error"] = f"{type(exc).__name__}: {exc}"
 
 
-def run_once(mode: str, duration_s: float | None) -> dict:
+def run_once(mode: str, duration_s: float | None, wanted: frozenset[str] | None) -> dict:
     """One demo run in ``mode``; its step intervals and the live view's counters."""
     with tempfile.TemporaryDirectory(prefix="nmpc-live-") as out:
         cmd = [sys.executable, "-m", "nmpc_offboard", "demo", "--quiet", "--json", "--no-plots",
@@ -79,7 +83,7 @@ def run_once(mode: str, duration_s: float | None) -> dict:
             # changes the first steps' times); the client connects as soon as the port is open,
             # a few steps into the flight at worst.
             cmd += ["--foxglove", f"127.0.0.1:{port}"]
-            thread = threading.Thread(target=_watch, args=(port, mode, watcher), daemon=True)
+            thread = threading.Thread(target=_watch, args=(port, mode, wanted, watcher), daemon=True)
         cpu0 = children_cpu_s()
         child = subprocess.Popen(cmd, cwd=REPO_ROOT, env=child_env(), stdout=subprocess.PIPE,
                                  stderr=subprocess.PIPE, text=True)
@@ -101,7 +105,7 @@ def run_once(mode: str, duration_s: float | None) -> dict:
         steps = step_intervals_ms(summary["logs"]["controller"])
     return {"mode": mode, "steps_ms": steps, "median_ms": statistics.median(steps),
             "steps": summary["offboard"]["steps"], "foxglove": summary["offboard"].get("foxglove"),
-            "cpu_s": cpu_s,
+            "cpu_s": cpu_s, "solve_ms_median": summary["offboard"]["solve_ms"]["median"],
             "client": watcher, "load_avg_1m": os.getloadavg()[0]}
 
 
@@ -109,13 +113,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5, help="rounds of the three runs (default 5)")
     parser.add_argument("--duration", type=float, default=None, help="mission seconds (default: all)")
+    parser.add_argument("--subscribe", choices=("layout", "all"), default="layout",
+                        help="the clients' channels: the layout's (default) or every one")
     args = parser.parse_args()
+    wanted = layout_topics() if args.subscribe == "layout" else None
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     runs = {m: [] for m in MODES}
     for r in range(max(1, args.rounds)):
         order = MODES[r % 3:] + MODES[:r % 3]  # who goes first turns with the rounds
         for mode in order:
-            run = run_once(mode, args.duration)
+            run = run_once(mode, args.duration, wanted)
             runs[mode].append(run)
             print(f"round {r + 1} {mode:8s} median step {run['median_ms']:.3f} ms over {run['steps']} steps,"
                   f" {run['cpu_s']:.2f} s CPU  (load {run['load_avg_1m']:.2f})", file=sys.stderr, flush=True)
@@ -124,6 +131,7 @@ def main() -> int:
     result = {
         "started": started,
         "rounds": args.rounds,
+        "subscribe": args.subscribe,
         "median_step_ms": pooled,
         "ratio_reading_over_off": pooled["reading"] / pooled["off"],
         "ratio_stalled_over_off": pooled["stalled"] / pooled["off"],

@@ -96,6 +96,27 @@ def layout_text() -> str:
     return json.dumps(json.loads(layout().to_json()), indent=2, ensure_ascii=False) + "\n"
 
 
+def layout_topics() -> frozenset[str]:
+    """The topics the layout's panels show: what Foxglove with this layout subscribes to (the
+    3-D panel's topics, the plots' message paths up to the field, the log panel's topic)."""
+    found: set[str] = set()
+
+    def walk(node: object) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "topics" and isinstance(value, dict):
+                    found.update(value)
+                elif key in ("value", "topicToRender") and isinstance(value, str) and value.startswith("/"):
+                    found.add(value.split(".", 1)[0])
+                walk(value)
+        elif isinstance(node, list):
+            for item in node:
+                walk(item)
+
+    walk(json.loads(layout().to_json()))
+    return frozenset(found)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:

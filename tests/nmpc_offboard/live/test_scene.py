@@ -14,7 +14,7 @@ import pytest
 from flight_logs import topics
 from flight_logs.live import LiveView
 from nmpc_offboard.frames import rotation_from_euler_zyx
-from nmpc_offboard.live.layout import layout_text
+from nmpc_offboard.live.layout import layout_text, layout_topics
 from nmpc_offboard.live.publish import SCENE_TOPIC, VehicleScene, scene_update
 from nmpc_offboard.live.scene import (
     ON_BOUND_RGBA,
@@ -179,3 +179,6 @@ def test_the_committed_layout_is_the_generated_one_and_shows_the_scene_and_the_l
     for topic in ("/scene", "/estimator/pose", "/nmpc/predicted_path", "/nmpc/solver_stats.solve_ms",
                   "/estimator/state.x[8]", "/nmpc/reference.ref[0][0]", "/log"):
         assert topic in text, topic
+    assert layout_topics() == {"/scene", "/estimator/pose", "/sim/pose", "/nmpc/predicted_path",
+                               "/estimator/state", "/nmpc/reference", "/sim/ground_truth",
+                               "/nmpc/solver_stats", "/log"}
