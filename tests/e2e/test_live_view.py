@@ -193,17 +193,21 @@ def test_replay_plays_a_log_to_a_client_at_the_asked_pace(tmp_path: Path) -> Non
 
 def test_the_stub_serves_its_ground_truth_and_frames_live() -> None:
     port = free_tcp_port()
-    wanted = {"/sim/ground_truth", "/sim/pose", "/mavlink/tx/HEARTBEAT"}
-    # Real time: the stub streams telemetry (and records its truth) with no controller there.
-    with subprocess.Popen([sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{free_udp_port()}",
-                           "--foxglove", f"127.0.0.1:{port}"], cwd=REPO_ROOT, env=child_env(),
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
-        try:
-            client = connect_when_up(port, 60, wanted=wanted)
-            got = client.pump(lambda c: all(c.received(t) for t in wanted), 60)
-            client.close()
-        finally:
-            _, stderr = end_process(proc)
+    wanted = {"/sim/ground_truth", "/sim/pose", "/mavlink/tx/ATTITUDE"}
+    # Real time: the stub streams telemetry (and records its truth) with no controller there; a
+    # bound socket takes its datagrams, so its sends never fail for want of a listener.
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(("127.0.0.1", 0))
+        cmd = [sys.executable, "-m", "sitl_stub", "--udp", f"127.0.0.1:{peer.getsockname()[1]}",
+               "--foxglove", f"127.0.0.1:{port}"]
+        with subprocess.Popen(cmd, cwd=REPO_ROOT, env=child_env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) as proc:
+            try:
+                client = connect_when_up(port, 60, wanted=wanted)
+                got = client.pump(lambda c: all(c.received(t) for t in wanted), 60)
+                client.close()
+            finally:
+                _, stderr = end_process(proc)
     assert got, f"received {sorted({t for t, _, _ in client.messages})}"
     truth = json.loads(client.received("/sim/ground_truth")[-1][1])
     assert len(truth["x"]) == 12 and len(truth["omega_rad_s"]) == 4
