@@ -54,6 +54,10 @@ class ControlResult:
         ``omega_rad_s``), or None when the controller keeps no plan. After an overrun the
         offboard loop flies the row of the current period; the flight log records it with the
         prediction.
+    state_bounds : (lo, hi), each (H_p, 12): the bounds on the predicted states X_1..X_H the
+        step is posed with (interval-tightened ones when set; ±inf where free), or None for
+        controllers without state bounds. The arrays are replaced, never changed in place,
+        when the bounds change, so a recorder can tell a change by identity.
     """
 
     omega_rad_s: np.ndarray
@@ -65,6 +69,7 @@ class ControlResult:
     saturated: bool = False
     info: dict = field(default_factory=dict)
     omega_plan_rad_s: np.ndarray | None = None
+    state_bounds: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class Controller(Protocol):
