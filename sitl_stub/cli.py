@@ -59,6 +59,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="A MAVLink SITL quadcopter (PX4-like on the wire) integrating the uncertain "
         "model (19) of the paper. Wind and initial position are ENU (x east, y north, z up).")
     p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    _add_link_options(p)
+    _add_world_options(p)
+    _add_telemetry_options(p)
+    _add_autopilot_options(p)
+    _add_timing_options(p)
+    return p
+
+
+def _add_link_options(p: argparse.ArgumentParser) -> None:
     link = p.add_argument_group("link")
     link.add_argument("--udp", metavar="HOST:PORT", default=None,
                       help="send telemetry to this address (the GCS/offboard side), like PX4 SITL; "
@@ -75,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--sysid", type=int, default=1, help="system id (default 1)")
     link.add_argument("--compid", type=int, default=1, help="component id (default 1)")
 
+
+def _add_world_options(p: argparse.ArgumentParser) -> None:
     world = p.add_argument_group("physics and scenario")
     add_params_option(world)
     world.add_argument("--scenario", choices=sorted(SCENARIOS), default="deterministic",
@@ -107,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     world.add_argument("--seed", type=int, default=0, help="random seed (default 0); runs are "
                        "deterministic per seed in lockstep")
 
+
+def _add_telemetry_options(p: argparse.ArgumentParser) -> None:
     sensors = p.add_argument_group("telemetry")
     sensors.add_argument("--rate", type=float, metavar="HZ", default=50.0,
                          help="rate of ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ODOMETRY, "
@@ -120,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
     sensors.add_argument("--latency", type=float, metavar="S", default=0.0,
                          help="delay of the sensor messages (sim time; stamps stay the sample time)")
 
+
+def _add_autopilot_options(p: argparse.ArgumentParser) -> None:
     ap = p.add_argument_group("autopilot")
     ap.add_argument("--offboard-timeout", type=float, metavar="S", default=1.0,
                     help="offboard-loss failsafe after S without setpoints (default 1.0, PX4's)")
@@ -128,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-rate", type=float, metavar="RAD_S", default=6.0,
                     help="body-rate setpoints are clamped to ±RAD_S (default 6)")
 
+
+def _add_timing_options(p: argparse.ArgumentParser) -> None:
     timing = p.add_argument_group("timing and recording")
     timing.add_argument("--lockstep", action="store_true",
                         help="advance one --lockstep-period per received setpoint, then send the "
@@ -142,7 +159,6 @@ def build_parser() -> argparse.ArgumentParser:
     timing.add_argument("--log", metavar="DIR", default=None,
                         help="write an MCAP flight log (every frame, ground truth) into DIR")
     add_foxglove_option(timing, "the vehicle (its log's channels: ground truth, frames)")
-    return p
 
 
 def parse_vector(option: str, text: str) -> tuple[float, float, float]:

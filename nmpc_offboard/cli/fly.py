@@ -29,8 +29,13 @@ from nmpc_offboard.cli import (
     UsageError,
     add_backend_option,
     add_params_option,
-    parse_timed_fault,
-    show_build_log,
+)
+from nmpc_offboard.cli.assembly import (
+    build_controller,
+    build_estimator,
+    check_fly_args,
+    load_reference,
+    offboard_config,
 )
 from nmpc_offboard.cli.live import close_live_view, live_recorder, open_live_view, wait_for_viewer
 from nmpc_offboard.control.output import OUTPUT_MODES
@@ -97,6 +102,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``fly`` (the demo reuses them for the controller it runs)."""
+    _add_link_options(p)
+    _add_mission_options(p)
+    _add_control_options(p)
+    add_params_option(p)
+    _add_output_options(p)
+
+
+def _add_link_options(p: argparse.ArgumentParser) -> None:
     link = p.add_argument_group("link")
     where = link.add_mutually_exclusive_group()
     where.add_argument("--udp", metavar="HOST:PORT", default=None,
@@ -117,6 +130,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     link.add_argument("--link-timeout", metavar="S", type=float, default=None,
                       help="no telemetry for S s (wall clock) = link lost: stop commanding "
                       "(default 1; 5 with --lockstep, where a busy vehicle may pause)")
+
+
+def _add_mission_options(p: argparse.ArgumentParser) -> None:
     mission = p.add_argument_group("mission")
     src = mission.add_mutually_exclusive_group()
     src.add_argument("--reference", metavar="FILE.csv", default=None,
@@ -130,6 +146,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
                          "or pilot to do it)")
     mission.add_argument("--handback", choices=("loiter", "land"), default="loiter",
                          help="mode requested when the mission ends or on SIGINT/SIGTERM")
+
+
+def _add_control_options(p: argparse.ArgumentParser) -> None:
     ctl = p.add_argument_group("control")
     ctl.add_argument("--output", choices=OUTPUT_MODES, default="rotors",
                      help="setpoints: rotors (HIL_ACTUATOR_CONTROLS), thrust-torque "
@@ -160,7 +179,9 @@ def add_fly_arguments(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--accel-noise", metavar="VAR", type=float, default=EKF_ACCEL_VAR_M2_S4,
                      help="EKF process noise: variance of the unmodelled translational "
                      f"acceleration (friction, wind), m²/s⁴ (default {EKF_ACCEL_VAR_M2_S4:g})")
-    add_params_option(p)
+
+
+def _add_output_options(p: argparse.ArgumentParser) -> None:
     out = p.add_argument_group("output")
     out.add_argument("--log", metavar="DIR", default=None, help="record an MCAP flight log into DIR")
     add_foxglove_option(out, "the flight (the log's channels and a 3-D scene)", wait=True)
@@ -178,92 +199,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"nmpc-offboard: error: {summary['message']}", file=sys.stderr)
         return EXIT_FAILED
     return 0
-
-
-def _check(args: argparse.Namespace) -> None:
-    def positive(option: str, value: float | None) -> None:
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise UsageError(f"{option} {value}: expected a number > 0")
-
-    positive("--duration", args.duration)
-    positive("--rate", args.rate)
-    positive("--ts", args.ts)
-    positive("--heartbeat-timeout", args.heartbeat_timeout)
-    positive("--link-timeout", args.link_timeout)
-    positive("--accel-noise", args.accel_noise)
-    positive("--angular-noise", args.angular_noise)
-    if not (math.isfinite(args.slew_weight) and args.slew_weight >= 0):
-        raise UsageError(f"--slew-weight {args.slew_weight}: expected a number >= 0")
-    if args.horizon < 1:
-        raise UsageError(f"--horizon {args.horizon}: expected an integer >= 1")
-    if args.target_system is not None and not 1 <= args.target_system <= 255:
-        raise UsageError(f"--target-system {args.target_system}: expected 1..255")
-    if args.max_tilt is not None and not (math.isfinite(args.max_tilt) and 0 < args.max_tilt <= math.pi / 2):
-        raise UsageError(f"--max-tilt {args.max_tilt}: expected radians in (0, π/2]")
-    if args.baud is not None and args.baud <= 0:
-        raise UsageError(f"--baud {args.baud}: expected a baud rate > 0, e.g. 57600")
-
-
-def load_reference(args: argparse.Namespace) -> Any:
-    from nmpc_offboard.reference import load_reference_csv, paper_mission, reference_from_name
-
-    if args.reference is not None:
-        return load_reference_csv(args.reference)
-    if args.trajectory is not None:
-        return reference_from_name(args.trajectory)
-    return paper_mission()
-
-
-def build_controller(args: argparse.Namespace, params: Any) -> Any:
-    from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
-
-    show_build_log()  # a first run that compiles says what and how long, on stderr
-    config = NmpcConfig(ts_s=args.ts, horizon=args.horizon, max_tilt_rad=args.max_tilt,
-                        lambda_du=float(args.slew_weight), backend=fly_backend(args))
-    return Nmpc(config, params)
-
-
-def fly_backend(args: argparse.Namespace) -> str:
-    """The backend asked for, else the fastest (rti-c), with or without a declared motor fault
-    (the real-time iteration converges the steps whose linearisation was wrong, so a climb with
-    a rotor at 75 % holds; see control/solvers/rti.py)."""
-    from nmpc_offboard.control.ocp import FLY_BACKEND
-
-    return FLY_BACKEND if args.backend is None else str(args.backend)
-
-
-def build_estimator(args: argparse.Namespace, params: Any) -> Any:
-    from nmpc_offboard.offboard.telemetry import EkfEstimator, TelemetryEstimator
-
-    if args.estimator == "telemetry":
-        return TelemetryEstimator()
-    from nmpc_offboard.estimation.config import EstimatorConfig
-    from nmpc_offboard.estimation.ekf import Estimator
-
-    config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise,
-                             angular_accel_var_rad2_s4=args.angular_noise)
-    return EkfEstimator(Estimator(params, config), params)
-
-
-def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
-    from nmpc_offboard.control.output import OutputMode
-    from nmpc_offboard.intervals.rotor_faults import MotorFault
-    from nmpc_offboard.offboard.loop import OffboardConfig
-
-    duration = args.duration if args.duration is not None else float(reference.duration_s)
-    return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
-                          rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
-                          target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
-                          telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
-                          motor_faults=tuple(MotorFault(*parse_timed_fault(f, '--motor-fault'))
-                                             for f in args.motor_fault),
-                          detect_motor_faults=bool(getattr(args, "fault_detection", True)))
-
-
-def link_timeout_s(args: argparse.Namespace) -> float:
-    if args.link_timeout is not None:
-        return float(args.link_timeout)
-    return 5.0 if args.lockstep else 1.0
 
 
 class SystemClock:
@@ -366,7 +301,7 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     from nmpc_offboard.offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
     from nmpc_offboard.params import load_params
 
-    _check(args)
+    check_fly_args(args)
     tcp_peer = serial_device = bind = None
     if link is None:
         if args.udp is not None:

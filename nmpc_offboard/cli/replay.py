@@ -20,14 +20,14 @@ from typing import Any, NoReturn
 
 from flight_logs import NullRecorder
 from nmpc_offboard.arguments import add_foxglove_option, run_command
-from nmpc_offboard.cli.fly import (
-    _check,
-    add_fly_arguments,
+from nmpc_offboard.cli.assembly import (
     build_controller,
     build_estimator,
+    check_fly_args,
     load_reference,
     offboard_config,
 )
+from nmpc_offboard.cli.fly import add_fly_arguments
 from nmpc_offboard.errors import NmpcError
 from nmpc_offboard.mavlink.codec import MavlinkCodec
 from nmpc_offboard.offboard.loop import OffboardLoop
@@ -108,7 +108,7 @@ def build_replay_loop(run: RecordedRun, overrides: dict[str, Any] | None = None
                       ) -> tuple[Any, ReplayLink, tuple[str, ...]]:
     """The offboard loop of the recorded run, on a :class:`ReplayLink`; built like ``fly``."""
     ns, ignored = fly_options(run, overrides)
-    _check(ns)
+    check_fly_args(ns)
     params = (params_from_mapping(run.params, source=f"{run.path} (params.json)") if run.params is not None
               else load_params(ns.params))
     reference = load_run_reference(run, ns)

@@ -171,7 +171,7 @@ def test_lockstep_a_rotor_at_70_percent_is_detected_and_the_mission_continues_wi
 
 def test_the_no_fault_detection_flag_turns_it_off():
     from nmpc_offboard.cli import build_parser
-    from nmpc_offboard.cli.fly import offboard_config
+    from nmpc_offboard.cli.assembly import offboard_config
     from nmpc_offboard.reference import paper_mission
 
     parser = build_parser()

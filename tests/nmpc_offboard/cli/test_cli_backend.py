@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 from nmpc_offboard.cli import build_parser, main
-from nmpc_offboard.cli.fly import fly_backend
+from nmpc_offboard.cli.assembly import fly_backend
 from nmpc_offboard.cli.replay import LEGACY_BACKEND, fly_options
 from nmpc_offboard.control.ocp import BACKENDS, FLY_BACKEND
 
@@ -82,7 +82,8 @@ def test_build_log_goes_to_stderr_and_still_propagates(capsys):
 
 
 def test_flying_has_a_tilt_limit_and_slew_weight_by_default_and_can_fly_the_papers_problem():
-    from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, FLY_SLEW_WEIGHT, build_controller
+    from nmpc_offboard.cli.assembly import build_controller
+    from nmpc_offboard.cli.fly import FLY_MAX_TILT_RAD, FLY_SLEW_WEIGHT
     from nmpc_offboard.control.ocp import NmpcConfig
 
     parser = build_parser()
