@@ -31,6 +31,7 @@ from nmpc_offboard.arguments import (
     print_error,
 )
 from nmpc_offboard.errors import NmpcError
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.mavlink.signing import load_signing_key
 from nmpc_offboard.mavlink.transport import UdpLink, parse_address
 from nmpc_offboard.model import STATE_NAMES
@@ -41,7 +42,6 @@ from sitl_stub.config import (
     SCENARIOS,
     AutopilotConfig,
     Impulse,
-    MotorFault,
     PhysicsConfig,
     SensorConfig,
     StubConfig,
@@ -239,7 +239,8 @@ def run_metadata(args: argparse.Namespace, config: StubConfig) -> tuple[dict[str
                    "friction_per_s": list(ph.friction), "noise_variance": ph.noise_variance,
                    "wind_enu_m_s": list(ph.wind_enu_m_s), "gust_sigma_m_s": ph.gust_sigma_m_s,
                    "impulses": [vars(i) for i in ph.impulses],
-                   "motor_faults": [vars(f) for f in ph.motor_faults],
+                   "motor_faults": [{"time_s": f.t_s, "rotor": f.rotor, "fraction": f.fraction}
+                                    for f in ph.motor_faults],
                    "sensors": vars(config.sensors), "autopilot": vars(config.autopilot),
                    "seed": config.seed, "lockstep_period_s": config.lockstep_period_s}
     attachments = {"stub_config.json": json.dumps(config_json, indent=2).encode()}

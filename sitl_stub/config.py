@@ -11,8 +11,9 @@ import math
 from dataclasses import dataclass, field
 
 from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.model import STATE_NAMES
-from nmpc_offboard.params import NUM_ROTORS, VehicleParams, check_fault
+from nmpc_offboard.params import NUM_ROTORS, VehicleParams
 
 # §5: friction K_a = [K_a^x, K_a^y, K_a^z] (1/s) and variance of ω_i (rad²/s⁴).
 SCENARIOS: dict[str, tuple[tuple[float, float, float], float]] = {
@@ -40,19 +41,6 @@ class Impulse:
     @property
     def index(self) -> int:
         return STATE_NAMES.index(self.state)
-
-
-@dataclass(frozen=True)
-class MotorFault:
-    """From ``time_s`` on, rotor ``rotor`` (1..4) keeps ``fraction`` of its Ω_max."""
-
-    time_s: float
-    rotor: int
-    fraction: float
-
-    def __post_init__(self) -> None:
-        _finite_non_negative("motor fault time_s", self.time_s)
-        check_fault(self.rotor, self.fraction)
 
 
 @dataclass(frozen=True)
@@ -188,5 +176,5 @@ def _finite_positive(name: str, value: float) -> None:
         raise ParamsError(name, value, "a finite number > 0")
 
 
-__all__ = ["NUM_ROTORS", "SCENARIOS", "AutopilotConfig", "Impulse", "MotorFault", "PhysicsConfig",
+__all__ = ["NUM_ROTORS", "SCENARIOS", "AutopilotConfig", "Impulse", "PhysicsConfig",
            "SensorConfig", "StubConfig"]

@@ -123,7 +123,7 @@ class Physics:
         self._gust = np.zeros(3)
         self._wind = np.asarray(config.wind_enu_m_s, dtype=float)
         self._pending_impulses = sorted(config.impulses, key=lambda e: e.time_s)
-        self._pending_faults = sorted(config.motor_faults, key=lambda e: e.time_s)
+        self._pending_faults = sorted(config.motor_faults, key=lambda e: e.t_s)
         self.on_ground = bool(self.x[Z] <= GROUND_EPS_M)
         self.touchdown_speed_m_s: float | None = None
         self.events: list[str] = []  # human-readable notes (impulses, faults) for STATUSTEXT
@@ -150,7 +150,8 @@ class Physics:
     @property
     def next_event_us(self) -> int | None:
         """Sim time (µs, rounded up to a step start) of the next scheduled impulse or fault."""
-        times = [e[0].time_s for e in (self._pending_impulses, self._pending_faults) if e]
+        times = ([self._pending_impulses[0].time_s] if self._pending_impulses else []) + \
+            ([self._pending_faults[0].t_s] if self._pending_faults else [])
         if not times:
             return None
         first_us = min(times) * US_PER_S
@@ -265,7 +266,7 @@ class Physics:
             imp = self._pending_impulses.pop(0)
             self.x[imp.index] += imp.magnitude  # on the ground, _resting() decides if it lifts
             self.events.append(f"disturbance {imp.state} {imp.magnitude:+g} at t={self.t_s:.2f}s")
-        while self._pending_faults and self._pending_faults[0].time_s * US_PER_S <= self.t_us:
+        while self._pending_faults and self._pending_faults[0].t_s * US_PER_S <= self.t_us:
             fault = self._pending_faults.pop(0)
             self.params = self.params.with_fault(fault.rotor, fault.fraction)
             self._omega_lo, self._omega_hi = self.params.omega_min, self.params.omega_max

@@ -85,7 +85,7 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
 def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
     """The loop's settings of the options (output, timing, handshake, timeouts, declared faults)."""
     from nmpc_offboard.control.output import OutputMode
-    from nmpc_offboard.intervals.rotor_faults import MotorFault
+    from nmpc_offboard.faults import MotorFault
     from nmpc_offboard.offboard.loop import OffboardConfig
 
     duration = args.duration if args.duration is not None else float(reference.duration_s)

@@ -15,7 +15,7 @@ from typing import Any, Protocol
 
 from nmpc_offboard.control.output import OutputMode, VehicleCommand
 from nmpc_offboard.errors import ParamsError
-from nmpc_offboard.intervals.rotor_faults import MotorFault
+from nmpc_offboard.faults import MotorFault
 
 
 class Link(Protocol):

@@ -30,7 +30,7 @@ import numpy as np
 
 from nmpc_offboard.control.interface import Controller, SolveStatus
 from nmpc_offboard.errors import ParamsError
-from nmpc_offboard.intervals.rotor_faults import MotorFault
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.model import (
     DZ,
     NX,

@@ -22,11 +22,12 @@ import pytest
 from flight_logs.reader import open_log
 from nmpc_offboard.cli.fly import print_summary
 from nmpc_offboard.cli.replay import replay_controller
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.model import PHI, THETA, X, Y, Z
 from nmpc_offboard.reference import Reference
 from nmpc_offboard.replay.source import load_recorded_run
 from nmpc_offboard.sim.truth import read_ground_truth
-from sitl_stub.config import MotorFault, PhysicsConfig, StubConfig
+from sitl_stub.config import PhysicsConfig, StubConfig
 from sitl_stub.link_faults import LinkFaults
 from sitl_stub.vehicle import Vehicle
 from tests.support.fake_vehicle import FakeClock

@@ -318,7 +318,8 @@ def test_random_messages_never_crash_the_vehicle_or_corrupt_its_state():
 
 # ---- the held-output fast path (rotor mode: physics in chunks) against step-by-step --------------
 def _twin_vehicles(lockstep: bool) -> list[Client]:
-    from sitl_stub.config import MotorFault, SensorConfig
+    from nmpc_offboard.faults import MotorFault
+    from sitl_stub.config import SensorConfig
 
     cfg = StubConfig(
         physics=PhysicsConfig(scenario="noisy", initial_position_enu_m=(0.0, 0.0, 3.0),

@@ -195,7 +195,7 @@ def test_options_reach_the_configuration(tmp_path):
     assert ph.params.mass_kg == 0.8 and ph.params.omega_max_rad_s == (500.0,) * 4
     assert ph.friction == (2.91, 2.91, 4.36) and ph.noise_variance == 0.0
     assert [(i.time_s, i.state, i.magnitude) for i in ph.impulses] == [(8.0, "dz", 0.5), (9.5, "psi", -0.2)]
-    assert [(f.time_s, f.rotor, f.fraction) for f in ph.motor_faults] == [(3.0, 2, 0.5)]
+    assert [(f.t_s, f.rotor, f.fraction) for f in ph.motor_faults] == [(3.0, 2, 0.5)]
     assert ph.wind_enu_m_s == (1.0, 2.0, 3.0) and ph.gust_sigma_m_s == 0.5
     assert ph.motor_time_constant_s == 0.02
     assert cfg.seed == 4 and cfg.lockstep_period_s == 0.05

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.model import DX, DZ, PHI, STATE_NAMES, Z, continuous_dynamics, virtual_inputs
 from nmpc_offboard.params import VehicleParams
-from sitl_stub.config import Impulse, MotorFault, PhysicsConfig
+from sitl_stub.config import Impulse, PhysicsConfig
 from sitl_stub.physics import Physics
 
 P = VehicleParams()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from nmpc_offboard.control.output import OutputMode
-from nmpc_offboard.intervals.rotor_faults import MotorFault
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.offboard.config import OffboardConfig
 from nmpc_offboard.offboard.faults import FaultMonitor
 from nmpc_offboard.params import VehicleParams

@@ -7,7 +7,7 @@ import pytest
 
 from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.errors import LinkError
-from nmpc_offboard.intervals.rotor_faults import MotorFault
+from nmpc_offboard.faults import MotorFault
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.offboard.loop import ExitReason, OffboardConfig, OffboardLoop, Phase
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator
