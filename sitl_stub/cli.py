@@ -54,6 +54,7 @@ EXIT_OK, EXIT_USAGE = 0, 2
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``sitl-stub`` command line, by option group."""
     p = OneLineArgumentParser(
         prog=PROG,
         description="A MAVLink SITL quadcopter (PX4-like on the wire) integrating the uncertain "
@@ -162,6 +163,7 @@ def _add_timing_options(p: argparse.ArgumentParser) -> None:
 
 
 def parse_vector(option: str, text: str) -> tuple[float, float, float]:
+    """``A,B,C`` → three finite floats, or a one-line usage error naming the option."""
     parts = text.split(",")
     try:
         values = tuple(float(v) for v in parts)
@@ -173,6 +175,7 @@ def parse_vector(option: str, text: str) -> tuple[float, float, float]:
 
 
 def parse_impulse(text: str) -> Impulse:
+    """``--disturb T:STATE:MAGNITUDE`` → an :class:`Impulse`."""
     parts = text.split(":")
     try:
         t, state, mag = float(parts[0]), parts[1], float(parts[2])
@@ -186,6 +189,7 @@ def parse_impulse(text: str) -> Impulse:
 
 
 def parse_motor_fault(text: str) -> MotorFault:
+    """``--motor-fault T:ROTOR:FRACTION`` → a :class:`~nmpc_offboard.faults.MotorFault`."""
     try:
         t, rotor, fraction = parse_timed_fault(text)
     except UsageError as exc:
@@ -194,6 +198,7 @@ def parse_motor_fault(text: str) -> MotorFault:
 
 
 def config_from_args(args: argparse.Namespace) -> StubConfig:
+    """The stub's configuration from its options (usage errors as one line)."""
     params = load_params(args.params)
     friction = None if args.friction is None else parse_vector("--friction", args.friction)
     if args.speed <= 0 or not args.speed < float("inf"):
@@ -220,6 +225,7 @@ def config_from_args(args: argparse.Namespace) -> StubConfig:
 
 
 def open_link(args: argparse.Namespace) -> UdpLink:
+    """The UDP link of ``--udp`` (sending) or ``--udp-listen`` (waiting for a client)."""
     if args.udp is not None and args.udp_listen is not None:
         raise UsageError("--udp and --udp-listen are exclusive: choose one role")
     if args.udp_listen is not None:
@@ -228,6 +234,7 @@ def open_link(args: argparse.Namespace) -> UdpLink:
 
 
 def run_metadata(args: argparse.Namespace, config: StubConfig) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """The log's run metadata and attachments: version, command line, configuration, parameters."""
     ph = config.physics
     meta = {
         "version": __version__, "argv": " ".join(sys.argv[1:]),
@@ -271,6 +278,7 @@ def open_live_view(endpoint: tuple[str, int] | None) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``sitl-stub`` entry point: run until SIGINT/SIGTERM (or --duration); exit 0, or 2 for bad input."""
     stop = {"flag": False}
 
     def on_signal(signum: int, frame: object) -> None:

@@ -39,6 +39,7 @@ STUB_STOP_TIMEOUT_S = 5.0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``demo`` and its options to the subcommands."""
     p = sub.add_parser("demo", help="fly the paper mission against the bundled sitl-stub (lockstep)",
                        description="Start the SITL stub on a free loopback port in lockstep, fly "
                        "the paper mission over MAVLink, write logs, figures and summary.json.")
@@ -112,6 +113,7 @@ def expected_flight_start_s(period_s: float) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fly the demo and print its table (or one JSON object); exit code 0 when it completed, 1 if not."""
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"--duration {args.duration}: expected a number of seconds > 0")
     out = Path(args.out)
@@ -133,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace, out: Path) -> dict:
+    """Start the stub, fly the mission against it in lockstep, collect both logs; the summary."""
     from nmpc_offboard.cli.fly import fly_loop
     from nmpc_offboard.mavlink.transport import UdpLink
 
@@ -197,6 +200,7 @@ def stop_stub(proc: subprocess.Popen | None) -> dict:
 
 
 def move_stub_log(stub_dir: Path, out: Path) -> Path | None:
+    """Move the stub's log into ``out`` under a stable name; its new path, or None without one."""
     files = sorted(stub_dir.glob("*.mcap"))
     if not files:
         return None
@@ -243,6 +247,7 @@ def simulate_reference(args: argparse.Namespace) -> dict:
 
 
 def print_table(s: dict, out: Path) -> None:
+    """Print the demo's summary: tracking on the ground truth, solve times, links and files."""
     def f(v: Any, unit: str = "") -> str:
         return "n/a" if v is None else f"{v:.4g}{unit}"
 

@@ -93,6 +93,7 @@ def add_max_tilt_option(group: Any) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``fly`` (the default command) and its options to the subcommands."""
     p = sub.add_parser("fly", help="the offboard bridge: fly a MAVLink vehicle with the NMPC "
                        "(default command)",
                        description="Connect to a MAVLink vehicle (PX4-like, or the bundled "
@@ -190,6 +191,7 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Fly and print the summary (or one JSON object); exit 0 when it ended as planned, else 1."""
     summary = fly(args)
     if args.json:
         print(json.dumps(summary, allow_nan=False))
@@ -202,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 class SystemClock:
+    """The host's clocks: monotonic for deadlines, wall for log stamps."""
     def monotonic_s(self) -> float:
         return time.monotonic()
 
@@ -247,6 +250,7 @@ def stop_on_signals(request_stop: Callable[[], None]):
 
 
 def open_recorder(log_dir: str | None, args: argparse.Namespace, params: Any) -> Any:
+    """The MCAP recorder of ``--log DIR`` with the run's metadata, or a NullRecorder without it."""
     from flight_logs import FlightLogWriter, NullRecorder
 
     if log_dir is None:
@@ -366,6 +370,7 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
 
 
 def print_summary(s: dict, stream: Any) -> None:
+    """Print a flight's summary as a few lines of text."""
     def f(v: Any, unit: str = "") -> str:
         return "n/a" if v is None else f"{v:.4g}{unit}"
 

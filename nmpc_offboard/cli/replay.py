@@ -164,6 +164,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``flight-log replay`` command line."""
     p = _Parser(prog=PROG, description="Re-run the controller on a controller log and compare the "
                 "setpoints (exit 0 identical, 1 different), re-send the vehicle-side traffic of a "
                 "controller or stub log over UDP, or play a log to Foxglove.")
@@ -221,6 +222,7 @@ def play_to_foxglove(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Re-run the controller on a log (exit 0 identical, 1 different), re-send or play its traffic."""
     if args.foxglove is not None:
         return play_to_foxglove(args)
     if args.mavlink is None:

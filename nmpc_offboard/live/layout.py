@@ -54,6 +54,7 @@ def scene_panel() -> fl.ThreeDeePanel:
 
 
 def position_panel() -> fl.PlotPanel:
+    """The plot of x, y, z: reference, estimate and ground truth."""
     ref = [fl.PlotSeries(value=f"{NMPC_REFERENCE}.ref[0][{i}]", label=f"{axis} reference", color=colour,
                          line_style="dashed")
            for i, (axis, colour) in enumerate((("x", "#e6194b"), ("y", "#3cb44b"), ("z", "#4363d8")))]
@@ -65,12 +66,14 @@ def position_panel() -> fl.PlotPanel:
 
 
 def attitude_panel() -> fl.PlotPanel:
+    """The plot of roll, pitch and yaw: estimate and ground truth."""
     return _plot("attitude (rad)", [_state(ESTIMATOR_STATE, "phi", "φ", "#e6194b"),
                                     _state(ESTIMATOR_STATE, "theta", "θ", "#3cb44b"),
                                     _state(ESTIMATOR_STATE, "psi", "ψ", "#4363d8")], "rad")
 
 
 def solver_panel() -> fl.PlotPanel:
+    """The plot of the NMPC's solve times and iterations."""
     return _plot("NMPC step", [fl.PlotSeries(value=f"{NMPC_SOLVER_STATS}.solve_ms", label="solve ms",
                                              color="#911eb4"),
                                fl.PlotSeries(value=f"{NMPC_SOLVER_STATS}.iterations", label="iterations",
@@ -118,6 +121,7 @@ def layout_topics() -> frozenset[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Write the layout file (``python -m nmpc_offboard.live.layout FILE``); exit code 0, else 2."""
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) != 1:
         print("usage: python -m nmpc_offboard.live.layout FILE", file=sys.stderr)
