@@ -45,6 +45,7 @@ EXIT_OK = 0
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``nmpc-offboard`` command line: one subcommand per module of :data:`SUBCOMMANDS`."""
     parser = OneLineArgumentParser(
         prog=PROG,
         description="Nonlinear MPC with interval constraint satisfaction for quadcopters, "
@@ -71,6 +72,7 @@ def single_threaded_blas() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``nmpc-offboard`` entry point (``fly`` when no subcommand is named): exit 0, 1 or 2."""
     single_threaded_blas()
     args_list = list(sys.argv[1:] if argv is None else argv)
     if (
