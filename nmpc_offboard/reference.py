@@ -222,6 +222,14 @@ def load_reference_csv(path: str | Path) -> Reference:
     row raises :class:`ConfigFileError` naming its line.
     """
     p = Path(path)
+    table = read_reference_table(p)
+    return Reference.from_table(p.name, table[:, 0], table[:, 1:])
+
+
+def read_reference_table(path: str | Path) -> np.ndarray:
+    """The (N, 5) rows t, x, y, z, ψ of a reference CSV file, checked as
+    :func:`load_reference_csv` describes (a campaign carries the rows to its workers)."""
+    p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
@@ -245,8 +253,7 @@ def load_reference_csv(path: str | Path) -> Reference:
         raise ConfigFileError(str(p), f"empty reference file (expected header {','.join(CSV_HEADER)})")
     if not rows:
         raise ConfigFileError(str(p), "no data rows after the header")
-    table = np.asarray(rows)
-    return Reference.from_table(p.name, table[:, 0], table[:, 1:])
+    return np.asarray(rows)
 
 
 def _parse_row(path: str, line_no: int, cells: list[str], t_before: float | None) -> list[float]:

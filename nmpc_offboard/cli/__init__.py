@@ -38,6 +38,7 @@ SUBCOMMANDS: dict[str, str] = {
     "fly": "fly",
     "demo": "demo",
     "bench": "bench",
+    "campaign": "campaign",
 }
 DEFAULT_SUBCOMMAND = "fly"
 

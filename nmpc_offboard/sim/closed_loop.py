@@ -240,6 +240,7 @@ def run_closed_loop(
     progress: Callable[[int, int], None] | None = None,
     initial_state: np.ndarray | None = None,
     clock: Callable[[], float] = time.perf_counter,
+    nominal: VehicleParams | None = None,
 ) -> SimulationResult:
     """Fly ``controller`` along ``reference`` against the plant (19) of ``scenario``.
 
@@ -254,6 +255,10 @@ def run_closed_loop(
     progress : called as ``progress(k, steps)`` after each step.
     initial_state : start state; default hover at the reference's first point and heading.
     clock : wall clock (s) for the step-time statistic.
+    nominal : the vehicle the controller believes in, when it differs from the plant (a
+        robustness study): a fault is then declared as this model with the fault's rotor
+        limits, so the controller learns the degraded rotor but not the true mass or inertia.
+        Default: the plant itself.
 
     The controller's ``horizon`` attribute (default 10) sizes the reference window; its optional
     ``state_bounds()`` method gives the untightened constraints (7) the violations are counted
@@ -278,10 +283,11 @@ def run_closed_loop(
     controller.reset()
     rec = _Recorder(steps, substeps)
     pending = list(timed)
+    believed = plant if nominal is None else nominal
     diverged = False
     for k in range(steps):
         t = k * ts_s
-        plant, declare = _faults_due(pending, t, plant)
+        plant, believed, declare = _faults_due(pending, t, plant, believed)
         if k in impulses:
             x[DZ] += impulses[k]
         window = reference.window(t, ts_s, horizon)
@@ -328,16 +334,18 @@ def _initial_state(reference: Reference, initial_state: np.ndarray | None) -> np
     return np.asarray(initial_state, dtype=float).reshape(NX).copy()
 
 
-def _faults_due(pending: list[TimedFault], t_s: float, plant: VehicleParams
-                ) -> tuple[VehicleParams, VehicleParams | None]:
-    """Apply the faults due by ``t_s`` (taken off ``pending``): the plant from now on, and the
-    parameters to declare to the controller at this step (None when nothing changed)."""
+def _faults_due(pending: list[TimedFault], t_s: float, plant: VehicleParams, believed: VehicleParams
+                ) -> tuple[VehicleParams, VehicleParams, VehicleParams | None]:
+    """Apply the faults due by ``t_s`` (taken off ``pending``) to the plant and to the vehicle
+    the controller believes in: both from now on, and the parameters to declare to the
+    controller at this step (None when nothing changed)."""
     declare = None
     while pending and pending[0][0] <= t_s + 1e-9:
         _, rotor, fraction = pending.pop(0)
         plant = plant.with_fault(rotor, fraction)
-        declare = plant
-    return plant, declare
+        believed = believed.with_fault(rotor, fraction)
+        declare = believed
+    return plant, believed, declare
 
 
 class _Recorder:

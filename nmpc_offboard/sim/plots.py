@@ -27,7 +27,9 @@ def _label(result: SimulationResult, results: Sequence[SimulationResult]) -> str
     return result.scenario if len(controllers) == 1 else f"{result.controller} / {result.scenario}"
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path) -> Path:
+    """Render ``fig`` on the Agg canvas into ``path``, making its folder (shared with the
+    campaign's figures)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
     fig.savefig(path, dpi=DPI)
@@ -49,7 +51,7 @@ def plot_tracking(results: Sequence[SimulationResult], path: str | Path) -> Path
         ax.set_xlabel("t [s]")
     axes[0].legend(loc="best", fontsize=8)
     fig.suptitle("Tracking of x, y, z and ψ (cf. Figure 2)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_rotors(results: Sequence[SimulationResult], path: str | Path) -> Path:
@@ -74,7 +76,7 @@ def plot_rotors(results: Sequence[SimulationResult], path: str | Path) -> Path:
         ax.set_xlabel("t [s]")
     axes[0].legend(loc="best", fontsize=8)
     fig.suptitle("Rotor speeds (cf. Figure 3)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_trajectory_3d(results: Sequence[SimulationResult], path: str | Path) -> Path:
@@ -93,7 +95,7 @@ def plot_trajectory_3d(results: Sequence[SimulationResult], path: str | Path) ->
     ax.set_zlabel("z [m]")
     ax.legend(loc="best", fontsize=8)
     ax.set_title("Trajectory (cf. Figure 4)")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def plot_disturbance(result: SimulationResult, path: str | Path) -> Path:
@@ -116,7 +118,7 @@ def plot_disturbance(result: SimulationResult, path: str | Path) -> Path:
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     fig.suptitle(f"Impulse disturbances in ż (cf. Figure 5), {result.controller}")
-    return _save(fig, Path(path))
+    return save_figure(fig, Path(path))
 
 
 def write_plots(results: SimulationResult | Sequence[SimulationResult], out_dir: str | Path
@@ -139,5 +141,5 @@ def write_plots(results: SimulationResult | Sequence[SimulationResult], out_dir:
     return paths
 
 
-__all__ = ["plot_disturbance", "plot_rotors", "plot_tracking", "plot_trajectory_3d",
+__all__ = ["plot_disturbance", "plot_rotors", "plot_tracking", "plot_trajectory_3d", "save_figure",
            "write_plots"]

@@ -1,0 +1,113 @@
+"""A whole campaign: expand the spec, skip what is done, fly the rest, keep and condense the rows.
+
+Ctrl-C (KeyboardInterrupt) stops it cleanly: the runs in flight are cancelled, every finished
+row is kept, and the table, ``summary.json`` and the figures are written for what is done, so
+``--resume`` goes on from there. An output directory that already holds rows is only continued
+with ``resume=True``: a second campaign never mixes into a first by accident.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from nmpc_offboard.campaign.execute import make_executor
+from nmpc_offboard.campaign.expand import RunSpec, expand_runs
+from nmpc_offboard.campaign.plots import write_campaign_plots
+from nmpc_offboard.campaign.spec import CampaignSpec
+from nmpc_offboard.campaign.store import RunStore
+from nmpc_offboard.campaign.summary import summarise
+from nmpc_offboard.errors import NmpcError
+
+SUMMARY_NAME = "summary.json"
+# progress(done, total, errors, executor description): called once before the first run and
+# after every run of this invocation.
+Progress = Callable[[int, int, int, str], None]
+
+
+class OutputExistsError(NmpcError, FileExistsError):
+    """The output directory holds the rows of a campaign and resuming was not asked for."""
+
+
+@dataclass
+class CampaignResult:
+    """What one invocation did (the summary covers every row on disk, earlier ones too)."""
+
+    summary: dict[str, Any]
+    out_dir: Path
+    runs: int
+    skipped: int
+    flown: int
+    interrupted: bool
+    wall_s: float
+    executor: str
+    plots: list[Path] = field(default_factory=list)
+
+
+def run_campaign(spec: CampaignSpec, out_dir: str | Path, workers: int | None = None,
+                 scheduler: str | None = None, resume: bool = False,
+                 progress: Progress | None = None) -> CampaignResult:
+    """Fly the runs of ``spec`` not yet in ``out_dir`` and write the table, summary and figures.
+
+    Parameters
+    ----------
+    workers : 0 for serial in-process, N for a local cluster of N processes, None for the cores.
+    scheduler : address of a running Dask scheduler (``workers`` is then ignored).
+    resume : continue the campaign already in ``out_dir`` (its rows are kept, not flown again).
+    progress : see :data:`Progress`.
+    """
+    t0 = time.monotonic()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    store = RunStore(out)
+    if store.has_rows() and not resume:
+        raise OutputExistsError(f"{out} already holds the rows of a campaign: --resume continues it, "
+                                "or choose another --out")
+    runs = expand_runs(spec)
+    have = {row["run_id"] for row in store.read_rows()} if resume else set()
+    todo = [r for r in runs if r.run_id not in have]
+    flown, errors, interrupted, description = 0, 0, False, "nothing to fly"
+    try:
+        if todo:
+            with make_executor(workers, scheduler) as executor:
+                description = executor.description
+                if progress is not None:
+                    progress(0, len(todo), 0, description)
+                for row in executor.rows(todo, store.tick):
+                    store.add(row)
+                    flown += 1
+                    errors += row["status"] != "ok"
+                    if progress is not None:
+                        progress(flown, len(todo), errors, description)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        store.flush()
+    return _finish(spec, runs, store, CampaignResult(
+        summary={}, out_dir=out, runs=len(runs), skipped=len(runs) - len(todo), flown=flown,
+        interrupted=interrupted, wall_s=0.0, executor=description), t0)
+
+
+def _finish(spec: CampaignSpec, runs: list[RunSpec], store: RunStore, result: CampaignResult,
+            t0: float) -> CampaignResult:
+    """Merge the table, write summary.json and the figures."""
+    store.merge(r.run_id for r in runs)
+    rows = store.read_rows()
+    summary = summarise(spec.name, runs, rows)
+    result.wall_s = time.monotonic() - t0
+    summary.update({"executor": result.executor, "flown_now": result.flown, "skipped": result.skipped,
+                    "interrupted": result.interrupted, "wall_s": result.wall_s})
+    wanted = {r.run_id for r in runs}
+    result.plots = write_campaign_plots([row for row in rows if row["run_id"] in wanted], store.out)
+    summary["plots"] = [p.name for p in result.plots]
+    path = store.out / SUMMARY_NAME
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    result.summary = summary
+    return result
