@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import AbstractContextManager
+from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 from nmpc_offboard.campaign.expand import RunSpec
@@ -65,9 +67,10 @@ class DaskExecutor(AbstractContextManager):
         try:
             if address is None:
                 n = default_workers() if workers is None else int(workers)
-                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", scheduler_port=0, dashboard_address=None,
-                                            silence_logs=logging.ERROR)
+                with sigint_ignored():  # the workers inherit it: Ctrl-C is the driver's to handle
+                    self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                host="127.0.0.1", scheduler_port=0,
+                                                dashboard_address=None, silence_logs=logging.ERROR)
                 self.client = Client(self.cluster)
                 self.description = f"Dask LocalCluster, {n} worker process{'es' if n != 1 else ''}"
             else:
@@ -139,6 +142,23 @@ class DaskExecutor(AbstractContextManager):
             client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+@contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored while worker processes start (an ignored signal stays ignored in a child).
+
+    A terminal's Ctrl-C goes to the whole process group; without this every worker would die
+    with a KeyboardInterrupt traceback while the driver is cancelling its tasks cleanly.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def lost_row(run: RunSpec, error: object) -> dict[str, Any]:

@@ -129,6 +129,22 @@ def test_motor_degraded_mid_flight_is_flown_through(nmpc):
     assert s["faults"] == [[0.5, 3, 0.75]]
 
 
+def test_a_fault_is_declared_on_the_nominal_model_when_the_plant_differs():
+    told = []
+
+    class Listener(ConstantHover):
+        def step(self, t_s, x_hat, reference, params=None):
+            if params is not None:
+                told.append(params)
+            return super().step(t_s, x_hat, reference, params)
+
+    heavy = P.replace(mass_kg=0.8, omega_max_rad_s=(390.0, 390.0, 390.0, 390.0))
+    r = run_closed_loop(Listener(), hover_reference(duration_s=1.0), "deterministic", params=heavy,
+                        faults=[(0.5, 2, 0.5)], nominal=P)
+    assert told == [P.with_fault(2, 0.5)]  # the rotor's loss, not the plant's true mass
+    assert r.omega_max[-1].tolist() == [390.0, 195.0, 390.0, 390.0]  # the plant keeps its own
+
+
 def test_bad_arguments_are_rejected(nmpc):
     ref = hover_reference(duration_s=1.0)
     with pytest.raises(ParamsError):
