@@ -8,10 +8,12 @@ with ``resume=True``: a second campaign never mixes into a first by accident.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from nmpc_offboard.campaign.summary import summarise
 from nmpc_offboard.errors import NmpcError
 
 SUMMARY_NAME = "summary.json"
+LOCK_NAME = ".lock"
 # progress(done, total, errors, executor description): called once before the first run and
 # after every run of this invocation.
 Progress = Callable[[int, int, int, str], None]
@@ -64,6 +67,24 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, workers: int | None = 
     t0 = time.monotonic()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out):
+        return _run_locked(spec, out, workers, scheduler, resume, progress, t0)
+
+
+@contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """One campaign at a time in ``out`` (an advisory lock the kernel drops with the process,
+    even on SIGKILL): two writers would fly the same runs twice."""
+    with open(out / LOCK_NAME, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise OutputExistsError(f"{out}: another campaign is writing there right now") from None
+        yield
+
+
+def _run_locked(spec: CampaignSpec, out: Path, workers: int | None, scheduler: str | None, resume: bool,
+                progress: Progress | None, t0: float) -> CampaignResult:
     store = RunStore(out)
     if store.has_rows() and not resume:
         raise OutputExistsError(f"{out} already holds the rows of a campaign: --resume continues it, "

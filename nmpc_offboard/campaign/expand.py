@@ -109,29 +109,31 @@ class RunSpec:
 
 
 def expand_runs(spec: CampaignSpec) -> list[RunSpec]:
-    """Every run of ``spec``, cell by cell (missions, scenarios, fault schedules, controllers),
-    the replicates of a cell together."""
+    """Every run of ``spec``, replicate by replicate: replicate 0 of every cell (missions,
+    scenarios, fault schedules, controllers), then replicate 1, ... Runs are submitted in this
+    order, so a campaign stopped early holds about as many runs of each cell: any prefix of
+    the table is a balanced, smaller campaign."""
     runs: list[RunSpec] = []
-    for mission in spec.missions:
-        for scenario in spec.scenarios:
-            base = Scenario.from_name(scenario).friction_per_s
-            for schedule in spec.faults:
-                draws = [_draw_run(spec, mission, scenario, schedule, base, r) for r in range(spec.seeds)]
-                for controller in spec.controllers:
-                    for replicate, (seed, plant, friction, faults, drawn) in enumerate(draws):
-                        runs.append(RunSpec(
-                            index=len(runs), campaign=spec.name, replicate=replicate, seed=seed,
-                            kind=spec.kind, mission=mission, scenario=scenario, controller=controller,
-                            fault_schedule=schedule.name, faults=faults, plant=plant,
-                            friction_per_s=friction, draws=drawn, duration_s=spec.duration_s,
-                            ts_s=spec.ts_s, success=spec.success,
-                            link=spec.sitl.link if spec.kind == "sitl" else None,
-                            timeout_s=spec.sitl.timeout_s))
+    for replicate in range(spec.seeds):
+        for mission in spec.missions:
+            for scenario in spec.scenarios:
+                base = Scenario.from_name(scenario).friction_per_s
+                for schedule in spec.faults:
+                    seed, plant, friction, faults, drawn = _draw_run(spec, schedule, base, replicate)
+                    first = len(runs)
+                    runs.extend(RunSpec(
+                        index=first + i, campaign=spec.name, replicate=replicate, seed=seed,
+                        kind=spec.kind, mission=mission, scenario=scenario, controller=controller,
+                        fault_schedule=schedule.name, faults=faults, plant=plant,
+                        friction_per_s=friction, draws=drawn, duration_s=spec.duration_s,
+                        ts_s=spec.ts_s, success=spec.success,
+                        link=spec.sitl.link if spec.kind == "sitl" else None,
+                        timeout_s=spec.sitl.timeout_s) for i, controller in enumerate(spec.controllers))
     return runs
 
 
-def _draw_run(spec: CampaignSpec, mission: Mission, scenario: str, schedule: FaultSchedule,
-              scenario_friction: tuple[float, float, float], replicate: int) -> tuple:
+def _draw_run(spec: CampaignSpec, schedule: FaultSchedule, scenario_friction: tuple[float, float, float],
+              replicate: int) -> tuple:
     """(seed, plant, friction, faults, draws) of one replicate, shared by every controller."""
     seed = run_seed(spec.seed, replicate)
     plant, friction, draws = draw_plant(spec.uncertainty, seed, scenario_friction)

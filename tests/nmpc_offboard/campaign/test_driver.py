@@ -152,3 +152,14 @@ def test_ctrl_c_keeps_every_finished_row(tmp_path: Path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and not summary["complete"] and 0 < summary["done"] < 24
     assert read_table(out).num_rows == summary["done"] and not (out / PARTS_DIR).exists()
+
+
+def test_two_campaigns_never_write_one_directory_at_once(tmp_path: Path):
+    import fcntl
+
+    from nmpc_offboard.campaign.driver import LOCK_NAME
+
+    with open(tmp_path / LOCK_NAME, "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running campaign holds it
+        with pytest.raises(OutputExistsError, match="another campaign is writing there"):
+            run_campaign(load_spec(SMOKE), tmp_path, workers=0)

@@ -23,12 +23,15 @@ def _runs(data: dict) -> list:
     return expand_runs(spec_from_mapping(data))
 
 
-def test_cells_times_seeds_runs_in_cell_order():
+def test_cells_times_seeds_runs_replicate_by_replicate():
     runs = _runs(SPEC)
     assert len(runs) == 2 * 2 * 2 * 3
     assert [r.index for r in runs] == list(range(len(runs)))
-    assert runs[0].cell == "paper/deterministic/nmpc-rti/none"
-    assert [r.replicate for r in runs[:3]] == [0, 1, 2] and runs[3].controller.label == "pid"
+    assert [r.cell for r in runs[:3]] == ["paper/deterministic/nmpc-rti/none", "paper/deterministic/pid/none",
+                                          "paper/deterministic/nmpc-rti/one"]
+    assert [r.replicate for r in runs[::8]] == [0, 1, 2]
+    first = runs[:8]  # a prefix is a balanced campaign: every cell once
+    assert len({r.cell for r in first}) == 8
     assert len({r.run_id for r in runs}) == len(runs)
 
 
