@@ -2,7 +2,7 @@
 
 ``workers=0`` runs every run here, one after the other (no Dask at all). ``workers=N`` starts a
 :class:`distributed.LocalCluster` of N single-threaded worker processes on the loopback
-interface (no dashboard: it would take a fixed port other users of the machine may hold);
+interface, every port ephemeral and no dashboard (the default 8787 may be another user's);
 ``scheduler=ADDRESS`` uses a cluster someone already runs (``dask scheduler`` and
 ``dask worker ADDRESS`` on each machine, which needs this package installed). Either way the
 rows come back in the order runs finish; the store sorts them.
@@ -70,7 +70,9 @@ class DaskExecutor(AbstractContextManager):
                 with sigint_ignored():  # the workers inherit it: Ctrl-C is the driver's to handle
                     self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                 host="127.0.0.1", scheduler_port=0,
-                                                dashboard_address=None, silence_logs=logging.ERROR)
+                                                dashboard_address="127.0.0.1:0",
+                                                scheduler_kwargs={"dashboard": False},
+                                                silence_logs=logging.ERROR)
                 self.client = Client(self.cluster)
                 self.description = f"Dask LocalCluster, {n} worker process{'es' if n != 1 else ''}"
             else:
