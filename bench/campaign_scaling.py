@@ -48,7 +48,8 @@ def smoke_runs(n: int) -> list[RunSpec]:
 def tiny_runs(n: int) -> list[RunSpec]:
     """``n`` PID hovers of 0.5 s: the cheapest run a campaign can have."""
     spec = spec_from_mapping({"name": "memory", "seeds": n, "duration_s": 0.5, "missions": ["hover"],
-                              "controllers": [{"name": "pid"}], "uncertainty": {"mass_kg": {"relative": 0.2}}})
+                              "controllers": [{"name": "pid"}],
+                              "uncertainty": {"mass_kg": {"relative": 0.2}}})
     return expand_runs(spec)
 
 
@@ -96,9 +97,7 @@ def memory_campaign(runs: list[RunSpec], workers: int) -> dict[str, Any]:
     with DaskExecutor(workers=workers) as ex:
         t0 = time.perf_counter()
         last = -1e9
-        done = 0
-        for _ in ex.rows(runs, lambda: None):
-            done += 1
+        for done, _ in enumerate(ex.rows(runs, lambda: None), start=1):
             if time.perf_counter() - last >= MEMORY_SAMPLE_S or done == len(runs):
                 last = time.perf_counter()
                 samples.append((done, ex.client.run(rss_mib)))
@@ -107,7 +106,7 @@ def memory_campaign(runs: list[RunSpec], workers: int) -> dict[str, Any]:
     tenth = max(1, len(samples) // 10)
     out = {"runs": len(runs), "workers": workers, "wall_s": wall, "runs_per_s": len(runs) / wall,
            "samples": len(samples), "rss_mib": {}}
-    for i, (w, values) in enumerate(per_worker.items()):
+    for i, values in enumerate(per_worker.values()):
         early = statistics.median(values[tenth:2 * tenth] or values[:1])
         late = statistics.median(values[-tenth:])
         out["rss_mib"][f"worker{i}"] = {"first": values[0], "after_10pct": early, "last_10pct": late,
@@ -119,7 +118,8 @@ def memory_campaign(runs: list[RunSpec], workers: int) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=120, help="runs per scaling measurement (default 120)")
-    ap.add_argument("--memory-runs", type=int, default=1200, help="runs of the memory campaign (default 1200)")
+    ap.add_argument("--memory-runs", type=int, default=1200,
+                    help="runs of the memory campaign (default 1200)")
     ap.add_argument("--noop-tasks", type=int, default=2000)
     ap.add_argument("--json", metavar="FILE", default=None)
     args = ap.parse_args()
@@ -143,9 +143,10 @@ def main() -> None:
     print(f"no-op tasks on 2 workers: {results['noop']['ms_per_task']:.2f} ms per task", flush=True)
     results["memory"] = memory_campaign(tiny_runs(args.memory_runs), 2)
     m = results["memory"]
-    print(f"memory campaign: {m['runs']} runs in {m['wall_s']:.0f} s ({m['runs_per_s']:.1f} runs/s); RSS MiB "
-          + "; ".join(f"{w}: first {v['first']:.0f}, after 10 % {v['after_10pct']:.0f}, last 10 % "
-                      f"{v['last_10pct']:.0f}, max {v['max']:.0f}" for w, v in m["rss_mib"].items()), flush=True)
+    rss = "; ".join(f"{w}: first {v['first']:.0f}, after 10 % {v['after_10pct']:.0f}, last 10 % "
+                    f"{v['last_10pct']:.0f}, max {v['max']:.0f}" for w, v in m["rss_mib"].items())
+    print(f"memory campaign: {m['runs']} runs in {m['wall_s']:.0f} s ({m['runs_per_s']:.1f} runs/s); "
+          f"RSS MiB {rss}", flush=True)
     results["load_avg_end"] = os.getloadavg()
     print(f"load average at start {results['load_avg_start']}, at end {results['load_avg_end']}")
     if args.json:

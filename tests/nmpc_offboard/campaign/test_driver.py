@@ -163,3 +163,46 @@ def test_two_campaigns_never_write_one_directory_at_once(tmp_path: Path):
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running campaign holds it
         with pytest.raises(OutputExistsError, match="another campaign is writing there"):
             run_campaign(load_spec(SMOKE), tmp_path, workers=0)
+
+
+def _dask(*args: str, stem: Path) -> subprocess.Popen:
+    """``dask ARGS`` (the command documented for clusters) as a child in its own session."""
+    with open(f"{stem}.log", "w") as log:
+        return subprocess.Popen([sys.executable, "-c", "from dask.__main__ import main; main()", *args],
+                                cwd=REPO_ROOT, env=child_env(), stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+
+def test_a_running_cluster_flies_the_same_table(serial_smoke: Path, tmp_path: Path):
+    info = tmp_path / "scheduler.json"
+    scheduler = _dask("scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                      "--scheduler-file", str(info), stem=tmp_path / "scheduler")
+    worker = None
+    try:
+        deadline = time.monotonic() + PROCESS_TIMEOUT_S
+        while not info.exists() or not info.read_text().strip():
+            assert scheduler.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        address = json.loads(info.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        worker = _dask("worker", address, "--nthreads", "1", "--nworkers", "1", "--no-dashboard",
+                       stem=tmp_path / "worker")
+        result = run_campaign(load_spec(SMOKE), tmp_path / "out", scheduler=address)
+        assert result.executor == f"Dask scheduler {address}" and result.flown == 12
+        assert _facts(tmp_path / "out").equals(_facts(serial_smoke))
+    finally:
+        for proc in (worker, scheduler):
+            if proc is not None:
+                _end_group(proc)
+
+
+def test_an_unreachable_scheduler_is_one_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    from nmpc_offboard.campaign import execute
+    from tests.support.processes import free_udp_port
+
+    monkeypatch.setattr(execute, "CONNECT_TIMEOUT_S", 2.0)
+    address = f"tcp://127.0.0.1:{free_udp_port()}"  # nothing listens there over TCP either
+    t0 = time.monotonic()
+    with pytest.raises(execute.ClusterError, match=f"cannot reach the Dask scheduler at {address}"):
+        run_campaign(load_spec(SMOKE), tmp_path, scheduler=address)
+    assert time.monotonic() - t0 < 10.0
