@@ -24,7 +24,8 @@ from contextlib import AbstractContextManager, contextmanager
 from typing import Any
 
 from nmpc_offboard.campaign.expand import RunSpec
-from nmpc_offboard.campaign.runner import STATUS_ERROR, empty_metrics, execute_run, spec_columns
+from nmpc_offboard.campaign.metrics import STATUS_ERROR, empty_metrics
+from nmpc_offboard.campaign.runner import execute_run, spec_columns
 from nmpc_offboard.errors import NmpcError
 
 POLL_S = 0.2  # longest wait for a finished run before the store may flush what it holds

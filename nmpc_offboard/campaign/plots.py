@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from nmpc_offboard.campaign.runner import STATUS_OK
+from nmpc_offboard.campaign.metrics import STATUS_OK
 from nmpc_offboard.sim.plots import save_figure
 
 SPREAD_BINS = 6

@@ -29,7 +29,7 @@ import numpy as np
 
 import nmpc_offboard
 from nmpc_offboard.campaign.expand import RunSpec
-from nmpc_offboard.campaign.runner import timing_metrics, tracking_metrics
+from nmpc_offboard.campaign.metrics import timing_metrics, tracking_metrics
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 
 STOP_TIMEOUT_S = 5.0

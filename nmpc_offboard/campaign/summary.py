@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from nmpc_offboard.campaign.expand import RunSpec
-from nmpc_offboard.campaign.runner import STATUS_OK
+from nmpc_offboard.campaign.metrics import STATUS_OK
 
 RMSE_PERCENTILES = (50, 90, 99)
 

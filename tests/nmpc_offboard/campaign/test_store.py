@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from nmpc_offboard.campaign.expand import expand_runs
-from nmpc_offboard.campaign.runner import empty_metrics, spec_columns
+from nmpc_offboard.campaign.metrics import empty_metrics
+from nmpc_offboard.campaign.runner import spec_columns
 from nmpc_offboard.campaign.spec import spec_from_mapping
 from nmpc_offboard.campaign.store import COLUMNS, PARTS_DIR, RunStore, read_table, rows_to_table
 
