@@ -3,7 +3,8 @@
 Success rate, position-RMSE percentiles, rotor- and state-bound violations, fallbacks and the
 controller's step time. Percentiles of the RMSE are over the runs that flew (errors excluded:
 they have no RMSE; their count is given). The step-time percentiles are over every control step
-of the cell's runs, not an average of per-run figures. JSON has no NaN: a figure that cannot be
+of the cell's runs, not an average of per-run figures (``sitl`` rows carry only the controller's
+own percentiles: there the figures are over runs, and say so). JSON has no NaN: a figure that cannot be
 computed (no run flew) is null.
 """
 
@@ -68,8 +69,18 @@ def aggregate(rows: list[dict[str, Any]], expected: int) -> dict[str, Any]:
         "rotor_bound_violations": _counted(flown, "rotor_bound_violations"),
         "state_bound_violations": _counted(flown, "state_bound_violations"),
         "fallbacks": _counted(flown, "fallbacks"),
-        "solve_ms": {"p50": _pct(step_ms, 50), "p99": _pct(step_ms, 99)},
+        "solve_ms": _step_times(rows, step_ms),
     }
+
+
+def _step_times(rows: list[dict[str, Any]], step_ms: np.ndarray) -> dict[str, Any]:
+    """p50/p99 over every step; from the runs' own percentiles (median of the p50s, p99 of the
+    p99s) when the rows carry no steps (``sitl``: the times stay in the controller)."""
+    if step_ms.size:
+        return {"p50": _pct(step_ms, 50), "p99": _pct(step_ms, 99), "over": "steps"}
+    p50 = np.array([r["solve_ms_p50"] for r in rows if r.get("solve_ms_p50") is not None], dtype=float)
+    p99 = np.array([r["solve_ms_p99"] for r in rows if r.get("solve_ms_p99") is not None], dtype=float)
+    return {"p50": _pct(p50, 50), "p99": _pct(p99, 99), "over": "runs" if p50.size else None}
 
 
 def _counted(rows: list[dict[str, Any]], key: str) -> dict[str, int]:

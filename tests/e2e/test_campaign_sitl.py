@@ -35,3 +35,4 @@ def test_a_sitl_run_is_a_row_measured_on_the_ground_truth(tmp_path: Path):
     assert 0.1 < row["rmse_z_m"] < 0.5 and row["rmse_x_m"] < 0.05 and row["max_tilt_rad"] < 0.5
     assert row["mass_kg"] != 0.65 and row["fault_fraction_min"] == 0.8
     assert row["solve_ms_p50"] > 0 and result.summary["errors"] == 0
+    assert result.summary["cells"][0]["solve_ms"]["over"] == "runs"  # the controller keeps the steps

@@ -47,6 +47,7 @@ def test_the_smoke_campaign_writes_table_summary_and_figures(serial_smoke: Path)
     cell = summary["cells"][0]
     assert cell["runs"] == 2 and cell["success_rate"] == 1.0
     assert set(cell["rmse_pos_m"]) == {"p50", "p90", "p99", "max"} and cell["solve_ms"]["p99"] > 0
+    assert cell["solve_ms"]["over"] == "steps"
     assert {"rotor_bound_violations", "state_bound_violations", "fallbacks"} <= set(cell)
     assert sorted(summary["plots"]) == ["rmse_cdf.png", "success_spread.png"]
     assert all((serial_smoke / name).stat().st_size > 10_000 for name in summary["plots"])
