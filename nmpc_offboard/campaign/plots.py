@@ -55,8 +55,8 @@ def plot_rmse_cdf(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         rmse = np.sort([row["rmse_pos_m"] for row in mine
                         if row["status"] == STATUS_OK and row["rmse_pos_m"] is not None])
         if rmse.size:
-            frac = np.arange(1, rmse.size + 1) / len(mine)
-            ax.step(rmse, frac, where="post", label=f"{label} ({len(mine)} runs)")
+            frac = np.arange(0, rmse.size + 1) / len(mine)  # from 0, just left of the best run
+            ax.step(np.r_[rmse[0], rmse], frac, where="post", label=f"{label} ({len(mine)} runs)")
     ax.set_xscale("log")
     ax.set_xlabel("position RMSE [m]")
     ax.set_ylabel("fraction of runs")
