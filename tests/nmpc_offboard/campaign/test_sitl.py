@@ -12,7 +12,7 @@ from nmpc_offboard.campaign import sitl
 from nmpc_offboard.campaign.expand import expand_runs
 from nmpc_offboard.campaign.spec import spec_from_mapping
 from nmpc_offboard.model import NX, PHI, Z, hover_state
-from nmpc_offboard.params import params_from_mapping
+from nmpc_offboard.params import load_params
 from nmpc_offboard.sim.closed_loop import Scenario
 
 SPEC = {"kind": "sitl", "duration_s": 2.0, "missions": ["hover"], "scenarios": ["resistant"],
@@ -43,9 +43,7 @@ def test_the_controller_flies_nominal_with_the_faults_declared(run, tmp_path: Pa
 def test_the_stub_is_the_drawn_vehicle_with_faults_in_vehicle_time(run, tmp_path: Path):
     cmd = sitl.stub_command(run, 40002, tmp_path)
     assert _value(cmd, "--seed") == str(run.seed % sitl.SEED_MODULUS)
-    import tomllib
-
-    plant = params_from_mapping(tomllib.loads(Path(_value(cmd, "--params")).read_text()))
+    plant = load_params(_value(cmd, "--params"))  # what the stub reads
     assert plant == run.plant and plant.mass_kg != 0.65
     kx, ky, kz = (float(v) for v in _value(cmd, "--friction").split(","))
     assert (kx, ky) == Scenario.from_name("resistant").friction_per_s[:2] and kz == run.friction_per_s[2]
