@@ -33,6 +33,12 @@ from nmpc_offboard.campaign.metrics import timing_metrics, tracking_metrics
 from nmpc_offboard.model import PHI, PSI, THETA, X, Y, Z
 
 STOP_TIMEOUT_S = 5.0
+# Runs ``python ARGS`` after asking Linux for SIGTERM when the parent goes (PR_SET_PDEATHSIG = 1,
+# kept across exec); elsewhere the flight's own timeouts end it. A wrapper rather than a
+# preexec_fn, which is unsafe in a threaded worker.
+DIE_WITH_PARENT = ("import ctypes, os, sys\n"
+                   "try:\n    ctypes.CDLL(None).prctl(1, 15)\nexcept (OSError, AttributeError):\n    pass\n"
+                   "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])")
 SEED_MODULUS = 2**31  # the stub's and the proxy's seeds: plain ints
 CODE_ROOT = Path(nmpc_offboard.__file__).resolve().parents[1]
 ANGLE_BOUND_RAD = math.pi / 2  # (1a)-(1b): what the state-bound violations count against
@@ -181,10 +187,12 @@ def child_env() -> dict[str, str]:
 
 
 def _start(cmd: list[str], stem: Path) -> subprocess.Popen:
-    """A child with its output in ``stem``.out/.err (files: a pipe nobody reads could fill)."""
+    """A child with its output in ``stem``.out/.err (files: a pipe nobody reads could fill),
+    terminated by the kernel if the worker dies first: a cancelled campaign closes its workers
+    with flights in the middle, and a lockstep stub would wait for setpoints for ever."""
     with open(f"{stem}.out", "w") as out, open(f"{stem}.err", "w") as err:
-        return subprocess.Popen(cmd, stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=child_env(),
-                                cwd=str(stem.parent))
+        return subprocess.Popen([sys.executable, "-c", DIE_WITH_PARENT, *cmd[1:]], stdout=out, stderr=err,
+                                stdin=subprocess.DEVNULL, env=child_env(), cwd=str(stem.parent))
 
 
 def end_process(proc: subprocess.Popen) -> None:
