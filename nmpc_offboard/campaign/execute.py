@@ -8,8 +8,11 @@ interface, every port ephemeral and no dashboard (the default 8787 may be anothe
 rows come back in the order runs finish; the store sorts them.
 
 Single-threaded workers because one run is one thread of Python and CasADi: a second thread per
-process would only fight the first for the GIL. Processes start with one BLAS thread
-(``OPENBLAS_NUM_THREADS=1``, set by the command line before NumPy loads): the matrices are tiny.
+process would only fight the first for the GIL. For the same reason the local workers run without
+Dask's statistical profiler (:data:`WORKER_CONFIG`); the close-down chatter of a cluster
+(heartbeats to a scheduler already gone) is silenced, failed runs are rows anyway. Processes
+start with one BLAS thread (``OPENBLAS_NUM_THREADS=1``, set by the command line before NumPy
+loads): the matrices are tiny.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ from nmpc_offboard.errors import NmpcError
 POLL_S = 0.2  # longest wait for a finished run before the store may flush what it holds
 CONNECT_TIMEOUT_S = 10.0
 RUNNER_MODULE = "nmpc_offboard.campaign.runner"
+# The workers' statistical profiler samples every thread's stack every 10 ms, under the GIL:
+# measured at 30 % of the throughput of short runs on 2 cores (bench/campaign_scaling.py).
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
 class ClusterError(NmpcError, ConnectionError):
@@ -62,18 +68,19 @@ class DaskExecutor(AbstractContextManager):
     """Runs as tasks of a Dask distributed cluster: a new local one, or one at ``address``."""
 
     def __init__(self, workers: int | None = None, address: str | None = None):
+        import dask
         from distributed import Client, LocalCluster
 
         self.cluster = None
         try:
             if address is None:
                 n = default_workers() if workers is None else int(workers)
-                with sigint_ignored():  # the workers inherit it: Ctrl-C is the driver's to handle
+                with sigint_ignored(), dask.config.set(WORKER_CONFIG):
                     self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                 host="127.0.0.1", scheduler_port=0,
                                                 dashboard_address="127.0.0.1:0",
                                                 scheduler_kwargs={"dashboard": False},
-                                                silence_logs=logging.ERROR)
+                                                silence_logs=logging.CRITICAL)
                 self.client = Client(self.cluster)
                 self.description = f"Dask LocalCluster, {n} worker process{'es' if n != 1 else ''}"
             else:
