@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from nmpc_offboard import __version__
 from nmpc_offboard.campaign.execute import make_executor
 from nmpc_offboard.campaign.expand import RunSpec, expand_runs
 from nmpc_offboard.campaign.plots import write_campaign_plots
@@ -121,7 +122,8 @@ def _finish(spec: CampaignSpec, runs: list[RunSpec], store: RunStore, result: Ca
     rows = store.read_rows()
     summary = summarise(spec.name, runs, rows)
     result.wall_s = time.monotonic() - t0
-    summary.update({"executor": result.executor, "flown_now": result.flown, "skipped": result.skipped,
+    summary.update({"version": __version__, "executor": result.executor, "flown_now": result.flown,
+                    "skipped": result.skipped,
                     "interrupted": result.interrupted, "wall_s": result.wall_s})
     wanted = {r.run_id for r in runs}
     result.plots = write_campaign_plots([row for row in rows if row["run_id"] in wanted], store.out)

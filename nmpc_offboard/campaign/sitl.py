@@ -222,6 +222,7 @@ def _last_json(path: Path) -> dict[str, Any] | None:
 
 
 def _toml(value: Any) -> str:
+    """A number or a list of numbers as TOML (integers stay integers: rotor_spin)."""
     if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(repr(float(v)) for v in value) + "]"
-    return repr(float(value))
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    return repr(value) if isinstance(value, int) and not isinstance(value, bool) else repr(float(value))
