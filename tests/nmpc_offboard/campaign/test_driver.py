@@ -107,7 +107,7 @@ def _wait_for_rows(proc: subprocess.Popen, out: Path) -> None:
 
 
 def _end_group(proc: subprocess.Popen) -> None:
-    """The campaign and anything it started (its own session) are gone."""
+    """The campaign and anything it started (its own process group) are gone."""
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=PROCESS_TIMEOUT_S)
@@ -167,7 +167,7 @@ def test_two_campaigns_never_write_one_directory_at_once(tmp_path: Path):
 
 
 def _dask(*args: str, stem: Path) -> subprocess.Popen:
-    """``dask ARGS`` (the command documented for clusters) as a child in its own session."""
+    """``dask ARGS`` (the command documented for clusters) as a child in its own process group."""
     with open(f"{stem}.log", "w") as log:
         return subprocess.Popen([sys.executable, "-c", "from dask.__main__ import main; main()", *args],
                                 cwd=REPO_ROOT, env=child_env(), stdout=log, stderr=subprocess.STDOUT,
