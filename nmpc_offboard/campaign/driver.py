@@ -1,8 +1,8 @@
 """A whole campaign: expand the spec, skip what is done, fly the rest, keep and condense the rows.
 
-Ctrl-C (KeyboardInterrupt) stops it cleanly: the runs in flight are cancelled, every finished
-row is kept, and the table, ``summary.json`` and the figures are written for what is done, so
-``--resume`` goes on from there. An output directory that already holds rows is only continued
+Ctrl-C or SIGTERM stops it cleanly (:class:`StopRequest`): every finished row is kept, and the
+table, ``summary.json`` and the figures are written for what is done, so ``--resume`` goes on
+from there. An output directory that already holds rows is only continued
 with ``resume=True``: a second campaign never mixes into a first by accident.
 """
 
@@ -11,6 +11,8 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -93,26 +95,73 @@ def _run_locked(spec: CampaignSpec, out: Path, workers: int | None, scheduler: s
     runs = expand_runs(spec)
     have = {row["run_id"] for row in store.read_rows()} if resume else set()
     todo = [r for r in runs if r.run_id not in have]
-    flown, errors, interrupted, description = 0, 0, False, "nothing to fly"
+    flown, errors, description = 0, 0, "nothing to fly"
+    stop = StopRequest()
+
+    def idle() -> None:
+        store.tick()
+        stop.check()
+
     try:
-        if todo:
-            with make_executor(workers, scheduler) as executor:
-                description = executor.description
-                if progress is not None:
-                    progress(0, len(todo), 0, description)
-                for row in executor.rows(todo, store.tick):
-                    store.add(row)
-                    flown += 1
-                    errors += row["status"] != "ok"
+        with stop.on_signals():
+            if todo:
+                with make_executor(workers, scheduler) as executor:
+                    description = executor.description
                     if progress is not None:
-                        progress(flown, len(todo), errors, description)
+                        progress(0, len(todo), 0, description)
+                    for row in executor.rows(todo, idle):
+                        if stop.requested and row["status"] != "ok":
+                            break  # a run cut short by the stop (a second Ctrl-C) is no result
+                        store.add(row)
+                        flown += 1
+                        errors += row["status"] != "ok"
+                        if progress is not None:
+                            progress(flown, len(todo), errors, description)
+                        stop.check()
     except KeyboardInterrupt:
-        interrupted = True
+        stop.requested = True
     finally:
         store.flush()
+    interrupted = stop.requested
     return _finish(spec, runs, store, CampaignResult(
         summary={}, out_dir=out, runs=len(runs), skipped=len(runs) - len(todo), flown=flown,
         interrupted=interrupted, wall_s=0.0, executor=description), t0)
+
+
+class StopRequest:
+    """Ctrl-C or SIGTERM asks the campaign to stop; it stops between runs, not inside one.
+
+    A KeyboardInterrupt raised in the middle of a run can land inside CasADi or NumPy, which may
+    turn it into an ordinary exception: the run would become an error row and the campaign go
+    on. So the first signal only sets a flag, checked between runs (serially: after the run in
+    flight, whose row is kept) and while waiting for workers (their runs in flight are
+    cancelled); a second Ctrl-C interrupts at once.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def check(self) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+
+    @contextmanager
+    def on_signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: object) -> None:
+            if self.requested and signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            self.requested = True
+
+        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for sig, old in previous.items():
+                signal.signal(sig, old)
 
 
 def _finish(spec: CampaignSpec, runs: list[RunSpec], store: RunStore, result: CampaignResult,

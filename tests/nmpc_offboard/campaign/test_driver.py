@@ -138,12 +138,13 @@ def test_resume_after_sigkill_flies_only_the_missing_runs(tmp_path: Path):
     assert len(set(table.column("run_id").to_pylist())) == 24
 
 
-def test_ctrl_c_keeps_every_finished_row(tmp_path: Path):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_keeps_every_finished_row(tmp_path: Path, stop: signal.Signals):
     spec, out = _longer_smoke(tmp_path, seeds=4), tmp_path / "out"
     proc = _start(spec, out, "--workers", "0")
     try:
         _wait_for_rows(proc, out)
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(stop)
         _, stderr = proc.communicate(timeout=PROCESS_TIMEOUT_S)
     finally:
         _end_group(proc)
@@ -152,6 +153,7 @@ def test_ctrl_c_keeps_every_finished_row(tmp_path: Path):
     assert "Traceback" not in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] and not summary["complete"] and 0 < summary["done"] < 24
+    assert summary["errors"] == 0  # the run in flight finished, it did not become an error row
     assert read_table(out).num_rows == summary["done"] and not (out / PARTS_DIR).exists()
 
 
