@@ -25,6 +25,7 @@ PLAIN_EVERY_S = 5.0  # progress lines when stderr is not a terminal
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``campaign`` and its options to the subcommands."""
     p = sub.add_parser("campaign", help="Monte-Carlo robustness campaign over drawn vehicles and faults "
                        "(Dask)", description="Fly every run of a campaign spec (missions x scenarios x "
                        "controllers x fault schedules x seeds, with drawn vehicle parameters), in-process "
@@ -45,6 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run a campaign spec (serially, on a local cluster or a given scheduler); exit 0, or 2 for a bad spec."""
     from nmpc_offboard.campaign.driver import run_campaign
     from nmpc_offboard.campaign.spec import load_spec
 
