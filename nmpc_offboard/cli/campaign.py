@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run a campaign spec (serially, on a local cluster or a given scheduler); exit 0, or 2 for a bad spec."""
+    """Run a campaign spec (serially, on a local cluster or a scheduler); exit 0, or 2 for a bad spec."""
     from nmpc_offboard.campaign.driver import run_campaign
     from nmpc_offboard.campaign.spec import load_spec
 
