@@ -30,7 +30,8 @@ import numpy as np
 from nmpc_offboard.control.ocp import BACKENDS, FLY_BACKEND, NmpcConfig
 from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.reference import Reference, fast_figure_eight_reference, paper_mission
-from nmpc_offboard.sim.closed_loop import SimulationResult, run_closed_loop
+from nmpc_offboard.sim.closed_loop import run_closed_loop
+from nmpc_offboard.sim.result import SimulationResult
 
 MISSIONS: dict[str, Callable[[], Reference]] = {
     "default": paper_mission,

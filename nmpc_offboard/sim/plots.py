@@ -2,7 +2,7 @@
 
 Figures are built on :class:`matplotlib.figure.Figure` with the Agg canvas directly, never
 through ``pyplot``: no global figure registry, no GUI backend, nothing left behind between calls.
-Each function takes one or several :class:`~nmpc_offboard.sim.closed_loop.SimulationResult` (several
+Each function takes one or several :class:`~nmpc_offboard.sim.result.SimulationResult` (several
 scenarios overlay, as in the paper) and writes one file.
 """
 
@@ -16,7 +16,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from nmpc_offboard.model import DZ, PSI, X, Y, Z
-from nmpc_offboard.sim.closed_loop import SimulationResult
+from nmpc_offboard.sim.result import SimulationResult
 
 REF_STYLE = {"color": "red", "linestyle": "--", "linewidth": 1.2}
 DPI = 110

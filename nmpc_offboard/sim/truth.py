@@ -2,7 +2,7 @@
 
 The offboard loop only knows its estimate; the SITL stub logs the true state on
 ``/sim/ground_truth``. Sampling that at the control instants (the vehicle's clock, shared by both
-logs in lockstep) gives a :class:`~nmpc_offboard.sim.closed_loop.SimulationResult`, so the demo's
+logs in lockstep) gives a :class:`~nmpc_offboard.sim.result.SimulationResult`, so the demo's
 statistics and figures are exactly those of ``simulate`` (same ``summary()``, same plots).
 """
 
@@ -18,7 +18,8 @@ from flight_logs.topics import SIM_GROUND_TRUTH as GROUND_TRUTH_TOPIC
 from nmpc_offboard.errors import ConfigFileError
 from nmpc_offboard.model import NX, virtual_inputs
 from nmpc_offboard.params import VehicleParams
-from nmpc_offboard.sim.closed_loop import SimulationResult, controller_state_bounds
+from nmpc_offboard.sim.closed_loop import controller_state_bounds
+from nmpc_offboard.sim.result import SimulationResult
 
 
 def _as_array(rows: list, width: int) -> np.ndarray:
