@@ -6,7 +6,7 @@ controller asks for more without knowing (a rotor held at 70 % on a climb pitche
 over within a few tenths of a second). The vehicle reports the speeds it applies
 (ACTUATOR_OUTPUT_STATUS, rad/s); compared with the commands sent, a rotor that stays *flat*
 below its command while the command is above that level is saturated at a reduced maximum. The
-offboard loop then re-contracts that rotor's bounds as for a declared fault (issue 8, item 4).
+offboard loop then re-contracts that rotor's bounds as for a declared fault.
 
 The rule, per rotor i and per report at vehicle time τ (thresholds in :class:`MotorHealthConfig`):
 

@@ -77,7 +77,7 @@ def untouched(v: Vehicle) -> bool:
 
 
 def retimed(frame: bytes, ticks: int) -> bytes:
-    """The frame with its signature timestamp replaced (MAC left as it was: now invalid)."""
+    """The frame with its signature timestamp replaced (the MAC unchanged, so it no longer matches)."""
     return frame[:-12] + int(ticks).to_bytes(6, "little") + frame[-6:]
 
 
