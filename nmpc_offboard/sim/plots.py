@@ -27,6 +27,15 @@ def _label(result: SimulationResult, results: Sequence[SimulationResult]) -> str
     return result.scenario if len(controllers) == 1 else f"{result.controller} / {result.scenario}"
 
 
+def _save_grid(fig: Figure, axes: np.ndarray, title: str, path: str | Path) -> Path:
+    """Finish a 2×2 grid of time plots (time axis on the bottom row, one legend, the title), save it."""
+    for ax in axes[2:]:
+        ax.set_xlabel("t [s]")
+    axes[0].legend(loc="best", fontsize=8)
+    fig.suptitle(title)
+    return save_figure(fig, Path(path))
+
+
 def save_figure(fig: Figure, path: Path) -> Path:
     """Render ``fig`` on the Agg canvas into ``path``, making its folder (shared with the
     campaign's figures)."""
@@ -47,11 +56,7 @@ def plot_tracking(results: Sequence[SimulationResult], path: str | Path) -> Path
         ax.plot(results[0].t, results[0].reference[:, j], label="reference", **REF_STYLE)
         ax.set_ylabel(name)
         ax.grid(True, alpha=0.3)
-    for ax in axes[2:]:
-        ax.set_xlabel("t [s]")
-    axes[0].legend(loc="best", fontsize=8)
-    fig.suptitle("Tracking of x, y, z and ψ (cf. Figure 2)")
-    return save_figure(fig, Path(path))
+    return _save_grid(fig, axes, "Tracking of x, y, z and ψ (cf. Figure 2)", path)
 
 
 def plot_rotors(results: Sequence[SimulationResult], path: str | Path) -> Path:
@@ -72,11 +77,7 @@ def plot_rotors(results: Sequence[SimulationResult], path: str | Path) -> Path:
             drawn.append(bounds)
         ax.set_ylabel(f"Ω{i + 1} [rad/s]")
         ax.grid(True, alpha=0.3)
-    for ax in axes[2:]:
-        ax.set_xlabel("t [s]")
-    axes[0].legend(loc="best", fontsize=8)
-    fig.suptitle("Rotor speeds (cf. Figure 3)")
-    return save_figure(fig, Path(path))
+    return _save_grid(fig, axes, "Rotor speeds (cf. Figure 3)", path)
 
 
 def plot_trajectory_3d(results: Sequence[SimulationResult], path: str | Path) -> Path:
