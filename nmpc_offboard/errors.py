@@ -41,3 +41,8 @@ class InfeasibleError(NmpcError, ValueError):
 
 class LinkError(NmpcError, ConnectionError):
     """The MAVLink link cannot be opened, or the vehicle is not heard."""
+
+
+class VehicleRefusedError(NmpcError):
+    """The vehicle cannot be flown as asked: an autopilot this controller has no profile for, or
+    an output mode whose setpoints it would not obey. Raised before any setpoint is sent."""

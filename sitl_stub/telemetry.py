@@ -230,8 +230,10 @@ class Telemetry:
             status = mavlink2.MAV_STATE_CRITICAL
         else:
             status = mavlink2.MAV_STATE_ACTIVE if snap.armed else mavlink2.MAV_STATE_STANDBY
+        # A generic autopilot with PX4's custom modes: not PX4 itself, whose profile differs
+        # (outputs, thrust scale, motor reports; nmpc_offboard.offboard.autopilot).
         return mavlink2.MAVLink_heartbeat_message(
-            mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, base,
+            mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_GENERIC, base,
             px4_custom_mode(*snap.mode.value), status, 3)
 
     def _attitude(self, snap: Snapshot) -> Any:

@@ -89,7 +89,9 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
     from nmpc_offboard.offboard.loop import OffboardConfig
 
     duration = args.duration if args.duration is not None else float(reference.duration_s)
-    return OffboardConfig(output=OutputMode.parse(args.output), ts_s=args.ts, horizon=args.horizon,
+    output = OutputMode.parse(args.output) if args.output is not None else None
+    return OffboardConfig(output=output, frame=getattr(args, "frame", None), ts_s=args.ts,
+                          horizon=args.horizon,
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
                           telemetry_timeout_s=link_timeout_s(args), handback=args.handback,

@@ -30,6 +30,10 @@ from nmpc_offboard.cli.fly import (
     add_slew_weight_option,
 )
 from nmpc_offboard.control.output import OUTPUT_MODES
+from nmpc_offboard.offboard.autopilot import PX4_STUB
+
+# The output modes the bundled stub obeys, in OUTPUT_MODES' order.
+STUB_OUTPUTS = tuple(m for m in OUTPUT_MODES if any(o.value == m for o in PX4_STUB.outputs))
 
 SCENARIOS = ("deterministic", "resistant", "noisy", "disturbance")
 # Figure 5: ±0.5 m/s impulses in ż at k = 80 and k = 120 of the mission (Ts = 0.1 s).
@@ -45,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "the paper mission over MAVLink, write logs, figures and summary.json.")
     p.add_argument("--scenario", choices=SCENARIOS, default="deterministic",
                    help="§5 scenario of the vehicle (default deterministic)")
-    p.add_argument("--output", choices=OUTPUT_MODES, default="rotors",
+    p.add_argument("--output", choices=STUB_OUTPUTS, default="rotors",
                    help="setpoint mode (default rotors)")
     p.add_argument("--out", metavar="DIR", default="demo-out", help="output directory (default ./demo-out)")
     p.add_argument("--duration", metavar="S", type=float, default=None,

@@ -151,9 +151,16 @@ def _add_mission_options(p: argparse.ArgumentParser) -> None:
 
 def _add_control_options(p: argparse.ArgumentParser) -> None:
     ctl = p.add_argument_group("control")
-    ctl.add_argument("--output", choices=OUTPUT_MODES, default="rotors",
+    ctl.add_argument("--output", choices=OUTPUT_MODES, default=None,
                      help="setpoints: rotors (HIL_ACTUATOR_CONTROLS), thrust-torque "
-                     "(SET_ACTUATOR_CONTROL_TARGET) or rates (SET_ATTITUDE_TARGET; also PX4/ArduPilot)")
+                     "(SET_ACTUATOR_CONTROL_TARGET), rates or attitude (SET_ATTITUDE_TARGET: body "
+                     "rates + thrust, or attitude + feed-forward rates + thrust); default: the best "
+                     "the vehicle obeys (the stub: rotors; PX4: attitude)")
+    ctl.add_argument("--frame", choices=("start", "local"), default=None,
+                     help="fly the mission in the vehicle's start frame (origin where the flight "
+                     "begins, x along its heading, a take-off first if it starts in the air) or "
+                     "the autopilot's local ENU frame (default: start on PX4, local on the stub, "
+                     "which starts at the origin facing east)")
     ctl.add_argument("--rate", metavar="HZ", type=float, default=None,
                      help="control rate (default 1/Ts)")
     ctl.add_argument("--lockstep", action="store_true",

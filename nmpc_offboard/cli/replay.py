@@ -30,6 +30,7 @@ from nmpc_offboard.cli.assembly import (
 from nmpc_offboard.cli.fly import add_fly_arguments
 from nmpc_offboard.errors import NmpcError
 from nmpc_offboard.mavlink.codec import MavlinkCodec
+from nmpc_offboard.offboard.autopilot import PX4_STUB, AutopilotProfile
 from nmpc_offboard.offboard.loop import OffboardLoop
 from nmpc_offboard.offboard.wire import CONTROLLER_COMPONENT_ID, CONTROLLER_SYSTEM_ID, OffboardWire
 from nmpc_offboard.params import load_params, params_from_mapping
@@ -104,6 +105,13 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     return ns, ignored
 
 
+def recorded_profile(run: RecordedRun) -> AutopilotProfile | None:
+    """The autopilot profile to replay with: chosen from the recorded HEARTBEAT as ``fly`` chose
+    it (None), or, for a log recorded before ``fly`` chose profiles (it has no ``frame``
+    option), the stub's: the only vehicle that flew every output mode then."""
+    return None if "frame" in run.config else PX4_STUB
+
+
 def build_replay_loop(run: RecordedRun, overrides: dict[str, Any] | None = None
                       ) -> tuple[Any, ReplayLink, tuple[str, ...]]:
     """The offboard loop of the recorded run, on a :class:`ReplayLink`; built like ``fly``."""
@@ -123,7 +131,7 @@ def build_replay_loop(run: RecordedRun, overrides: dict[str, Any] | None = None
     codec = MavlinkCodec(CONTROLLER_SYSTEM_ID, CONTROLLER_COMPONENT_ID)
     loop = OffboardLoop(config, link, OffboardWire(codec, params), build_estimator(ns, params),
                         build_controller(ns, params), reference, params, NullRecorder(), clock,
-                        address=f"the log {run.path.name}")
+                        address=f"the log {run.path.name}", profile=recorded_profile(run))
     return loop, link, ignored
 
 

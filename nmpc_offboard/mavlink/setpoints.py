@@ -1,10 +1,13 @@
-"""The three offboard setpoint modes and their wire scales (DESIGN.md §6), in ONE place.
+"""The offboard setpoint modes and their wire scales (DESIGN.md §6), in ONE place.
 
 Both the controller's bridge (encoding) and the SITL stub (decoding) import this module, so the
 meaning of a normalised number on the wire is defined exactly once:
 
 * body rates + thrust (SET_ATTITUDE_TARGET, type_mask 128): rates FRD in rad/s, thrust 0..1 of
-  T_max = b·ΣΩ_max,i² (= 4bΩ_max² for equal rotors);
+  T_max = b·ΣΩ_max,i² (= 4bΩ_max² for equal rotors; against PX4 the collective thrust at
+  u = 1 from its hover thrust, :mod:`nmpc_offboard.thrust`);
+* attitude + feed-forward rates + thrust (SET_ATTITUDE_TARGET, type_mask 0): the attitude as a
+  quaternion NED ← FRD, rates and thrust as above (the bundled stub does not take it);
 * thrust + torques (SET_ACTUATOR_CONTROL_TARGET group 0): controls = [τx, τy, τz, T, 0, 0, 0, 0],
   torques FRD, −1..1 of ℓbΩ_max², ℓbΩ_max², 2dΩ_max²; T 0..1 of T_max;
 * rotor speeds (HIL_ACTUATOR_CONTROLS): controls[i−1] = Ω_i / Ω_max,i (0..1), rotor i of (3).
@@ -30,7 +33,13 @@ from typing import Any
 
 import numpy as np
 
-from nmpc_offboard.frames import flu_to_frd, frd_to_flu
+from nmpc_offboard.frames import (
+    flu_to_frd,
+    frd_to_flu,
+    quaternion_wxyz_from_rotation,
+    rotation_enu_flu_to_ned_frd,
+    rotation_from_euler_zyx,
+)
 from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.params import NUM_ROTORS, VehicleParams
 
@@ -103,6 +112,16 @@ class RotorSpeeds:
     omega_rad_s: np.ndarray
 
 
+@dataclass(frozen=True)
+class AttitudeRatesThrust:
+    """A target attitude (ZYX Euler angles φ, θ, ψ of the paper's frames, rad), feed-forward body
+    rates (FLU, rad/s) and collective thrust (N): SET_ATTITUDE_TARGET with every field used."""
+
+    attitude_rad: np.ndarray
+    body_rates_flu_rad_s: np.ndarray
+    thrust_n: float
+
+
 Setpoint = RatesThrust | TorquesThrust | RotorSpeeds
 
 
@@ -154,9 +173,22 @@ def rotors_from_wire(controls: Sequence[float], scales: SetpointScales) -> Rotor
 # SET_ATTITUDE_TARGET type_mask: ignore the attitude, use rates and thrust.
 ATTITUDE_TARGET_IGNORE_ATTITUDE = 128
 ATTITUDE_TARGET_RATES_THRUST = ATTITUDE_TARGET_IGNORE_ATTITUDE
+ATTITUDE_TARGET_ALL = 0  # attitude, rates and thrust all used
 
 
 # ---- setpoint messages (DESIGN.md §6) ----------------------------------------------------------
+def attitude_setpoint_msg(sp: AttitudeRatesThrust, scales: SetpointScales, target_system: int = 1,
+                          target_component: int = 1, time_boot_ms: int = 0) -> Any:
+    """SET_ATTITUDE_TARGET, type_mask 0: attitude (q NED ← FRD), feed-forward rates FRD, thrust 0..1."""
+    rates_frd, thrust = rates_to_wire(RatesThrust(sp.body_rates_flu_rad_s, sp.thrust_n), scales)
+    phi, theta, psi = (float(v) for v in sp.attitude_rad)
+    R = rotation_enu_flu_to_ned_frd(rotation_from_euler_zyx(phi, theta, psi))
+    q = quaternion_wxyz_from_rotation(R)
+    return mavlink2.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, ATTITUDE_TARGET_ALL,
+        [float(v) for v in q], float(rates_frd[0]), float(rates_frd[1]), float(rates_frd[2]), thrust)
+
+
 def rates_setpoint_msg(sp: RatesThrust, scales: SetpointScales, target_system: int = 1,
                        target_component: int = 1, time_boot_ms: int = 0) -> Any:
     """SET_ATTITUDE_TARGET, type_mask 128: body rates FRD + thrust 0..1 (q sent as identity)."""

@@ -35,6 +35,7 @@ class VehicleStatus:
     component_id: int | None = None
     armed: bool = False
     custom_mode: int = 0
+    autopilot: int | None = None  # HEARTBEAT.autopilot (MAV_AUTOPILOT): whose modes these are
     landed: bool | None = None
     heartbeats: int = 0
     last_statustext: str = ""
@@ -47,6 +48,7 @@ class VehicleStatus:
             self.component_id = msg.get_srcComponent()
             self.armed = bool(int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED)
             self.custom_mode = int(msg.custom_mode)
+            self.autopilot = int(msg.autopilot)
             self.heartbeats += 1
         elif kind == "EXTENDED_SYS_STATE":
             self.landed = int(msg.landed_state) == MAV_LANDED_STATE_ON_GROUND

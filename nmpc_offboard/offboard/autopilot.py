@@ -6,15 +6,22 @@ which the autopilot flies the vehicle itself. What differs (DESIGN.md §6a) is d
 numbers, how HEARTBEAT.custom_mode says which mode the vehicle is in, and which setpoint
 messages the vehicle obeys. An :class:`AutopilotProfile` holds exactly that, so another
 autopilot is another profile object; none of the loop's logic changes.
+
+The profile is chosen from the vehicle's first HEARTBEAT (``autopilot``, :func:`profile_for`):
+PX4 (MAV_AUTOPILOT_PX4) takes SET_ATTITUDE_TARGET only, reports PWM in ACTUATOR_OUTPUT_STATUS
+and tells its hover thrust in MPC_THR_HOVER; the bundled stub announces itself as a generic
+autopilot (MAV_AUTOPILOT_GENERIC) with PX4's custom modes, obeys every output mode and reports
+rotor speeds. Any other autopilot is refused before anything is sent.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 from nmpc_offboard.control.output import OutputMode
-from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.errors import VehicleRefusedError
 from nmpc_offboard.mavlink.modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -54,6 +61,17 @@ class AutopilotProfile:
     outputs : the output modes whose setpoint messages the vehicle obeys.
     describe_mode : HEARTBEAT.custom_mode → the mode's name.
     flies_in : HEARTBEAT.custom_mode → whether that is the ``fly`` mode.
+    default_output : the output flown when none is asked for (the best the vehicle obeys).
+    reports_rotor_speeds : whether ACTUATOR_OUTPUT_STATUS carries rotor speeds (rad/s); where it
+        does not (PX4: PWM µs), the estimator and motor-health detection must not read it.
+    hover_thrust_param : the parameter that holds the normalised hover thrust (PX4:
+        MPC_THR_HOVER), read at start to scale the thrust; None: the vehicle file's scale.
+    start_frame : whether missions are flown in the vehicle's start frame by default (origin
+        where the flight begins, x along the heading; a landed vehicle takes off first) rather
+        than the autopilot's local frame.
+    setpoint_leads_s : per output mode (its value), how far ahead in the plan each setpoint is
+        sampled, (attitude and rates, thrust), s: how long the vehicle's own loops take to follow
+        each, so that the vehicle follows the plan instead of lagging it.
     """
 
     name: str
@@ -62,6 +80,11 @@ class AutopilotProfile:
     outputs: frozenset[OutputMode]
     describe_mode: Callable[[int], str]
     flies_in: Callable[[int], bool]
+    default_output: OutputMode = OutputMode.ROTORS
+    reports_rotor_speeds: bool = True
+    hover_thrust_param: str | None = None
+    start_frame: bool = False
+    setpoint_leads_s: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
 
     def mode_name(self, vehicle: VehicleStatus) -> str:
         """The vehicle's mode as its latest HEARTBEAT says (``UNKNOWN`` before one came)."""
@@ -81,21 +104,70 @@ class AutopilotProfile:
         """Refuse an output mode whose setpoints this autopilot would not obey."""
         if output not in self.outputs:
             allowed = ", ".join(sorted(m.value for m in self.outputs))
-            raise ParamsError("output", output.value, f"one of {allowed} (what {self.name} obeys)")
+            raise VehicleRefusedError(f"--output {output.value}: {self.name} does not obey it; "
+                                      f"choose one of {allowed}")
+
+    def output_for(self, asked: OutputMode | None) -> OutputMode:
+        """The output to fly: ``asked`` if the vehicle obeys it (else refused), or the default."""
+        if asked is None:
+            return self.default_output
+        self.check_output(asked)
+        return asked
 
 
 def _px4_in_offboard(custom_mode: int) -> bool:
     return px4_mode_parts(custom_mode)[0] == PX4_MAIN_OFFBOARD
 
 
-# The SITL stub (and PX4's custom-mode encoding): OFFBOARD to fly, AUTO.LOITER or AUTO.LAND to
-# hand back; the stub obeys all three output modes.
+_PX4_FLY = ModeRequest("OFFBOARD", (float(PX4_MAIN_OFFBOARD), 0.0))
+_PX4_HANDBACK = {"loiter": ModeRequest("AUTO.LOITER", (float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LOITER))),
+                 "land": ModeRequest("AUTO.LAND", (float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LAND)))}
+
+# The SITL stub (PX4's custom-mode encoding): OFFBOARD to fly, AUTO.LOITER or AUTO.LAND to hand
+# back; it obeys rotor speeds, thrust + torques and body rates (not attitude targets), reports its
+# rotor speeds, and starts at the local origin facing east (its local frame is the start frame).
 PX4_STUB = AutopilotProfile(
     name="the PX4-like SITL stub",
-    fly=ModeRequest("OFFBOARD", (float(PX4_MAIN_OFFBOARD), 0.0)),
-    handback={"loiter": ModeRequest("AUTO.LOITER", (float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LOITER))),
-              "land": ModeRequest("AUTO.LAND", (float(PX4_MAIN_AUTO), float(PX4_SUB_AUTO_LAND)))},
-    outputs=frozenset(OutputMode),
+    fly=_PX4_FLY,
+    handback=_PX4_HANDBACK,
+    outputs=frozenset((OutputMode.ROTORS, OutputMode.THRUST_TORQUE, OutputMode.RATES)),
     describe_mode=px4_mode_name,
     flies_in=_px4_in_offboard,
 )
+
+# PX4 (v1.14+): SET_ATTITUDE_TARGET only (actuator setpoints are not taken over MAVLink), its
+# own rate and attitude loops, PWM in ACTUATOR_OUTPUT_STATUS, MPC_THR_HOVER for the thrust scale;
+# it boots wherever the vehicle stands, facing wherever it faces.
+PX4 = AutopilotProfile(
+    name="PX4",
+    fly=_PX4_FLY,
+    handback=_PX4_HANDBACK,
+    outputs=frozenset((OutputMode.ATTITUDE, OutputMode.RATES)),
+    describe_mode=px4_mode_name,
+    flies_in=_px4_in_offboard,
+    default_output=OutputMode.ATTITUDE,
+    reports_rotor_speeds=False,
+    hover_thrust_param="MPC_THR_HOVER",
+    start_frame=True,
+    # Measured on PX4 SIH (docs/px4.md): the attitude follows its target ≈ 0.15 s later (MC_ROLL_P
+    # 6.5 behind the rate loop), the thrust ≈ 0.05 s (the motors' time constant); the rate loop
+    # follows a rate within a few tens of milliseconds.
+    setpoint_leads_s={"attitude": (0.15, 0.05), "rates": (0.03, 0.05)},
+)
+
+MAV_AUTOPILOT_GENERIC = 0
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+_PROFILES = {MAV_AUTOPILOT_GENERIC: PX4_STUB, MAV_AUTOPILOT_PX4: PX4}
+_KNOWN_UNSUPPORTED = {MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot"}
+
+
+def profile_for(autopilot: int) -> AutopilotProfile:
+    """The profile of a vehicle whose HEARTBEAT says ``autopilot`` (MAV_AUTOPILOT); an autopilot
+    without one is refused (:class:`~nmpc_offboard.errors.VehicleRefusedError`)."""
+    profile = _PROFILES.get(int(autopilot))
+    if profile is None:
+        name = _KNOWN_UNSUPPORTED.get(int(autopilot), f"autopilot type {int(autopilot)} (MAV_AUTOPILOT)")
+        raise VehicleRefusedError(f"{name} is not supported: this controller flies PX4 and the "
+                                  "bundled sitl-stub")
+    return profile

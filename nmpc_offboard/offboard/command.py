@@ -142,7 +142,8 @@ class Pilot:
         step_s = self.host.monotonic_s() - host_before_s
         overrun = self.ticks.overran(step_s)
         out.command = (shifted_command(self._plan, self.ticks.count, self._last_command, mode, self.params)
-                       if overrun else command_from_result(mode, result, self.params))
+                       if overrun else command_from_result(mode, result, self.params, t_s + lead_s,
+                                                           self.config.ts_s))
         self._plan = Plan(result, self.ticks.count)
         if flying:
             self.record.add_step(t_mission, estimate, ref[0], result, step_s * 1e3, overrun)

@@ -37,6 +37,9 @@ class Wire(Protocol):
     def heartbeat(self) -> tuple[bytes, Any]:
         """Our HEARTBEAT (type ONBOARD_CONTROLLER): (frame, message)."""
 
+    def message(self, msg: Any) -> tuple[bytes, Any]:
+        """Any message built elsewhere (a PARAM_REQUEST_READ), framed: (frame, message)."""
+
     def command_long(self, target_system: int, target_component: int, command: int,
                      params: tuple[float, ...], confirmation: int) -> tuple[bytes, Any]:
         """A COMMAND_LONG: (frame, message)."""
@@ -97,12 +100,16 @@ class ExitReason(enum.Enum):
 class OffboardConfig:
     """Settings of the offboard loop (units in the names; times are seconds).
 
-    ``rate_hz`` None means 1/Ts. ``duration_s`` is mission time after the handshake (None: until
-    stopped). Command timeouts run on the control clock (vehicle time in lockstep); the link
+    ``output`` None means the autopilot's default (its profile's best). ``frame`` is where the
+    mission is flown: ``"start"`` (the vehicle's start frame, with a take-off), ``"local"`` (the
+    autopilot's local frame), None the profile's default. ``rate_hz`` None means 1/Ts.
+    ``duration_s`` is mission time after the handshake (None: until stopped; a take-off before
+    the mission adds its own). Command timeouts run on the control clock (vehicle time in lockstep); the link
     timeouts on the host's monotonic clock.
     """
 
-    output: OutputMode = OutputMode.ROTORS
+    output: OutputMode | None = OutputMode.ROTORS
+    frame: str | None = None
     ts_s: float = 0.1
     horizon: int = 10
     rate_hz: float | None = None
@@ -136,6 +143,8 @@ class OffboardConfig:
     detect_motor_faults: bool = True
 
     def __post_init__(self) -> None:
+        if self.frame not in (None, "start", "local"):
+            raise ValueError(f"frame must be 'start', 'local' or None, got {self.frame!r}")
         if self.handback not in ("loiter", "land"):
             raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):

@@ -32,10 +32,11 @@ class FaultMonitor:
     set the rotor speeds, so its reports and our commands differ anyway.
     """
 
-    def __init__(self, config: OffboardConfig, params: VehicleParams):
+    def __init__(self, config: OffboardConfig, params: VehicleParams, rotor_reports: bool = True):
         self.config = config
         self.params = params
-        detect = config.detect_motor_faults and config.output is OutputMode.ROTORS
+        self.rotor_reports = rotor_reports  # ACTUATOR_OUTPUT_STATUS carries rotor speeds
+        detect = config.detect_motor_faults and config.output is OutputMode.ROTORS and rotor_reports
         self.health = MotorHealth(params.omega_max) if detect else None
         self._declared: list[dict[str, Any]] = []  # declared faults, once active
         self._detected: list[dict[str, Any]] = []  # faults detected from telemetry
@@ -110,8 +111,11 @@ class FaultMonitor:
     def detection_summary(self) -> dict[str, Any]:
         mh = self.health
         if mh is None:
+            mode = self.config.output.value if self.config.output is not None else "?"
             why = ("off (--no-fault-detection)" if not self.config.detect_motor_faults else
-                   f"off (output {self.config.output.value}: the vehicle's own loops set the rotor speeds)")
+                   "off (the vehicle's ACTUATOR_OUTPUT_STATUS carries motor outputs, not rotor speeds)"
+                   if not self.rotor_reports else
+                   f"off (output {mode}: the vehicle's own loops set the rotor speeds)")
             return {"enabled": False, "status": why}
         return {"enabled": True, "status": "on", "reports": mh.reports,
                 "evidence_reports": mh.evidence_reports, "detections": len(mh.detections)}

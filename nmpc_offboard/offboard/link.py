@@ -124,6 +124,10 @@ class LinkPort:
         self.record.frames_tx += 1
         self.log.tx(frame, msg, self.log_ns())
 
+    def send_message(self, msg: Any) -> None:
+        """Any other message to the vehicle (a PARAM_REQUEST_READ)."""
+        self.send(self.wire.message(msg))
+
     def send_heartbeat(self) -> None:
         self.send(self.wire.heartbeat())
 

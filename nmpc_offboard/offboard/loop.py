@@ -41,15 +41,18 @@ carries their decisions out, in an order that keeps a lockstep flight's log byte
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
 
 from nmpc_offboard.control.interface import Controller
+from nmpc_offboard.control.output import VehicleCommand
 from nmpc_offboard.mavlink.commands import CommandTracker
+from nmpc_offboard.mavlink.parameters import encoding_for
 from nmpc_offboard.mavlink.streams import vehicle_time_s
 from nmpc_offboard.mavlink.vehicle import VehicleStatus, is_vehicle_heartbeat
-from nmpc_offboard.offboard.autopilot import PX4_STUB, AutopilotProfile
+from nmpc_offboard.offboard.autopilot import PX4_STUB, AutopilotProfile, profile_for
 from nmpc_offboard.offboard.clock import VehicleClock
 from nmpc_offboard.offboard.command import Pilot
 from nmpc_offboard.offboard.config import (
@@ -65,9 +68,11 @@ from nmpc_offboard.offboard.config import (
 from nmpc_offboard.offboard.faults import FaultMonitor
 from nmpc_offboard.offboard.flightrecord import FlightRecord, TickRecorder
 from nmpc_offboard.offboard.link import LinkPort
+from nmpc_offboard.offboard.mission import MissionPlacement
 from nmpc_offboard.offboard.phases import PhaseMachine
 from nmpc_offboard.offboard.report import Reporter, RunSummary, quoted
 from nmpc_offboard.offboard.safety import Handback, SafetyMonitor
+from nmpc_offboard.offboard.setup import ThrustScaleReader
 from nmpc_offboard.offboard.stream import SetpointStream
 from nmpc_offboard.offboard.telemetry import StateEstimator
 from nmpc_offboard.offboard.ticks import TickWait, tick_source
@@ -81,9 +86,11 @@ class OffboardLoop:
                  controller: Controller, reference: Any, params: VehicleParams, recorder: Any,
                  clock: Clock, on_status: Callable[[str], None] | None = None,
                  address: str = "the link", on_warning: Callable[[str], None] | None = None,
-                 profile: AutopilotProfile = PX4_STUB):
-        profile.check_output(config.output)
-        self.config, self.address, self.profile = config, address, profile
+                 profile: AutopilotProfile | None = None):
+        # profile None: chosen from the vehicle's first HEARTBEAT (until then, the stub's)
+        self._choose_profile = profile is None
+        self.asked = config
+        self.address = address
         self.link, self.wire, self.clock = link, wire, clock
         self.estimator, self.controller = estimator, controller
         self.reference, self.params = reference, params
@@ -98,16 +105,43 @@ class OffboardLoop:
         self.port = LinkPort(link, wire, clock, self.record, self.log, self.ticks.log_ns,
                              config.target_system, config.target_component, self.vclock.host_start_s)
         self.stream = SetpointStream(self.port, clock, config.period_s, self.ticks.setpoint_copies)
-        self.phases = PhaseMachine(config, profile, CommandTracker(config.command_timeout_s,
-                                                                   config.command_retries))
         self.safety = SafetyMonitor(config)
-        self.faults = FaultMonitor(config, params)
-        self.pilot = Pilot(config, params, estimator, reference, clock, self.ticks, self.faults,
-                           self.safety, self.record)
-        self.report = Reporter(config, clock, self.record, self.log, wire, estimator, self.vehicle,
-                               profile, self.safety, self.faults)
+        self._adopt(profile or PX4_STUB, CommandTracker(config.command_timeout_s, config.command_retries),
+                    check=profile is not None)
         self._heard_host_s: float | None = None  # when the vehicle's first HEARTBEAT came
         self._heartbeat_t_s = -math.inf  # control time our last HEARTBEAT went out
+        self._flight_start_wall_ns: int | None = None
+
+    def _adopt(self, profile: AutopilotProfile, commands: CommandTracker | None = None,
+               check: bool = True) -> None:
+        """Build the parts that depend on the autopilot: the output flown (refused here, before
+        any setpoint, if the vehicle would not obey it; ``check`` False for the stand-in profile
+        until the vehicle is heard), the phase machine's modes, the fault monitor, the pilot, the
+        reports, the thrust scale and where the mission is flown."""
+        self.profile = profile
+        output = (profile.output_for(self.asked.output) if check
+                  else self.asked.output or profile.default_output)
+        config = self.config = dataclasses.replace(self.asked, output=output)
+        if commands is not None:
+            self.phases = PhaseMachine(config, profile, commands)
+        else:  # the machine has not left WAIT_VEHICLE: a stop request is kept
+            self.phases.config, self.phases.profile = config, profile
+            self.phases.duration_s = config.duration_s
+        self.faults = FaultMonitor(config, self.params, rotor_reports=profile.reports_rotor_speeds)
+        self.pilot = Pilot(config, self.params, self.estimator, self.reference, self.clock, self.ticks,
+                           self.faults, self.safety, self.record)
+        self.report = Reporter(config, self.clock, self.record, self.log, self.wire, self.estimator,
+                               self.vehicle, profile, self.safety, self.faults)
+        self.stream.copies = self.ticks.copies_for(config.output)
+        self.stream.resample = self._sample_plan if self.ticks.samples_between_steps(config.output) else None
+        frame = config.frame if config.frame is not None else ("start" if profile.start_frame else "local")
+        self.placement = MissionPlacement(self.reference, frame == "start")
+        configure = getattr(self.estimator, "configure_output", None)
+        if configure is not None:
+            configure(config.output)
+        self.thrust = ThrustScaleReader(profile.hover_thrust_param, self.params,
+                                        self.vehicle.system_id or 1, config.target_component,
+                                        encoding_for(self.vehicle.autopilot or 0))
 
     @property
     def phase(self) -> Phase:
@@ -135,8 +169,11 @@ class OffboardLoop:
     def _fly(self) -> RunSummary:
         self._heard_host_s = self.ticks.wait_for_vehicle(self.receive, self.port,
                                                          lambda: self.vehicle.heartbeats > 0, self.address)
-        self._note("info", f"vehicle system {self.target_system} heard on {self.address}, "
-                   f"mode {self.profile.mode_name(self.vehicle)}")
+        if self._choose_profile:
+            self._adopt(profile_for(self.vehicle.autopilot or 0))
+        self._note("info", f"vehicle system {self.target_system} heard on {self.address}: "
+                   f"{self.profile.name}, mode {self.profile.mode_name(self.vehicle)}; "
+                   f"output {self.config.output.value}")
         self.port.request_telemetry(self.config.telemetry_rate_hz, self.ticks.stops_unused_streams)
         self.ticks.start()
         self._entered(self.phases.enter(Phase.PREFLIGHT, self.vclock.t_s, self.vehicle))
@@ -177,12 +214,17 @@ class OffboardLoop:
             cmd = self.phases.commands.on_ack(msg, self.vclock.t_s)
             if cmd is not None:
                 self._note("info", f"{cmd.name}: {cmd.result_name}")
+        elif name == "PARAM_VALUE":
+            if self.thrust.feed(msg, self.vclock.t_s):
+                self._thrust_scale_known()
         elif name in ("EXTENDED_SYS_STATE", "STATUSTEXT"):
             self.vehicle.update(msg)
             if name == "STATUSTEXT":
                 self._note("info", f"vehicle: {quoted(self.vehicle.last_statustext)}")
         elif self._believe(name, vehicle_time_s(msg), now_host_s):
             if name == "ACTUATOR_OUTPUT_STATUS":
+                if not self.profile.reports_rotor_speeds:
+                    return  # not rotor speeds (PX4: PWM): neither the estimator nor the detector reads it
                 self._check_rotors(msg)
             self.estimator.on_message(msg)
         else:
@@ -218,7 +260,14 @@ class OffboardLoop:
             self.log.link_stats(self.report.link_counters(), self.ticks.log_ns())
             self._check_log()
         self._entered(self.phases.honour_stop(t, self.vehicle))
-        ready = self.phases.awaits_estimate and self.pilot.estimate_ready(t, self.vehicle.armed)
+        if self.phases.awaits_estimate and not self.thrust.done:
+            request = self.thrust.poll(t)
+            if request is not None:
+                self.port.send_message(request)
+            elif self.thrust.done:
+                self._thrust_scale_known()
+        ready = (self.phases.awaits_estimate and self.pilot.estimate_ready(t, self.vehicle.armed)
+                 and self.thrust.done)
         self._entered(self.phases.advance(t, self.vehicle, ready))
         if self.phases.phase is Phase.DONE:
             return
@@ -248,9 +297,41 @@ class OffboardLoop:
             return
         if phase is Phase.FLYING:
             self.record.flight_start_vehicle_s = self.phases.flight_t_s
+            self._flight_start_wall_ns = self.clock.wall_ns()
+            self._place_mission()
             self.controller.reset()
         self._note("info", f"phase: {phase.value}")
         self._status(final=True)
+
+    def _sample_plan(self, command: VehicleCommand, host_s: float) -> VehicleCommand:
+        """The setpoint that a command's plan gives for the moment it is sent (real time)."""
+        assert command.track is not None
+        lead = self.profile.setpoint_leads_s.get(command.mode.value, (0.0, 0.0))
+        return command.track.command_at(command.mode, self.vclock.now_s(host_s), self.params, *lead)
+
+    def _thrust_scale_known(self) -> None:
+        """The vehicle's thrust scale is known: normalise by it from now on, and say which."""
+        model = self.thrust.model
+        if model is None:
+            return
+        use = getattr(self.wire, "use_full_thrust", None)
+        if use is not None and self.profile.hover_thrust_param is not None:
+            use(model.full_thrust_n)
+        self._note("info", self.thrust.describe())
+
+    def _place_mission(self) -> None:
+        """The flight begins: the mission is placed (start frame and take-off, or local frame)
+        from the estimate of this moment, and the flight lasts the take-off longer."""
+        t = self.vclock.t_s
+        self.pilot.reference = self.placement.place(lambda: self.estimator.estimate(t))
+        if self.placement.takeoff_s > 0.0 and self.phases.duration_s is not None:
+            self.phases.duration_s += self.placement.takeoff_s
+        frame = self.placement.summary()
+        if frame is not None:
+            o = frame["origin_enu_m"]
+            self._note("info", f"mission in the start frame: origin ({o[0]:.2f}, {o[1]:.2f}, {o[2]:.2f}) m "
+                       f"local ENU, heading {math.degrees(frame['heading_rad']):.1f}°"
+                       + (f", take-off {self.placement.takeoff_s:.1f} s" if self.placement.takeoff_s else ""))
 
     def _hand_back(self, handback: Handback | None, t_s: float) -> None:
         if handback is not None:
@@ -275,9 +356,14 @@ class OffboardLoop:
 
     def summary(self) -> RunSummary:
         """How the run went so far (:meth:`run` returns it as a dict)."""
-        return self.report.summary(self.controller_name, self.phases.exit, self.phases.message,
-                                   self.phases.flown_s(self.vclock.t_s), self.vclock.host_start_s,
-                                   self._heard_host_s)
+        summary = self.report.summary(self.controller_name, self.phases.exit, self.phases.message,
+                                      self.phases.flown_s(self.vclock.t_s), self.vclock.host_start_s,
+                                      self._heard_host_s)
+        return dataclasses.replace(summary, autopilot=self.profile.name,
+                                   thrust_scale=self.thrust.summary(),
+                                   start_frame=self.placement.summary(),
+                                   takeoff_s=self.placement.takeoff_s,
+                                   flight_start_wall_ns=self._flight_start_wall_ns)
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",

@@ -43,6 +43,7 @@ class PhaseMachine:
         self.profile = profile
         self.commands = commands
         self.phase = Phase.WAIT_VEHICLE
+        self.duration_s = config.duration_s  # the mission's, plus the take-off once placed
         self.phase_t_s = 0.0  # control time the phase began
         self.flight_t_s: float | None = None  # control time FLYING began
         self.exit: ExitReason | None = None
@@ -112,7 +113,7 @@ class PhaseMachine:
                 return self.enter(Phase.FLYING, t_s, vehicle)
         elif phase is Phase.FLYING:
             flown_s = t_s - (self.flight_t_s or t_s)
-            if self.config.duration_s is not None and flown_s >= self.config.duration_s - 1e-6:
+            if self.duration_s is not None and flown_s >= self.duration_s - 1e-6:
                 return self.begin_handback(ExitReason.COMPLETED, "mission complete", t_s, vehicle)
         elif phase is Phase.HANDBACK:
             return self._handback(t_s, vehicle)

@@ -49,6 +49,14 @@ class RunSummary:
     motor_faults : the active faults, declared and detected, in time order.
     fault_detection : whether the detector ran, and its counts.
     log_error : why the flight log stopped writing (None: it did not).
+    autopilot : the autopilot profile flown with (its name).
+    thrust_scale : where the thrust normalisation came from, the hover thrust and the full
+        thrust it gives (None before it was known).
+    start_frame : the start frame in the vehicle's local ENU frame, ``origin_enu_m`` and
+        ``heading_rad`` (None: the mission was flown in the local frame).
+    takeoff_s : the take-off before the mission proper (mission time; 0: none).
+    flight_start_wall_ns : the wall clock when the mission's t = 0 began (None: no flight), to
+        line the flight up with outside records such as a simulator's ground truth.
     """
 
     flight: dict[str, Any]
@@ -65,6 +73,11 @@ class RunSummary:
     motor_faults: list[dict[str, Any]]
     fault_detection: dict[str, Any]
     log_error: str | None
+    autopilot: str = ""
+    thrust_scale: dict[str, Any] | None = None
+    start_frame: dict[str, Any] | None = None
+    takeoff_s: float = 0.0
+    flight_start_wall_ns: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """The flight record's fields, then the run's (the keys of ``fly --json``)."""

@@ -12,6 +12,7 @@ last step's start by sending that step again, so nothing is stepped twice (sitl_
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from nmpc_offboard.control.output import VehicleCommand
 from nmpc_offboard.offboard.config import Clock
@@ -30,6 +31,9 @@ class SetpointStream:
     """
 
     def __init__(self, port: LinkPort, host: Clock, period_s: float, copies: int):
+        # Sampling each send afresh from the command's plan (real time, inner-loop outputs): host
+        # time → the command to send then. None: the period's command, repeated.
+        self.resample: Callable[[VehicleCommand, float], VehicleCommand] | None = None
         self.port = port
         self.host = host
         self.period_s = period_s
@@ -41,8 +45,8 @@ class SetpointStream:
 
     def send(self, command: VehicleCommand, time_boot_ms: int) -> None:
         """The period's setpoint, now; its copies are due at even spacing through the period."""
-        self.port.send_setpoint(command, time_boot_ms)
         self.sent_host_s = self.host.monotonic_s()
+        self.port.send_setpoint(self._sampled(command, self.sent_host_s), time_boot_ms)
         self._current = (command, time_boot_ms)
         self._copies_left = self.copies - 1
         self.next_copy_host_s = (self.sent_host_s + self.period_s / self.copies
@@ -52,10 +56,16 @@ class SetpointStream:
         """Send the next copy of the current setpoint if it is due by ``now_host_s``."""
         if self._current is None or now_host_s < self.next_copy_host_s:
             return
-        self.port.send_setpoint(*self._current, copy=True)
+        command, stamp = self._current
+        self.port.send_setpoint(self._sampled(command, now_host_s), stamp, copy=True)
         self._copies_left -= 1
         self.next_copy_host_s = (self.next_copy_host_s + self.period_s / self.copies
                                  if self._copies_left > 0 else math.inf)
+
+    def _sampled(self, command: VehicleCommand, host_s: float) -> VehicleCommand:
+        if self.resample is None or command.track is None:
+            return command
+        return self.resample(command, host_s)
 
     def repeat(self, now_host_s: float) -> None:
         """Send the current setpoint again with its stamp (the lockstep step did not come)."""

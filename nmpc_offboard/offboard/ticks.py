@@ -21,6 +21,7 @@ import math
 from collections.abc import Callable
 
 from flight_logs.deferred import receive_while_writing
+from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.errors import LinkError
 from nmpc_offboard.offboard.clock import VehicleClock
 from nmpc_offboard.offboard.config import Clock, ExitReason, OffboardConfig
@@ -32,6 +33,9 @@ from nmpc_offboard.offboard.stream import SetpointStream
 CATCH_UP_DATAGRAMS = 2000
 # Longest single wait in a receive: the stop request, copies and timeouts are looked at between.
 MAX_WAIT_S = 0.05
+# Real time, inner-loop outputs (rates, attitude): setpoints a second at least, each sampled from
+# the current plan (the autopilot's loops act on every one of them within milliseconds).
+INNER_LOOP_SETPOINT_HZ = 50.0
 
 Receive = Callable[[float], bool]
 
@@ -79,6 +83,14 @@ class TickSource(abc.ABC):
             receive(min(left_s, 0.2))
         port.heard_host_s = self.host.monotonic_s()
         return port.heard_host_s
+
+    def copies_for(self, output: OutputMode | None) -> int:
+        """Setpoints a period for ``output`` (the period's own and its copies)."""
+        return self.setpoint_copies
+
+    def samples_between_steps(self, output: OutputMode | None) -> bool:
+        """Whether each copy is sampled afresh from the plan (rather than repeated)."""
+        return False
 
     @abc.abstractmethod
     def start(self) -> None:
@@ -160,6 +172,14 @@ class RealTimeTicks(TickSource):
     def __init__(self, config: OffboardConfig, host: Clock, clock: VehicleClock):
         super().__init__(config, host, clock)
         self.setpoint_copies = config.setpoint_copies
+
+    def copies_for(self, output: OutputMode | None) -> int:
+        if output is not None and output.inner_loop:
+            return max(self.setpoint_copies, math.ceil(INNER_LOOP_SETPOINT_HZ * self.config.period_s - 1e-9))
+        return self.setpoint_copies
+
+    def samples_between_steps(self, output: OutputMode | None) -> bool:
+        return output is not None and output.inner_loop
 
     def start(self) -> None:
         self.clock.t_s = self.clock.now_s(self.host.monotonic_s())

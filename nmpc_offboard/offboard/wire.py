@@ -7,15 +7,18 @@ is defined once in :mod:`nmpc_offboard.mavlink.setpoints`, shared with the vehic
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from nmpc_offboard.control.output import OutputMode, VehicleCommand
 from nmpc_offboard.mavlink.codec import MavlinkCodec
 from nmpc_offboard.mavlink.setpoints import (
+    AttitudeRatesThrust,
     RatesThrust,
     RotorSpeeds,
     SetpointScales,
     TorquesThrust,
+    attitude_setpoint_msg,
     rates_setpoint_msg,
     rotors_setpoint_msg,
     torques_setpoint_msg,
@@ -49,6 +52,9 @@ class OffboardWire:
     def _pack(self, msg: Any) -> tuple[bytes, Any]:
         return self.codec.encode(msg), msg
 
+    def message(self, msg: Any) -> tuple[bytes, Any]:
+        return self._pack(msg)
+
     def heartbeat(self) -> tuple[bytes, Any]:
         return self._pack(self.codec.heartbeat_gcs())
 
@@ -66,12 +72,23 @@ class OffboardWire:
             sp = TorquesThrust.from_virtual_inputs(command.u_tilde[:4], self.params)
             msg = torques_setpoint_msg(sp, self.scales, target_system, target_component,
                                        time_usec=time_boot_ms * 1000)
-        else:
+        elif command.attitude_rad is not None:
+            assert command.body_rates_flu_rad_s is not None
+            sp_a = AttitudeRatesThrust(command.attitude_rad, command.body_rates_flu_rad_s, command.thrust_n)
+            msg = attitude_setpoint_msg(sp_a, self.scales, target_system, target_component,
+                                        time_boot_ms=time_boot_ms)
+        else:  # rates, or an attitude-mode command without an attitude (hover, idle)
             assert command.body_rates_flu_rad_s is not None
             sp_r = RatesThrust(command.body_rates_flu_rad_s, command.thrust_n)
             msg = rates_setpoint_msg(sp_r, self.scales, target_system, target_component,
                                      time_boot_ms=time_boot_ms)
         return self._pack(msg)
+
+    def use_full_thrust(self, full_thrust_n: float) -> None:
+        """Normalise thrust by ``full_thrust_n`` (the vehicle's collective thrust at u = 1, e.g.
+        PX4's from its hover thrust, :class:`nmpc_offboard.thrust.ThrustModel`) instead of the
+        parameters' T_max."""
+        self.scales = dataclasses.replace(self.scales, thrust_max_n=float(full_thrust_n))
 
     @property
     def stats(self) -> dict[str, int]:

@@ -62,6 +62,9 @@ class FakeWire:
             return [Decoded(data.get_type(), data, data.get_srcSystem(), data.get_srcComponent())]
         return []  # garbage
 
+    def message(self, msg: Any) -> tuple[Any, Any]:
+        return msg, msg
+
     def heartbeat(self) -> tuple[Any, Any]:
         m = FakeMsg("HEARTBEAT", 255, 191, type=18, autopilot=8, base_mode=0, custom_mode=0)
         return m, m
@@ -130,7 +133,7 @@ class FakeVehicle:
 
     def _heartbeat(self) -> None:
         base = 1 | (128 if self.armed else 0)
-        self._emit(FakeMsg("HEARTBEAT", self.sysid, 1, type=2, autopilot=12, base_mode=base,
+        self._emit(FakeMsg("HEARTBEAT", self.sysid, 1, type=2, autopilot=0, base_mode=base,
                            custom_mode=self.custom_mode))
 
     def _telemetry(self) -> None:

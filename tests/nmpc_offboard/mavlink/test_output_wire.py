@@ -63,10 +63,35 @@ def test_setpoints_survive_the_wire_in_every_mode(mode):
     elif mode is OutputMode.THRUST_TORQUE:
         assert isinstance(sp, TorquesThrust)
         assert sp.virtual_inputs(PARAMS) == pytest.approx(cmd.u_tilde[:4], rel=1e-4, abs=1e-6)
+    elif mode is OutputMode.ATTITUDE:  # the stub does not take it; PX4 reads every field
+        m = decoded.msg
+        assert sp is None and m.type_mask == 0
+        east = [math.sqrt(0.5), 0, 0, math.sqrt(0.5)]  # ψ = 0 in ENU is NED yaw +90°
+        assert list(m.q) == pytest.approx(east, abs=1e-6)
+        assert [m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate] == pytest.approx([0, 0, -0.4], abs=1e-6)
+        assert m.thrust == pytest.approx(cmd.thrust_n / wire.scales.thrust_max_n, rel=1e-5)
     else:
         assert isinstance(sp, RatesThrust)
         assert sp.body_rates_flu_rad_s == pytest.approx([0, 0, 0.4], abs=1e-6)
         assert sp.thrust_n == pytest.approx(cmd.thrust_n, rel=1e-5)
+
+
+def test_an_attitude_command_without_a_plan_holds_rates_and_thrust_only():
+    """Hover and idle have no heading to hold: PX4 gets zero rates and the thrust, no attitude."""
+    wire = OffboardWire(MavlinkCodec(255, 191), PARAMS)
+    for cmd in (hover_command(OutputMode.ATTITUDE, PARAMS), idle_command(OutputMode.ATTITUDE, PARAMS)):
+        assert cmd.attitude_rad is None
+        (decoded,) = MavlinkCodec(1, 1).decode(wire.setpoint(cmd, 1, 1, 0)[0])
+        assert decoded.msg.type_mask == 128
+        assert isinstance(parse_setpoint(decoded.msg, wire.scales), RatesThrust)
+
+
+def test_the_vehicles_thrust_scale_replaces_the_files():
+    wire = OffboardWire(MavlinkCodec(255, 191), PARAMS)
+    cmd = hover_command(OutputMode.RATES, PARAMS)
+    wire.use_full_thrust(2.0 * PARAMS.hover_thrust_n)  # a vehicle that hovers at half thrust
+    (decoded,) = MavlinkCodec(1, 1).decode(wire.setpoint(cmd, 1, 1, 0)[0])
+    assert decoded.msg.thrust == pytest.approx(0.5, rel=1e-6)
 
 
 def test_heartbeat_and_commands_carry_our_ids():

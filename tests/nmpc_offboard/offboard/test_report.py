@@ -17,7 +17,8 @@ SUMMARY_KEYS = [
     "overrun_fraction", "hover_steps", "skipped_ticks", "estimator_alarms", "frames_rx", "frames_tx",
     "setpoint_resends", "ignored_messages", "send_errors", "flight_start_vehicle_s",
     "output", "exit_reason", "ok", "message", "wall_s", "loop_wall_s", "sim_s", "lockstep", "rate_hz",
-    "vehicle_mode", "motor_faults", "fault_detection", "log_error",
+    "vehicle_mode", "motor_faults", "fault_detection", "log_error", "autopilot", "thrust_scale",
+    "start_frame", "takeoff_s", "flight_start_wall_ns",
 ]
 
 
