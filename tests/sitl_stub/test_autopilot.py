@@ -72,7 +72,7 @@ def airborne(yaw_enu: float = 0.0) -> Client:
 def test_arm_stream_offboard_and_hold_altitude():
     c = client()
     assert c.latest["HEARTBEAT"].type == mavlink2.MAV_TYPE_QUADROTOR
-    assert c.latest["HEARTBEAT"].autopilot == mavlink2.MAV_AUTOPILOT_PX4
+    assert c.latest["HEARTBEAT"].autopilot == mavlink2.MAV_AUTOPILOT_GENERIC  # PX4's modes, not PX4
     assert c.arm() == ACCEPTED
     assert c.latest["HEARTBEAT"].base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     enter_offboard(c)

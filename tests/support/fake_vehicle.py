@@ -105,6 +105,8 @@ class FakeVehicle:
     heartbeat_at_start: bool = True
     stall_after_s: float = math.inf  # lockstep: ignore setpoints from then on, keep beaconing
     send_telemetry: bool = True
+    autopilot: int = 0  # HEARTBEAT.autopilot: MAV_AUTOPILOT_GENERIC, the stub's (12: PX4)
+    params: dict[str, float] = field(default_factory=dict)  # answered to PARAM_REQUEST_READ
     x: np.ndarray = field(default_factory=lambda: hover_state((0.0, 0.0, 0.0)))
     t_s: float = 0.0
     armed: bool = False
@@ -133,7 +135,7 @@ class FakeVehicle:
 
     def _heartbeat(self) -> None:
         base = 1 | (128 if self.armed else 0)
-        self._emit(FakeMsg("HEARTBEAT", self.sysid, 1, type=2, autopilot=0, base_mode=base,
+        self._emit(FakeMsg("HEARTBEAT", self.sysid, 1, type=2, autopilot=self.autopilot, base_mode=base,
                            custom_mode=self.custom_mode))
 
     def _telemetry(self) -> None:
@@ -180,6 +182,13 @@ class FakeVehicle:
                                    time_unix_usec=0))  # the end-of-step marker (sitl_stub.clock)
         elif kind == "COMMAND_LONG" and not self.ignore_commands:
             self._command(msg)
+        elif kind == "PARAM_REQUEST_READ":
+            name = msg.param_id.decode() if isinstance(msg.param_id, bytes) else str(msg.param_id)
+            name = name.split("\x00", 1)[0]
+            if name in self.params:
+                self._emit(FakeMsg("PARAM_VALUE", self.sysid, 1, param_id=name,
+                                   param_value=float(self.params[name]), param_type=9,
+                                   param_index=0, param_count=len(self.params)))
 
     def _ack(self, command: int, result: int) -> None:
         self._emit(FakeMsg("COMMAND_ACK", self.sysid, 1, command=command, result=result))
