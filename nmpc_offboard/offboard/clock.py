@@ -1,16 +1,25 @@
 """The vehicle's clock as the offboard loop knows it, and the control time.
 
 Estimation runs on the vehicle's clock (``time_boot_ms``/``time_usec``, DESIGN.md §2), deadlines
-on the host's. :class:`VehicleClock` relates the two from the telemetry: the offset (the running
-minimum of host − vehicle time: the least delayed frame is the best estimate), the newest
-end-of-step marker of a lockstep vehicle, and the control time of the current tick. It also
-says which timestamps not to believe: one forged far-future frame would otherwise move the
-offset or a marker for good.
+on the host's. :class:`VehicleClock` relates the two from the telemetry: the rate (vehicle
+seconds per host second: 1 for a real vehicle, the speed factor of a simulator run faster than
+real time, e.g. PX4's ``PX4_SIM_SPEED_FACTOR``), the offset (the running minimum of host −
+vehicle time / rate: the least delayed frame is the best estimate), the newest end-of-step
+marker of a lockstep vehicle, and the control time of the current tick. It also says which
+timestamps not to believe: one forged far-future frame would otherwise move the offset or a
+marker for good.
+
+The rate is the least-squares slope of vehicle time over host time, one sample per
+``RATE_SAMPLE_S`` of host time, once ``RATE_MIN_SPAN_S`` have passed; within ``RATE_SNAP`` of 1
+it is 1 exactly (a vehicle in real time, whose clock only jitters).
 """
 
 from __future__ import annotations
 
+import collections
 import math
+
+import numpy as np
 
 from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS
 
@@ -18,6 +27,11 @@ from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
+RATE_SAMPLE_S = 0.1  # host time between the samples the rate is fitted to
+RATE_MIN_SPAN_S = 2.0  # host time the samples must span before the rate is used
+RATE_SNAP = 0.02  # a rate within 2 % of 1 is a vehicle in real time
+RATE_SAMPLES = 600  # the fit's window: a minute of host time
+RECENT = 256  # timestamps the offset is taken over when the rate changes
 
 
 class VehicleClock:
@@ -35,18 +49,32 @@ class VehicleClock:
         self.t_s = 0.0  # control time: the current tick's instant on the vehicle's clock
         self.markers_s: dict[str, float] = {}  # newest vehicle time of each end-of-step marker
         self.stepped_host_s = -math.inf  # host time a marker last advanced (the vehicle stepped)
+        self.rate = 1.0  # vehicle seconds per host second
+        self._rate_samples: collections.deque[tuple[float, float]] = collections.deque(maxlen=RATE_SAMPLES)
+        self._recent: collections.deque[tuple[float, float]] = collections.deque(maxlen=RECENT)
 
     def now_s(self, host_s: float) -> float:
         """The vehicle time at host time ``host_s`` (host time since the start before telemetry)."""
         if self.offset_s is None:
             return host_s - self.host_start_s
-        return host_s - self.offset_s
+        return (host_s - self.offset_s) * self.rate
+
+    def host_at(self, t_vehicle_s: float) -> float:
+        """The host time at which the vehicle clock reads ``t_vehicle_s`` (the inverse of
+        :meth:`now_s`)."""
+        if self.offset_s is None:
+            return t_vehicle_s + self.host_start_s
+        return t_vehicle_s / self.rate + self.offset_s
 
     def observe(self, name: str, t_vehicle_s: float, now_host_s: float) -> bool:
         """Take in a (believed) timestamp of message ``name`` received at ``now_host_s``; True
         for the run's first one, when the vehicle clock stops being host time."""
         first = self.offset_s is None
-        offset = now_host_s - t_vehicle_s
+        self._recent.append((now_host_s, t_vehicle_s))
+        if not self._rate_samples or now_host_s - self._rate_samples[-1][0] >= RATE_SAMPLE_S:
+            self._rate_samples.append((now_host_s, t_vehicle_s))
+            self._fit_rate()
+        offset = now_host_s - t_vehicle_s / self.rate
         if self.offset_s is None or offset < self.offset_s:
             self.offset_s = offset
         if name in LOCKSTEP_MARKERS:
@@ -54,6 +82,21 @@ class VehicleClock:
                 self.stepped_host_s = now_host_s
             self.markers_s[name] = max(self.markers_s.get(name, -math.inf), t_vehicle_s)
         return first
+
+    def _fit_rate(self) -> None:
+        """Refit the rate; when it changes, the offset is taken afresh over the recent stamps."""
+        samples = self._rate_samples
+        if samples[-1][0] - samples[0][0] < RATE_MIN_SPAN_S:
+            return
+        h = np.array([s[0] for s in samples])
+        v = np.array([s[1] for s in samples])
+        hc, vc = h - h.mean(), v - v.mean()
+        slope = float(hc @ vc / (hc @ hc))
+        rate = 1.0 if not math.isfinite(slope) or abs(slope - 1.0) <= RATE_SNAP else slope
+        if rate <= 0.0 or abs(rate - self.rate) <= 0.002 * self.rate:
+            return
+        self.rate = rate
+        self.offset_s = min(hs - vs / rate for hs, vs in self._recent)
 
     @property
     def step_end_s(self) -> float:

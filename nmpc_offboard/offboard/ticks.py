@@ -172,6 +172,12 @@ class RealTimeTicks(TickSource):
     def __init__(self, config: OffboardConfig, host: Clock, clock: VehicleClock):
         super().__init__(config, host, clock)
         self.setpoint_copies = config.setpoint_copies
+        # The tick grid: ticks every period of vehicle time, i.e. period / rate of host time from
+        # the grid's origin (taken afresh when the vehicle clock's rate changes).
+        self._grid_host_s = clock.host_start_s
+        self._grid_count = 0
+        self._grid_rate = 1.0
+        self._tick_host_s = clock.host_start_s  # host time of the last tick
 
     def copies_for(self, output: OutputMode | None) -> int:
         if output is not None and output.inner_loop:
@@ -184,15 +190,21 @@ class RealTimeTicks(TickSource):
     def start(self) -> None:
         self.clock.t_s = self.clock.now_s(self.host.monotonic_s())
 
+    def _host_period_s(self) -> float:
+        if self.clock.rate != self._grid_rate:  # a vehicle faster (or slower) than real time
+            self._grid_host_s, self._grid_count = self._tick_host_s, self.count
+            self._grid_rate = self.clock.rate
+        return self.config.period_s / self._grid_rate
+
     def _due_host_s(self) -> float:
-        return self.clock.host_start_s + (self.count + 1) * self.config.period_s
+        return self._grid_host_s + (self.count + 1 - self._grid_count) * self._host_period_s()
 
     def skip_missed(self) -> int:
-        period_s = self.config.period_s
+        host_period_s = self._host_period_s()
         now = self.host.monotonic_s()
-        if now <= self._due_host_s() + period_s:
+        if now <= self._due_host_s() + host_period_s:
             return 0
-        missed = int((now - self.clock.host_start_s) / period_s) - self.count
+        missed = int((now - self._grid_host_s) / host_period_s) - (self.count - self._grid_count)
         self.count += missed
         return missed
 
@@ -207,7 +219,8 @@ class RealTimeTicks(TickSource):
             stream.send_due_copy(now)
             receive(min(due - now, stream.next_copy_host_s - now, MAX_WAIT_S))
         self.count += 1
-        self.clock.t_s = self.clock.now_s(self.host.monotonic_s())
+        self._tick_host_s = self.host.monotonic_s()
+        self.clock.t_s = self.clock.now_s(self._tick_host_s)
         return TickWait.TICK
 
     def applied_at_s(self, t_s: float) -> float:
@@ -216,10 +229,10 @@ class RealTimeTicks(TickSource):
         return max(t_s, self.clock.now_s(self.host.monotonic_s()))
 
     def command_lead_s(self, delay_s: Callable[[], float]) -> float:
-        return delay_s()
+        return delay_s() * self.clock.rate  # host seconds of computing are rate × vehicle seconds
 
     def overran(self, step_s: float) -> bool:
-        return step_s > self.config.period_s
+        return step_s * self.clock.rate > self.config.period_s
 
     def rotor_lookback_s(self, latency_s: float) -> float:
         # The learned latency plus half a period (jitter, a lost first copy of the setpoint). A

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from nmpc_offboard.offboard.clock import MAX_VEHICLE_TIME_LEAD_S, VehicleClock
@@ -42,3 +43,25 @@ def test_a_timestamp_too_far_ahead_of_the_known_time_is_not_believed():
     assert VehicleClock.plausible(1e9, None)  # nothing known yet
     assert VehicleClock.plausible(10.0 + MAX_VEHICLE_TIME_LEAD_S, 10.0)
     assert not VehicleClock.plausible(10.0 + MAX_VEHICLE_TIME_LEAD_S + 1e-3, 10.0)
+
+
+def test_a_vehicle_faster_than_real_time_is_followed_at_its_rate():
+    """PX4 SITL at PX4_SIM_SPEED_FACTOR=2: its clock runs twice as fast as the host's."""
+    clock = VehicleClock(host_start_s=100.0)
+    for k in range(400):  # 50 Hz of host time for 8 s, 3 ms of link delay
+        host = 100.0 + 0.02 * k
+        clock.observe("ATTITUDE_QUATERNION", 10.0 + 2.0 * (host - 100.0), host + 0.003)
+    assert clock.rate == pytest.approx(2.0, rel=1e-3)
+    host = 100.0 + 0.02 * 399 + 0.003
+    assert clock.now_s(host) == pytest.approx(10.0 + 2.0 * 0.02 * 399, abs=2e-3)
+    assert clock.host_at(clock.now_s(host + 1.0)) == pytest.approx(host + 1.0)
+
+
+def test_a_vehicle_in_real_time_keeps_rate_one_exactly_despite_jitter():
+    clock = VehicleClock(host_start_s=0.0)
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        host = 0.02 * k
+        clock.observe("ATTITUDE_QUATERNION", 5.0 + host, host + 0.002 + 0.01 * rng.random())
+    assert clock.rate == 1.0
+    assert clock.now_s(6.0) == pytest.approx(11.0, abs=0.003)
