@@ -3,7 +3,8 @@
 ``$NMPC_OFFBOARD_PX4_SITL`` names the folder of ``../shared/px4-sitl`` (its README: ports, what
 PX4 accepts, the vehicle). :class:`Px4Sitl` starts ``run-sih -i I -w <tmp>`` on an instance I
 whose ports are free on 127.0.0.1, waits (bounded) for the autopilot's HEARTBEAT on the offboard
-link, and on exit terminates the process group (SIGTERM, then SIGKILL) and removes the work
+link (:meth:`Px4Sitl.release_link` then hands that port to another process, e.g. the controller
+under test), and on exit terminates the process group (SIGTERM, then SIGKILL) and removes the work
 folder, whatever happened in between. :class:`GroundTruthReader` listens to SIH's display link
 for HIL_STATE_QUATERNION and gives the true state in our frames (ENU world, FLU body, the
 paper's state (5a)) through :mod:`nmpc_offboard.frames`.
@@ -264,6 +265,16 @@ class Px4Sitl:
         if self.root is None or not (self.root / "console.log").exists():
             return ""
         return (self.root / "console.log").read_text(errors="replace")
+
+    def release_link(self) -> int:
+        """Close our offboard socket so that another process (the controller under test) can
+        bind PX4's offboard port; returns that port. PX4 keeps sending to it meanwhile (UDP: what
+        nobody receives is dropped). :meth:`send`, :meth:`recv` and :meth:`wait_for` need the
+        socket and fail after this."""
+        if self.link is not None:
+            self.link.close()
+            self.link = None
+        return self.ports.offboard_listen
 
     def send(self, msg: Any) -> None:
         assert self.link is not None
