@@ -67,6 +67,8 @@ class Flight:
         out["errors"] = o.errors.as_dict() if o.errors is not None else None
         if o.estimate_errors is not None:
             out["estimate_errors"] = o.estimate_errors.as_dict()
+        if o.estimator is not None:
+            out["estimator"] = o.estimator.as_dict()
         if o.rc not in (0, None) and self.controller == "nmpc":
             out["stderr_tail"] = o.stderr.splitlines()[-5:]
         return out
@@ -98,20 +100,20 @@ def _f(value: float | None, digits: int = 3) -> str:
 def table(flights: list[Flight]) -> str:
     """The Markdown table of every flight, then the ratio of the means per mission."""
     lines = ["| mission | controller | round | outcome | RMSE pos after take-off (m) | x / y / z (m) "
-             "| RMSE pos total (m) | max tilt (rad) | PX4's estimate: RMSE after take-off (m) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| RMSE pos total (m) | max tilt (rad) | on its estimate (m) | estimate vs truth (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for fl in flights:
-        e, q = fl.outcome.errors, fl.outcome.estimate_errors
+        e, q, k = fl.outcome.errors, fl.outcome.estimate_errors, fl.outcome.estimator
         a = e.after_takeoff if e is not None else None
         outcome = fl.outcome.exit_reason
         if e is None:
-            outcome += f"; {fl.outcome.problem}"
+            outcome += f"; {short(fl.outcome.problem)}"
         lines.append(
             f"| {fl.mission} | {fl.controller} | {fl.round} | {outcome} | "
             f"{_f(a.rmse_pos_m if a else None)} | "
             f"{' / '.join(_f(v) for v in ((a.rmse_x_m, a.rmse_y_m, a.rmse_z_m) if a else (None,) * 3))} | "
             f"{_f(e.total.rmse_pos_m if e else None)} | {_f(a.max_tilt_rad if a else None, 2)} | "
-            f"{_f(q.after_takeoff.rmse_pos_m if q else None)} |")
+            f"{_f(q.after_takeoff.rmse_pos_m if q else None)} | {_f(k.rmse_pos_m if k else None)} |")
     lines += ["", "| mission | NMPC mean RMSE after take-off (m) | PX4 mean (m) | ratio NMPC / PX4 |",
               "|---|---|---|---|"]
     for mission in dict.fromkeys(fl.mission for fl in flights):
@@ -121,6 +123,11 @@ def table(flights: list[Flight]) -> str:
         ratio = means["nmpc"] / means["px4"] if means["nmpc"] is not None and means["px4"] else None
         lines.append(f"| {mission} | {_f(means['nmpc'])} | {_f(means['px4'])} | {_f(ratio, 2)} |")
     return "\n".join(lines)
+
+
+def short(problem: str | None) -> str:
+    """A scoring problem in a table cell: its first clause."""
+    return (problem or "").split(" (")[0][:100]
 
 
 def _mean(values: list[float]) -> float | None:
@@ -142,7 +149,9 @@ def header(args: argparse.Namespace, extra: list[str]) -> str:
             f"--repeat {args.repeat} --only {','.join(args.only)}"
             f"{' -- ' + ' '.join(extra) if extra else ''}` on {platform.node()} ({os.cpu_count()} cores, "
             f"Python {platform.python_version()}; load average {load} at the end), {factor}. "
-            "Errors on SIH's true state in the mission frame; after take-off: t ≥ takeoff_s.\n")
+            "Errors on SIH's true state in the mission frame; after take-off: t ≥ takeoff_s; "
+            "'on its estimate': the same scoring on PX4's LOCAL_POSITION_NED (recorded for PX4's "
+            "position control); 'estimate vs truth': EKF2's error after take-off.\n")
 
 
 def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
@@ -185,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                 e = outcome.errors
                 print(f"px4_sih: {mission} {controller} #{r}: {outcome.exit_reason}, RMSE after take-off "
                       f"{_f(e.after_takeoff.rmse_pos_m if e else None)} m"
-                      f"{'' if e else ' (' + str(outcome.problem) + ')'}", file=sys.stderr, flush=True)
+                      f"{'' if e else ' (' + short(outcome.problem) + ')'}", file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps({"flights": [fl.row() for fl in flights], "extra_args": extra}, allow_nan=False,
                          default=lambda v: None))

@@ -159,9 +159,14 @@ class TruthTrace:
 
     def at(self, wall_ns: int, columns: Sequence[int]) -> np.ndarray:
         """``columns`` of the state at ``wall_ns``, linear between the neighbouring samples."""
-        t = (self.wall_ns - self.wall_ns[0]).astype(float)
-        tq = float(wall_ns - int(self.wall_ns[0]))
-        return np.array([np.interp(tq, t, self.states[:, c]) for c in columns])
+        return self.sample(np.array([wall_ns], dtype=np.int64), columns)[0]
+
+    def sample(self, wall_ns: np.ndarray, columns: Sequence[int]) -> np.ndarray:
+        """(N, len(columns)) of the state at the times ``wall_ns`` (held beyond the ends)."""
+        t0 = int(self.wall_ns[0])
+        t = (self.wall_ns - t0).astype(float)
+        tq = (np.asarray(wall_ns, dtype=np.int64) - t0).astype(float)
+        return np.column_stack([np.interp(tq, t, self.states[:, c]) for c in columns])
 
 
 class TruthRecorder:
@@ -359,6 +364,24 @@ def tracking_errors(truth: TruthTrace, mission: Reference, marks: FlightMarks, s
         takeoff_s=marks.takeoff_s, end_s=end, t_s=t, error=error, tilt_rad=tilt)
 
 
+def estimator_error(truth: TruthTrace, estimate: TruthTrace, marks: FlightMarks, t_from_s: float = 0.0,
+                    t_to_s: float = math.inf) -> ErrorStats:
+    """How far the autopilot's estimate was from the truth, both in their own start frames
+    (so the estimator's offset at the start is not counted, its drift after it is), at the
+    truth's times ``t_from_s ≤ t ≤ t_to_s`` (mission time): the part of a controller's true
+    error that no controller flying on that estimate can remove."""
+    start_truth = truth_start_frame(truth, marks.flight_start_wall_ns)
+    start_estimate = truth_start_frame(estimate, marks.flight_start_wall_ns)
+    t = (truth.wall_ns - marks.flight_start_wall_ns).astype(float) / NS_PER_S
+    inside = (t >= t_from_s) & (t <= t_to_s) & (truth.wall_ns <= estimate.wall_ns[-1])
+    columns = (X, Y, Z, PSI)
+    believed = start_estimate.to_mission(estimate.sample(truth.wall_ns[inside], columns))
+    error = believed - start_truth.to_mission(truth.states[inside][:, columns])
+    error[:, 3] = wrap_to_pi(error[:, 3])
+    tilt = np.max(np.abs(truth.states[inside][:, [PHI, THETA]]), axis=1)
+    return ErrorStats.of(t[inside], error, tilt)
+
+
 def score_flight(summary: Mapping[str, Any] | None, truth: TruthTrace, trajectory: str | Reference,
                  speed_factor: float = 1.0) -> TrackingErrors:
     """:func:`tracking_errors` of a flight from its summary (any flyer's: :data:`MARK_FIELDS`,
@@ -391,7 +414,9 @@ class FlightOutcome:
     wall_s : host time the flight took; ``console`` PX4's console at its end.
     estimate, estimate_errors : the autopilot's own estimate (its local frame) and the same
         scoring on it, when the flyer recorded it (PX4's position control does): what the
-        controller believed it flew, which tells the estimator's share of ``errors``.
+        controller believed it flew.
+    estimator : the estimate against the truth after take-off (:func:`estimator_error`): the
+        estimator's share of ``errors``.
     """
 
     summary: dict[str, Any] | None
@@ -404,6 +429,7 @@ class FlightOutcome:
     console: str = field(default="", repr=False)
     estimate: TruthTrace | None = field(default=None, repr=False)
     estimate_errors: TrackingErrors | None = None
+    estimator: ErrorStats | None = None
 
     @property
     def exit_reason(self) -> str:
@@ -497,13 +523,16 @@ def finish_outcome(summary: dict[str, Any] | None, rc: int | None, stderr: str, 
         errors = score_flight(summary, truth, trajectory, speed_factor)
     except FlightScoreError as exc:
         problem = str(exc)
-    if estimate is not None:
+    estimator = None
+    if estimate is not None and errors is not None and len(estimate) > 0:
         with contextlib.suppress(FlightScoreError):
             estimate_errors = score_flight(summary, estimate, trajectory, speed_factor)
+            estimator = estimator_error(truth, estimate, FlightMarks.from_summary(summary),
+                                        errors.takeoff_s, errors.end_s)
     return FlightOutcome(summary, rc, stderr, truth, errors, problem, wall_s, console, estimate,
-                         estimate_errors)
+                         estimate_errors, estimator)
 
 
 __all__ = ["MARK_FIELDS", "ErrorStats", "FlightMarks", "FlightOutcome", "FlightScoreError",
-           "TrackingErrors", "TruthRecorder", "TruthTrace", "finish_outcome", "fly_nmpc_offboard",
-           "mission_reference", "score_flight", "tracking_errors", "truth_start_frame"]
+           "TrackingErrors", "TruthRecorder", "TruthTrace", "estimator_error", "finish_outcome",
+           "fly_nmpc_offboard", "mission_reference", "score_flight", "tracking_errors", "truth_start_frame"]

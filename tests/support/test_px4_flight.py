@@ -24,6 +24,7 @@ from tests.support.px4_flight import (
     FlightScoreError,
     TruthRecorder,
     TruthTrace,
+    estimator_error,
     last_json_line,
     mission_reference,
     nmpc_offboard_command,
@@ -154,6 +155,15 @@ def test_a_truth_that_misses_the_start_cannot_be_scored():
         tracking_errors(truth, mission, marks(2.0))
     with pytest.raises(FlightScoreError, match="no ground truth"):
         truth_start_frame(TruthTrace(np.zeros(0, dtype=np.int64), np.zeros((0, NX))), START_NS)
+
+
+def test_the_estimator_error_ignores_the_estimate_frame_and_counts_its_drift():
+    mission = with_takeoff(circle_reference())
+    truth = flown_truth(mission)
+    estimate = flown_truth(mission, start=REPORTED_START, offset=(0.0, 0.0, -0.3, 0.0), phase_s=0.021)
+    e = estimator_error(truth, estimate, marks(2.0), t_from_s=2.0, t_to_s=mission.duration_s)
+    assert e.rmse_z_m == pytest.approx(0.3, abs=1e-3) and e.rmse_x_m < 1e-3 and e.rmse_y_m < 1e-3
+    assert e.samples == pytest.approx((mission.duration_s - 2.0) * RATE_HZ, abs=2)
 
 
 def test_marks_round_trip_through_a_summary():
