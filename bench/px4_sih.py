@@ -27,6 +27,7 @@ import json
 import math
 import os
 import platform
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -179,8 +180,15 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     return args, extra
 
 
+def interrupt(signum: int, frame: Any) -> None:
+    """SIGTERM as Ctrl-C: the context managers then end the controller and PX4 (a plain SIGTERM
+    would leave the controller behind; PX4 follows its parent by PR_SET_PDEATHSIG anyway)."""
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args, extra = parse(sys.argv[1:] if argv is None else argv)
+    signal.signal(signal.SIGTERM, interrupt)
     reason = skip_reason()
     if reason is not None:
         print(f"px4_sih: {reason}", file=sys.stderr)

@@ -485,12 +485,14 @@ def fly_nmpc_offboard(px4: Px4Sitl, args: Sequence[str], timeout_s: float,
                       trajectory: str | Reference | None = None, speed_factor: float = 1.0) -> FlightOutcome:
     """Fly ``nmpc-offboard ARGS`` against ``px4`` (booted, not yet flown) and score it on the truth.
 
-    Hands PX4's offboard port to the controller (:meth:`Px4Sitl.release_link`), records the
+    Waits until PX4 accepts arming (:meth:`Px4Sitl.wait_ready`), hands PX4's offboard port to
+    the controller (:meth:`Px4Sitl.release_link`), records the
     truth for the whole run, and ends the controller after ``timeout_s`` (SIGTERM, so it hands
     the vehicle back and prints its summary; SIGKILL 10 s later). ``trajectory`` defaults to the
     ``--trajectory`` in ``args``. Never raises for a flight that went wrong: the outcome says
     what happened (``rc``, ``exit_reason``, ``problem``).
     """
+    px4.wait_ready()  # the controller arms as soon as it hears PX4: not before it can
     port = px4.release_link()
     mission = trajectory if trajectory is not None else trajectory_of(args)
     started = time.monotonic()

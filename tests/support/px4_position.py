@@ -57,7 +57,7 @@ PRESTREAM_S = 1.0  # PX4 wants the stream alive ≥ 0.5 s (COM_OF_LOSS_T 1.0 s o
 DIFF_STEP_S = 0.02  # central differences of the reference for the feed-forward
 MAX_FEEDFORWARD_SPEED_M_S = 10.0  # beyond these a difference quotient is a jump, not a motion
 MAX_FEEDFORWARD_ACCEL_M_S2 = 30.0
-READY_TIMEOUT_S = 20.0  # boot to "Ready for takeoff!" and telemetry
+TELEMETRY_WAIT_S = 20.0  # for position and attitude telemetry once PX4 is ready
 COMMAND_TIMEOUT_S = 5.0  # for OFFBOARD + armed, and for the hand-back
 COMMAND_RETRY_S = 0.5
 TELEMETRY_TIMEOUT_S = 1.0  # no LOCAL_POSITION_NED (30 Hz) for this long = link lost
@@ -233,20 +233,19 @@ class PositionControlFlight:
 
     # ---- the flight ------------------------------------------------------------------------------
     def wait_ready(self, settle_s: float = 0.0) -> None:
-        """Until PX4 says it is ready for take-off and streams position and attitude, then
-        ``settle_s`` more (its estimator converging on the ground)."""
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            self.vehicle.feed(self.px4.recv(0.1), time.monotonic())
-            v = self.vehicle
-            streaming = v.position_ned_m is not None and v.q_wxyz is not None
-            if streaming and "Ready for takeoff" in self.px4.console():
-                break
-        else:
-            raise AssertionError(f"PX4 not ready for take-off within {READY_TIMEOUT_S} s")
+        """Until PX4 accepts arming (:meth:`Px4Sitl.wait_ready`) and streams position and
+        attitude, then ``settle_s`` more (its estimator converging on the ground)."""
+        self.px4.wait_ready()
+        deadline = time.monotonic() + TELEMETRY_WAIT_S
+        v = self.vehicle
+        while v.position_ned_m is None or v.q_wxyz is None:
+            if time.monotonic() > deadline:
+                raise AssertionError("no LOCAL_POSITION_NED and ATTITUDE_QUATERNION within "
+                                     f"{TELEMETRY_WAIT_S} s")
+            v.feed(self.px4.recv(0.1), time.monotonic())
         settled = time.monotonic() + settle_s
         while (left := settled - time.monotonic()) > 0.0:
-            self.vehicle.feed(self.px4.recv(min(left, 0.1)), time.monotonic())
+            v.feed(self.px4.recv(min(left, 0.1)), time.monotonic())
 
     def engage(self) -> tuple[bool, str]:
         """Pre-stream, then OFFBOARD and arm; (engaged, message)."""

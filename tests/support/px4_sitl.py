@@ -59,6 +59,8 @@ ENV_VAR = "NMPC_OFFBOARD_PX4_SITL"
 HOST = "127.0.0.1"
 MAX_INSTANCE = 9
 BOOT_TIMEOUT_S = 20.0  # measured boot to the first HEARTBEAT: 1.7 s on the 2-core VM
+READY_TIMEOUT_S = 20.0
+READY_LINE = "Ready for takeoff!"  # the commander's console line once arming is possible
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH (MapProjection)
 GCS_SYSID, GCS_COMPID = 255, 190
 
@@ -265,6 +267,21 @@ class Px4Sitl:
         if self.root is None or not (self.root / "console.log").exists():
             return ""
         return (self.root / "console.log").read_text(errors="replace")
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> float:
+        """Wait (bounded) for ``Ready for takeoff!`` on PX4's console, the moment its commander
+        accepts arming (about 0.5 s after the first HEARTBEAT; before it, an arming command is
+        TEMPORARILY_REJECTED); the seconds waited, or an AssertionError quoting the console."""
+        start = time.monotonic()
+        while time.monotonic() - start < timeout_s:
+            if READY_LINE in self.console():
+                return time.monotonic() - start
+            if self.proc is None or self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        tail = "\n".join(self.console().splitlines()[-15:])
+        raise AssertionError(f"PX4 instance {self.ports.instance} not ready for take-off within "
+                             f"{timeout_s} s; console ends:\n{tail}")
 
     def release_link(self) -> int:
         """Close our offboard socket so that another process (the controller under test) can
