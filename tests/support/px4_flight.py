@@ -489,8 +489,10 @@ def fly_nmpc_offboard(px4: Px4Sitl, args: Sequence[str], timeout_s: float,
     the controller (:meth:`Px4Sitl.release_link`), records the
     truth for the whole run, and ends the controller after ``timeout_s`` (SIGTERM, so it hands
     the vehicle back and prints its summary; SIGKILL 10 s later). ``trajectory`` defaults to the
-    ``--trajectory`` in ``args``. Never raises for a flight that went wrong: the outcome says
-    what happened (``rc``, ``exit_reason``, ``problem``).
+    ``--trajectory`` in ``args``; ``speed_factor`` is PX4_SIM_SPEED_FACTOR, if PX4 was started
+    with one (mission time = wall time × factor). Raises only when PX4 never gets ready
+    (AssertionError); a flight that went wrong is an outcome that says what happened (``rc``,
+    ``exit_reason``, ``problem``).
     """
     px4.wait_ready()  # the controller arms as soon as it hears PX4: not before it can
     port = px4.release_link()
