@@ -45,6 +45,9 @@ REPO = Path(__file__).resolve().parents[1]
 PARAMS = "docs/vehicles/px4_sih_quadx.toml"
 MISSIONS = ("hover", "step", "paper", "circle")
 CONTROLLERS = ("nmpc", "px4")
+# PX4's take-off lasts its spool-up (COM_SPOOLUP_TIME 1 s) and climb ramp (MPC_TKO_RAMP_T 3 s),
+# beyond the mission's 2 s climb: a column from this long after takeoff_s leaves it out
+SETTLED_S = 3.0
 FLIGHT_MARGIN_S = 45.0  # boot wait, NMPC build, hand-back, on top of the mission itself
 
 
@@ -101,8 +104,9 @@ def _f(value: float | None, digits: int = 3) -> str:
 def table(flights: list[Flight]) -> str:
     """The Markdown table of every flight, then the ratio of the means per mission."""
     lines = ["| mission | controller | round | outcome | RMSE pos after take-off (m) | x / y / z (m) "
-             "| RMSE pos total (m) | max tilt (rad) | on its estimate (m) | estimate vs truth (m) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             f"| from take-off + {SETTLED_S:g} s (m) | RMSE pos total (m) | max tilt (rad) "
+             "| on its estimate (m) | estimate vs truth (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for fl in flights:
         e, q, k = fl.outcome.errors, fl.outcome.estimate_errors, fl.outcome.estimator
         a = e.after_takeoff if e is not None else None
@@ -113,6 +117,7 @@ def table(flights: list[Flight]) -> str:
             f"| {fl.mission} | {fl.controller} | {fl.round} | {outcome} | "
             f"{_f(a.rmse_pos_m if a else None)} | "
             f"{' / '.join(_f(v) for v in ((a.rmse_x_m, a.rmse_y_m, a.rmse_z_m) if a else (None,) * 3))} | "
+            f"{_f(e.between(e.takeoff_s + SETTLED_S, e.end_s).rmse_pos_m if e else None)} | "
             f"{_f(e.total.rmse_pos_m if e else None)} | {_f(a.max_tilt_rad if a else None, 2)} | "
             f"{_f(q.after_takeoff.rmse_pos_m if q else None)} | {_f(k.rmse_pos_m if k else None)} |")
     lines += ["", "| mission | NMPC mean RMSE after take-off (m) | PX4 mean (m) | ratio NMPC / PX4 |",
@@ -151,6 +156,7 @@ def header(args: argparse.Namespace, extra: list[str]) -> str:
             f"{' -- ' + ' '.join(extra) if extra else ''}` on {platform.node()} ({os.cpu_count()} cores, "
             f"Python {platform.python_version()}; load average {load} at the end), {factor}. "
             "Errors on SIH's true state in the mission frame; after take-off: t ≥ takeoff_s; "
+            f"'from take-off + {SETTLED_S:g} s': t ≥ takeoff_s + {SETTLED_S:g} s, after PX4's take-off ramp; "
             "'on its estimate': the same scoring on PX4's LOCAL_POSITION_NED (recorded for PX4's "
             "position control); 'estimate vs truth': EKF2's error after take-off.\n")
 

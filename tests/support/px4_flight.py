@@ -47,7 +47,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from nmpc_offboard.frames import wrap_to_pi
 from nmpc_offboard.model import NX, PHI, PSI, THETA, X, Y, Z
 from nmpc_offboard.placement import StartFrame, with_takeoff
-from nmpc_offboard.reference import Reference, reference_from_name
+from nmpc_offboard.reference import Reference, load_reference_csv, reference_from_name
 from tests.support.processes import REPO_ROOT, child_env, end_process
 from tests.support.px4_sitl import HOST, GeodeticOrigin, Px4Sitl, truth_state
 
@@ -453,14 +453,23 @@ class FlightOutcome:
         return self.errors
 
 
-def trajectory_of(args: Sequence[str]) -> str:
-    """The ``--trajectory NAME`` of an ``nmpc-offboard`` command line (its default: paper)."""
+def option_value(args: Sequence[str], name: str) -> str | None:
+    """The value of ``--name VALUE`` or ``--name=VALUE`` in a command line (None: absent)."""
     for i, a in enumerate(args):
-        if a == "--trajectory" and i + 1 < len(args):
+        if a == name and i + 1 < len(args):
             return args[i + 1]
-        if a.startswith("--trajectory="):
+        if a.startswith(name + "="):
             return a.split("=", 1)[1]
-    return "paper"
+    return None
+
+
+def trajectory_of(args: Sequence[str]) -> str | Reference:
+    """The mission of an ``nmpc-offboard`` command line: its ``--reference FILE.csv``, its
+    ``--trajectory NAME``, or the default (paper)."""
+    csv_path = option_value(args, "--reference")
+    if csv_path is not None:
+        return load_reference_csv(REPO_ROOT / csv_path)
+    return option_value(args, "--trajectory") or "paper"
 
 
 def nmpc_offboard_command(port: int, args: Sequence[str]) -> list[str]:

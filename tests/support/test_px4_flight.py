@@ -273,6 +273,13 @@ def test_the_controller_is_run_from_this_checkout_with_a_json_summary():
     assert trajectory_of(["--arm"]) == "paper"
 
 
+def test_a_csv_reference_is_the_mission_of_its_flight(tmp_path):
+    path = tmp_path / "line.csv"
+    path.write_text("t,x,y,z,psi\n0,0,0,0,0\n4,2,0,1,0\n")
+    mission = trajectory_of(["--reference", str(path)])
+    assert mission_reference(mission, 0.0).sample([2.0])[0] == pytest.approx([1.0, 0.0, 0.5, 0.0])
+
+
 def test_the_summary_is_the_last_json_line():
     assert last_json_line('warning\n{"ok": true}\n\n') == {"ok": True}
     assert last_json_line("Traceback ...\nValueError: x\n") is None
