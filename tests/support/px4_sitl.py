@@ -3,7 +3,8 @@
 ``$NMPC_OFFBOARD_PX4_SITL`` names the folder of ``../shared/px4-sitl`` (its README: ports, what
 PX4 accepts, the vehicle). :class:`Px4Sitl` starts ``run-sih -i I -w <tmp>`` on an instance I
 whose ports are free on 127.0.0.1, waits (bounded) for the autopilot's HEARTBEAT on the offboard
-link, and on exit terminates the process group (SIGTERM, then SIGKILL) and removes the work
+link (:meth:`Px4Sitl.release_link` then hands that port to another process, e.g. the controller
+under test), and on exit terminates the process group (SIGTERM, then SIGKILL) and removes the work
 folder, whatever happened in between. :class:`GroundTruthReader` listens to SIH's display link
 for HIL_STATE_QUATERNION and gives the true state in our frames (ENU world, FLU body, the
 paper's state (5a)) through :mod:`nmpc_offboard.frames`.
@@ -58,6 +59,8 @@ ENV_VAR = "NMPC_OFFBOARD_PX4_SITL"
 HOST = "127.0.0.1"
 MAX_INSTANCE = 9
 BOOT_TIMEOUT_S = 20.0  # measured boot to the first HEARTBEAT: 1.7 s on the 2-core VM
+READY_TIMEOUT_S = 20.0
+READY_LINE = "Ready for takeoff!"  # the commander's console line once arming is possible
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH (MapProjection)
 GCS_SYSID, GCS_COMPID = 255, 190
 
@@ -264,6 +267,31 @@ class Px4Sitl:
         if self.root is None or not (self.root / "console.log").exists():
             return ""
         return (self.root / "console.log").read_text(errors="replace")
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> float:
+        """Wait (bounded) for ``Ready for takeoff!`` on PX4's console, the moment its commander
+        accepts arming (about 0.5 s after the first HEARTBEAT; before it, an arming command is
+        TEMPORARILY_REJECTED); the seconds waited, or an AssertionError quoting the console."""
+        start = time.monotonic()
+        while time.monotonic() - start < timeout_s:
+            if READY_LINE in self.console():
+                return time.monotonic() - start
+            if self.proc is None or self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        tail = "\n".join(self.console().splitlines()[-15:])
+        raise AssertionError(f"PX4 instance {self.ports.instance} not ready for take-off within "
+                             f"{timeout_s} s; console ends:\n{tail}")
+
+    def release_link(self) -> int:
+        """Close our offboard socket so that another process (the controller under test) can
+        bind PX4's offboard port; returns that port. PX4 keeps sending to it meanwhile (UDP: what
+        nobody receives is dropped). :meth:`send`, :meth:`recv` and :meth:`wait_for` need the
+        socket and fail after this."""
+        if self.link is not None:
+            self.link.close()
+            self.link = None
+        return self.ports.offboard_listen
 
     def send(self, msg: Any) -> None:
         assert self.link is not None
