@@ -363,7 +363,8 @@ class OffboardLoop:
                                    thrust_scale=self.thrust.summary(),
                                    start_frame=self.placement.summary(),
                                    takeoff_s=self.placement.takeoff_s,
-                                   flight_start_wall_ns=self._flight_start_wall_ns)
+                                   flight_start_wall_ns=self._flight_start_wall_ns,
+                                   vehicle_clock_rate=self.vclock.rate)
 
 
 __all__ = ["LOCKSTEP_MARKERS", "Clock", "ExitReason", "Link", "OffboardConfig", "OffboardLoop", "Phase",

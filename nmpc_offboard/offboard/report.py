@@ -57,6 +57,8 @@ class RunSummary:
     takeoff_s : the take-off before the mission proper (mission time; 0: none).
     flight_start_wall_ns : the wall clock when the mission's t = 0 began (None: no flight), to
         line the flight up with outside records such as a simulator's ground truth.
+    vehicle_clock_rate : vehicle seconds per host second as measured (1: real time; a simulator's
+        speed factor otherwise).
     """
 
     flight: dict[str, Any]
@@ -78,6 +80,7 @@ class RunSummary:
     start_frame: dict[str, Any] | None = None
     takeoff_s: float = 0.0
     flight_start_wall_ns: int | None = None
+    vehicle_clock_rate: float = 1.0
 
     def as_dict(self) -> dict[str, Any]:
         """The flight record's fields, then the run's (the keys of ``fly --json``)."""

@@ -18,7 +18,7 @@ SUMMARY_KEYS = [
     "setpoint_resends", "ignored_messages", "send_errors", "flight_start_vehicle_s",
     "output", "exit_reason", "ok", "message", "wall_s", "loop_wall_s", "sim_s", "lockstep", "rate_hz",
     "vehicle_mode", "motor_faults", "fault_detection", "log_error", "autopilot", "thrust_scale",
-    "start_frame", "takeoff_s", "flight_start_wall_ns",
+    "start_frame", "takeoff_s", "flight_start_wall_ns", "vehicle_clock_rate",
 ]
 
 
