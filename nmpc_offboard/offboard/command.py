@@ -111,17 +111,22 @@ class Pilot:
             self._ground_z_m = float(estimate.state[Z])
         return estimate is not None
 
-    def command(self, t_s: float, phase: Phase, flight_t_s: float, controller: Controller) -> TickCommand:
-        """The command of the tick at control time ``t_s``: idle before the flight, the
+    def command(self, t_s: float, phase: Phase, flight_t_s: float, controller: Controller,
+                airborne: bool = False) -> TickCommand:
+        """The command of the tick at control time ``t_s``: before the flight idle on the ground
+        and hover in the air (``airborne``: armed and not landed — a pilot may switch the
+        vehicle to our mode at any moment, and it obeys the latest setpoint at once), the
         controller's while flying and handing back (the hand-back's steps are not the mission's)."""
-        out = self._command(t_s, phase, flight_t_s, controller)
+        out = self._command(t_s, phase, flight_t_s, controller, airborne)
         self._last_command = out.command
         return out
 
-    def _command(self, t_s: float, phase: Phase, flight_t_s: float, controller: Controller) -> TickCommand:
+    def _command(self, t_s: float, phase: Phase, flight_t_s: float, controller: Controller,
+                 airborne: bool) -> TickCommand:
         mode = self.config.output
         if phase not in (Phase.FLYING, Phase.HANDBACK):
-            return TickCommand(idle_command(mode, self.params))
+            hold = hover_command(mode, self.params) if airborne else idle_command(mode, self.params)
+            return TickCommand(hold)
         flying = phase is Phase.FLYING
         # Real time: the command reaches the vehicle one step computation plus the link's latency
         # after the tick, so plan from where the vehicle will be then.

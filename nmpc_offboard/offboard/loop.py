@@ -271,7 +271,8 @@ class OffboardLoop:
         self._entered(self.phases.advance(t, self.vehicle, ready))
         if self.phases.phase is Phase.DONE:
             return
-        out = self.pilot.command(t, self.phases.phase, self.phases.mission_s, self.controller)
+        airborne = self.vehicle.armed and self.vehicle.landed is False
+        out = self.pilot.command(t, self.phases.phase, self.phases.mission_s, self.controller, airborne)
         for level, text in out.notes:
             self._note(level, text)
         self._hand_back(out.handback, t)

@@ -107,6 +107,7 @@ class FakeVehicle:
     send_telemetry: bool = True
     autopilot: int = 0  # HEARTBEAT.autopilot: MAV_AUTOPILOT_GENERIC, the stub's (12: PX4)
     params: dict[str, float] = field(default_factory=dict)  # answered to PARAM_REQUEST_READ
+    landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state with each HEARTBEAT (2: in air)
     x: np.ndarray = field(default_factory=lambda: hover_state((0.0, 0.0, 0.0)))
     t_s: float = 0.0
     armed: bool = False
@@ -137,6 +138,9 @@ class FakeVehicle:
         base = 1 | (128 if self.armed else 0)
         self._emit(FakeMsg("HEARTBEAT", self.sysid, 1, type=2, autopilot=self.autopilot, base_mode=base,
                            custom_mode=self.custom_mode))
+        if self.landed_state is not None:
+            self._emit(FakeMsg("EXTENDED_SYS_STATE", self.sysid, 1, vtol_state=0,
+                               landed_state=self.landed_state))
 
     def _telemetry(self) -> None:
         if not self.send_telemetry:

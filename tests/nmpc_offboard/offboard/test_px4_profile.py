@@ -11,6 +11,7 @@ import pytest
 
 from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.errors import VehicleRefusedError
+from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.model import PSI, X, Y, Z, hover_state
 from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator
@@ -152,3 +153,30 @@ def test_the_stub_profile_keeps_the_local_frame_and_its_own_thrust_scale():
     assert summary["output"] == "rotors" and summary["start_frame"] is None
     assert summary["thrust_scale"]["source"] == "vehicle file" and vehicle.sent("PARAM_REQUEST_READ") == []
     assert (X, Y, Z) == (8, 10, 6)  # the state order the start frame reads
+
+
+def test_a_vehicle_already_flying_is_not_taken_over_without_arm_and_is_streamed_a_hold():
+    """A PX4 hovering in POSCTL: without --arm the loop waits for the pilot; it streams hover
+    thrust with zero rates (PX4 would obey the latest setpoint the moment a pilot switched to
+    OFFBOARD: idle thrust would drop it)."""
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, lockstep=True, autopilot=PX4_ID, armed=True, landed_state=2,
+                          custom_mode=px4_custom_mode(2), x=hover_state((0.0, 0.0, 5.0)),
+                          params={"MPC_THR_HOVER": 0.5})
+    config = OffboardConfig(output=None, arm=False, lockstep=True, duration_s=2.0)
+    loop = OffboardLoop(config, FakeLink(vehicle, clock), FakeWire(), TelemetryEstimator(),
+                        FakeController(PARAMS, clock), hover_reference(), PARAMS, ListRecorder(), clock)
+    original = loop.tick
+
+    def tick():  # the pilot never switches: stop after 3 s of waiting for them
+        original()
+        if loop.vclock.t_s > 3.0:
+            loop.request_stop()
+
+    loop.tick = tick
+    summary = loop.run()
+    assert summary["exit_reason"] == "interrupted" and summary["steps"] == 0
+    assert [m for _, m in vehicle.sent("COMMAND_LONG") if m.command in (176, 400)] == []
+    sent = setpoints(vehicle)
+    assert len(sent) > 20 and all(c.kind == "hover" for c in sent[2:])
+    assert all(c.thrust_n == pytest.approx(PARAMS.hover_thrust_n) for c in sent[2:])
