@@ -14,6 +14,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from nmpc_offboard.model import DPHI, DPSI, DTHETA, DX, DY, DZ, NX, PHI, PSI, THETA, X, Y, Z
@@ -138,8 +139,17 @@ def rotation_ned_frd_to_enu_flu(R_ned_frd: np.ndarray) -> np.ndarray:
     return ENU_TO_NED @ R_ned_frd @ FLU_TO_FRD
 
 
-def euler_rate_matrix(roll_rad: float, pitch_rad: float) -> np.ndarray:
-    """W(φ, θ) with ω_body = W · [φ̇, θ̇, ψ̇] for ZYX Euler angles (FLU or FRD alike)."""
+def euler_rate_matrix(roll_rad: float | ca.SX, pitch_rad: float | ca.SX) -> np.ndarray | ca.SX:
+    """W(φ, θ) with ω_body = W · [φ̇, θ̇, ψ̇] for ZYX Euler angles (FLU or FRD alike).
+
+    On CasADi symbols it is the same matrix as a CasADi expression, so a model written with it
+    (the estimator's rate-loop process model) keeps exact derivatives.
+    """
+    if isinstance(roll_rad, (ca.SX, ca.MX)) or isinstance(pitch_rad, (ca.SX, ca.MX)):
+        sphi, cphi, sth, cth = ca.sin(roll_rad), ca.cos(roll_rad), ca.sin(pitch_rad), ca.cos(pitch_rad)
+        return ca.vertcat(ca.horzcat(1.0, 0.0, -sth),
+                          ca.horzcat(0.0, cphi, sphi * cth),
+                          ca.horzcat(0.0, -sphi, cphi * cth))
     sphi, cphi = math.sin(roll_rad), math.cos(roll_rad)
     sth, cth = math.sin(pitch_rad), math.cos(pitch_rad)
     return np.array([

@@ -18,6 +18,9 @@ from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import NX
 
 MEASUREMENT_SETS: tuple[str, ...] = ("full", "paper20")
+# What the vehicle does with the command, i.e. which process model the EKF integrates
+# (:func:`nmpc_offboard.estimation.process.inner_loop_dynamics`).
+INNER_LOOPS: tuple[str, ...] = ("rotors", "rates", "hold")
 
 # Default prior standard deviations (5a order): angles, Euler rates, positions, velocities.
 DEFAULT_INITIAL_STD: tuple[float, ...] = (0.1, 0.5, 0.1, 0.5, 0.1, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -30,6 +33,7 @@ _FLOAT_FIELDS: tuple[tuple[str, float, bool], ...] = (
     ("euler_rate_std_rad_s", 0.0, True),
     ("position_std_m", 0.0, True),
     ("velocity_std_m_s", 0.0, True),
+    ("rate_time_constant_s", 0.0, True),
     ("max_step_s", 0.0, True),
     ("max_gap_s", 0.0, True),
     ("max_prediction_s", 0.0, True),
@@ -69,6 +73,16 @@ class EstimatorConfig:
         (erratum 7), held over each prediction step; the noisy scenario of §5 has 0.05.
     linear_accel_var_m2_s4 : variance of the translational acceleration noise that stands for the
         unmodelled friction (19d-f) and wind.
+    inner_loop : what the vehicle applies, hence the process model's input ũ. ``"rotors"``
+        (rotor speeds, thrust + torques): the rotor speeds, ũ = [U1..U4, Ω_r] of (3) into (2).
+        ``"rates"`` (body rates + thrust to the vehicle's own rate loop): ũ = [U1, p_c, q_c,
+        r_c, 0], translation as (2) under the commanded thrust, the body rates a first-order
+        response to the command (time constant ``rate_time_constant_s``). ``"hold"``: the same
+        ũ with no rotational input (the rates a random walk). Why: behind a rate loop the
+        planned rotor speeds are not what the vehicle applies (PX4's rate controller sets
+        them), and integrating them diverges from the attitude telemetry.
+        MEASURED_FIGURES
+    rate_time_constant_s : τ of the ``"rates"`` model's body-rate response (s).
     attitude_std_rad, euler_rate_std_rad_s, position_std_m, velocity_std_m_s : default
         measurement noise (one σ per component); each update call may override it.
     max_step_s : longest single RK4 prediction step; longer intervals are split.
@@ -105,6 +119,8 @@ class EstimatorConfig:
     measurements: str = "full"
     angular_accel_var_rad2_s4: float = 0.05
     linear_accel_var_m2_s4: float = 1.0
+    inner_loop: str = "rotors"
+    rate_time_constant_s: float = 0.04
     attitude_std_rad: float = 0.01
     euler_rate_std_rad_s: float = 0.02
     position_std_m: float = 0.02
@@ -133,6 +149,8 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         if self.measurements not in MEASUREMENT_SETS:
             raise ParamsError("measurements", self.measurements, f"one of {MEASUREMENT_SETS}")
+        if self.inner_loop not in INNER_LOOPS:
+            raise ParamsError("inner_loop", self.inner_loop, f"one of {INNER_LOOPS}")
         for name, lower, strict in _FLOAT_FIELDS:
             _check_float(name, getattr(self, name), lower, strict)
         for name, lower in _INT_FIELDS:

@@ -1,13 +1,16 @@
 """The state estimator: an EKF over the 12 states (5a).
 
 The process model is the nominal dynamics (2) (:func:`nmpc_offboard.model.continuous_dynamics`)
-driven by the applied virtual inputs ũ, integrated by RK4 over each interval between
-measurements; its Jacobian comes from CasADi, as one Function of (x, ũ, dt) built once per
-vehicle. Measurements arrive in the paper's frames (ENU world, Euler angles and Euler rates; the
-bridge converts MAVLink with :mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in
-seconds. The Kalman algebra (filterpy's ``ExtendedKalmanFilter``'s, written for this filter's
-structure) is :class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module is the policy a
-flying filter needs around it: the input history, initialisation from the first measurements,
+driven by the applied virtual inputs ũ — or, behind the vehicle's own rate loop, (2)'s
+translation under the commanded thrust with a first-order body-rate response
+(``EstimatorConfig.inner_loop``, :func:`nmpc_offboard.estimation.process.inner_loop_dynamics`) —
+integrated by RK4 over each interval between measurements; its Jacobian comes from CasADi, as
+one Function of (x, ũ, dt) built once per vehicle and inner loop. Measurements arrive in the
+paper's frames (ENU world, Euler angles and Euler rates; the bridge converts MAVLink with
+:mod:`nmpc_offboard.frames`) and carry the vehicle's timestamps in seconds. The Kalman algebra
+(filterpy's ``ExtendedKalmanFilter``'s, written for this filter's structure) is
+:class:`~nmpc_offboard.estimation.kalman.ModelEkf`; this module is the policy a flying filter
+needs around it: the input history, initialisation from the first measurements,
 re-initialisation after a gap or a vehicle reboot, when to predict, when to undo an update and
 when to recover. Its parts live in modules of their own, under :mod:`nmpc_offboard.estimation`:
 what a measurement is and how its values are checked (``measurement``), the checks before the
@@ -58,11 +61,12 @@ from nmpc_offboard.estimation.process import (
     TIME_EPS_S,
     InputHistory,
     ProcessNoise,
+    process_model,
     process_model_function,
     propagate,
 )
 from nmpc_offboard.estimation.screening import CLOCK_WENT_BACK, TimeOrder, screen_values
-from nmpc_offboard.model import NU_VIRTUAL, NX, continuous_dynamics, hover_state, hover_virtual_input
+from nmpc_offboard.model import NU_VIRTUAL, NX, hover_state, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
 __all__ = [
@@ -99,7 +103,10 @@ class Estimator:
                  config: EstimatorConfig | None = None) -> None:
         self._params = params if params is not None else VehicleParams()
         self._config = config if config is not None else EstimatorConfig()
-        self._ekf = ModelEkf(process_model_function(self._params, self._config.rk4_substeps))
+        cfg = self._config
+        self._model = process_model(self._params, cfg.rk4_substeps, cfg.inner_loop,
+                                    cfg.rate_time_constant_s)
+        self._ekf = ModelEkf(self._model.step)
         self._ekf.prepare(SELECTIONS[self._config.measurements])
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
                                            self._config.linear_accel_var_m2_s4)
@@ -155,8 +162,9 @@ class Estimator:
     # ---- inputs and resets ------------------------------------------------------------------
     def set_input(self, u_tilde: Sequence[float], t_s: float | None = None,
                   timing_std_s: float = 0.0) -> None:
-        """Record the applied virtual input ũ (9), held from ``t_s`` (default: the latest time
-        the estimator knows, i.e. the control instant of the last :meth:`predict_to`).
+        """Record the applied input ũ (the virtual inputs (9), or what the model of
+        ``config.inner_loop`` takes), held from ``t_s`` (default: the latest time the estimator
+        knows, i.e. the control instant of the last :meth:`predict_to`).
 
         Times before the filter time are clamped to it: the past is not re-filtered.
         ``timing_std_s`` is the uncertainty of ``t_s`` (a command over a link with jitter): when
@@ -296,7 +304,7 @@ class Estimator:
     def _carry_forward(self, m: Measurement) -> Measurement:
         """A late measurement as it would read at the filter time (see :func:`carried_forward`)."""
         self._counters["late_carried_forward"] += 1
-        xdot = continuous_dynamics(self._ekf.x, self._inputs.at(self._t_s)[0], self._params)
+        xdot = self._model.derivative(self._ekf.x, self._inputs.at(self._t_s)[0])
         return carried_forward(m, self._t_s, np.asarray(xdot, dtype=float), self._ekf.P, self._config)
 
     def _finish(self, kind: str, t_s: float, status: UpdateStatus, nis: float | None = None,
@@ -368,8 +376,8 @@ class Estimator:
         if self._t_s == t_to:
             return  # the other measurements of a sample: nothing to predict
         if self._t_s is not None:
-            propagate(self._ekf, self._inputs, self._process_noise, self._params, self._t_s, t_to,
-                      self._config.max_step_s)
+            propagate(self._ekf, self._inputs, self._process_noise, self._model.derivative,
+                      self._t_s, t_to, self._config.max_step_s)
         self._t_s = t_to if self._t_s is None else max(self._t_s, t_to)
 
     def _prune_inputs(self) -> None:

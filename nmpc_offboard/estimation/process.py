@@ -1,20 +1,26 @@
-"""The estimator's process model: the nominal dynamics (2), its noise, and the applied inputs.
+"""The estimator's process model: the dynamics of each inner loop, its noise, the applied inputs.
 
-:func:`process_model_function` is the one CasADi Function of RK4 over (x, ũ, dt) with its exact
-Jacobian (:mod:`nmpc_offboard.estimation.kalman` builds the EKF's prediction on it); :class:`ProcessNoise`
-is Q for any dt; :class:`InputHistory` remembers which virtual input was applied when, so a
-prediction across a command change uses each input over its own interval.
+:func:`process_model` gives, per inner loop of the vehicle (what it does with our command,
+:data:`~nmpc_offboard.estimation.config.INNER_LOOPS`), the one CasADi Function of RK4 over
+(x, ũ, dt) with its exact Jacobian (:mod:`nmpc_offboard.estimation.kalman` builds the EKF's
+prediction on it) and the model's derivative ẋ; :class:`ProcessNoise` is Q for any dt;
+:class:`InputHistory` remembers which input was applied when, so a prediction across a command
+change uses each input over its own interval.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
+from nmpc_offboard.estimation.config import INNER_LOOPS
 from nmpc_offboard.estimation.kalman import ModelEkf
+from nmpc_offboard.frames import euler_rate_matrix
 from nmpc_offboard.model import (
     DPHI,
     DPSI,
@@ -42,20 +48,94 @@ MAX_INPUT_HISTORY = 256  # 5 s of 50 Hz commands, well beyond max_gap_s
 _PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
 
 
-@functools.lru_cache(maxsize=16)
-def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:
-    """CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the nominal model (2).
+Dynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]  # ẋ = f(x, ũ) on NumPy values
 
-    ``A = ∂x_next/∂x`` is exact (algorithmic differentiation of the integrator), for any dt, so
-    one Function serves the irregular intervals between measurements.
+
+@dataclass(frozen=True)
+class ProcessModel:
+    """The process model of one inner loop.
+
+    Attributes
+    ----------
+    inner_loop : which one (:data:`~nmpc_offboard.estimation.config.INNER_LOOPS`).
+    step : CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the model, with
+        ``A = ∂x_next/∂x`` exact (algorithmic differentiation of the integrator) for any dt, so
+        one Function serves the irregular intervals between measurements.
+    derivative : ẋ = f(x, ũ) on NumPy values (the covariance of an uncertain switching time,
+        a late measurement carried forward).
     """
+
+    inner_loop: str
+    step: ca.Function
+    derivative: Dynamics
+
+
+def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: str,
+                        rate_time_constant_s: float) -> ca.SX:
+    """ẋ of the process model of ``inner_loop``, on CasADi symbols (exact Jacobians).
+
+    ``"rotors"``: the nominal model (2), ũ = [U1..U4, Ω_r] of the rotor speeds (3).
+    ``"rates"``: ũ = [U1, p_c, q_c, r_c, 0], the collective thrust (N) and the body rates FLU
+    (rad/s) commanded to the vehicle's own rate loop. Translation is that of (2) with U1 along
+    the body z axis of the estimated attitude; rotation is the rate loop as a first-order response
+    of the body rates ω = W(φ, θ)·η̇ toward the command, ω̇ = (ω_c − ω)/τ, written in the
+    Euler-rate states (5a): η̈ = W⁻¹·(ω̇ − Ẇ·η̇). Neither the torques nor the inertia enter:
+    the vehicle's controller, not our allocation, turns the rates into rotor speeds.
+    ``"hold"``: ũ as for ``"rates"``, rotation without input (η̈ = 0: the rates a random walk
+    driven by the angular process noise, the attitude telemetry carrying the rotation).
+    """
+    if inner_loop not in INNER_LOOPS:
+        raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
+    if inner_loop == "rotors":
+        return continuous_dynamics(x, u, params)
+    xdot = continuous_dynamics(x, ca.vertcat(u[0], 0.0, 0.0, 0.0, 0.0), params)  # (2d-f)
+    rows = [xdot[i] for i in range(NX)]
+    rates = inner_loop == "rates"
+    eta_ddot = _rate_response(rate_time_constant_s)(x, u[1:4]) if rates else ca.SX.zeros(3)
+    rows[DPHI], rows[DTHETA], rows[DPSI] = eta_ddot[0], eta_ddot[1], eta_ddot[2]
+    return ca.vertcat(*rows)
+
+
+@functools.lru_cache(maxsize=16)
+def _rate_response(rate_time_constant_s: float) -> ca.Function:
+    """CasADi ``g(x[12], ω_c[3]) -> η̈[3]`` of the rate loop's first-order response (see
+    :func:`inner_loop_dynamics`). A Function of its own symbols, so Ẇ·η̇ comes from algorithmic
+    differentiation of W(φ, θ)·η̇ along (φ̇, θ̇) (an RK4 stage's state is an expression, which
+    CasADi does not differentiate with respect to)."""
+    x = ca.SX.sym("x", NX)
+    omega_c = ca.SX.sym("omega_c", 3)
+    W = euler_rate_matrix(x[PHI], x[THETA])
+    omega = ca.mtimes(W, ca.vertcat(x[DPHI], x[DTHETA], x[DPSI]))
+    w_dot_eta_dot = ca.jtimes(omega, ca.vertcat(x[PHI], x[THETA]), ca.vertcat(x[DPHI], x[DTHETA]))
+    omega_dot = (omega_c - omega) / rate_time_constant_s
+    return ca.Function("rate_response", [x, omega_c], [ca.solve(W, omega_dot - w_dot_eta_dot)])
+
+
+@functools.lru_cache(maxsize=16)
+def process_model(params: VehicleParams, substeps: int = 1, inner_loop: str = "rotors",
+                  rate_time_constant_s: float = 1.0) -> ProcessModel:
+    """The process model of ``inner_loop`` (``rate_time_constant_s``: τ of ``"rates"``)."""
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU_VIRTUAL)
     dt = ca.SX.sym("dt")
-    x_next = discrete_step(lambda xx, uu: continuous_dynamics(xx, uu, params), x, u, dt, "rk4",
-                           substeps)
-    return ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
+    x_next = discrete_step(lambda xx, uu: inner_loop_dynamics(xx, uu, params, inner_loop,
+                                                             rate_time_constant_s),
+                           x, u, dt, "rk4", substeps)
+    step = ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
                        ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
+    if inner_loop == "rotors":
+        derivative: Dynamics = functools.partial(continuous_dynamics, params=params)
+    else:
+        f = ca.Function("ekf_derivative", [x, u],
+                        [inner_loop_dynamics(x, u, params, inner_loop, rate_time_constant_s)])
+        derivative = lambda xv, uv: np.asarray(f(xv, uv), dtype=float).ravel()  # noqa: E731
+    return ProcessModel(inner_loop, step, derivative)
+
+
+def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:
+    """CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the nominal model (2)
+    (the ``"rotors"`` :class:`ProcessModel`'s ``step``)."""
+    return process_model(params, substeps).step
 
 
 class ProcessNoise:
@@ -137,14 +217,14 @@ class InputHistory:
         self._entries = [(-math.inf, self._entries[-1][1], 0.0)]
 
 
-def propagate(ekf: ModelEkf, inputs: InputHistory, noise: ProcessNoise, params: VehicleParams,
+def propagate(ekf: ModelEkf, inputs: InputHistory, noise: ProcessNoise, dynamics: Dynamics,
               t_from: float, t_to: float, max_step_s: float) -> None:
     """Advance ``ekf`` (x̂, P at ``t_from``) to ``t_to`` through the input history, in RK4
     steps ≤ ``max_step_s`` that end where an input changes; at each change whose time is
-    uncertain, P grows by :func:`switching_uncertainty`."""
+    uncertain, P grows by :func:`switching_uncertainty` (``dynamics``: the process model's ẋ)."""
     t = t_from
     if t < t_to - TIME_EPS_S:
-        switching_uncertainty(ekf, inputs, params, t)  # a change right at t_from has not acted yet
+        switching_uncertainty(ekf, inputs, dynamics, t)  # a change right at t_from has not acted yet
     while t < t_to - TIME_EPS_S:
         u, t_change = inputs.at(t)
         seg_end = min(t_to, t_change)
@@ -154,20 +234,20 @@ def propagate(ekf: ModelEkf, inputs: InputHistory, noise: ProcessNoise, params: 
             ekf.predict_over(h, u, noise(h))
         t = seg_end
         if t_change < t_to - TIME_EPS_S:
-            switching_uncertainty(ekf, inputs, params, t_change)
+            switching_uncertainty(ekf, inputs, dynamics, t_change)
 
 
-def switching_uncertainty(ekf: ModelEkf, inputs: InputHistory, params: VehicleParams,
+def switching_uncertainty(ekf: ModelEkf, inputs: InputHistory, dynamics: Dynamics,
                           t_change: float) -> None:
     """P += σ_t²·ΔfΔfᵀ where an input whose start time is uncertain by σ_t begins (Δf: the
-    change of the model's derivative it makes); applied once, when the prediction leaves
-    ``t_change``."""
+    change of the process model's derivative ``dynamics`` it makes); applied once, when the
+    prediction leaves ``t_change``."""
     std = inputs.timing_std_at(t_change)
     if std <= 0.0:
         return
     u_new = inputs.at(t_change)[0]
     u_old = inputs.at(t_change - 2.0 * TIME_EPS_S)[0]
-    df = (np.asarray(continuous_dynamics(ekf.x, u_new, params), dtype=float)
-          - np.asarray(continuous_dynamics(ekf.x, u_old, params), dtype=float))
+    df = (np.asarray(dynamics(ekf.x, u_new), dtype=float)
+          - np.asarray(dynamics(ekf.x, u_old), dtype=float))
     if np.all(np.isfinite(df)):
         ekf.P = ekf.P + (std * std) * np.outer(df, df)

@@ -1,5 +1,5 @@
 """Tests of the process model (nmpc_offboard.estimation.process): the CasADi Jacobian, the process
-noise and the input history.
+noise, the input history, and the models of the vehicle's rate loop.
 """
 
 from __future__ import annotations
@@ -13,7 +13,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from nmpc_offboard import model as mdl
-from nmpc_offboard.estimation.process import InputHistory, ProcessNoise, process_model_function
+from nmpc_offboard.estimation.config import EstimatorConfig
+from nmpc_offboard.estimation.ekf import Estimator
+from nmpc_offboard.estimation.process import (
+    InputHistory,
+    ProcessNoise,
+    process_model,
+    process_model_function,
+)
+from nmpc_offboard.frames import body_rates_from_euler_rates
 from nmpc_offboard.params import VehicleParams
 
 P = VehicleParams()
@@ -89,3 +97,85 @@ def test_process_noise_is_the_same_array_values_whether_cached_or_not():
         fresh = ProcessNoise(angular_accel_var_rad2_s4=0.05, linear_accel_var_m2_s4=0.7)(dt)
         np.testing.assert_array_equal(noise(dt), fresh)
         np.testing.assert_array_equal(first[dt], fresh)
+
+
+# ---- the process model of each inner loop ------------------------------------------------------------
+def _body_rates(x: np.ndarray) -> np.ndarray:
+    return body_rates_from_euler_rates(x[mdl.PHI], x[mdl.THETA], x[[mdl.DPHI, mdl.DTHETA, mdl.DPSI]])
+
+
+def _tilted_spinning_state(rng: np.random.Generator) -> np.ndarray:
+    x = rng.normal(0.0, 0.5, mdl.NX)
+    x[[mdl.PHI, mdl.THETA]] = rng.uniform(-0.6, 0.6, 2)  # away from gimbal lock
+    return x
+
+
+@pytest.mark.parametrize("inner_loop", ["rates", "hold"])
+def test_the_rate_loop_models_jacobian_matches_finite_differences(inner_loop):
+    step = process_model(P, 1, inner_loop, 0.07).step
+    rng = np.random.default_rng(52)
+    for dt in (0.005, 0.02, 0.1):
+        x = _tilted_spinning_state(rng)
+        u = np.array([P.hover_thrust_n + rng.normal(0.0, 1.0), *rng.normal(0.0, 1.0, 3), 0.0])
+        A = step(x, u, dt)[1].full()
+        h = 1e-6
+        nxt = lambda xx: step(xx, u, dt)[0].full().ravel()  # noqa: B023, E731
+        fd = np.column_stack([(nxt(x + h * e) - nxt(x - h * e)) / (2 * h) for e in np.eye(mdl.NX)])
+        np.testing.assert_allclose(A, fd, rtol=1e-6, atol=1e-8)
+
+
+def test_the_body_rates_follow_the_command_as_a_first_order_lag():
+    tau = 0.05
+    step = process_model(P, 1, "rates", tau).step
+    x = _tilted_spinning_state(np.random.default_rng(53))
+    command = np.array([0.8, -0.5, 0.3])
+    u = np.array([P.hover_thrust_n, *command, 0.0])
+    w0 = _body_rates(x)
+    for k in range(1, 11):  # ten time constants in steps of τ/10
+        for _ in range(10):
+            x = step(x, u, tau / 10)[0].full().ravel()
+        expected = command + (w0 - command) * math.exp(-k)  # ω̇ = (ω_c − ω)/τ, in the body frame
+        np.testing.assert_allclose(_body_rates(x), expected, atol=2e-6)
+    np.testing.assert_allclose(_body_rates(x), command, atol=1e-4)
+
+
+@pytest.mark.parametrize("inner_loop", ["rates", "hold"])
+def test_the_rate_loop_models_translate_as_2_under_the_commanded_thrust(inner_loop):
+    x = _tilted_spinning_state(np.random.default_rng(54))
+    thrust = 1.3 * P.hover_thrust_n
+    xdot = process_model(P, 1, inner_loop, 0.07).derivative(x, np.array([thrust, 0.4, 0.1, -0.2, 0.0]))
+    nominal = mdl.continuous_dynamics(x, [thrust, 0.0, 0.0, 0.0, 0.0], P)  # (2)
+    kinematic_and_translational = [mdl.PHI, mdl.THETA, mdl.PSI, *range(mdl.Z, mdl.NX)]
+    np.testing.assert_allclose(xdot[kinematic_and_translational], nominal[kinematic_and_translational],
+                               rtol=1e-12, atol=1e-12)
+    if inner_loop == "hold":  # no rotational input: the Euler rates are held
+        np.testing.assert_array_equal(xdot[[mdl.DPHI, mdl.DTHETA, mdl.DPSI]], 0.0)
+
+
+def test_the_rotors_model_is_the_nominal_model_2():
+    model = process_model(P, 1, "rotors", 0.07)
+    rng = np.random.default_rng(55)
+    x, u = rng.normal(0.0, 0.5, mdl.NX), mdl.hover_virtual_input(P) + rng.normal(0.0, 0.1, 5)
+    for got, nominal in zip(model.step(x, u, 0.02), process_model_function(P)(x, u, 0.02), strict=True):
+        np.testing.assert_array_equal(got.full(), nominal.full())
+    np.testing.assert_array_equal(model.derivative(x, u), mdl.continuous_dynamics(x, u, P))
+
+
+def test_an_unknown_inner_loop_is_refused():
+    with pytest.raises(ValueError, match="inner loop"):
+        process_model(P, 1, "attitude", 0.07)
+
+
+def test_a_switching_time_uncertainty_uses_the_rate_loop_models_dynamics():
+    def run(std_s: float) -> Estimator:
+        est = Estimator(P, EstimatorConfig(inner_loop="rates", rate_time_constant_s=0.05))
+        est.reset(mdl.hover_state((0.0, 0.0, 1.0)), np.full(mdl.NX, 1e-4), t_s=0.0)
+        est.set_input([P.hover_thrust_n, 0.0, 0.5, 0.0, 0.0], 0.01, timing_std_s=std_s)  # a pitch rate
+        est.predict_to(0.02, commit=True)
+        return est
+
+    plain, uncertain = run(0.0), run(0.005)
+    grown = uncertain.covariance[mdl.DTHETA, mdl.DTHETA] - plain.covariance[mdl.DTHETA, mdl.DTHETA]
+    thdd = 0.5 / 0.05  # level and at rest: θ̈ = (q_c − q)/τ
+    decay = math.exp(-0.01 / 0.05)  # the rate error then decays toward the command for 0.01 s
+    assert grown == pytest.approx((0.005 * thdd * decay) ** 2, rel=0.01)
