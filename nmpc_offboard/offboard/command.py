@@ -181,8 +181,8 @@ class Pilot:
             return 0.0
         return min(float(np.median(recent)) * 1e-3, self.config.period_s)
 
-    def estimator_input(self, command: VehicleCommand, vehicle: VehicleStatus) -> np.ndarray:
-        """The rotor speeds the process model should apply from now on.
+    def estimator_input(self, command: VehicleCommand, vehicle: VehicleStatus) -> VehicleCommand:
+        """The command the process model should apply from now on.
 
         On the ground (disarmed or reported landed) the ground carries whatever the rotors do not:
         the EKF's model has no ground contact, so less than hover thrust there is fed as hover
@@ -198,8 +198,8 @@ class Pilot:
         if declare is not None:
             declare(substitute)
         if substitute:
-            return np.full(4, self.params.hover_omega_rad_s)
-        return command.omega_rad_s
+            return hover_command(command.mode, self.params)
+        return command
 
     def _airborne(self) -> bool:
         """The latest healthy estimate is clearly above the ground (unknown ground: False)."""

@@ -15,6 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from nmpc_offboard.control.output import VehicleCommand
 from nmpc_offboard.estimation.applied_inputs import AppliedInputs, InputChange
 from nmpc_offboard.estimation.config import Estimate
 from nmpc_offboard.frames import NedTelemetry, attitude_from_ned, ned_to_enu, state_from_ned
@@ -32,14 +33,22 @@ from nmpc_offboard.params import VehicleParams
 MAX_HOLD_S = 0.06
 
 
+def rate_loop_input(command: VehicleCommand) -> np.ndarray:
+    """ũ = [U1 (N), p, q, r (body rates FLU, rad/s), 0] of a command to the vehicle's rate loop:
+    the input of the ``"rates"`` process model (no rates in the command: zeros)."""
+    rates = command.body_rates_flu_rad_s
+    p, q, r = (0.0, 0.0, 0.0) if rates is None else (float(v) for v in rates)
+    return np.array([command.thrust_n, p, q, r, 0.0])
+
+
 class StateEstimator(Protocol):
     """What the offboard loop needs from an estimator."""
 
     def on_message(self, msg: Any) -> None:
         """Fuse a decoded message from the vehicle (ignore what is not telemetry)."""
 
-    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
-        """The rotor speeds commanded from vehicle time ``t_s`` on (process model input)."""
+    def set_input(self, t_s: float, command: VehicleCommand) -> None:
+        """The command in force from vehicle time ``t_s`` on (the process model's input)."""
 
     def estimate(self, t_s: float) -> Estimate | None:
         """The estimate at vehicle time ``t_s``, or None before the first usable telemetry."""
@@ -70,8 +79,8 @@ class TelemetryEstimator:
         elif self._position is None or sample.t_s >= self._position.t_s:
             self._position = sample
 
-    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
-        del t_s, omega_rad_s  # no process model
+    def set_input(self, t_s: float, command: VehicleCommand) -> None:
+        del t_s, command  # no process model
 
     def estimate(self, t_s: float) -> Estimate | None:
         att, pos = self._attitude, self._position
@@ -103,11 +112,17 @@ class EkfEstimator:
     commanded speeds from their sent time. While the loop declares ground contact
     (:meth:`set_ground_contact`; assumed until it says otherwise) its substitute input stands
     and the reports are not used.
+
+    Which input that is depends on the filter's ``config.inner_loop``: ``"rotors"`` takes the
+    rotor speeds of the command as above; behind the vehicle's own rate loop (``"rates"``,
+    ``"hold"``) the input is the commanded thrust and body rates (:func:`rate_loop_input`), and
+    the actuator reports, which our command does not set, are not used.
     """
 
     def __init__(self, ekf: Any, params: VehicleParams):
         self.ekf = ekf
         self.params = params
+        self.inner_loop = str(ekf.config.inner_loop)
         self.rejected = 0
         self._yaw_rad = 0.0
         self.applied = AppliedInputs(match_tol_rad_s=1e-3 * float(np.max(params.omega_max)))
@@ -139,7 +154,7 @@ class EkfEstimator:
         self._release(self.applied.reported_until_s)
 
     def _on_report(self, msg: Any) -> None:
-        if not self.use_reports:
+        if not self.use_reports or self.inner_loop != "rotors":
             return
         report = applied_rotor_speeds(msg, self.params)
         if report is None:
@@ -195,8 +210,13 @@ class EkfEstimator:
         if self.ground_contact:
             self.applied.clear_commands()
 
-    def set_input(self, t_s: float, omega_rad_s: np.ndarray) -> None:
-        omega = np.asarray(omega_rad_s, dtype=float)
+    def set_input(self, t_s: float, command: VehicleCommand) -> None:
+        if self.inner_loop != "rotors":
+            u = rate_loop_input(command)
+            if all(map(math.isfinite, u.tolist())) and math.isfinite(t_s):
+                self.ekf.set_input(u, t_s)
+            return
+        omega = np.asarray(command.omega_rad_s, dtype=float)
         if self.ground_contact or self.applied.reported_until_s is None:
             self._set(InputChange(t_s, omega))
             return

@@ -114,9 +114,19 @@ def test_on_the_ground_the_estimator_gets_hover_until_the_vehicle_is_clearly_air
     p, _, _ = pilot(estimator)
     assert p.estimate_ready(0.5, armed=False)  # the ground: z = 0
     idle = p.command(1.0, Phase.PREFLIGHT, 0.0, FakeController(P)).command
-    assert np.allclose(p.estimator_input(idle, VehicleStatus(armed=False)), P.hover_omega_rad_s)
+    ground = p.estimator_input(idle, VehicleStatus(armed=False))
+    assert ground.kind == "hover" and np.allclose(ground.omega_rad_s, P.hover_omega_rad_s)
     landed = VehicleStatus(armed=True, landed=True)
     estimator.z_m = LIFTOFF_HEIGHT_M * 2
     p.command(2.0, Phase.FLYING, 1.0, FakeController(P))  # the latest estimate: above ground
-    assert np.allclose(p.estimator_input(idle, landed), idle.omega_rad_s)
+    assert p.estimator_input(idle, landed) is idle
     assert estimator.ground == [True, False]
+
+
+def test_in_the_rates_mode_the_ground_substitute_is_hover_thrust_without_rates():
+    p, _, _ = pilot(ScriptedEstimator(z_m=0.0), output=OutputMode.RATES)
+    idle = p.command(1.0, Phase.PREFLIGHT, 0.0, FakeController(P)).command
+    ground = p.estimator_input(idle, VehicleStatus(armed=False))
+    assert ground.mode is OutputMode.RATES and ground.kind == "hover"
+    assert ground.thrust_n == pytest.approx(P.hover_thrust_n)
+    assert np.array_equal(ground.body_rates_flu_rad_s, np.zeros(3))
