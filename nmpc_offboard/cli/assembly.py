@@ -12,6 +12,12 @@ from typing import Any
 from nmpc_offboard.arguments import UsageError, parse_timed_fault
 from nmpc_offboard.cli import show_build_log
 
+# The estimator's process model per output mode (EstimatorConfig.inner_loop): behind the
+# vehicle's own rate loop (SET_ATTITUDE_TARGET) the rotor speeds the NMPC planned are not what
+# the vehicle applies, the commanded thrust and body rates are (docs/px4.md). Every output mode
+# has a line.
+INNER_LOOP_OF_OUTPUT: dict[str, str] = {"rotors": "rotors", "thrust-torque": "rotors", "rates": "rates"}
+
 
 def check_fly_args(args: argparse.Namespace) -> None:
     """Usage errors in ``fly``'s numbers, before anything is built (one line each)."""
@@ -26,6 +32,7 @@ def check_fly_args(args: argparse.Namespace) -> None:
     positive("--link-timeout", args.link_timeout)
     positive("--accel-noise", args.accel_noise)
     positive("--angular-noise", args.angular_noise)
+    positive("--rate-time-constant", getattr(args, "rate_time_constant", None))
     if not (math.isfinite(args.slew_weight) and args.slew_weight >= 0):
         raise UsageError(f"--slew-weight {args.slew_weight}: expected a number >= 0")
     if args.horizon < 1:
@@ -78,8 +85,21 @@ def build_estimator(args: argparse.Namespace, params: Any) -> Any:
     from nmpc_offboard.estimation.ekf import Estimator
 
     config = EstimatorConfig(measurements=args.measurements, linear_accel_var_m2_s4=args.accel_noise,
-                             angular_accel_var_rad2_s4=args.angular_noise)
+                             angular_accel_var_rad2_s4=args.angular_noise, inner_loop=inner_loop(args),
+                             **rate_time_constant(args))
     return EkfEstimator(Estimator(params, config), params)
+
+
+def rate_time_constant(args: argparse.Namespace) -> dict[str, float]:
+    """``--rate-time-constant`` as EstimatorConfig's keyword (none: the config's default)."""
+    value = getattr(args, "rate_time_constant", None)
+    return {} if value is None else {"rate_time_constant_s": float(value)}
+
+
+def inner_loop(args: argparse.Namespace) -> str:
+    """``--inner-loop``, or by the output mode (``auto``, the default; options without it too)."""
+    chosen = str(getattr(args, "inner_loop", "auto"))
+    return INNER_LOOP_OF_OUTPUT[args.output] if chosen == "auto" else chosen
 
 
 def offboard_config(args: argparse.Namespace, reference: Any) -> Any:

@@ -79,7 +79,7 @@ def fly_namespace(args: argparse.Namespace, out_dir: Path) -> argparse.Namespace
         duration=args.duration, arm=True, handback="loiter", output=args.output, rate=None,
         lockstep=True, horizon=10, ts=0.1, max_tilt=args.max_tilt, slew_weight=args.slew_weight,
         motor_fault=[], backend=args.backend,
-        estimator="ekf",
+        estimator="ekf", inner_loop="auto",
         measurements="full", accel_noise=args.accel_noise, angular_noise=EKF_ANGULAR_VAR_RAD2_S4,
         params=None, log=str(out_dir), quiet=args.quiet, json=False,
         foxglove=getattr(args, "foxglove", None), foxglove_wait=getattr(args, "foxglove_wait", 0.0))

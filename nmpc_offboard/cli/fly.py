@@ -39,6 +39,7 @@ from nmpc_offboard.cli.assembly import (
 )
 from nmpc_offboard.cli.live import close_live_view, live_recorder, open_live_view, wait_for_viewer
 from nmpc_offboard.control.output import OUTPUT_MODES
+from nmpc_offboard.estimation.config import INNER_LOOPS, EstimatorConfig
 
 ESTIMATORS = ("ekf", "telemetry")
 # The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s
@@ -174,6 +175,15 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
                      help="ekf (default) or telemetry (the latest telemetry, no filter)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
                      help="EKF measurement set: full telemetry, or the paper's (20)")
+    ctl.add_argument("--inner-loop", choices=("auto", *INNER_LOOPS), default="auto",
+                     help="EKF process model: what the vehicle applies; auto (default) by --output: "
+                     "rotors (the rotor speeds, into (2)) or rates (the commanded thrust and body "
+                     "rates through the vehicle's rate loop); hold: thrust only, no rotational input")
+    ctl.add_argument("--rate-time-constant", metavar="S", type=float,
+                     default=EstimatorConfig().rate_time_constant_s,
+                     help="EKF rates process model: time constant of the vehicle's body-rate response, "
+                     f"s (default {EstimatorConfig().rate_time_constant_s:g}, the bundled stub's; "
+                     "PX4 SIH: 0.07, docs/px4.md)")
     ctl.add_argument("--angular-noise", metavar="VAR", type=float, default=EKF_ANGULAR_VAR_RAD2_S4,
                      help="EKF process noise: variance of the unmodelled angular acceleration, "
                      f"rad²/s⁴ (default {EKF_ANGULAR_VAR_RAD2_S4:g})")

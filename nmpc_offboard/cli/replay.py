@@ -72,6 +72,7 @@ def legacy_fly_defaults() -> dict[str, Any]:
             "angular_noise": EstimatorConfig().angular_accel_var_rad2_s4,
             "fault_detection": False,  # such logs flew without rotor-fault detection
             "max_tilt": None,  # the paper's ±π/2 (fly's default is a tilt limit)
+            "inner_loop": "rotors",  # the EKF integrated the planned rotor speeds in every mode
             "slew_weight": NmpcConfig().lambda_du}  # the paper's λ_Δu (fly's default is larger)
 
 
@@ -88,7 +89,8 @@ def fly_options(run: RecordedRun, overrides: dict[str, Any] | None = None
     # A log recorded before an option existed flew what the code did then, not the option's
     # default of today: `--backend` (NmpcConfig's IPOPT then; rti-c now), `--angular-noise`
     # (EstimatorConfig's default then; 0.5 now), `--max-tilt` (±π/2 then; 0.5 rad now),
-    # `--slew-weight` (the paper's 0.1 then; 1.0 now).
+    # `--slew-weight` (the paper's 0.1 then; 1.0 now), `--inner-loop` (rotors then; by the
+    # output mode now).
     for key, value in legacy_fly_defaults().items():
         setattr(ns, key, value)
     known = vars(ns)
