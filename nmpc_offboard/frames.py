@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -107,12 +108,23 @@ def quaternions_wxyz_from_euler_zyx(angles_rad: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(angles_rad, dtype=float).reshape(-1, 3) * 0.5
     c, s = np.cos(a), np.sin(a)
-    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
-    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
-    q = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-                  cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    q = np.stack(_quaternion_of_half_angles(c[:, 0], c[:, 1], c[:, 2], s[:, 0], s[:, 1], s[:, 2]), axis=1)
     q[q[:, 0] < 0.0] *= -1.0
     return q
+
+
+def quaternion_wxyz_from_euler_zyx_symbolic(roll: ca.SX, pitch: ca.SX, yaw: ca.SX) -> ca.SX:
+    """The quaternion [w, x, y, z] of :func:`quaternions_wxyz_from_euler_zyx` on CasADi symbols
+    (sign not normalised: w may be negative), for models that need exact derivatives."""
+    c = [ca.cos(0.5 * v) for v in (roll, pitch, yaw)]
+    s = [ca.sin(0.5 * v) for v in (roll, pitch, yaw)]
+    return ca.vertcat(*_quaternion_of_half_angles(*c, *s))
+
+
+def _quaternion_of_half_angles(cr: Any, cp: Any, cy: Any, sr: Any, sp: Any, sy: Any) -> tuple[Any, ...]:
+    """q_z(ψ) ⊗ q_y(θ) ⊗ q_x(φ) from the cosines and sines of the half angles (NumPy or CasADi)."""
+    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def rotation_from_quaternion_wxyz(q_wxyz: Sequence[float]) -> np.ndarray:

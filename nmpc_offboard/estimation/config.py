@@ -20,7 +20,7 @@ from nmpc_offboard.model import NX
 MEASUREMENT_SETS: tuple[str, ...] = ("full", "paper20")
 # What the vehicle does with the command, i.e. which process model the EKF integrates
 # (:func:`nmpc_offboard.estimation.process.inner_loop_dynamics`).
-INNER_LOOPS: tuple[str, ...] = ("rotors", "rates", "hold")
+INNER_LOOPS: tuple[str, ...] = ("rotors", "rates", "hold", "attitude")
 
 # Default prior standard deviations (5a order): angles, Euler rates, positions, velocities.
 DEFAULT_INITIAL_STD: tuple[float, ...] = (0.1, 0.5, 0.1, 0.5, 0.1, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -121,6 +121,7 @@ class EstimatorConfig:
     linear_accel_var_m2_s4: float = 1.0
     inner_loop: str = "rotors"
     rate_time_constant_s: float = 0.04
+    attitude_gains_per_s: tuple[float, float, float] = (6.5, 6.5, 2.8)
     attitude_std_rad: float = 0.01
     euler_rate_std_rad_s: float = 0.02
     position_std_m: float = 0.02
@@ -151,6 +152,14 @@ class EstimatorConfig:
             raise ParamsError("measurements", self.measurements, f"one of {MEASUREMENT_SETS}")
         if self.inner_loop not in INNER_LOOPS:
             raise ParamsError("inner_loop", self.inner_loop, f"one of {INNER_LOOPS}")
+        try:
+            gains = np.asarray(self.attitude_gains_per_s, dtype=float)
+        except (TypeError, ValueError):
+            gains = np.array([])
+        if gains.shape != (3,) or not all(math.isfinite(g) and g > 0.0 for g in gains):
+            raise ParamsError("attitude_gains_per_s", self.attitude_gains_per_s,
+                              "three finite numbers > 0 (roll, pitch, yaw; 1/s)")
+        object.__setattr__(self, "attitude_gains_per_s", tuple(float(g) for g in gains))
         for name, lower, strict in _FLOAT_FIELDS:
             _check_float(name, getattr(self, name), lower, strict)
         for name, lower in _INT_FIELDS:

@@ -66,7 +66,7 @@ from nmpc_offboard.estimation.process import (
     propagate,
 )
 from nmpc_offboard.estimation.screening import CLOCK_WENT_BACK, TimeOrder, screen_values
-from nmpc_offboard.model import NU_VIRTUAL, NX, hover_state, hover_virtual_input
+from nmpc_offboard.model import NX, hover_state
 from nmpc_offboard.params import VehicleParams
 
 __all__ = [
@@ -105,7 +105,7 @@ class Estimator:
         self._config = config if config is not None else EstimatorConfig()
         cfg = self._config
         self._model = process_model(self._params, cfg.rk4_substeps, cfg.inner_loop,
-                                    cfg.rate_time_constant_s)
+                                    cfg.rate_time_constant_s, cfg.attitude_gains_per_s)
         self._ekf = ModelEkf(self._model.step)
         self._ekf.prepare(SELECTIONS[self._config.measurements])
         self._process_noise = ProcessNoise(self._config.angular_accel_var_rad2_s4,
@@ -114,7 +114,7 @@ class Estimator:
         self._health = HealthMonitor(self._config)
         self._order = TimeOrder(self._config)
         self._counters = zero_counters()
-        self._inputs = InputHistory(hover_virtual_input(self._params))
+        self._inputs = InputHistory(self._model.hover_input)
         self._prior = np.array(self._config.initial_state) if self._config.initial_state else hover_state()
         self._restart_clock(count=False)
 
@@ -171,7 +171,7 @@ class Estimator:
         the prediction crosses the change, the covariance grows by that of the state error an
         error δt in the switching time causes, (f(x, ũ_new) − f(x, ũ_old))·δt.
         """
-        u = finite_vector("u_tilde", u_tilde, NU_VIRTUAL)
+        u = finite_vector("u_tilde", u_tilde, self._model.nu)
         if t_s is not None and not finite(t_s):
             raise ParamsError("t_s", t_s, "a finite time in seconds (vehicle clock)")
         if not finite(timing_std_s) or timing_std_s < 0.0:

@@ -20,7 +20,7 @@ import numpy as np
 
 from nmpc_offboard.estimation.config import INNER_LOOPS
 from nmpc_offboard.estimation.kalman import ModelEkf
-from nmpc_offboard.frames import euler_rate_matrix
+from nmpc_offboard.frames import euler_rate_matrix, quaternion_wxyz_from_euler_zyx_symbolic
 from nmpc_offboard.model import (
     DPHI,
     DPSI,
@@ -38,6 +38,7 @@ from nmpc_offboard.model import (
     Z,
     continuous_dynamics,
     discrete_step,
+    hover_virtual_input,
 )
 from nmpc_offboard.params import VehicleParams
 
@@ -49,6 +50,10 @@ _PAIRS = ((PHI, DPHI), (THETA, DTHETA), (PSI, DPSI), (Z, DZ), (X, DX), (Y, DY))
 
 
 Dynamics = Callable[[np.ndarray, np.ndarray], np.ndarray]  # ẋ = f(x, ũ) on NumPy values
+PX4_ATTITUDE_GAINS_PER_S = (6.5, 6.5, 2.8)  # MC_ROLL_P, MC_PITCH_P, MC_YAW_P defaults
+# ũ of each inner loop's model: the virtual inputs (9) behind the rotors, the thrust and rates
+# (padded to the same length) behind a rate loop, and the attitude target after them.
+INPUT_SIZES = {"rotors": NU_VIRTUAL, "rates": NU_VIRTUAL, "hold": NU_VIRTUAL, "attitude": 8}
 
 
 @dataclass(frozen=True)
@@ -58,20 +63,30 @@ class ProcessModel:
     Attributes
     ----------
     inner_loop : which one (:data:`~nmpc_offboard.estimation.config.INNER_LOOPS`).
-    step : CasADi ``F(x[12], u[5], dt) -> (x_next[12], A[12x12])``: RK4 of the model, with
+    step : CasADi ``F(x[12], u[nu], dt) -> (x_next[12], A[12x12])``: RK4 of the model, with
         ``A = ∂x_next/∂x`` exact (algorithmic differentiation of the integrator) for any dt, so
         one Function serves the irregular intervals between measurements.
     derivative : ẋ = f(x, ũ) on NumPy values (the covariance of an uncertain switching time,
         a late measurement carried forward).
+    hover_input : ũ of a hover (U1 = mg, nothing else; no attitude target): the input before
+        the first command.
     """
 
     inner_loop: str
     step: ca.Function
     derivative: Dynamics
+    hover_input: np.ndarray
+
+    @property
+    def nu(self) -> int:
+        """The length of ũ."""
+        return len(self.hover_input)
 
 
 def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: str,
-                        rate_time_constant_s: float) -> ca.SX:
+                        rate_time_constant_s: float,
+                        attitude_gains_per_s: tuple[float, float, float] = PX4_ATTITUDE_GAINS_PER_S
+                        ) -> ca.SX:
     """ẋ of the process model of ``inner_loop``, on CasADi symbols (exact Jacobians).
 
     ``"rotors"``: the nominal model (2), ũ = [U1..U4, Ω_r] of the rotor speeds (3).
@@ -83,6 +98,12 @@ def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: s
     the vehicle's controller, not our allocation, turns the rates into rotor speeds.
     ``"hold"``: ũ as for ``"rates"``, rotation without input (η̈ = 0: the rates a random walk
     driven by the angular process noise, the attitude telemetry carrying the rotation).
+    ``"attitude"``: ũ = [U1, p_ff, q_ff, r_ff, φ_sp, θ_sp, ψ_sp, k]: an attitude target (ZYX
+    Euler angles, ENU/FLU) with feed-forward body rates, to the vehicle's attitude loop, whose
+    rate command is PX4's, ω_c = ω_ff + k·K ⊙ e with e = 2·sgn(w)·(x, y, z) of the error
+    quaternion q⁻¹ ⊗ q_sp (body frame) and K ``attitude_gains_per_s``; then the rate loop as for
+    ``"rates"``. k = 1 with a target, 0 without (a hover fallback or the ground substitute:
+    the feed-forward rates alone). PX4's yaw-weight blending of the error is not modelled.
     """
     if inner_loop not in INNER_LOOPS:
         raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
@@ -90,10 +111,25 @@ def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: s
         return continuous_dynamics(x, u, params)
     xdot = continuous_dynamics(x, ca.vertcat(u[0], 0.0, 0.0, 0.0, 0.0), params)  # (2d-f)
     rows = [xdot[i] for i in range(NX)]
-    rates = inner_loop == "rates"
-    eta_ddot = _rate_response(rate_time_constant_s)(x, u[1:4]) if rates else ca.SX.zeros(3)
+    if inner_loop == "hold":
+        eta_ddot = ca.SX.zeros(3)
+    else:
+        omega_c = u[1:4]
+        if inner_loop == "attitude":
+            omega_c = omega_c + u[7] * _attitude_error(x, u[4:7]) * ca.DM(attitude_gains_per_s)
+        eta_ddot = _rate_response(rate_time_constant_s)(x, omega_c)
     rows[DPHI], rows[DTHETA], rows[DPSI] = eta_ddot[0], eta_ddot[1], eta_ddot[2]
     return ca.vertcat(*rows)
+
+
+def _attitude_error(x: ca.SX, target_rad: ca.SX) -> ca.SX:
+    """PX4's attitude error (body frame, rad): 2·sgn(w)·vec(q⁻¹ ⊗ q_sp), the rotation from the
+    state's attitude to the target, about its shortest axis."""
+    q = quaternion_wxyz_from_euler_zyx_symbolic(x[PHI], x[THETA], x[PSI])
+    t = quaternion_wxyz_from_euler_zyx_symbolic(target_rad[0], target_rad[1], target_rad[2])
+    w = q[0] * t[0] + q[1] * t[1] + q[2] * t[2] + q[3] * t[3]  # (q⁻¹ ⊗ t).w
+    v = q[0] * t[1:4] - t[0] * q[1:4] - ca.cross(q[1:4], t[1:4])  # (q⁻¹ ⊗ t).xyz
+    return 2.0 * ca.if_else(w >= 0.0, 1.0, -1.0) * v
 
 
 @functools.lru_cache(maxsize=16)
@@ -113,23 +149,30 @@ def _rate_response(rate_time_constant_s: float) -> ca.Function:
 
 @functools.lru_cache(maxsize=16)
 def process_model(params: VehicleParams, substeps: int = 1, inner_loop: str = "rotors",
-                  rate_time_constant_s: float = 1.0) -> ProcessModel:
-    """The process model of ``inner_loop`` (``rate_time_constant_s``: τ of ``"rates"``)."""
+                  rate_time_constant_s: float = 1.0,
+                  attitude_gains_per_s: tuple[float, float, float] = PX4_ATTITUDE_GAINS_PER_S
+                  ) -> ProcessModel:
+    """The process model of ``inner_loop`` (``rate_time_constant_s``: τ of the rate loop,
+    ``attitude_gains_per_s``: K of the attitude loop; see :func:`inner_loop_dynamics`)."""
+    if inner_loop not in INNER_LOOPS:
+        raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
     x = ca.SX.sym("x", NX)
-    u = ca.SX.sym("u", NU_VIRTUAL)
+    u = ca.SX.sym("u", INPUT_SIZES[inner_loop])
     dt = ca.SX.sym("dt")
-    x_next = discrete_step(lambda xx, uu: inner_loop_dynamics(xx, uu, params, inner_loop,
-                                                             rate_time_constant_s),
-                           x, u, dt, "rk4", substeps)
+    f = functools.partial(inner_loop_dynamics, params=params, inner_loop=inner_loop,
+                          rate_time_constant_s=rate_time_constant_s,
+                          attitude_gains_per_s=attitude_gains_per_s)
+    x_next = discrete_step(f, x, u, dt, "rk4", substeps)
     step = ca.Function("ekf_process", [x, u, dt], [x_next, ca.densify(ca.jacobian(x_next, x))],
                        ["x", "u", "dt"], ["x_next", "A"], {"cse": True})
+    hover = np.zeros(INPUT_SIZES[inner_loop])
+    hover[:NU_VIRTUAL] = hover_virtual_input(params)  # U1 = mg, no torques or rates, no target
     if inner_loop == "rotors":
         derivative: Dynamics = functools.partial(continuous_dynamics, params=params)
     else:
-        f = ca.Function("ekf_derivative", [x, u],
-                        [inner_loop_dynamics(x, u, params, inner_loop, rate_time_constant_s)])
-        derivative = lambda xv, uv: np.asarray(f(xv, uv), dtype=float).ravel()  # noqa: E731
-    return ProcessModel(inner_loop, step, derivative)
+        fn = ca.Function("ekf_derivative", [x, u], [f(x, u)])
+        derivative = lambda xv, uv: np.asarray(fn(xv, uv), dtype=float).ravel()  # noqa: E731
+    return ProcessModel(inner_loop, step, derivative, hover)
 
 
 def process_model_function(params: VehicleParams, substeps: int = 1) -> ca.Function:

@@ -11,6 +11,7 @@ is wanted and by the tests.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -39,6 +40,28 @@ def rate_loop_input(command: VehicleCommand) -> np.ndarray:
     rates = command.body_rates_flu_rad_s
     p, q, r = (0.0, 0.0, 0.0) if rates is None else (float(v) for v in rates)
     return np.array([command.thrust_n, p, q, r, 0.0])
+
+
+def attitude_loop_input(command: VehicleCommand, attitude_target_rad: Sequence[float] | None
+                        ) -> np.ndarray:
+    """ũ = [U1, p_ff, q_ff, r_ff, φ_sp, θ_sp, ψ_sp, k] of a command to the vehicle's attitude
+    loop, the input of the ``"attitude"`` process model: the thrust and feed-forward rates of
+    :func:`rate_loop_input`, the target (ZYX Euler angles, ENU/FLU, rad) and k = 1; without a
+    target (None: a hover fallback, the ground substitute) zeros and k = 0, the rates alone."""
+    u = rate_loop_input(command)[:4]
+    if attitude_target_rad is None:
+        return np.concatenate([u, np.zeros(4)])
+    return np.concatenate([u, np.asarray(attitude_target_rad, dtype=float), [1.0]])
+
+
+# ũ of each model behind the vehicle's own loops, from the command (the rotors model's input is
+# the rotor speeds, with the actuator reports: EkfEstimator). VehicleCommand has no attitude
+# target field: until it does, the attitude model gets the feed-forward rates alone.
+COMMAND_INPUTS: dict[str, Callable[[VehicleCommand], np.ndarray]] = {
+    "rates": rate_loop_input,
+    "hold": rate_loop_input,
+    "attitude": lambda command: attitude_loop_input(command, None),
+}
 
 
 class StateEstimator(Protocol):
@@ -114,9 +137,10 @@ class EkfEstimator:
     and the reports are not used.
 
     Which input that is depends on the filter's ``config.inner_loop``: ``"rotors"`` takes the
-    rotor speeds of the command as above; behind the vehicle's own rate loop (``"rates"``,
-    ``"hold"``) the input is the commanded thrust and body rates (:func:`rate_loop_input`), and
-    the actuator reports, which our command does not set, are not used.
+    rotor speeds of the command as above; behind the vehicle's own rate or attitude loop
+    (``"rates"``, ``"hold"``, ``"attitude"``) the input is the commanded thrust, body rates and
+    attitude target (:data:`COMMAND_INPUTS`), and the actuator reports, which our command does
+    not set, are not used.
     """
 
     def __init__(self, ekf: Any, params: VehicleParams):
@@ -212,7 +236,7 @@ class EkfEstimator:
 
     def set_input(self, t_s: float, command: VehicleCommand) -> None:
         if self.inner_loop != "rotors":
-            u = rate_loop_input(command)
+            u = COMMAND_INPUTS[self.inner_loop](command)
             if all(map(math.isfinite, u.tolist())) and math.isfinite(t_s):
                 self.ekf.set_input(u, t_s)
             return

@@ -252,8 +252,9 @@ def test_the_public_names_import_from_the_ekf_module():
     ("measurements", "some"), ("max_step_s", -0.01), ("position_std_m", math.nan),
     ("gate_probability", 1.0), ("max_consecutive_rejections", 0), ("nis_window", 2.5),
     ("initial_std", (1.0,) * 11), ("initial_state", (0.0,) * 11 + (math.inf,)),
-    ("inner_loop", "attitude"), ("inner_loop", None), ("rate_time_constant_s", 0.0),
-    ("rate_time_constant_s", math.inf),
+    ("inner_loop", "position"), ("inner_loop", None), ("rate_time_constant_s", 0.0),
+    ("rate_time_constant_s", math.inf), ("attitude_gains_per_s", (6.5, 6.5)),
+    ("attitude_gains_per_s", (6.5, 0.0, 2.8)), ("attitude_gains_per_s", "abc"),
 ])
 def test_invalid_config_names_the_field(field, value):
     with pytest.raises(ParamsError) as info:

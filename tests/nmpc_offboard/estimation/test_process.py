@@ -110,13 +110,15 @@ def _tilted_spinning_state(rng: np.random.Generator) -> np.ndarray:
     return x
 
 
-@pytest.mark.parametrize("inner_loop", ["rates", "hold"])
+@pytest.mark.parametrize("inner_loop", ["rates", "hold", "attitude"])
 def test_the_rate_loop_models_jacobian_matches_finite_differences(inner_loop):
     step = process_model(P, 1, inner_loop, 0.07).step
     rng = np.random.default_rng(52)
     for dt in (0.005, 0.02, 0.1):
         x = _tilted_spinning_state(rng)
         u = np.array([P.hover_thrust_n + rng.normal(0.0, 1.0), *rng.normal(0.0, 1.0, 3), 0.0])
+        if inner_loop == "attitude":  # a target near the state, the feedback on
+            u = np.concatenate([u[:4], x[[mdl.PHI, mdl.THETA, mdl.PSI]] + rng.normal(0.0, 0.3, 3), [1.0]])
         A = step(x, u, dt)[1].full()
         h = 1e-6
         nxt = lambda xx: step(xx, u, dt)[0].full().ravel()  # noqa: B023, E731
@@ -163,7 +165,7 @@ def test_the_rotors_model_is_the_nominal_model_2():
 
 def test_an_unknown_inner_loop_is_refused():
     with pytest.raises(ValueError, match="inner loop"):
-        process_model(P, 1, "attitude", 0.07)
+        process_model(P, 1, "position", 0.07)
 
 
 def test_a_switching_time_uncertainty_uses_the_rate_loop_models_dynamics():
@@ -179,3 +181,48 @@ def test_a_switching_time_uncertainty_uses_the_rate_loop_models_dynamics():
     thdd = 0.5 / 0.05  # level and at rest: θ̈ = (q_c − q)/τ
     decay = math.exp(-0.01 / 0.05)  # the rate error then decays toward the command for 0.01 s
     assert grown == pytest.approx((0.005 * thdd * decay) ** 2, rel=0.01)
+
+
+def _level_at_rest(yaw_rad: float = 0.4) -> np.ndarray:
+    return mdl.hover_state((0.0, 0.0, 1.0), yaw_rad)
+
+
+@pytest.mark.parametrize(("axis", "gain_per_s"), [(0, 6.5), (1, 6.5), (2, 2.8)])
+def test_the_attitude_loop_commands_the_rate_of_px4s_attitude_error(axis, gain_per_s):
+    tau, offset = 0.05, 0.3
+    model = process_model(P, 1, "attitude", tau)
+    x = _level_at_rest(yaw_rad=0.0)
+    target = np.zeros(3)
+    target[axis] = offset
+    xdot = model.derivative(x, np.array([P.hover_thrust_n, 0.0, 0.0, 0.0, *target, 1.0]))
+    expected = np.zeros(3)  # level and at rest: η̈ = ω_c/τ, ω_c = K·2·sin(offset/2) about the axis
+    expected[axis] = gain_per_s * 2.0 * math.sin(offset / 2.0) / tau
+    np.testing.assert_allclose(xdot[[mdl.DPHI, mdl.DTHETA, mdl.DPSI]], expected, rtol=1e-12, atol=1e-12)
+
+
+def test_without_a_target_the_attitude_loop_flies_the_feed_forward_rates():
+    x = _tilted_spinning_state(np.random.default_rng(56))
+    ff = [P.hover_thrust_n, 0.4, -0.3, 0.2]
+    attitude = process_model(P, 1, "attitude", 0.05).derivative(x, np.array([*ff, 1.0, -1.0, 2.0, 0.0]))
+    rates = process_model(P, 1, "rates", 0.05).derivative(x, np.array([*ff, 0.0]))
+    np.testing.assert_allclose(attitude, rates, rtol=1e-12, atol=1e-12)
+
+
+def test_the_attitude_loops_error_is_the_same_for_a_heading_a_turn_away():
+    model = process_model(P, 1, "attitude", 0.05)
+    x = _level_at_rest(yaw_rad=0.4)
+    u = np.array([P.hover_thrust_n, 0.0, 0.0, 0.0, 0.1, 0.0, 0.4, 1.0])
+    turned = u.copy()
+    turned[6] += 2.0 * math.pi
+    np.testing.assert_allclose(model.derivative(x, turned), model.derivative(x, u), atol=1e-12)
+
+
+def test_the_attitude_loop_brings_the_vehicle_to_its_target():
+    step = process_model(P, 1, "attitude", 0.05).step
+    x = _level_at_rest(yaw_rad=0.4)
+    target = np.array([0.2, -0.15, 1.0])
+    u = np.array([P.hover_thrust_n, 0.0, 0.0, 0.0, *target, 1.0])
+    for _ in range(300):  # 3 s, slowest pole ≈ 1/K_yaw = 0.36 s
+        x = step(x, u, 0.01)[0].full().ravel()
+    np.testing.assert_allclose(x[[mdl.PHI, mdl.THETA, mdl.PSI]], target, atol=1e-3)
+    np.testing.assert_allclose(_body_rates(x), 0.0, atol=1e-2)

@@ -13,7 +13,12 @@ from nmpc_offboard.control.output import OutputMode, VehicleCommand, command_fro
 from nmpc_offboard.estimation.config import EstimatorConfig
 from nmpc_offboard.estimation.ekf import Estimator
 from nmpc_offboard.model import hover_state, virtual_inputs
-from nmpc_offboard.offboard.telemetry import EkfEstimator, TelemetryEstimator, rate_loop_input
+from nmpc_offboard.offboard.telemetry import (
+    EkfEstimator,
+    TelemetryEstimator,
+    attitude_loop_input,
+    rate_loop_input,
+)
 from nmpc_offboard.params import VehicleParams
 
 P = VehicleParams()
@@ -79,3 +84,12 @@ def test_actuator_reports_are_the_input_of_the_rotors_model_only():
 
 def test_the_telemetry_estimator_takes_a_command_and_ignores_it():
     TelemetryEstimator().set_input(0.1, hover_command(OutputMode.RATES, P))
+
+
+def test_the_attitude_model_gets_the_target_and_the_feed_forward_rates():
+    command = _rates_command(np.array([0.3, -0.2, 0.1]))
+    np.testing.assert_array_equal(attitude_loop_input(command, (0.1, -0.2, 1.5)),
+                                  [command.thrust_n, 0.3, -0.2, 0.1, 0.1, -0.2, 1.5, 1.0])
+    bridge, est = _bridge("attitude")  # no target on the command: the rates alone
+    bridge.set_input(0.1, command)
+    np.testing.assert_array_equal(_input_at(est, 0.1), [command.thrust_n, 0.3, -0.2, 0.1, 0, 0, 0, 0])
