@@ -73,18 +73,27 @@ class EstimatorConfig:
         (erratum 7), held over each prediction step; the noisy scenario of §5 has 0.05.
     linear_accel_var_m2_s4 : variance of the translational acceleration noise that stands for the
         unmodelled friction (19d-f) and wind.
-    inner_loop : what the vehicle applies, hence the process model's input ũ. ``"rotors"``
-        (rotor speeds, thrust + torques): the rotor speeds, ũ = [U1..U4, Ω_r] of (3) into (2).
-        ``"rates"`` (body rates + thrust to the vehicle's own rate loop): ũ = [U1, p_c, q_c,
-        r_c, 0], translation as (2) under the commanded thrust, the body rates a first-order
-        response to the command (time constant ``rate_time_constant_s``). ``"hold"``: the same
-        ũ with no rotational input (the rates a random walk). Why: behind a rate loop the
-        planned rotor speeds are not what the vehicle applies (PX4's rate controller sets
-        them), and integrating them diverges from the attitude telemetry.
-        MEASURED_FIGURES
-    rate_time_constant_s : τ of the ``"rates"`` model's body-rate response (s).
-    attitude_std_rad, euler_rate_std_rad_s, position_std_m, velocity_std_m_s : default
-        measurement noise (one σ per component); each update call may override it.
+    inner_loop : what the vehicle applies, hence the process model's input ũ
+        (:func:`~nmpc_offboard.estimation.process.inner_loop_dynamics`). ``"rotors"`` (rotor
+        speeds, thrust + torques): ũ = [U1..U4, Ω_r] of the rotor speeds (3) into (2).
+        ``"rates"`` (body rates + thrust to the vehicle's own rate loop): ũ = [U1, p_c, q_c, r_c,
+        0], translation as (2) under the commanded thrust, the body rates a first-order response
+        to the command. ``"hold"``: that ũ with no rotational input (the rates a random walk).
+        ``"attitude"`` (attitude target + feed-forward rates + thrust): PX4's attitude loop in
+        front of that rate loop, ũ = [U1, p_ff, q_ff, r_ff, φ_sp, θ_sp, ψ_sp, 1]. Why: behind
+        the vehicle's own loops the planned rotor speeds are not what it applies. Measured
+        (docs/px4.md, 2026-12-18): on the bundled stub ``"rates"`` predicts the body rates one
+        telemetry period (20 ms) ahead within 0.35 °/s, ``"rotors"`` 2.9 °/s, ``"hold"``
+        5.2 °/s, and the rates demo's attitude samples out of the gate go from 32 to 0; on PX4
+        SIH (three figure-8 flights) ``"rates"`` (τ = 0.07 s) is within ±5 % of ``"rotors"``
+        (9-18 °/s) and 10-30 % better than ``"hold"``; there the angular process noise gates the
+        attitude, not the model (0.5: ~85 % of the samples gated with any model; 400: none).
+        The attitude mode's feedback K·e (0.06-0.21 rad/s RMS, as large as the rate model's
+        error) is why ``"attitude"`` carries the target.
+    rate_time_constant_s : τ of the body-rate response of ``"rates"`` and ``"attitude"`` (s).
+        Default: the bundled stub's rate loop (first order at 25/s); PX4 SIH's best fit is 0.07.
+    attitude_gains_per_s : K of ``"attitude"`` (roll, pitch, yaw; 1/s): PX4's MC_ROLL_P,
+        MC_PITCH_P, MC_YAW_P defaults.
     max_step_s : longest single RK4 prediction step; longer intervals are split.
     max_gap_s : a forward gap in the measurements longer than this re-initialises the filter
         from the next measurements instead of predicting blindly across it.
