@@ -178,10 +178,12 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--inner-loop", choices=("auto", *INNER_LOOPS), default="auto",
                      help="EKF process model: what the vehicle applies; auto (default) by --output: "
                      "rotors (the rotor speeds, into (2)) or rates (the commanded thrust and body "
-                     "rates through the vehicle's rate loop); hold: thrust only, no rotational input")
+                     "rates through the vehicle's rate loop); hold: thrust only, no rotational input; "
+                     "attitude: an attitude target through PX4's attitude and rate loops")
     ctl.add_argument("--rate-time-constant", metavar="S", type=float,
                      default=EstimatorConfig().rate_time_constant_s,
-                     help="EKF rates process model: time constant of the vehicle's body-rate response, "
+                     help="EKF rates/attitude process model: time constant of the vehicle's body-rate "
+                     "response, "
                      f"s (default {EstimatorConfig().rate_time_constant_s:g}, the bundled stub's; "
                      "PX4 SIH: 0.07, docs/px4.md)")
     ctl.add_argument("--angular-noise", metavar="VAR", type=float, default=EKF_ANGULAR_VAR_RAD2_S4,
