@@ -105,8 +105,7 @@ def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: s
     ``"rates"``. k = 1 with a target, 0 without (a hover fallback or the ground substitute:
     the feed-forward rates alone). PX4's yaw-weight blending of the error is not modelled.
     """
-    if inner_loop not in INNER_LOOPS:
-        raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
+    _check_inner_loop(inner_loop)
     if inner_loop == "rotors":
         return continuous_dynamics(x, u, params)
     xdot = continuous_dynamics(x, ca.vertcat(u[0], 0.0, 0.0, 0.0, 0.0), params)  # (2d-f)
@@ -120,6 +119,11 @@ def inner_loop_dynamics(x: ca.SX, u: ca.SX, params: VehicleParams, inner_loop: s
         eta_ddot = _rate_response(rate_time_constant_s)(x, omega_c)
     rows[DPHI], rows[DTHETA], rows[DPSI] = eta_ddot[0], eta_ddot[1], eta_ddot[2]
     return ca.vertcat(*rows)
+
+
+def _check_inner_loop(inner_loop: str) -> None:
+    if inner_loop not in INNER_LOOPS:
+        raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
 
 
 def _attitude_error(x: ca.SX, target_rad: ca.SX) -> ca.SX:
@@ -154,8 +158,7 @@ def process_model(params: VehicleParams, substeps: int = 1, inner_loop: str = "r
                   ) -> ProcessModel:
     """The process model of ``inner_loop`` (``rate_time_constant_s``: τ of the rate loop,
     ``attitude_gains_per_s``: K of the attitude loop; see :func:`inner_loop_dynamics`)."""
-    if inner_loop not in INNER_LOOPS:
-        raise ValueError(f"unknown inner loop {inner_loop!r}; choose one of {INNER_LOOPS}")
+    _check_inner_loop(inner_loop)
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", INPUT_SIZES[inner_loop])
     dt = ca.SX.sym("dt")
