@@ -32,15 +32,16 @@ from nmpc_offboard.cli import (
 )
 from nmpc_offboard.cli.assembly import (
     build_controller,
-    build_estimator,
     check_fly_args,
+    estimator_factory,
     load_reference,
     offboard_config,
 )
 from nmpc_offboard.cli.live import close_live_view, live_recorder, open_live_view, wait_for_viewer
 from nmpc_offboard.control.output import OUTPUT_MODES
+from nmpc_offboard.estimation.config import INNER_LOOPS, EstimatorConfig
 
-ESTIMATORS = ("ekf", "telemetry")
+ESTIMATORS = ("auto", "ekf", "telemetry")
 # The NMPC's model has no friction or wind; the §5 "resistant" drag reaches ~6 m/s² at 1.5 m/s
 # and an impulse in ż is a velocity step, so the EKF must allow large unmodelled accelerations or
 # it lags (1.0: gated the telemetry out; 25: 1.29x simulate's RMSE on "disturbance"; 100: 1.07x).
@@ -177,10 +178,22 @@ def _add_control_options(p: argparse.ArgumentParser) -> None:
                      "(on by default with --output rotors: a rotor that stays flat below its "
                      "command gets its bounds re-contracted, as a declared fault)")
     add_backend_option(ctl)
-    ctl.add_argument("--estimator", choices=ESTIMATORS, default="ekf",
-                     help="ekf (default) or telemetry (the latest telemetry, no filter)")
+    ctl.add_argument("--estimator", choices=ESTIMATORS, default="auto",
+                     help="ekf, telemetry (the vehicle's own estimate, no filter) or auto (default: "
+                     "ekf on the stub, telemetry on PX4, whose EKF2 output our EKF gates)")
     ctl.add_argument("--measurements", choices=("full", "paper20"), default="full",
                      help="EKF measurement set: full telemetry, or the paper's (20)")
+    ctl.add_argument("--inner-loop", choices=("auto", *INNER_LOOPS), default="auto",
+                     help="EKF process model: what the vehicle applies; auto (default) by --output: "
+                     "rotors (the rotor speeds, into (2)) or rates (the commanded thrust and body "
+                     "rates through the vehicle's rate loop); hold: thrust only, no rotational input; "
+                     "attitude: an attitude target through PX4's attitude and rate loops")
+    ctl.add_argument("--rate-time-constant", metavar="S", type=float,
+                     default=EstimatorConfig().rate_time_constant_s,
+                     help="EKF rates/attitude process model: time constant of the vehicle's body-rate "
+                     "response, "
+                     f"s (default {EstimatorConfig().rate_time_constant_s:g}, the bundled stub's; "
+                     "PX4 SIH: 0.07, docs/px4.md)")
     ctl.add_argument("--angular-noise", metavar="VAR", type=float, default=EKF_ANGULAR_VAR_RAD2_S4,
                      help="EKF process noise: variance of the unmodelled angular acceleration, "
                      f"rad²/s⁴ (default {EKF_ANGULAR_VAR_RAD2_S4:g})")
@@ -329,7 +342,7 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
     key = load_signing_key(args.signing_key) if args.signing_key else None
     config = offboard_config(args, reference)
     controller = build_controller(args, params)
-    estimator = build_estimator(args, params)
+    estimator = estimator_factory(args, params)
     if bind is not None:
         link = UdpLink.listen(bind)
         address = f"udp {bind[0]}:{bind[1]}"
@@ -359,7 +372,7 @@ def fly_loop(args: argparse.Namespace, link: Any = None, address: str | None = N
         if not args.quiet and sys.stderr.isatty():
             sys.stderr.write("\n")
         summary["codec"] = codec.stats.as_dict()
-        counters = getattr(estimator, "counters", None)
+        counters = getattr(loop.estimator, "counters", None)
         if isinstance(counters, dict):
             summary["estimator"] = {k: int(v) for k, v in counters.items()}
         summary["log"] = str(getattr(recorder, "path", None) or "") or None

@@ -18,6 +18,9 @@ from nmpc_offboard.errors import ParamsError
 from nmpc_offboard.model import NX
 
 MEASUREMENT_SETS: tuple[str, ...] = ("full", "paper20")
+# What the vehicle does with the command, i.e. which process model the EKF integrates
+# (:func:`nmpc_offboard.estimation.process.inner_loop_dynamics`).
+INNER_LOOPS: tuple[str, ...] = ("rotors", "rates", "hold", "attitude")
 
 # Default prior standard deviations (5a order): angles, Euler rates, positions, velocities.
 DEFAULT_INITIAL_STD: tuple[float, ...] = (0.1, 0.5, 0.1, 0.5, 0.1, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -30,6 +33,7 @@ _FLOAT_FIELDS: tuple[tuple[str, float, bool], ...] = (
     ("euler_rate_std_rad_s", 0.0, True),
     ("position_std_m", 0.0, True),
     ("velocity_std_m_s", 0.0, True),
+    ("rate_time_constant_s", 0.0, True),
     ("max_step_s", 0.0, True),
     ("max_gap_s", 0.0, True),
     ("max_prediction_s", 0.0, True),
@@ -69,8 +73,27 @@ class EstimatorConfig:
         (erratum 7), held over each prediction step; the noisy scenario of §5 has 0.05.
     linear_accel_var_m2_s4 : variance of the translational acceleration noise that stands for the
         unmodelled friction (19d-f) and wind.
-    attitude_std_rad, euler_rate_std_rad_s, position_std_m, velocity_std_m_s : default
-        measurement noise (one σ per component); each update call may override it.
+    inner_loop : what the vehicle applies, hence the process model's input ũ
+        (:func:`~nmpc_offboard.estimation.process.inner_loop_dynamics`). ``"rotors"`` (rotor
+        speeds, thrust + torques): ũ = [U1..U4, Ω_r] of the rotor speeds (3) into (2).
+        ``"rates"`` (body rates + thrust to the vehicle's own rate loop): ũ = [U1, p_c, q_c, r_c,
+        0], translation as (2) under the commanded thrust, the body rates a first-order response
+        to the command. ``"hold"``: that ũ with no rotational input (the rates a random walk).
+        ``"attitude"`` (attitude target + feed-forward rates + thrust): PX4's attitude loop in
+        front of that rate loop, ũ = [U1, p_ff, q_ff, r_ff, φ_sp, θ_sp, ψ_sp, 1]. Why: behind
+        the vehicle's own loops the planned rotor speeds are not what it applies. Measured
+        (docs/px4.md, 2026-12-18): on the bundled stub ``"rates"`` predicts the body rates one
+        telemetry period (20 ms) ahead within 0.35 °/s, ``"rotors"`` 2.9 °/s, ``"hold"``
+        5.2 °/s, and the rates demo's attitude samples out of the gate go from 32 to 0; on PX4
+        SIH (three figure-8 flights) ``"rates"`` (τ = 0.07 s) is within ±5 % of ``"rotors"``
+        (9-18 °/s) and 10-30 % better than ``"hold"``; there the angular process noise gates the
+        attitude, not the model (0.5: ~85 % of the samples gated with any model; 400: none).
+        The attitude mode's feedback K·e (0.06-0.21 rad/s RMS, as large as the rate model's
+        error) is why ``"attitude"`` carries the target.
+    rate_time_constant_s : τ of the body-rate response of ``"rates"`` and ``"attitude"`` (s).
+        Default: the bundled stub's rate loop (first order at 25/s); PX4 SIH's best fit is 0.07.
+    attitude_gains_per_s : K of ``"attitude"`` (roll, pitch, yaw; 1/s): PX4's MC_ROLL_P,
+        MC_PITCH_P, MC_YAW_P defaults.
     max_step_s : longest single RK4 prediction step; longer intervals are split.
     max_gap_s : a forward gap in the measurements longer than this re-initialises the filter
         from the next measurements instead of predicting blindly across it.
@@ -105,6 +128,9 @@ class EstimatorConfig:
     measurements: str = "full"
     angular_accel_var_rad2_s4: float = 0.05
     linear_accel_var_m2_s4: float = 1.0
+    inner_loop: str = "rotors"
+    rate_time_constant_s: float = 0.04
+    attitude_gains_per_s: tuple[float, float, float] = (6.5, 6.5, 2.8)
     attitude_std_rad: float = 0.01
     euler_rate_std_rad_s: float = 0.02
     position_std_m: float = 0.02
@@ -133,6 +159,16 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         if self.measurements not in MEASUREMENT_SETS:
             raise ParamsError("measurements", self.measurements, f"one of {MEASUREMENT_SETS}")
+        if self.inner_loop not in INNER_LOOPS:
+            raise ParamsError("inner_loop", self.inner_loop, f"one of {INNER_LOOPS}")
+        try:
+            gains = np.asarray(self.attitude_gains_per_s, dtype=float)
+        except (TypeError, ValueError):
+            gains = np.array([])
+        if gains.shape != (3,) or not all(math.isfinite(g) and g > 0.0 for g in gains):
+            raise ParamsError("attitude_gains_per_s", self.attitude_gains_per_s,
+                              "three finite numbers > 0 (roll, pitch, yaw; 1/s)")
+        object.__setattr__(self, "attitude_gains_per_s", tuple(float(g) for g in gains))
         for name, lower, strict in _FLOAT_FIELDS:
             _check_float(name, getattr(self, name), lower, strict)
         for name, lower in _INT_FIELDS:

@@ -69,6 +69,8 @@ class AutopilotProfile:
     start_frame : whether missions are flown in the vehicle's start frame by default (origin
         where the flight begins, x along the heading; a landed vehicle takes off first) rather
         than the autopilot's local frame.
+    estimator : the estimator ``--estimator auto`` flies on: "ekf" (ours, on the vehicle's
+        telemetry) or "telemetry" (the vehicle's own estimate).
     setpoint_leads_s : per output mode (its value), how far ahead in the plan each setpoint is
         sampled, (attitude and rates, thrust), s: how long the vehicle's own loops take to follow
         each, so that the vehicle follows the plan instead of lagging it.
@@ -85,6 +87,7 @@ class AutopilotProfile:
     hover_thrust_param: str | None = None
     start_frame: bool = False
     setpoint_leads_s: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    estimator: str = "ekf"
 
     def mode_name(self, vehicle: VehicleStatus) -> str:
         """The vehicle's mode as its latest HEARTBEAT says (``UNKNOWN`` before one came)."""
@@ -153,6 +156,10 @@ PX4 = AutopilotProfile(
     # 6.5 behind the rate loop), the thrust ≈ 0.05 s (the motors' time constant); the rate loop
     # follows a rate within a few tens of milliseconds.
     setpoint_leads_s={"attitude": (0.15, 0.05), "rates": (0.03, 0.05)},
+    # EKF2's LOCAL_POSITION_NED on SIH is not self-consistent (velocity off the position's
+    # derivative by up to 0.3 m/s for seconds, resets): our EKF on it gates position and
+    # attitude samples and goes unhealthy, PX4's own estimate flies (docs/px4.md).
+    estimator="telemetry",
 )
 
 MAV_AUTOPILOT_GENERIC = 0

@@ -47,7 +47,7 @@ from collections.abc import Callable
 from typing import Any
 
 from nmpc_offboard.control.interface import Controller
-from nmpc_offboard.control.output import VehicleCommand
+from nmpc_offboard.control.output import OutputMode, VehicleCommand
 from nmpc_offboard.mavlink.commands import CommandTracker
 from nmpc_offboard.mavlink.parameters import encoding_for
 from nmpc_offboard.mavlink.streams import vehicle_time_s
@@ -78,11 +78,19 @@ from nmpc_offboard.offboard.telemetry import StateEstimator
 from nmpc_offboard.offboard.ticks import TickWait, tick_source
 from nmpc_offboard.params import VehicleParams
 
+EstimatorFactory = Callable[[AutopilotProfile, OutputMode], StateEstimator]
+
 
 class OffboardLoop:
-    """One offboard flight; see the module docstring for the phases."""
+    """One offboard flight; see the module docstring for the phases.
 
-    def __init__(self, config: OffboardConfig, link: Link, wire: Wire, estimator: StateEstimator,
+    ``estimator`` is a :class:`StateEstimator`, or a function ``(profile, output) -> estimator``
+    called once the vehicle is known (what to estimate with, and with which process model,
+    depends on the autopilot and the output flown).
+    """
+
+    def __init__(self, config: OffboardConfig, link: Link, wire: Wire,
+                 estimator: StateEstimator | EstimatorFactory,
                  controller: Controller, reference: Any, params: VehicleParams, recorder: Any,
                  clock: Clock, on_status: Callable[[str], None] | None = None,
                  address: str = "the link", on_warning: Callable[[str], None] | None = None,
@@ -92,7 +100,13 @@ class OffboardLoop:
         self.asked = config
         self.address = address
         self.link, self.wire, self.clock = link, wire, clock
-        self.estimator, self.controller = estimator, controller
+        self._estimator_for: EstimatorFactory | None = None
+        self._estimating_for: tuple[AutopilotProfile, OutputMode] | None = None
+        if hasattr(estimator, "on_message"):
+            self.estimator = estimator
+        else:
+            self._estimator_for = estimator  # type: ignore[assignment]
+        self.controller = controller
         self.reference, self.params = reference, params
         self.on_status = on_status
         self.on_warning = on_warning  # once per problem that does not stop the flight (the log)
@@ -122,6 +136,10 @@ class OffboardLoop:
         output = (profile.output_for(self.asked.output) if check
                   else self.asked.output or profile.default_output)
         config = self.config = dataclasses.replace(self.asked, output=output)
+        if self._estimator_for is not None and (profile, output) != self._estimating_for:
+            # a new estimator: what the stand-in's took in before the vehicle was known is dropped
+            self.estimator = self._estimator_for(profile, output)
+            self._estimating_for = (profile, output)
         if commands is not None:
             self.phases = PhaseMachine(config, profile, commands)
         else:  # the machine has not left WAIT_VEHICLE: a stop request is kept
@@ -136,9 +154,6 @@ class OffboardLoop:
         self.stream.resample = self._sample_plan if self.ticks.samples_between_steps(config.output) else None
         frame = config.frame if config.frame is not None else ("start" if profile.start_frame else "local")
         self.placement = MissionPlacement(self.reference, frame == "start")
-        configure = getattr(self.estimator, "configure_output", None)
-        if configure is not None:
-            configure(config.output)
         self.thrust = ThrustScaleReader(profile.hover_thrust_param, self.params,
                                         self.vehicle.system_id or 1, config.target_component,
                                         encoding_for(self.vehicle.autopilot or 0))
