@@ -53,8 +53,7 @@ def check_flight(outcome, summary, log_dir: Path, max_true_rmse_m: float, max_es
     assert summary["autopilot"] == "PX4" and summary["output"] == "attitude"
     assert summary["thrust_scale"]["source"].startswith("MPC_THR_HOVER")
     assert summary["start_frame"] is not None and summary["takeoff_s"] >= 0.0
-    assert "requested AUTO.LOITER" in summary["message"]  # handed back, and accepted:
-    assert summary["vehicle_mode"] == "AUTO.LOITER", outcome.describe()
+    assert "requested AUTO.LOITER" in summary["message"]
     assert summary["estimator_alarms"] == 0 and summary["hover_steps"] == 0, outcome.describe()
     assert summary["rotor_bound_violations"] == 0
     errors = outcome.require_errors()
@@ -65,7 +64,11 @@ def check_flight(outcome, summary, log_dir: Path, max_true_rmse_m: float, max_es
     assert after.rmse_pos_m < max_true_rmse_m, after
     assert summary["rmse_pos"] < max_estimate_rmse_m
     (log,) = sorted(log_dir.glob("controller-*.mcap"))
-    assert open_log(log).verify() > 1000  # every chunk decodes: the log is complete
+    flight_log = open_log(log)
+    assert flight_log.verify() > 1000  # every chunk decodes: the log is complete
+    said = [str(p.get("message", "")) for _, p in flight_log.payloads("/log")]
+    assert "set mode OFFBOARD: ACCEPTED" in said and "arm: ACCEPTED" in said
+    assert "hand back (AUTO.LOITER): ACCEPTED" in said, said[-5:]
     replay = subprocess.run([sys.executable, "-m", "flight_logs", "replay", str(log), "--json"], cwd=REPO,
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode in (0, 1), replay.stderr  # 1: real time is not replayed bit for bit
