@@ -140,8 +140,10 @@ class PhaseMachine:
             self.commands.cancel(command_id)
             return self.enter(next_phase, t_s, vehicle)
         if pending is None:
+            said = vehicle.last_statustext  # the vehicle's own reason, where it gave one
             self.finish(ExitReason.HANDSHAKE_FAILED, f"vehicle did not accept {cmd.name}: "
-                        f"{cmd.result_name} after {cmd.attempts} attempt(s)")
+                        f"{cmd.result_name} after {cmd.attempts} attempt(s)"
+                        + (f"; vehicle says: {quoted(said)}" if said else ""))
         return None
 
     def finish(self, reason: ExitReason, message: str) -> None:

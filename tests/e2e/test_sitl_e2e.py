@@ -28,7 +28,7 @@ from nmpc_offboard.mavlink.modes import px4_mode_name
 from nmpc_offboard.mavlink.transport import UdpLink
 from nmpc_offboard.model import PSI, X, Y, Z
 from nmpc_offboard.sim.truth import read_ground_truth
-from tests.support.processes import REPO_ROOT, child_env, free_udp_port
+from tests.support.processes import REPO_ROOT, child_env, free_udp_port, stub
 
 pytestmark = pytest.mark.sitl
 
@@ -371,6 +371,23 @@ def test_no_vehicle_gives_a_clear_error_naming_the_address():
     assert proc.returncode == 2
     assert f"no HEARTBEAT from a vehicle on udp 127.0.0.1:{port}" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_an_output_the_vehicle_does_not_obey_is_refused_before_any_setpoint():
+    """The stub takes no attitude targets: one line, exit 2, and the stub saw no setpoint."""
+    port = free_udp_port()
+    with stub("--udp", f"127.0.0.1:{port}") as vehicle:
+        proc = subprocess.run(
+            [sys.executable, "-m", "nmpc_offboard", "--udp", f"127.0.0.1:{port}", "--arm", "--output",
+             "attitude", "--quiet", "--json"], cwd=REPO_ROOT, env=child_env(), capture_output=True,
+            text=True, timeout=60)
+        vehicle.send_signal(signal.SIGINT)
+        _, said = vehicle.communicate(timeout=10)
+    assert '"frames_ok": 0' in said and '"setpoints_accepted": 0' in said, said  # nothing reached it
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == ("nmpc-offboard: error: --output attitude: the PX4-like SITL stub does not "
+                                   "obey it; choose one of rates, rotors, thrust-torque")
+    assert proc.stdout == ""
 
 
 @pytest.mark.parametrize("args, text", [

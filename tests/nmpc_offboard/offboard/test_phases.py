@@ -69,6 +69,21 @@ def test_a_mode_denied_fails_the_handshake_naming_the_answer():
     assert m.message == "vehicle did not accept set mode OFFBOARD: DENIED after 1 attempt(s)"
 
 
+def test_a_refused_arm_quotes_what_the_vehicle_said():
+    m, vehicle = machine()
+    m.advance(1.0, vehicle, True)
+    m.commands.due(1.0)
+    ack(m, MAV_CMD_DO_SET_MODE, 0, 1.05)
+    vehicle.custom_mode = OFFBOARD
+    assert m.advance(1.1, vehicle, True) is Phase.ARMING
+    m.commands.due(1.1)
+    vehicle.last_statustext = "Arming denied: Resolve system health failures first"
+    ack(m, MAV_CMD_COMPONENT_ARM_DISARM, 2, 1.15)
+    assert m.advance(1.2, vehicle, True) is None and m.exit is ExitReason.HANDSHAKE_FAILED
+    assert m.message == ("vehicle did not accept arm: DENIED after 1 attempt(s); vehicle says: "
+                         "'Arming denied: Resolve system health failures first'")
+
+
 def test_without_arm_a_pilot_switches_and_arms():
     m, vehicle = machine(arm=False)
     assert m.advance(1.0, vehicle, True) is Phase.WAIT_PILOT and m.commands.due(1.0) == []
