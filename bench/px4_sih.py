@@ -125,7 +125,7 @@ def table(flights: list[Flight]) -> str:
     for mission in dict.fromkeys(fl.mission for fl in flights):
         means = {c: _mean([fl.outcome.errors.after_takeoff.rmse_pos_m for fl in flights
                            if fl.mission == mission and fl.controller == c and fl.outcome.errors is not None
-                           and fl.outcome.exit_reason == "mission_complete"]) for c in CONTROLLERS}
+                           and fl.outcome.exit_reason == "completed"]) for c in CONTROLLERS}
         ratio = means["nmpc"] / means["px4"] if means["nmpc"] is not None and means["px4"] else None
         lines.append(f"| {mission} | {_f(means['nmpc'])} | {_f(means['px4'])} | {_f(ratio, 2)} |")
     return "\n".join(lines)

@@ -277,7 +277,7 @@ class PositionControlFlight:
             return "vehicle_took_control", f"PX4 left OFFBOARD at t={flown:.2f} s (mode {v.mode})", flown
         if time.monotonic() - v.position_host_s > TELEMETRY_TIMEOUT_S:
             return "link_lost", f"no LOCAL_POSITION_NED for {TELEMETRY_TIMEOUT_S} s at t={flown:.2f} s", flown
-        return "mission_complete", "mission complete", flown
+        return "completed", "mission complete", flown
 
     def hand_back(self, hold_s: float) -> bool:
         """AUTO.LOITER (the armed flag kept), still streaming the last setpoint meanwhile."""
@@ -301,7 +301,7 @@ class PositionControlFlight:
             return summary
         reason, message, flown = self.run_mission(start_ns)
         handed_back = self.hand_back(flown)
-        summary.update(ok=reason == "mission_complete" and handed_back, exit_reason=reason,
+        summary.update(ok=reason == "completed" and handed_back, exit_reason=reason,
                        message=message if handed_back else f"{message}; AUTO.LOITER not confirmed",
                        sim_s=flown, vehicle_mode=self.vehicle.mode, sent=self.sent)
         return summary
