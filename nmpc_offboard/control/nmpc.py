@@ -39,7 +39,7 @@ from nmpc_offboard.control.ocp import (
 )
 from nmpc_offboard.control.solvers.base import BackendSolution
 from nmpc_offboard.control.solvers.registry import make_backend
-from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input, virtual_inputs
+from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input
 from nmpc_offboard.params import VehicleParams
 
 __all__ = ["Nmpc", "NmpcConfig", "OcpDescription", "build_problem", "unwrap_reference"]
@@ -97,6 +97,9 @@ class Nmpc:
         self.description: OcpDescription = build_problem(self.config, self.params)
         self._backend = make_backend(self.description)
         self._w_lo, self._w_hi = rotor_square_bounds(self.params, self.config.horizon)
+        self._buffers = _StepBuffers(self.description)
+        self._mixer = self.params.mixer
+        self._yaw_relaxed: tuple[tuple, bool] | None = None
 
     def reset(self) -> None:
         """Forget the plan, the multipliers, the applied input and any declared fault or rotor
@@ -169,10 +172,9 @@ class Nmpc:
         self._step_input = (float(t_s), x_hat.copy())
         if self.config.offset_free:
             self._update_bias(float(t_s), x_hat)
-        ref = unwrap_reference(reference, float(x_hat[PSI]))
         desc = self.description
-        p = desc.pack_parameters(x_hat, ref, self._last_u, self._weights(), self._bias)
-        lbz, ubz = desc.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
+        p = self._buffers.parameters(x_hat, reference, self._last_u, self._weights(), self._bias)
+        lbz, ubz = self._buffers.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
         z0, lam_x0, lam_g0 = self._initial_guess(x_hat)
         sol = self._backend.solve(p, lbz, ubz, z0, lam_x0, lam_g0)
         wall_ms = sol.wall_ms
@@ -225,8 +227,12 @@ class Nmpc:
         """True when the rotor limits admit no torque-free hover (e.g. a rotor below the hover
         speed): the heading cannot be held, so λ_ψ is set to 0 rather than trading altitude
         for heading (DESIGN.md §5: relax the yaw reference, do not fail)."""
-        w_hover = self.params.hover_omega_rad_s**2
-        return bool(np.any(self._w_hi[0] < w_hover) or np.any(self._w_lo[0] > w_hover))
+        key = (self._w_lo, self._w_hi, self.params)
+        if self._yaw_relaxed is None or not _same_objects(self._yaw_relaxed[0], key):
+            w_hover = self.params.hover_omega_rad_s**2
+            relaxed = bool(np.any(self._w_hi[0] < w_hover) or np.any(self._w_lo[0] > w_hover))
+            self._yaw_relaxed = (key, relaxed)  # the bounds are replaced, never changed in place
+        return self._yaw_relaxed[1]
 
     def _weights(self) -> np.ndarray:
         weights = self.description.default_weights()
@@ -263,6 +269,10 @@ class Nmpc:
             states = np.tile(x_hat, (h + 1, 1))
             w = np.clip(np.full((h, 4), self.params.hover_omega_rad_s**2), self._w_lo, self._w_hi)
             return desc.pack(states, w), None, None
+        warm = self._lam_x is not None and self._lam_g is not None and self._plan.age == 0
+        if warm and h > 1:
+            return self._buffers.shifted_guess(x_hat, self._plan.states, self._plan.w, self._w_lo,
+                                               self._w_hi, self._lam_x, self._lam_g)
         shift = self._plan.age + 1
         states = _shift_rows(self._plan.states, shift)
         states[0] = x_hat
@@ -302,11 +312,11 @@ class Nmpc:
         through :func:`~nmpc_offboard.allocation.allocate` keeps one lower level for every
         controller and guards the command with its saturation priority all the same.
         """
-        lo, hi = np.sqrt(self._w_lo[0]), np.sqrt(self._w_hi[0])
-        alloc = allocate(self.params.mixer @ np.clip(w0, self._w_lo[0], self._w_hi[0]),
+        lo, hi = self._buffers.rotor_speed_bounds(self._w_lo, self._w_hi, self.params)
+        alloc = allocate(self._mixer @ np.clip(w0, self._w_lo[0], self._w_hi[0]),
                          self.params, lo, hi)
         omega = alloc.omega_rad_s
-        u_tilde = virtual_inputs(omega, self.params)
+        u_tilde = np.array(alloc.u_tilde)  # (3) of these rotor speeds, as allocate computed it
         self._last_u = u_tilde
         # The (x̂, ũ) pair of this step for the next bias update; none after a bad estimate.
         self._previous = None if self._step_input is None else (*self._step_input, u_tilde)
@@ -328,3 +338,106 @@ def _shift_rows(a: np.ndarray, shift: int) -> np.ndarray:
     """Drop the first ``shift`` rows and repeat the last one to keep the shape."""
     shift = min(shift, a.shape[0] - 1)
     return np.concatenate([a[shift:], np.repeat(a[-1:], shift, axis=0)], axis=0)
+
+
+def _same_objects(a: tuple, b: tuple) -> bool:
+    """The same objects (identity): cached values derived from arrays that are replaced, never
+    changed in place, stay valid while the arrays do."""
+    return len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))
+
+
+class _StepBuffers:
+    """Preallocated run-time vectors of one description, filled in place every step.
+
+    The backend reads p, the bounds and the initial guess once per step; building them with
+    :meth:`OcpDescription.pack_parameters`, :meth:`OcpDescription.bounds` and fancy-indexed
+    packing allocated some twenty arrays per step. The values written here are the same,
+    element by element, as those methods give (the same operations in the same order), so the
+    solves do not change by a bit. The bounds are rebuilt only when one of the arrays they come
+    from is replaced (the controller replaces them, it never changes them in place).
+    """
+
+    def __init__(self, description: OcpDescription):
+        d = description
+        h = d.horizon
+        self.description = d
+        self.p = np.zeros(int(d.p.numel()))
+        sl = d.p_slices
+        self._x0, self._ref = self.p[sl["x0"]], self.p[sl["reference"]].reshape(h + 1, NREF)
+        self._u_prev, self._weights = self.p[sl["u_prev"]], self.p[sl["weights"]]
+        self._bias = self.p[sl["bias"]]
+        stage = NX + 4
+        # The z layout is [X_0, W_0, ..., X_{H-1}, W_{H-1}, X_H]: H stages of 16, then X_H.
+        contiguous = (np.array_equal(d.x_index[:h].ravel() // stage, np.repeat(np.arange(h), NX))
+                      and np.array_equal(d.g_index.ravel(), np.arange(d.n_g)))
+        self.shift_in_place = contiguous and h > 1
+        self.z0, self.lam_x0, self.lam_g0 = np.zeros(d.n_z), np.zeros(d.n_z), np.zeros(d.n_g)
+        self._stages = [v[:h * stage].reshape(h, stage) for v in (self.z0, self.lam_x0)]
+        self._bounds_key: tuple = ()
+        self._bounds: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
+        self._speed_key: tuple = ()
+        self._speeds: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
+
+    def parameters(self, x_hat: np.ndarray, reference: np.ndarray, u_prev: np.ndarray,
+                   weights: np.ndarray, bias: np.ndarray) -> np.ndarray:
+        """p of :meth:`OcpDescription.pack_parameters` with the reference unwrapped
+        (:func:`unwrap_reference`); inputs already checked finite and of the right shape."""
+        self._x0[:] = x_hat
+        ref = self._ref
+        ref[:] = reference
+        ref[:, 3] += TWO_PI * np.round((float(x_hat[PSI]) - ref[0, 3]) / TWO_PI)
+        self._u_prev[:] = u_prev
+        self._weights[:] = weights
+        self._bias[:] = bias
+        return self.p
+
+    def bounds(self, w_lo: np.ndarray, w_hi: np.ndarray, x_lo: np.ndarray, x_hi: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(lbz, ubz) of :meth:`OcpDescription.bounds`, read-only, rebuilt when an input array
+        is replaced."""
+        key = (w_lo, w_hi, x_lo, x_hi)
+        if not _same_objects(self._bounds_key, key):
+            lbz, ubz = self.description.bounds(w_lo, w_hi, x_lo, x_hi)
+            lbz.flags.writeable = ubz.flags.writeable = False
+            self._bounds_key, self._bounds = key, (lbz, ubz)
+        return self._bounds
+
+    def rotor_speed_bounds(self, w_lo: np.ndarray, w_hi: np.ndarray, params: VehicleParams
+                           ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The allocation's bounds: √ of the first step's rotor box, rebuilt on replacement;
+        (None, None) when they are the vehicle's own, which :func:`allocate` then takes from
+        ``params`` without checking them again (the same values: √(Ω²) is Ω in floating
+        point)."""
+        key = (w_lo, w_hi, params)
+        if not _same_objects(self._speed_key, key):
+            lo, hi = np.sqrt(w_lo[0]), np.sqrt(w_hi[0])
+            nominal = np.array_equal(lo, params.omega_min) and np.array_equal(hi, params.omega_max)
+            self._speed_key, self._speeds = key, ((None, None) if nominal else (lo, hi))
+        return self._speeds
+
+    def shifted_guess(self, x_hat: np.ndarray, states: np.ndarray, w: np.ndarray,
+                      w_lo: np.ndarray, w_hi: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The last plan and its multipliers shifted by one step (the last stage repeated), X_0
+        set to x̂ and W clipped to the box: :meth:`Nmpc._initial_guess` for a fresh plan, written
+        by slices into the preallocated vectors."""
+        if not self.shift_in_place:
+            raise ValueError("the description's layout is not stage-contiguous")
+        z_st, lam_st = self._stages
+        h = z_st.shape[0]
+        z_st[:-1, :NX] = states[1:h]
+        z_st[-1, :NX] = states[h]
+        z_st[0, :NX] = x_hat
+        self.z0[h * (NX + 4):] = states[h]
+        z_w = z_st[:, NX:]
+        z_w[:-1] = w[1:]
+        z_w[-1] = w[-1]
+        np.clip(z_w, w_lo, w_hi, out=z_w)
+        tail = h * (NX + 4)
+        lam_st[:-1] = lam_x[NX + 4:tail].reshape(h - 1, NX + 4)
+        lam_st[-1, :NX] = lam_x[tail:]
+        lam_st[-1, NX:] = lam_x[tail - 4:tail]
+        self.lam_x0[tail:] = lam_x[tail:]
+        self.lam_g0[:-NX] = lam_g[NX:]
+        self.lam_g0[-NX:] = lam_g[-NX:]
+        return self.z0, self.lam_x0, self.lam_g0

@@ -183,7 +183,7 @@ class RtiBackend:
     def _evaluate(self, *args: np.ndarray | float) -> bool:
         """One fused step on the bound buffers; False when the QP failed."""
         for dst, src in zip(self._args, args, strict=True):
-            dst[:] = src
+            dst[...] = src
         try:
             self._trigger()
         except RuntimeError:
@@ -220,12 +220,15 @@ class RtiBackend:
                                        iterations=iterations, cost=float("nan"),
                                        max_residual=float("inf"), wall_ms=self._ms(start))
             z_next, lam_x, lam_g = (r.copy() for r in self._res[:3])
+            if not full and not float(self._res[4][0]) > self.options.reconverge_residual:
+                z = z_next  # the real-time step: one QP, its change is not needed
+                break
             change = float(np.max(np.abs(z_next - z) / self._change_scale))
             z = z_next
-            if not full and float(self._res[4][0]) > self.options.reconverge_residual:
+            if not full:
                 full = True  # the linearisation was wrong: converge this step instead
                 continue
-            if not full or change < self.options.sqp_tol or iterations >= self.options.max_sqp_iter:
+            if change < self.options.sqp_tol or iterations >= self.options.max_sqp_iter:
                 break
         capped = full and change >= self.options.sqp_tol
         status = "rti" if not full else ("sqp_capped" if capped else "sqp_converged")
@@ -242,13 +245,22 @@ class RtiBackend:
         (a rotor at 40 % flew 3.8 m away): re-converge, as after a reference jump."""
         weights = p[self._weights_slice]
         last = self._last_problem
-        changed = last is not None and not (np.array_equal(last[0], lbz)
-                                            and np.array_equal(last[1], ubz)
+        changed = last is not None and not (_same(last[0], lbz) and _same(last[1], ubz)
                                             and np.array_equal(last[2], weights))
-        self._last_problem = (np.array(lbz, dtype=float), np.array(ubz, dtype=float), weights.copy())
+        self._last_problem = (_kept(lbz), _kept(ubz), weights.copy())
         return changed
 
     def _jumped(self, ref: np.ndarray) -> bool:
         if self._last_ref is None or self._last_ref.shape != ref.shape:
             return True
         return bool(np.max(np.abs(ref[:-1] - self._last_ref[1:])) > self.options.jump_threshold)
+
+
+def _kept(a: np.ndarray) -> np.ndarray:
+    """A value to compare the next step's with: a read-only array as is (the controller's
+    cached bounds, replaced rather than changed), anything else copied."""
+    return a if isinstance(a, np.ndarray) and not a.flags.writeable else np.array(a, dtype=float)
+
+
+def _same(kept: np.ndarray, a: np.ndarray) -> bool:
+    return kept is a or np.array_equal(kept, a)
