@@ -21,11 +21,12 @@ imports the project from the repository (``PYTHONPATH``) for everything but the 
   (``run_closed_loop``, the missions of ``nmpc-offboard bench``), as is the lower level
   (``allocate``).
 
-acados runs SQP_RTI: one Gauss-Newton QP per step from its previous iterate, and — like the
-project's RTI — SQP iterations to convergence at start-up and after a reference jump; the
-Levenberg-Marquardt term is the project's damping (1e-3 on the scaled inputs). Its step is
+acados runs SQP_RTI: one Gauss-Newton QP per step from the previous plan shifted by a step
+(the project's warm start; acados' default, the unshifted iterate, tracks about twice as
+badly and is shown as ``/noshift``), and — like the project's RTI — SQP iterations to
+convergence at start-up and after a reference jump. Its QPs are solved to 1e-9. Its step is
 timed like ours: estimate in → rotor speeds out, the Python interface (setting x̂, the
-reference window and the held Ω_r stage by stage, reading u_0) and the allocation included;
+reference window and the shifted plan stage by stage, reading u_0) and the allocation included;
 ``acados C`` is acados' own ``time_tot`` of the solves in a step.
 
 The two sides alternate round by round (ours, then each acados variant, per horizon), since
@@ -53,18 +54,22 @@ HORIZONS = (10, 100)
 VARIANTS = {
     "fc-hpipm": ("FULL_CONDENSING_HPIPM", None),
     "fc-qpoases": ("FULL_CONDENSING_QPOASES", None),
-    "pc-hpipm": ("PARTIAL_CONDENSING_HPIPM", None),  # cond_N = H / 10 (at least 1)
+    "pc-hpipm": ("PARTIAL_CONDENSING_HPIPM", 10),  # blocks of H / 10 stages
+    "pc5-hpipm": ("PARTIAL_CONDENSING_HPIPM", 5),  # blocks of H / 5 stages
 }
 # What runs per horizon, "variant/interface": acados' Python interfaces are ctypes (the default)
 # and Cython (compiled getters and setters, acados' fastest).
+# A trailing "/noshift" runs the same solver warm-started from its previous iterate unshifted
+# (acados' default), which is cheaper in Python calls and tracks about twice as badly.
 VARIANTS_BY_HORIZON = {
-    10: ("fc-hpipm/cython", "fc-qpoases/cython", "pc-hpipm/cython", "fc-hpipm/ctypes"),
-    100: ("pc-hpipm/cython", "fc-hpipm/cython", "pc-hpipm/ctypes"),
+    10: ("fc-hpipm/cython", "fc-qpoases/cython", "pc5-hpipm/cython", "fc-hpipm/ctypes",
+         "fc-hpipm/cython/noshift"),
+    100: ("pc-hpipm/cython", "pc5-hpipm/cython", "pc-hpipm/ctypes", "pc-hpipm/cython/noshift"),
 }
 JUMP_THRESHOLD = 0.25  # the project's RtiOptions defaults, for the same re-convergence rule
 SQP_TOL = 1e-6
 MAX_SQP_ITER = 60
-DAMPING = 1e-3
+QP_TOL = 1e-9
 
 
 # ---- the project side ---------------------------------------------------------------------------
@@ -227,12 +232,16 @@ def worker_main(horizons) -> None:
     controllers = {}
     for h in horizons:
         for v in VARIANTS_BY_HORIZON.get(h, ("pc-hpipm/cython",)):
-            controllers[(v, h)] = AcadosController(h, *v.split("/"))
+            v = v.removesuffix("/noshift")
+            if (v, h) not in controllers:
+                controllers[(v, h)] = AcadosController(h, *v.split("/"))
     print(json.dumps({"casadi": ca.__version__,
                       "built": sorted(f"{v}@{h}" for v, h in controllers)}), file=replies, flush=True)
     for line in sys.stdin:
         request = json.loads(line)
-        controller = controllers[(request["variant"], request["horizon"])]
+        variant = request["variant"]
+        controller = controllers[(variant.removesuffix("/noshift"), request["horizon"])]
+        controller.shift = not variant.endswith("/noshift")
         print(json.dumps(fly(controller, request["missions"], request["duration_s"])), file=replies,
               flush=True)
 
@@ -282,7 +291,9 @@ class AcadosController:
         ocp = AcadosOcp()
         ocp.model = model
         ocp.dims.N = horizon
-        ocp.solver_options.tf = horizon * c.ts_s
+        # acados scales each stage cost by its step length (a continuous-time convention); the
+        # dynamics are discrete already, so unit steps keep the stage costs as Problem 1 has them.
+        ocp.solver_options.tf = float(horizon)
         tracked = (X, Y, Z, PSI)
         lam = [c.lambda_x, c.lambda_y, c.lambda_z, c.lambda_psi]
         vx_track = np.zeros((4, nx))
@@ -315,16 +326,22 @@ class AcadosController:
         ocp.constraints.lbx_e, ocp.constraints.ubx_e = lo[0, [PHI, THETA]], hi[0, [PHI, THETA]]
         ocp.constraints.x0 = np.zeros(nx)
 
-        qp_solver, _ = VARIANTS[variant]
+        qp_solver, blocks = VARIANTS[variant]
         opts = ocp.solver_options
         opts.qp_solver = qp_solver
-        if qp_solver.startswith("PARTIAL"):
-            opts.qp_solver_cond_N = max(1, horizon // 10)
+        if blocks is not None:
+            opts.qp_solver_cond_N = max(1, horizon // blocks)
         opts.hessian_approx = "GAUSS_NEWTON"
         opts.integrator_type = "DISCRETE"
         opts.nlp_solver_type = "SQP_RTI"
-        opts.levenberg_marquardt = DAMPING
+        # No Levenberg-Marquardt term: acados adds it to the states too, where (through the
+        # angular rates, ~15 rad/s per unit of S) it damps the inputs ~200x more than our μ on
+        # S alone, and the real-time iteration then tracked twice as badly.
+        opts.levenberg_marquardt = 0.0
         opts.qp_solver_iter_max = 50
+        # daqp (our condensed QP) solves to machine precision; HPIPM's defaults stop at 1e-6,
+        # which leaves the SQP wandering at that level instead of converging.
+        opts.qp_tol = QP_TOL
         opts.print_level = 0
         opts.ext_fun_compile_flags = "-O2"
         build_dir = cache_dir() / "acados-build" / model.name
@@ -346,6 +363,7 @@ class AcadosController:
         finally:
             os.chdir(cwd)
         self._nx, self._lo, self._hi = nx, lo, hi
+        self.shift = True
         self.reset()
 
     def reset(self) -> None:
@@ -385,6 +403,13 @@ class AcadosController:
             for i in range(h + 1):
                 solver.set(i, "x", x0)
             self._cold = False
+        elif self.shift:  # the warm start of the project's controller: the plan one step on
+            xs = [solver.get(i, "x") for i in range(h + 1)]
+            us = [solver.get(i, "u") for i in range(h)]
+            for i in range(h):
+                solver.set(i, "x", xs[i + 1])
+                solver.set(i, "u", us[min(i + 1, h - 1)])
+            solver.set(0, "x", x0)
         c_ms, iterations = 0.0, 0
         while True:
             before = self._trajectory() if jumped else None
