@@ -17,6 +17,7 @@ and measures how long a compilation takes (through the injected ``clock``).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 import platform
@@ -36,7 +37,8 @@ CACHE_ENV = "NMPC_OFFBOARD_CACHE"
 # -O1, not -O3: the condensed step is megabytes of straight-line C, and measured at H_p = 10 on
 # a busy 2-core machine -O1 compiled in 9 s against 113 s for -O3 and ran 9 % slower
 # (0.175 vs 0.161 ms); the HPIPM step's time is spent in the HPIPM library, not in this code.
-DEFAULT_CFLAGS: tuple[str, ...] = ("-O1", "-march=native", "-fPIC", "-shared")
+NATIVE_FLAG = "-march=native"
+DEFAULT_CFLAGS: tuple[str, ...] = ("-O1", NATIVE_FLAG, "-fPIC", "-shared")
 COMPILE_TIMEOUT_S = 600.0
 # Wall clock handed to backends that report their own solve time (numeric modules take time as
 # an argument and never import ``time`` themselves).
@@ -166,6 +168,28 @@ def compile_cached(
         requested = (os.environ if env is None else env).get("CC")
         why = f"C compiler {requested!r} not found" if requested else "no C compiler (gcc, cc) found"
         return _interpreted(name, why, say)
+    loaded, info, failed = _compile_and_load(function, name, libs, say, env, tuple(cflags),
+                                             clock, key_parts, compiler)
+    portable = tuple(f for f in cflags if f != NATIVE_FLAG)
+    if failed and portable != tuple(cflags):
+        # -march=native is per machine (the cache key has the CPU); a compiler that rejects it
+        # (another architecture, an old gcc, clang on some targets) still builds portable code.
+        say(f"{name}: {info.reason}; retrying without {NATIVE_FLAG}")
+        first_s = info.compile_s
+        loaded, info, failed = _compile_and_load(function, name, libs, say, env, portable, clock,
+                                                 key_parts, compiler)
+        info = dataclasses.replace(info, compile_s=first_s + info.compile_s)
+    if failed:
+        return _interpreted(name, info.reason, say, compiled=info.compiled, elapsed_s=info.compile_s)
+    return loaded, info
+
+
+def _compile_and_load(function: Callable[[], ca.Function], name: str, libs: Sequence[str],
+                      say: Log, env: Mapping[str, str] | None, cflags: tuple[str, ...],
+                      clock: Callable[[], float], key_parts: Sequence[str] | None, compiler: str
+                      ) -> tuple[ca.Function | None, BuildInfo, bool]:
+    """One attempt of :func:`compile_cached` with these flags: load the cached library or
+    compile it. The flag is True when the compiler failed (worth a retry with other flags)."""
     include, libdir = casadi_dirs()
     link = [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *(f"-l{lib}" for lib in libs), "-lm"]
     with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
@@ -180,26 +204,28 @@ def compile_cached(
         if target.is_file():
             loaded = _load(name, target, say)
             if loaded is not None:
-                return loaded, BuildInfo(target, False, 0.0, "cache hit")
+                return loaded, BuildInfo(target, False, 0.0, "cache hit"), False
         if src is None:
             src = generate_source(function(), Path(tmp))
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            return _interpreted(name, f"cache directory {target.parent} not writable ({exc.strerror})", say)
+            why = f"cache directory {target.parent} not writable ({exc.strerror})"
+            return (*_interpreted(name, why, say), False)
         say(f"compiling {name} ({src.stat().st_size // 1024} KiB of C) with {compiler} "
-            f"into {target} (once per model and configuration; this can take minutes)")
+            f"{' '.join(cflags)} into {target} (once per model and configuration; this can take "
+            "minutes)")
         partial = Path(tmp) / target.name
         cmd = [compiler, *cflags, f"-I{include}", str(src), "-o", str(partial), *link]
         elapsed, why = _run_compiler(cmd, clock)
         if why is not None:
-            return _interpreted(name, why, say, compiled=elapsed is not None, elapsed_s=elapsed or 0.0)
+            return None, BuildInfo(None, elapsed is not None, elapsed or 0.0, why), True
         _publish(partial, target)
     say(f"compiled {name} in {elapsed:.1f} s")
     loaded = _load(name, target, say)
     if loaded is None:
-        return None, BuildInfo(None, True, elapsed, "compiled library failed to load")
-    return loaded, BuildInfo(target, True, elapsed, "compiled")
+        return None, BuildInfo(None, True, elapsed, "compiled library failed to load"), False
+    return loaded, BuildInfo(target, True, elapsed, "compiled"), False
 
 
 def _interpreted(name: str, why: str, say: Log, compiled: bool = False, elapsed_s: float = 0.0

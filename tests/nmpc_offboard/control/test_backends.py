@@ -414,3 +414,25 @@ def test_an_rti_flight_does_not_depend_on_the_flight_before():
                             step_reference(duration_s=3.0), "deterministic", faults=fault)
     assert np.array_equal(again.iterations, fresh.iterations)
     assert np.array_equal(again.fine_x, fresh.fine_x)
+
+
+def test_a_compiler_rejecting_march_native_builds_portable_code(monkeypatch, tmp_path):
+    """-march=native is dropped, not the compiled step, when the compiler refuses it."""
+    gcc = shutil.which("gcc")
+    if gcc is None:
+        pytest.skip("no gcc on this machine")
+    fake = tmp_path / "cc"
+    fake.write_text("#!/bin/sh\nfor a in \"$@\"; do [ \"$a\" = -march=native ] && "
+                    "{ echo 'cc: unknown target' >&2; exit 1; }; done\n"
+                    f"exec {gcc} \"$@\"\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("CC", str(fake))
+    monkeypatch.setenv(codegen.CACHE_ENV, str(tmp_path / "cache"))
+    d, p, lbz, ubz, z0 = _problem(COMPILE_HORIZON)
+    lines: list[str] = []
+    flags = ("-O1", codegen.NATIVE_FLAG, "-fPIC", "-shared")
+    backend = RtiBackend(d, RtiOptions(qp="hpipm", compiled=True, cflags=flags), log=lines.append)
+    assert backend.compiled and backend.build_info.reason == "compiled"
+    assert any("retrying without -march=native" in line for line in lines)
+    sol = backend.solve(p, lbz, ubz, z0, None, None)
+    assert sol.success
