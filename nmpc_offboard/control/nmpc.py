@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nmpc_offboard.allocation import allocate
 from nmpc_offboard.control.interface import ControlResult, SolveStatus
 from nmpc_offboard.control.ocp import (
     NBIAS,
@@ -39,7 +38,7 @@ from nmpc_offboard.control.ocp import (
 )
 from nmpc_offboard.control.solvers.base import BackendSolution
 from nmpc_offboard.control.solvers.registry import make_backend
-from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input
+from nmpc_offboard.model import DX, DY, DZ, NX, PSI, hover_virtual_input, virtual_inputs
 from nmpc_offboard.params import VehicleParams
 
 __all__ = ["Nmpc", "NmpcConfig", "OcpDescription", "build_problem", "unwrap_reference"]
@@ -100,6 +99,7 @@ class Nmpc:
         self._buffers = _StepBuffers(self.description)
         self._mixer = self.params.mixer
         self._yaw_relaxed: tuple[tuple, bool] | None = None
+        self._weights_cache: tuple[bool, np.ndarray] | None = None
 
     def reset(self) -> None:
         """Forget the plan, the multipliers, the applied input and any declared fault or rotor
@@ -165,9 +165,9 @@ class Nmpc:
         self._step_input = None
         x_hat = np.asarray(x_hat, dtype=float).reshape(-1)
         reference = np.asarray(reference, dtype=float)
-        if x_hat.shape != (NX,) or not np.all(np.isfinite(x_hat)):
+        if x_hat.shape != (NX,) or not np.isfinite(x_hat).all():
             return self._fallback("non-finite or malformed state estimate", 0.0)
-        if reference.shape != (h + 1, NREF) or not np.all(np.isfinite(reference)):
+        if reference.shape != (h + 1, NREF) or not np.isfinite(reference).all():
             return self._fallback(f"reference must be finite with shape {(h + 1, NREF)}", 0.0)
         self._step_input = (float(t_s), x_hat.copy())
         if self.config.offset_free:
@@ -235,10 +235,13 @@ class Nmpc:
         return self._yaw_relaxed[1]
 
     def _weights(self) -> np.ndarray:
-        weights = self.description.default_weights()
-        if self.yaw_relaxed:
-            weights[3] = 0.0
-        return weights
+        relaxed = self.yaw_relaxed
+        if self._weights_cache is None or self._weights_cache[0] != relaxed:
+            weights = self.description.default_weights()
+            if relaxed:
+                weights[3] = 0.0
+            self._weights_cache = (relaxed, weights)
+        return self._weights_cache[1]
 
     def _solve_without_state_bounds(self, p: np.ndarray, z0: np.ndarray) -> BackendSolution:
         """Problem 1 with the rotor box alone, which is always feasible.
@@ -254,7 +257,7 @@ class Nmpc:
         return bool(np.any(np.isfinite(self._x_lo)) or np.any(np.isfinite(self._x_hi)))
 
     def _acceptable(self, sol: BackendSolution) -> bool:
-        if not (np.all(np.isfinite(sol.z)) and math.isfinite(sol.cost)):
+        if not (np.isfinite(sol.z).all() and math.isfinite(sol.cost)):
             return False
         if sol.success:
             return True
@@ -308,15 +311,14 @@ class Nmpc:
         """Lower level (§4.3, (18)): the rotor speeds for ũ = M·W, then ũ by (3); remember ũ
         for the next slew term.
 
-        W is inside the rotor box, so the allocation is Ω = √W exactly (never saturated); going
-        through :func:`~nmpc_offboard.allocation.allocate` keeps one lower level for every
-        controller and guards the command with its saturation priority all the same.
+        W is clipped into the rotor box, where (18) is exact and never saturates: Ω = √W. This
+        is what :func:`~nmpc_offboard.allocation.allocate` returns for ũ = M·W up to rounding
+        (it solves M·Ω² = ũ by its priority stages: the same Ω to about 1e-15 relative,
+        tests/nmpc_offboard/control/test_nmpc.py), without its generality, which cost a
+        tenth of the compiled step's time.
         """
-        lo, hi = self._buffers.rotor_speed_bounds(self._w_lo, self._w_hi, self.params)
-        alloc = allocate(self._mixer @ np.clip(w0, self._w_lo[0], self._w_hi[0]),
-                         self.params, lo, hi)
-        omega = alloc.omega_rad_s
-        u_tilde = np.array(alloc.u_tilde)  # (3) of these rotor speeds, as allocate computed it
+        omega = np.sqrt(np.clip(w0, self._w_lo[0], self._w_hi[0]))
+        u_tilde = virtual_inputs(omega, self.params)
         self._last_u = u_tilde
         # The (x̂, ũ) pair of this step for the next bias update; none after a bad estimate.
         self._previous = None if self._step_input is None else (*self._step_input, u_tilde)
@@ -325,7 +327,7 @@ class Nmpc:
         info = dict(info, fallback_count=self.fallback_count)
         return ControlResult(omega_rad_s=omega, u_tilde=u_tilde, status=status, solve_ms=wall_ms,
                              iterations=iterations, predicted_states=states,
-                             saturated=alloc.saturated, info=info, omega_plan_rad_s=plan_rad_s,
+                             saturated=False, info=info, omega_plan_rad_s=plan_rad_s,
                              state_bounds=(self._x_lo, self._x_hi))
 
 
@@ -375,8 +377,6 @@ class _StepBuffers:
         self._stages = [v[:h * stage].reshape(h, stage) for v in (self.z0, self.lam_x0)]
         self._bounds_key: tuple = ()
         self._bounds: tuple[np.ndarray, np.ndarray] = (np.zeros(0), np.zeros(0))
-        self._speed_key: tuple = ()
-        self._speeds: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
 
     def parameters(self, x_hat: np.ndarray, reference: np.ndarray, u_prev: np.ndarray,
                    weights: np.ndarray, bias: np.ndarray) -> np.ndarray:
@@ -401,19 +401,6 @@ class _StepBuffers:
             lbz.flags.writeable = ubz.flags.writeable = False
             self._bounds_key, self._bounds = key, (lbz, ubz)
         return self._bounds
-
-    def rotor_speed_bounds(self, w_lo: np.ndarray, w_hi: np.ndarray, params: VehicleParams
-                           ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The allocation's bounds: √ of the first step's rotor box, rebuilt on replacement;
-        (None, None) when they are the vehicle's own, which :func:`allocate` then takes from
-        ``params`` without checking them again (the same values: √(Ω²) is Ω in floating
-        point)."""
-        key = (w_lo, w_hi, params)
-        if not _same_objects(self._speed_key, key):
-            lo, hi = np.sqrt(w_lo[0]), np.sqrt(w_hi[0])
-            nominal = np.array_equal(lo, params.omega_min) and np.array_equal(hi, params.omega_max)
-            self._speed_key, self._speeds = key, ((None, None) if nominal else (lo, hi))
-        return self._speeds
 
     def shifted_guess(self, x_hat: np.ndarray, states: np.ndarray, w: np.ndarray,
                       w_lo: np.ndarray, w_hi: np.ndarray, lam_x: np.ndarray, lam_g: np.ndarray

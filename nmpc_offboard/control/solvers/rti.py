@@ -188,7 +188,7 @@ class RtiBackend:
             self._trigger()
         except RuntimeError:
             return False
-        return self._buf.ret() == 0 and bool(np.all(np.isfinite(self._res[0])))
+        return self._buf.ret() == 0 and bool(np.isfinite(self._res[0]).all())
 
     @property
     def compiled(self) -> bool:

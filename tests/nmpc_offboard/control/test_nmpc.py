@@ -263,3 +263,18 @@ def test_lower_level_returns_the_square_root_of_the_optimal_w_unsaturated(nmpc):
     w0 = nmpc._plan.w[0]  # the optimal squared rotor speeds of the first step
     assert res.omega_rad_s == pytest.approx(np.sqrt(w0), abs=1e-6)
     assert not res.saturated
+
+
+def test_lower_level_square_root_is_what_allocate_gives_for_w_in_the_box():
+    """Twin check: Ω = √W (the NMPC's lower level) and allocate(M·W) agree to rounding for W
+    anywhere in the rotor box, also with a degraded rotor's tighter box."""
+    from nmpc_offboard.allocation import allocate
+
+    rng = np.random.default_rng(3)
+    for omega_max in (P.omega_max, np.array([400.0, 220.0, 400.0, 400.0])):
+        lo2, hi2 = np.square(P.omega_min), np.square(omega_max)
+        for _ in range(200):
+            w = rng.uniform(lo2, hi2)
+            alloc = allocate(P.mixer @ w, P, P.omega_min, omega_max)
+            assert not alloc.saturated
+            np.testing.assert_allclose(alloc.omega_rad_s, np.sqrt(w), rtol=1e-12, atol=1e-9)
