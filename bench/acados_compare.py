@@ -121,19 +121,22 @@ def fly(controller, missions, duration_s) -> dict:
 
 
 class Worker:
-    """The acados side: a child process in the acados environment, one JSON line per request."""
+    """A child process flying on request, one JSON line each way: the acados side (in the
+    acados environment), or our backend from another checkout (``--also``, e.g. the code
+    before a change, run alternately with this one)."""
 
-    def __init__(self, python: Path, horizons, say):
-        env = dict(os.environ, PYTHONPATH=str(REPO), OPENBLAS_NUM_THREADS="1")
+    def __init__(self, python: Path, horizons, say, repo: Path = REPO, backend: str | None = None):
+        env = dict(os.environ, PYTHONPATH=str(repo), OPENBLAS_NUM_THREADS="1")
+        mode = ["--worker"] if backend is None else ["--worker-ours", f"--backend={backend}"]
         self.proc = subprocess.Popen(
-            [str(python), str(Path(__file__).resolve()), "--worker",
-             *(f"--horizon={h}" for h in horizons)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-            env=env, cwd=REPO)
+            [str(python), str(Path(__file__).resolve()), *mode,
+             *(f"--horizon={h}" for h in horizons)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            text=True, env=env, cwd=repo)
         line = self.proc.stdout.readline()
         if not line:
             raise SystemExit(f"acados worker failed (exit {self.proc.wait()}); its stderr is above")
         ready = json.loads(line)
-        say(f"acados worker ready: CasADi {ready['casadi']}, built {ready['built']}")
+        say(f"worker ready: CasADi {ready['casadi']}, built {ready['built']}")
         self.info = ready
 
     def run(self, variant: str, horizon: int, missions, duration_s) -> dict:
@@ -170,11 +173,14 @@ def main() -> None:
     parser.add_argument("--backend", default="rti-c", help="our backend (default rti-c)")
     parser.add_argument("--duration", type=float, default=None, help="shorten the missions (s)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON here")
+    parser.add_argument("--also", metavar="REPO", type=Path, default=None,
+                        help="also fly our backend from this checkout (e.g. before a change)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-ours", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     horizons = tuple(args.horizon or HORIZONS)
-    if args.worker:
-        worker_main(horizons)
+    if args.worker or args.worker_ours:
+        worker_main(horizons, args.backend if args.worker_ours else None)
         return
 
     from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
@@ -185,6 +191,8 @@ def main() -> None:
 
     missions = tuple(MISSIONS)
     worker = Worker(acados_python(say), horizons, say)
+    also = None if args.also is None else Worker(Path(sys.executable), horizons, say,
+                                                 args.also.resolve(), args.backend)
     ours = {h: Nmpc(NmpcConfig(horizon=h, backend=args.backend)) for h in horizons}
     parts: dict[tuple[str, int], list[dict]] = {}
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
@@ -193,11 +201,17 @@ def main() -> None:
         for h in horizons:
             say(f"round {r + 1}/{args.rounds}, H_p={h}: {args.backend}")
             parts.setdefault((args.backend, h), []).append(fly(ours[h], missions, args.duration))
+            if also is not None:
+                say(f"round {r + 1}/{args.rounds}, H_p={h}: {args.backend} of {args.also}")
+                parts.setdefault((f"{args.backend} ({args.also.name})", h), []).append(
+                    also.run(args.backend, h, missions, args.duration))
             for v in VARIANTS_BY_HORIZON.get(h, ("pc-hpipm/cython",)):
                 say(f"round {r + 1}/{args.rounds}, H_p={h}: acados {v}")
                 parts.setdefault((f"acados {v}", h), []).append(
                     worker.run(v, h, missions, args.duration))
     worker.close()
+    if also is not None:
+        also.close()
     rows = [{"solver": name, "horizon": h, **summarise(p)} for (name, h), p in parts.items()]
     machine = dict(machine_info(), load_avg_1m_before=round(load_before, 2),
                    acados_casadi=worker.info["casadi"])
@@ -222,7 +236,8 @@ def main() -> None:
 
 
 # ---- the acados side (runs in the acados environment) -------------------------------------------
-def worker_main(horizons) -> None:
+def worker_main(horizons, backend: str | None) -> None:
+    """Serve flights: acados (``backend`` None) or our ``backend`` from the import path."""
     import casadi as ca
 
     # acados and its build print to stdout: the replies get a descriptor of their own.
@@ -230,6 +245,12 @@ def worker_main(horizons) -> None:
     os.dup2(2, 1)
     sys.stdout = sys.stderr
     controllers = {}
+    if backend is not None:
+        from nmpc_offboard.control.nmpc import Nmpc, NmpcConfig
+
+        for h in horizons:
+            controllers[(backend, h)] = Nmpc(NmpcConfig(horizon=h, backend=backend))
+        horizons = ()
     for h in horizons:
         for v in VARIANTS_BY_HORIZON.get(h, ("pc-hpipm/cython",)):
             v = v.removesuffix("/noshift")
@@ -241,7 +262,8 @@ def worker_main(horizons) -> None:
         request = json.loads(line)
         variant = request["variant"]
         controller = controllers[(variant.removesuffix("/noshift"), request["horizon"])]
-        controller.shift = not variant.endswith("/noshift")
+        if isinstance(controller, AcadosController):
+            controller.shift = not variant.endswith("/noshift")
         print(json.dumps(fly(controller, request["missions"], request["duration_s"])), file=replies,
               flush=True)
 
