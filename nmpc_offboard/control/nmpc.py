@@ -172,6 +172,9 @@ class Nmpc:
         self._step_input = (float(t_s), x_hat.copy())
         if self.config.offset_free:
             self._update_bias(float(t_s), x_hat)
+        fused = self._fused_step(x_hat, reference)
+        if fused is not None:
+            return fused
         desc = self.description
         p = self._buffers.parameters(x_hat, reference, self._last_u, self._weights(), self._bias)
         lbz, ubz = self._buffers.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
@@ -199,6 +202,37 @@ class Nmpc:
                              {**info, "solver_status": sol.status, "cost": sol.cost,
                               "max_residual": sol.max_residual, "yaw_relaxed": self.yaw_relaxed,
                               "solver_cpu_ms": sol.cpu_ms}, plan_rad_s=np.sqrt(w))
+
+    def _fused_step(self, x_hat: np.ndarray, reference: np.ndarray) -> ControlResult | None:
+        """The ordinary step of a real-time-iteration backend as one compiled call
+        (:mod:`~nmpc_offboard.control.solvers.fused`): the same warm start, QP and lower level
+        as the step by parts, which runs instead whenever this returns None (no plan to shift,
+        a reference jump, new bounds, a failed QP, a step to re-converge)."""
+        step_fused = getattr(self._backend, "step_fused", None)
+        plan = self._plan
+        if (step_fused is None or plan is None or plan.age != 0 or not self.config.warm_start
+                or self._lam_x is None or self._lam_g is None):
+            return None
+        psi_offset = TWO_PI * np.round((float(x_hat[PSI]) - reference[0, 3]) / TWO_PI)
+        lbz, ubz = self._buffers.bounds(self._w_lo, self._w_hi, self._x_lo, self._x_hi)
+        out = step_fused(x_hat, reference, float(psi_offset), self._last_u, self._weights(),
+                         self._bias, plan.states, plan.w, self._lam_x, self._lam_g, lbz, ubz,
+                         self._w_lo, self._w_hi)
+        if out is None:
+            return None
+        self._plan = _Plan(states=out.states, w=out.w)
+        self._lam_x, self._lam_g = out.lam_x, out.lam_g
+        self._last_u = out.u_tilde
+        self._previous = None if self._step_input is None else (*self._step_input, out.u_tilde)
+        info = {"solver_status": "rti", "cost": out.cost, "max_residual": out.max_residual,
+                "yaw_relaxed": self.yaw_relaxed, "solver_cpu_ms": 0.0}
+        if self.config.offset_free:
+            info["bias_m_s2"] = self._bias.tolist()
+        info["fallback_count"] = self.fallback_count
+        return ControlResult(omega_rad_s=out.omega, u_tilde=out.u_tilde, status=SolveStatus.OK,
+                             solve_ms=out.wall_ms, iterations=1, predicted_states=out.states,
+                             saturated=False, info=info, omega_plan_rad_s=out.omega_plan,
+                             state_bounds=(self._x_lo, self._x_hi))
 
     @property
     def bias_m_s2(self) -> np.ndarray:

@@ -94,11 +94,17 @@ def casadi_dirs() -> tuple[Path, Path]:
     return root / "include", root
 
 
-def generate_source(fn: ca.Function, directory: Path) -> Path:
-    """Write ``fn`` as C into ``directory`` and apply the known fixes; returns the file."""
+def generate_source(fn: ca.Function, directory: Path, export: Sequence[str] = ()) -> Path:
+    """Write ``fn`` as C into ``directory`` and apply the known fixes; returns the file.
+
+    ``export`` names functions ``fn`` calls that the library exports too (loadable with
+    :func:`casadi.external` by name); their code is generated once, shared with ``fn``.
+    """
     name = f"{fn.name()}.c"
     cg = ca.CodeGenerator(name, {"with_header": False})
     cg.add(fn)
+    for dependency in export:
+        cg.add(fn.find_function(dependency))
     cg.generate(str(directory) + os.sep)
     path = directory / name
     source = path.read_text()
@@ -136,6 +142,7 @@ def compile_cached(
     clock: Callable[[], float] = time.perf_counter,
     key_parts: Sequence[str] | None = None,
     name: str | None = None,
+    export: Sequence[str] = (),
 ) -> tuple[ca.Function | None, BuildInfo]:
     """Load ``fn`` as compiled C, compiling it on a cache miss; ``(None, info)`` on any failure.
 
@@ -145,7 +152,9 @@ def compile_cached(
 
     ``fn`` may be a builder of the function, with its ``name`` and ``key_parts``: on a cache hit
     it is then never called (building the RTI step symbolically is a third of a second of every
-    start-up). A built function must carry that name (the library's symbol).
+    start-up). A built function must carry that name (the library's symbol). ``export`` is
+    passed to :func:`generate_source` (load those with ``casadi.external`` from
+    ``info.library``).
     """
     say = log or (lambda _msg: None)
     if isinstance(fn, ca.Function):
@@ -169,7 +178,7 @@ def compile_cached(
         why = f"C compiler {requested!r} not found" if requested else "no C compiler (gcc, cc) found"
         return _interpreted(name, why, say)
     loaded, info, failed = _compile_and_load(function, name, libs, say, env, tuple(cflags),
-                                             clock, key_parts, compiler)
+                                             clock, key_parts, compiler, tuple(export))
     portable = tuple(f for f in cflags if f != NATIVE_FLAG)
     if failed and portable != tuple(cflags):
         # -march=native is per machine (the cache key has the CPU); a compiler that rejects it
@@ -177,7 +186,7 @@ def compile_cached(
         say(f"{name}: {info.reason}; retrying without {NATIVE_FLAG}")
         first_s = info.compile_s
         loaded, info, failed = _compile_and_load(function, name, libs, say, env, portable, clock,
-                                                 key_parts, compiler)
+                                                 key_parts, compiler, tuple(export))
         info = dataclasses.replace(info, compile_s=first_s + info.compile_s)
     if failed:
         return _interpreted(name, info.reason, say, compiled=info.compiled, elapsed_s=info.compile_s)
@@ -186,8 +195,8 @@ def compile_cached(
 
 def _compile_and_load(function: Callable[[], ca.Function], name: str, libs: Sequence[str],
                       say: Log, env: Mapping[str, str] | None, cflags: tuple[str, ...],
-                      clock: Callable[[], float], key_parts: Sequence[str] | None, compiler: str
-                      ) -> tuple[ca.Function | None, BuildInfo, bool]:
+                      clock: Callable[[], float], key_parts: Sequence[str] | None, compiler: str,
+                      export: tuple[str, ...] = ()) -> tuple[ca.Function | None, BuildInfo, bool]:
     """One attempt of :func:`compile_cached` with these flags: load the cached library or
     compile it. The flag is True when the compiler failed (worth a retry with other flags)."""
     include, libdir = casadi_dirs()
@@ -195,10 +204,10 @@ def _compile_and_load(function: Callable[[], ca.Function], name: str, libs: Sequ
     with tempfile.TemporaryDirectory(prefix="nmpc-codegen-") as tmp:
         src = None
         if key_parts is None:
-            src = generate_source(function(), Path(tmp))
+            src = generate_source(function(), Path(tmp), export)
             identity = src.read_text()
         else:
-            identity = "\0".join([name, *key_parts])
+            identity = "\0".join([name, *export, *key_parts])
         key = library_key(identity, compiler, cflags, link)
         target = cache_dir(env) / f"{name}-{key}.so"
         if target.is_file():
@@ -206,7 +215,7 @@ def _compile_and_load(function: Callable[[], ca.Function], name: str, libs: Sequ
             if loaded is not None:
                 return loaded, BuildInfo(target, False, 0.0, "cache hit"), False
         if src is None:
-            src = generate_source(function(), Path(tmp))
+            src = generate_source(function(), Path(tmp), export)
         try:
             target.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

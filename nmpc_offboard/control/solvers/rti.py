@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,11 +41,13 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from nmpc_offboard.control.ocp import NREF, OcpDescription
+from nmpc_offboard.control.ocp import NREF, NW, OcpDescription
 from nmpc_offboard.control.solvers import codegen
 from nmpc_offboard.control.solvers.base import BackendSolution
+from nmpc_offboard.control.solvers.fused import fused_name, fused_step
 from nmpc_offboard.control.solvers.layout import build_layout
 from nmpc_offboard.control.solvers.qp import condensed_step, hpipm_step
+from nmpc_offboard.model import NX
 
 LOG = logging.getLogger("nmpc_offboard.control.solvers")
 
@@ -133,6 +136,24 @@ def _cache_key_parts(description: OcpDescription, options: RtiOptions) -> list[s
             codegen.source_digest(sources)]
 
 
+@dataclass(frozen=True)
+class FusedStep:
+    """What an ordinary real-time step (:meth:`RtiBackend.step_fused`) gives the controller:
+    the new plan (states (H+1, 12), W (H, 4) clipped to the box, √W), its multipliers, the
+    first step's rotor speeds and virtual inputs (3), the cost and largest dynamics gap."""
+
+    states: np.ndarray
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    omega: np.ndarray
+    u_tilde: np.ndarray
+    omega_plan: np.ndarray
+    cost: float
+    max_residual: float
+    wall_ms: float
+
+
 class RtiBackend:
     """A :class:`~nmpc_offboard.control.solvers.base.Backend` running the real-time iteration."""
 
@@ -143,20 +164,36 @@ class RtiBackend:
         self._clock = clock
         self.options = RtiOptions() if options is None else options
         form = qp_form(description, self.options)
-        interpreted: list[ca.Function] = []
+        built: dict[str, ca.Function] = {}
 
-        def build() -> ca.Function:  # at most once: on a cache miss, or without a compiler
-            if not interpreted:
-                interpreted.append(build_step_function(description, self.options))
-            return interpreted[0]
+        def step() -> ca.Function:  # at most once: on a cache miss, or without a compiler
+            if "step" not in built:
+                built["step"] = build_step_function(description, self.options)
+            return built["step"]
 
+        def fused() -> ca.Function:
+            if "fused" not in built:
+                built["fused"] = fused_step(description, step())
+            return built["fused"]
+
+        # One library holds both: the fused step (fused.py) and, exported from it, the QP step
+        # the full SQP iterates.
+        fusable = description.horizon >= 2
         self.build_info: codegen.BuildInfo | None = None
+        self._fused: ca.Function | None = None
         compiled = None
         if self.options.compiled:
+            name = STEP_NAMES[form]
             compiled, self.build_info = codegen.compile_cached(
-                build, _LIBS[form], log=log or _log_build, cflags=self.options.cflags,
-                key_parts=_cache_key_parts(description, self.options), name=STEP_NAMES[form])
-        self._step = compiled if compiled is not None else build()
+                fused if fusable else step, _LIBS[form], log=log or _log_build,
+                cflags=self.options.cflags, key_parts=_cache_key_parts(description, self.options),
+                name=fused_name(name) if fusable else name, export=(name,) if fusable else ())
+            if compiled is not None and fusable:
+                self._fused = compiled
+                compiled = ca.external(name, str(self.build_info.library), {"record_time": True})
+        self._step = compiled if compiled is not None else step()
+        if fusable and self._fused is None:
+            self._fused = fused()
         self._ref_slice = description.p_slices["reference"]
         self._weights_slice = description.p_slices["weights"]
         self._last_ref: np.ndarray | None = None
@@ -167,6 +204,7 @@ class RtiBackend:
         self._zeros_x = np.zeros(description.n_z)
         self._zeros_g = np.zeros(description.n_g)
         self._bind_buffers()
+        self._bind_fused_buffers()
 
     def _bind_buffers(self) -> None:
         """Zero-copy evaluation: a plain call converts six arrays to DM and back (~70 µs);
@@ -179,6 +217,79 @@ class RtiBackend:
             self._buf.set_arg(i, memoryview(a))
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
+
+    def _bind_fused_buffers(self) -> None:
+        """The fused step's inputs and outputs, bound once like the QP step's."""
+        if self._fused is None:
+            return
+        f = self._fused
+        self._fbuf, self._ftrigger = f.buffer()
+        self._fargs = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+        self._fres = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+        for i, a in enumerate(self._fargs):
+            self._fbuf.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._fres):
+            self._fbuf.set_res(i, memoryview(r))
+        h = self.description.horizon
+        self._fargs[-1][0] = self.options.damping
+        self._last_ref_buf = np.zeros((h + 1, NREF))
+
+    def step_fused(self, x_hat: np.ndarray, reference: np.ndarray, psi_offset: float,
+                   u_prev: np.ndarray, weights: np.ndarray, bias: np.ndarray,
+                   plan_states: np.ndarray, plan_w: np.ndarray, lam_x: np.ndarray,
+                   lam_g: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, w_lo: np.ndarray,
+                   w_hi: np.ndarray) -> FusedStep | None:
+        """An ordinary real-time step in one compiled call (:mod:`.fused`), or None.
+
+        Ordinary: there is a window and bounds to compare with, the bounds are the same arrays
+        (read-only) and the weights equal, the reference did not jump, the QP solved and its
+        plan meets the nonlinear prediction within ``reconverge_residual``. Anything else is
+        left to :meth:`solve` (nothing is remembered from the attempt), which then decides
+        exactly as it would have; an ordinary step remembers its window and bounds as
+        :meth:`solve` does.
+        """
+        last = self._last_problem
+        if (self._fused is None or self._last_ref is None or last is None
+                or last[0] is not lbz or last[1] is not ubz or lbz.flags.writeable
+                or ubz.flags.writeable or not np.array_equal(last[2], weights)):
+            return None
+        a = self._fargs
+        a[0][:] = x_hat
+        a[1][:] = reference.ravel()
+        a[2][0] = psi_offset
+        a[3][:] = u_prev
+        a[4][:] = weights
+        a[5][:] = bias
+        a[6][:] = plan_states.ravel()
+        a[7][:] = plan_w.ravel()
+        a[8][:] = lam_x
+        a[9][:] = lam_g
+        a[10][:] = lbz
+        a[11][:] = ubz
+        a[12][:] = w_lo.ravel()
+        a[13][:] = w_hi.ravel()
+        a[14][:] = self._last_ref.ravel()
+        start = self._clock() if self._clock is not None else 0.0
+        try:
+            self._ftrigger()
+        except RuntimeError:
+            return None
+        r = self._fres
+        if (self._fbuf.ret() != 0 or not np.isfinite(r[0]).all() or not math.isfinite(r[3][0])
+                or float(r[10][0]) > self.options.jump_threshold
+                or float(r[4][0]) > self.options.reconverge_residual):
+            return None
+        ref = self._last_ref_buf
+        ref[:] = reference
+        ref[:, 3] += psi_offset
+        self._last_ref = ref.copy()
+        self._last_problem = (lbz, ubz, weights.copy())
+        h = self.description.horizon
+        return FusedStep(states=r[5].reshape(h + 1, NX).copy(), w=r[6].reshape(h, NW).copy(),
+                         lam_x=r[1].copy(), lam_g=r[2].copy(), omega=r[7].copy(),
+                         u_tilde=r[8].copy(), omega_plan=r[9].reshape(h, NW).copy(),
+                         cost=float(r[3][0]), max_residual=float(r[4][0]),
+                         wall_ms=self._ms(start))
 
     def _evaluate(self, *args: np.ndarray | float) -> bool:
         """One fused step on the bound buffers; False when the QP failed."""

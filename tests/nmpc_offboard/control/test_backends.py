@@ -202,7 +202,7 @@ def test_second_build_loads_the_cache_without_compiling(compiled_backends, compi
                                                         monkeypatch):
     d, built, lines = compiled_backends
     assert any(line.startswith("compiling rti_hpipm") for line in lines)
-    assert any(line.startswith("compiled rti_condensed in ") for line in lines)
+    assert any(line.startswith("compiled rti_condensed_fused in ") for line in lines)
     monkeypatch.setenv(codegen.CACHE_ENV, str(compiled_cache))
     before = sorted(p.name for p in compiled_cache.iterdir())
     again: list[str] = []
@@ -436,3 +436,35 @@ def test_a_compiler_rejecting_march_native_builds_portable_code(monkeypatch, tmp
     assert any("retrying without -march=native" in line for line in lines)
     sol = backend.solve(p, lbz, ubz, z0, None, None)
     assert sol.success
+
+
+def test_fused_ordinary_steps_fly_as_the_step_by_parts():
+    """Twin check: the one-call step (solvers/fused.py) flies the closed loop the step by parts
+    flies, and leaves the start-up and a reference jump to the full SQP."""
+    from nmpc_offboard.reference import step_reference
+
+    runs, used = {}, {}
+    for mode in ("parts", "fused"):
+        controller = Nmpc(NmpcConfig(horizon=HORIZON, backend="rti"), PARAMS)
+        backend = controller._backend
+        calls = []
+        if mode == "parts":
+            backend.step_fused = None
+        else:
+            original = backend.step_fused
+
+            def counted(*args, original=original, calls=calls):
+                out = original(*args)
+                calls.append(out is not None)
+                return out
+
+            backend.step_fused = counted
+        runs[mode] = run_closed_loop(controller, step_reference("x", 1.0, t_step_s=1.0),
+                                     "deterministic", duration_s=3.0)
+        used[mode] = calls
+    parts, fused = runs["parts"], runs["fused"]
+    assert list(parts.status) == list(fused.status)
+    np.testing.assert_allclose(fused.x, parts.x, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fused.omega_commanded, parts.omega_commanded, rtol=1e-9, atol=1e-6)
+    assert sum(used["fused"]) >= len(fused.t) // 2  # most steps are ordinary
+    assert not all(used["fused"])  # the 1 m step of the reference is a jump: by parts
