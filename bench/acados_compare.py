@@ -371,19 +371,28 @@ class AcadosController:
         # One package name per model: the Cython wrapper is imported as <directory>.<module>.
         ocp.code_export_directory = str(build_dir / f"gen_{model.name}")
         json_file = str(build_dir / "ocp.json")
+        # A build is reused while what made it is unchanged: this file (the formulation), the
+        # project's model and parameters (the equations), the acados wheel.
+        stamp = build_dir / "stamp"
+        identity = _build_identity(acados)
+        fresh = not (stamp.is_file() and stamp.read_text() == identity)
         cwd = os.getcwd()
         os.chdir(build_dir)  # acados writes its JSON and libraries next to the working directory
         try:
             if interface == "ctypes":
-                self.solver = AcadosOcpSolver(ocp, json_file=json_file, verbose=False)
+                self.solver = AcadosOcpSolver(ocp, json_file=json_file, verbose=False,
+                                              build=fresh, generate=fresh)
             else:
-                _cython_prerequisites(acados)
-                AcadosOcpSolver.generate(ocp, json_file=json_file)
-                AcadosOcpSolver.build(ocp.code_export_directory, with_cython=True, verbose=False)
+                if fresh:
+                    _cython_prerequisites(acados)
+                    AcadosOcpSolver.generate(ocp, json_file=json_file)
+                    AcadosOcpSolver.build(ocp.code_export_directory, with_cython=True,
+                                          verbose=False)
                 sys.path.insert(0, str(build_dir))
                 self.solver = AcadosOcpSolver.create_cython_solver(json_file)
         finally:
             os.chdir(cwd)
+        stamp.write_text(identity)
         self._nx, self._lo, self._hi = nx, lo, hi
         self.shift = True
         self.reset()
@@ -461,6 +470,19 @@ class AcadosController:
         s = self.solver
         return np.concatenate([s.get(i, "x") for i in range(self.horizon + 1)]
                               + [s.get(i, "u") for i in range(self.horizon)])
+
+
+def _build_identity(acados) -> str:
+    """What an acados build depends on, as one string (compared, not parsed)."""
+    import hashlib
+
+    from nmpc_offboard import model, params
+
+    digest = hashlib.sha256()
+    for path in (Path(__file__), Path(model.__file__), Path(params.__file__)):
+        digest.update(path.read_bytes())
+    digest.update(acados.DIR.encode())
+    return digest.hexdigest()
 
 
 def _cython_prerequisites(acados) -> None:
