@@ -50,12 +50,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 ACADOS_REQUIREMENT = "comma-deps-acados>=0.2,<0.3"
 HORIZONS = (10, 100)
-# acados QP variants per horizon: (label, qp_solver, partial-condensing horizon or None).
+# acados QP variants: label -> (qp_solver, H_p / qp_solver_cond_N or None).
 VARIANTS = {
     "fc-hpipm": ("FULL_CONDENSING_HPIPM", None),
     "fc-qpoases": ("FULL_CONDENSING_QPOASES", None),
-    "pc-hpipm": ("PARTIAL_CONDENSING_HPIPM", 10),  # blocks of H / 10 stages
-    "pc5-hpipm": ("PARTIAL_CONDENSING_HPIPM", 5),  # blocks of H / 5 stages
+    "pc-hpipm": ("PARTIAL_CONDENSING_HPIPM", 10),  # condensed into H / 10 blocks (cond_N)
+    "pc5-hpipm": ("PARTIAL_CONDENSING_HPIPM", 5),  # condensed into H / 5 blocks
 }
 # What runs per horizon, "variant/interface": acados' Python interfaces are ctypes (the default)
 # and Cython (compiled getters and setters, acados' fastest).
