@@ -49,6 +49,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 ACADOS_REQUIREMENT = "comma-deps-acados>=0.2,<0.3"
+# acados' Cython interface is compiled from its .pyx at build time.
+ENV_REQUIREMENTS = (ACADOS_REQUIREMENT, "numpy", "cython>=3.0,<3.1")
 HORIZONS = (10, 100)
 # acados QP variants: label -> (qp_solver, H_p / qp_solver_cond_N or None).
 VARIANTS = {
@@ -85,13 +87,13 @@ def acados_python(say) -> Path:
     """The acados environment's interpreter, created (once) with pip when missing."""
     env_dir = cache_dir() / "acados-venv"
     python = env_dir / "bin" / "python"
-    probe = [str(python), "-c", "import acados.acados_template, casadi"]
+    probe = [str(python), "-c", "import acados.acados_template, casadi, Cython"]
     if python.is_file() and subprocess.run(probe, capture_output=True, check=False).returncode == 0:
         return python
-    say(f"creating {env_dir} with {ACADOS_REQUIREMENT} (once)")
-    venv.EnvBuilder(with_pip=True, clear=True).create(env_dir)
-    subprocess.run([str(python), "-m", "pip", "install", "-q", ACADOS_REQUIREMENT, "numpy"],
-                   check=True)
+    say(f"creating {env_dir} with {', '.join(ENV_REQUIREMENTS)} (once)")
+    if not python.is_file():
+        venv.EnvBuilder(with_pip=True).create(env_dir)
+    subprocess.run([str(python), "-m", "pip", "install", "-q", *ENV_REQUIREMENTS], check=True)
     return python
 
 
