@@ -41,9 +41,12 @@ class VehicleClock:
     ----------
     host_start_s : host monotonic time the run began; until the first vehicle timestamp the
         vehicle clock is taken as host time since then.
+    fit_rate : measure the rate (real time); a lockstep vehicle steps when told, its time is
+        not a clock that runs (rate 1, and the control time is its own).
     """
 
-    def __init__(self, host_start_s: float):
+    def __init__(self, host_start_s: float, fit_rate: bool = True):
+        self.fit_rate = fit_rate
         self.host_start_s = host_start_s
         self.offset_s: float | None = None  # min(host − vehicle) over telemetry
         self.t_s = 0.0  # control time: the current tick's instant on the vehicle's clock
@@ -71,7 +74,8 @@ class VehicleClock:
         for the run's first one, when the vehicle clock stops being host time."""
         first = self.offset_s is None
         self._recent.append((now_host_s, t_vehicle_s))
-        if not self._rate_samples or now_host_s - self._rate_samples[-1][0] >= RATE_SAMPLE_S:
+        if self.fit_rate and (not self._rate_samples
+                              or now_host_s - self._rate_samples[-1][0] >= RATE_SAMPLE_S):
             self._rate_samples.append((now_host_s, t_vehicle_s))
             self._fit_rate()
         offset = now_host_s - t_vehicle_s / self.rate

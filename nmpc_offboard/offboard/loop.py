@@ -112,7 +112,7 @@ class OffboardLoop:
         self.on_warning = on_warning  # once per problem that does not stop the flight (the log)
         self.vehicle = VehicleStatus()
         self.record = FlightRecord(params)
-        self.vclock = VehicleClock(clock.monotonic_s())
+        self.vclock = VehicleClock(clock.monotonic_s(), fit_rate=not config.lockstep)
         self.ticks = tick_source(config, clock, self.vclock)
         # Lockstep: the tick's records are written once its setpoint is out (see tick).
         self.log = TickRecorder(recorder, defer=self.ticks.defers_records)

@@ -65,3 +65,11 @@ def test_a_vehicle_in_real_time_keeps_rate_one_exactly_despite_jitter():
         clock.observe("ATTITUDE_QUATERNION", 5.0 + host, host + 0.002 + 0.01 * rng.random())
     assert clock.rate == 1.0
     assert clock.now_s(6.0) == pytest.approx(11.0, abs=0.003)
+
+
+def test_a_lockstep_vehicle_has_no_clock_rate_to_follow():
+    """The lockstep stub steps as fast as it is told: its time runs ahead of the host's."""
+    clock = VehicleClock(host_start_s=0.0, fit_rate=False)
+    for k in range(300):
+        clock.observe("SYSTEM_TIME", 0.1 * k, 0.01 * k)  # ten times faster than real time
+    assert clock.rate == 1.0
