@@ -37,6 +37,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -65,6 +66,19 @@ _LIBS = {"hpipm": ("hpipm", "blasfeo"), "condensed": ("daqp",)}
 # The step Function's name per QP form (.qp), known without building it: a cached library is
 # loaded by this name, so a start-up with a warm cache never builds the symbolic step.
 STEP_NAMES = {"hpipm": "rti_hpipm", "condensed": "rti_condensed"}
+
+
+def bound_buffers(f: Any) -> tuple[Any, Any, list[np.ndarray], list[np.ndarray]]:
+    """A CasADi Function's buffer, its trigger, and NumPy arrays bound as its inputs and outputs
+    (written and read in place on every call)."""
+    buf, trigger = f.buffer()
+    args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
+    res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))
+    for i, r in enumerate(res):
+        buf.set_res(i, memoryview(r))
+    return buf, trigger, args, res
 
 
 @dataclass(frozen=True)
@@ -209,27 +223,13 @@ class RtiBackend:
     def _bind_buffers(self) -> None:
         """Zero-copy evaluation: a plain call converts six arrays to DM and back (~70 µs);
         CasADi's buffer API reads and writes these NumPy arrays in place (~1 µs)."""
-        f = self._step
-        self._buf, self._trigger = f.buffer()
-        self._args = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
-        self._res = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
-        for i, a in enumerate(self._args):
-            self._buf.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buf.set_res(i, memoryview(r))
+        self._buf, self._trigger, self._args, self._res = bound_buffers(self._step)
 
     def _bind_fused_buffers(self) -> None:
         """The fused step's inputs and outputs, bound once like the QP step's."""
         if self._fused is None:
             return
-        f = self._fused
-        self._fbuf, self._ftrigger = f.buffer()
-        self._fargs = [np.zeros(f.numel_in(i)) for i in range(f.n_in())]
-        self._fres = [np.zeros(f.numel_out(i)) for i in range(f.n_out())]
-        for i, a in enumerate(self._fargs):
-            self._fbuf.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._fres):
-            self._fbuf.set_res(i, memoryview(r))
+        self._fbuf, self._ftrigger, self._fargs, self._fres = bound_buffers(self._fused)
         h = self.description.horizon
         self._fargs[-1][0] = self.options.damping
         self._last_ref_buf = np.zeros((h + 1, NREF))
