@@ -9,14 +9,16 @@ flown, the hand-back accepted, no estimator-unhealthy period, the flight log com
 replayable, and the true tracking error and tilt within bounds.
 
 The bounds are the error budget of this SITL, not of the controller alone: PX4's EKF2 on SIH's
-simulated baro and GPS is off by 0.2-0.4 m in flight (height mostly; docs/px4.md), and a
-controller that flies on PX4's telemetry inherits that. Against the controller's own estimate
-the same flights are tracked to about a decimetre, which is asserted separately.
+simulated baro and GPS is off by 0.2-0.4 m in flight, its height by up to 0.7 m in some flights
+(docs/px4.md), and a controller that flies on PX4's telemetry inherits that. So the true error
+is bounded horizontally (where EKF2 is GPS-aided) and the height only loosely; against the
+controller's own estimate the same flights are tracked to about a decimetre, asserted tightly.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +34,7 @@ pytestmark = [pytest.mark.px4, pytest.mark.slow]
 VEHICLE = "docs/vehicles/px4_sih_quadx.toml"
 REPO = Path(__file__).resolve().parents[2]
 MAX_TILT_RAD = 0.6
+MAX_TRUE_HEIGHT_RMSE_M = 1.0  # EKF2's height error on SIH reaches 0.7 m: a chain error is metres
 
 
 def fly(tmp_path: Path, trajectory: str, speed_factor: float | None = None, timeout_s: float = 90.0):
@@ -49,7 +52,8 @@ def fly(tmp_path: Path, trajectory: str, speed_factor: float | None = None, time
 
 
 def check_flight(outcome, summary, log_dir: Path, max_true_rmse_m: float, max_estimate_rmse_m: float):
-    """What every flight must show; the errors after take-off."""
+    """What every flight must show; the errors after take-off. ``max_true_rmse_m`` bounds the
+    horizontal true error; the height gets MAX_TRUE_HEIGHT_RMSE_M."""
     assert summary["autopilot"] == "PX4" and summary["output"] == "attitude"
     assert summary["thrust_scale"]["source"].startswith("MPC_THR_HOVER")
     assert summary["start_frame"] is not None and summary["takeoff_s"] >= 0.0
@@ -61,7 +65,8 @@ def check_flight(outcome, summary, log_dir: Path, max_true_rmse_m: float, max_es
     print(f"{summary['reference']}: truth after take-off {after}; on the estimate {summary['rmse_pos']:.3f}")
     assert after.max_gap_s < 0.5 and after.samples > 20
     assert after.max_tilt_rad < MAX_TILT_RAD, after
-    assert after.rmse_pos_m < max_true_rmse_m, after
+    assert math.hypot(after.rmse_x_m, after.rmse_y_m) < max_true_rmse_m, after
+    assert after.rmse_z_m < MAX_TRUE_HEIGHT_RMSE_M, after  # EKF2's height, mostly
     assert summary["rmse_pos"] < max_estimate_rmse_m
     (log,) = sorted(log_dir.glob("controller-*.mcap"))
     flight_log = open_log(log)
@@ -78,22 +83,22 @@ def check_flight(outcome, summary, log_dir: Path, max_true_rmse_m: float, max_es
 
 def test_px4_hovers_after_taking_off_where_it_stands(tmp_path):
     outcome, summary, log_dir = fly(tmp_path, "hover")
-    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.6, max_estimate_rmse_m=0.25)
+    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.5, max_estimate_rmse_m=0.25)
 
 
 def test_px4_flies_the_one_metre_step(tmp_path):
     outcome, summary, log_dir = fly(tmp_path, "step")
-    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.6, max_estimate_rmse_m=0.25)
+    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.5, max_estimate_rmse_m=0.25)
 
 
 def test_px4_flies_the_paper_mission(tmp_path):
     outcome, summary, log_dir = fly(tmp_path, "paper", timeout_s=120.0)
     assert summary["takeoff_s"] == 0.0  # the paper mission takes off by itself
-    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.7, max_estimate_rmse_m=0.3)
+    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.5, max_estimate_rmse_m=0.3)
 
 
 def test_px4_faster_than_real_time_flies_as_well(tmp_path):
     """PX4_SIM_SPEED_FACTOR=2: the control clock follows the vehicle's time."""
     outcome, summary, log_dir = fly(tmp_path, "hover", speed_factor=2.0)
     assert summary["vehicle_clock_rate"] == pytest.approx(2.0, rel=0.05)
-    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.6, max_estimate_rmse_m=0.25)
+    check_flight(outcome, summary, log_dir, max_true_rmse_m=0.5, max_estimate_rmse_m=0.25)
