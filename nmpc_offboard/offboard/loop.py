@@ -11,9 +11,12 @@ the loop needs: decode, heartbeat, commands, setpoints), the estimator
 One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 
 1. wait for the vehicle's HEARTBEAT (timeout → :class:`~nmpc_offboard.errors.LinkError`
-   naming the address), ask for the telemetry with MAV_CMD_SET_MESSAGE_INTERVAL;
-2. stream idle setpoints (PX4 accepts OFFBOARD only while a stream is alive) until the
-   estimator has an estimate; with ``arm`` then ask for the profile's flying mode and arm, each
+   naming the address), choose the autopilot's profile from it and with it the output (an
+   output or autopilot it cannot fly is refused here, before any setpoint), ask for the
+   telemetry with MAV_CMD_SET_MESSAGE_INTERVAL;
+2. stream idle setpoints (PX4 accepts OFFBOARD only while a stream is alive; hover thrust to a
+   vehicle already in the air) until the estimator has an estimate and the profile's thrust
+   scale is read; with ``arm`` then ask for the profile's flying mode and arm, each
    with COMMAND_ACK handling and retries, never blocking the stream; without ``arm`` wait until
    someone else (a GCS) arms and switches to that mode;
 3. fly: each period the estimate, the reference window and one controller step give the
