@@ -9,17 +9,20 @@ marker of a lockstep vehicle, and the control time of the current tick. It also 
 timestamps not to believe: one forged far-future frame would otherwise move the offset or a
 marker for good.
 
-The rate is the least-squares slope of vehicle time over host time, one sample per
-``RATE_SAMPLE_S`` of host time, once ``RATE_MIN_SPAN_S`` have passed; within ``RATE_SNAP`` of 1
-it is 1 exactly (a vehicle in real time, whose clock only jitters).
+The rate is the slope of the line that bounds vehicle time over host time from above, as
+close as it can (a timestamp is only ever late: it left the vehicle before it was read, and
+frames that waited in the socket while the loop was busy are later still; the least delayed
+ones lie on that line): the edge of the points' upper convex hull that minimises the summed
+delay, the clock-skew estimate of Moon, Skelly and Towsley (1999). One point per
+``RATE_SAMPLE_S`` of host time (its least delayed stamp), once ``RATE_MIN_SPAN_S`` have passed;
+within ``RATE_SNAP`` of 1 the rate is 1 exactly (a vehicle in real time only jitters).
 """
 
 from __future__ import annotations
 
 import collections
+import itertools
 import math
-
-import numpy as np
 
 from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS
 
@@ -27,10 +30,10 @@ from nmpc_offboard.offboard.config import LOCKSTEP_MARKERS
 # lockstep, plus two periods: the vehicle may be one step ahead of the control time). Leads of a
 # few tenths of a second already push the control time past the telemetry (stale estimate).
 MAX_VEHICLE_TIME_LEAD_S = 0.25
-RATE_SAMPLE_S = 0.1  # host time between the samples the rate is fitted to
-RATE_MIN_SPAN_S = 2.0  # host time the samples must span before the rate is used
-RATE_SNAP = 0.02  # a rate within 2 % of 1 is a vehicle in real time
-RATE_SAMPLES = 600  # the fit's window: a minute of host time
+RATE_SAMPLE_S = 0.25  # host time each sample of the fit stands for (its least delayed stamp)
+RATE_MIN_SPAN_S = 4.0  # host time the samples must span before the rate is used
+RATE_SNAP = 0.05  # a rate within 5 % of 1 is a vehicle in real time (speed factors are larger)
+RATE_SAMPLES = 240  # the fit's window: a minute of host time
 RECENT = 256  # timestamps the offset is taken over when the rate changes
 
 
@@ -55,6 +58,7 @@ class VehicleClock:
         self.rate = 1.0  # vehicle seconds per host second
         self._rate_samples: collections.deque[tuple[float, float]] = collections.deque(maxlen=RATE_SAMPLES)
         self._recent: collections.deque[tuple[float, float]] = collections.deque(maxlen=RECENT)
+        self._window: tuple[float, float, float] | None = None
 
     def now_s(self, host_s: float) -> float:
         """The vehicle time at host time ``host_s`` (host time since the start before telemetry)."""
@@ -74,10 +78,8 @@ class VehicleClock:
         for the run's first one, when the vehicle clock stops being host time."""
         first = self.offset_s is None
         self._recent.append((now_host_s, t_vehicle_s))
-        if self.fit_rate and (not self._rate_samples
-                              or now_host_s - self._rate_samples[-1][0] >= RATE_SAMPLE_S):
-            self._rate_samples.append((now_host_s, t_vehicle_s))
-            self._fit_rate()
+        if self.fit_rate:
+            self._sample_rate(now_host_s, t_vehicle_s)
         offset = now_host_s - t_vehicle_s / self.rate
         if self.offset_s is None or offset < self.offset_s:
             self.offset_s = offset
@@ -87,15 +89,25 @@ class VehicleClock:
             self.markers_s[name] = max(self.markers_s.get(name, -math.inf), t_vehicle_s)
         return first
 
+    def _sample_rate(self, host_s: float, t_vehicle_s: float) -> None:
+        """Keep the least delayed stamp of the current RATE_SAMPLE_S window; refit when a
+        window closes."""
+        window = self._window
+        if window is not None and host_s - window[0] < RATE_SAMPLE_S:
+            if t_vehicle_s / self.rate - host_s > window[2] / self.rate - window[1]:
+                self._window = (window[0], host_s, t_vehicle_s)
+            return
+        if window is not None:
+            self._rate_samples.append((window[1], window[2]))
+            self._fit_rate()
+        self._window = (host_s, host_s, t_vehicle_s)  # (window start, host, vehicle)
+
     def _fit_rate(self) -> None:
         """Refit the rate; when it changes, the offset is taken afresh over the recent stamps."""
         samples = self._rate_samples
         if samples[-1][0] - samples[0][0] < RATE_MIN_SPAN_S:
             return
-        h = np.array([s[0] for s in samples])
-        v = np.array([s[1] for s in samples])
-        hc, vc = h - h.mean(), v - v.mean()
-        slope = float(hc @ vc / (hc @ hc))
+        slope = upper_bound_slope(list(samples))
         rate = 1.0 if not math.isfinite(slope) or abs(slope - 1.0) <= RATE_SNAP else slope
         if rate <= 0.0 or abs(rate - self.rate) <= 0.002 * self.rate:
             return
@@ -117,3 +129,28 @@ class VehicleClock:
         """False for a timestamp more than MAX_VEHICLE_TIME_LEAD_S ahead of ``known_s``, the
         vehicle time as known (None: nothing known yet, anything goes)."""
         return known_s is None or t_vehicle_s <= known_s + MAX_VEHICLE_TIME_LEAD_S
+
+
+def upper_bound_slope(points: list[tuple[float, float]]) -> float:
+    """The slope of the line above every (host, vehicle) point that minimises the summed vertical
+    distance to them: an edge of their upper convex hull (points in increasing host time)."""
+    hull: list[tuple[float, float]] = []
+    for p in points:
+        while len(hull) >= 2:
+            (h1, v1), (h2, v2) = hull[-2], hull[-1]
+            if (h2 - h1) * (p[1] - v1) - (v2 - v1) * (p[0] - h1) >= 0.0:
+                hull.pop()  # hull[-1] lies on or below the chord to p: not on the upper hull
+            else:
+                break
+        hull.append(p)
+    n = len(points)
+    h_sum = sum(h for h, _ in points)
+    best, best_slope = math.inf, math.nan
+    for (h1, v1), (h2, v2) in itertools.pairwise(hull):
+        if h2 <= h1:
+            continue
+        slope = (v2 - v1) / (h2 - h1)
+        cost = slope * h_sum + n * (v1 - slope * h1)  # Σ (line − v) up to a constant
+        if cost < best:
+            best, best_slope = cost, slope
+    return best_slope

@@ -73,3 +73,33 @@ def test_a_lockstep_vehicle_has_no_clock_rate_to_follow():
     for k in range(300):
         clock.observe("SYSTEM_TIME", 0.1 * k, 0.01 * k)  # ten times faster than real time
     assert clock.rate == 1.0
+
+
+def test_a_loop_that_stalls_does_not_make_the_vehicle_look_faster():
+    """Real time, 50 Hz telemetry; twice the loop is descheduled for 0.6 s and then reads the
+    queued frames in a burst: late frames must not tilt the rate (the control clock would run
+    ahead of the vehicle and call its telemetry stale)."""
+    clock = VehicleClock(host_start_s=0.0)
+    host = 0.0
+    for k in range(500):  # 10 s of vehicle time
+        vehicle = 20.0 + 0.02 * k
+        sent_host = 0.02 * k
+        if 3.0 <= sent_host < 3.6:
+            host = max(host, 3.6)  # read at the end of the stall
+        elif 8.0 <= sent_host < 8.6:
+            host = max(host, 8.6)
+        else:
+            host = max(host, sent_host + 0.002)
+        clock.observe("ATTITUDE_QUATERNION", vehicle, host)
+    assert clock.rate == 1.0
+    assert clock.now_s(10.0) == pytest.approx(30.0 - 0.002, abs=0.003)
+
+
+def test_a_stalling_loop_still_finds_a_faster_vehicle():
+    clock = VehicleClock(host_start_s=0.0)
+    host = 0.0
+    for k in range(800):  # speed factor 2: 16 s of vehicle time in 8 s
+        sent_host = 0.01 * k
+        host = max(host, 4.5 if 4.0 <= sent_host < 4.5 else sent_host + 0.003)
+        clock.observe("ATTITUDE_QUATERNION", 2.0 * sent_host, host)
+    assert clock.rate == pytest.approx(2.0, rel=2e-3)
