@@ -135,6 +135,7 @@ def offboard_config(args: argparse.Namespace, reference: Any) -> Any:
                           rate_hz=args.rate, duration_s=duration, arm=args.arm, lockstep=args.lockstep,
                           target_system=args.target_system, heartbeat_timeout_s=args.heartbeat_timeout,
                           telemetry_timeout_s=link_timeout_s(args), handback=args.handback,
+                          arm_timeout_s=getattr(args, "arm_timeout", OffboardConfig.arm_timeout_s),
                           motor_faults=tuple(MotorFault(*parse_timed_fault(f, '--motor-fault'))
                                              for f in args.motor_fault),
                           detect_motor_faults=bool(getattr(args, "fault_detection", True)))

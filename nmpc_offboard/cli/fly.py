@@ -144,10 +144,15 @@ def _add_mission_options(p: argparse.ArgumentParser) -> None:
     mission.add_argument("--duration", metavar="S", type=float, default=None,
                          help="fly S s of mission, then hand back (default: the end of the reference)")
     mission.add_argument("--arm", action="store_true",
-                         help="switch the vehicle to OFFBOARD and arm it (otherwise wait for a GCS "
-                         "or pilot to do it)")
+                         help="switch the vehicle to its offboard mode (PX4: OFFBOARD, ArduPilot: "
+                         "GUIDED) and arm it (otherwise wait for a GCS or pilot to do it)")
+    mission.add_argument("--arm-timeout", metavar="S", type=float, default=90.0,
+                         help="ArduPilot refuses arming while its pre-arm checks fail (~40 s after "
+                         "boot): retry every 1.5 s for up to S s, the reason on the status line "
+                         "(default 90)")
     mission.add_argument("--handback", choices=("loiter", "land"), default="loiter",
-                         help="mode requested when the mission ends or on SIGINT/SIGTERM")
+                         help="mode requested when the mission ends or on SIGINT/SIGTERM (PX4: "
+                         "AUTO.LOITER or AUTO.LAND; ArduPilot: LOITER or LAND)")
 
 
 def _add_control_options(p: argparse.ArgumentParser) -> None:

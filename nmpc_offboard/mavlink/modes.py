@@ -46,3 +46,21 @@ def px4_mode_name(custom_mode: int) -> str:
     if main == PX4_MAIN_AUTO:
         name += "." + PX4_AUTO_SUB_MODES.get(sub, str(sub))
     return name
+
+
+# ArduPilot Copter: ``custom_mode`` is the mode number itself (DESIGN.md §6a; 6 is RTL there).
+COPTER_STABILIZE = 0
+COPTER_GUIDED = 4
+COPTER_LOITER = 5
+COPTER_RTL = 6
+COPTER_LAND = 9
+COPTER_MODES = {COPTER_STABILIZE: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", COPTER_GUIDED: "GUIDED",
+                COPTER_LOITER: "LOITER", COPTER_RTL: "RTL", 7: "CIRCLE", COPTER_LAND: "LAND", 11: "DRIFT",
+                13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW",
+                19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW",
+                24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL"}
+
+
+def copter_mode_name(custom_mode: int) -> str:
+    """``GUIDED``, ``LOITER``, ... of an ArduPilot Copter ``custom_mode`` (``MODE(n)`` if unknown)."""
+    return COPTER_MODES.get(int(custom_mode), f"MODE({int(custom_mode)})")

@@ -9,9 +9,12 @@ autopilot is another profile object; none of the loop's logic changes.
 
 The profile is chosen from the vehicle's first HEARTBEAT (``autopilot``, :func:`profile_for`):
 PX4 (MAV_AUTOPILOT_PX4) takes SET_ATTITUDE_TARGET only, reports PWM in ACTUATOR_OUTPUT_STATUS
-and tells its hover thrust in MPC_THR_HOVER; the bundled stub announces itself as a generic
-autopilot (MAV_AUTOPILOT_GENERIC) with PX4's custom modes, obeys every output mode and reports
-rotor speeds. Any other autopilot is refused before anything is sent.
+and tells its hover thrust in MPC_THR_HOVER; ArduPilot Copter (MAV_AUTOPILOT_ARDUPILOTMEGA)
+flies GUIDED on SET_ATTITUDE_TARGET, which it obeys at once from anyone, so nothing is streamed
+to it before the handshake, and it takes the thrust field as throttle only with GUID_OPTIONS
+bit 3; the bundled stub announces itself as a generic autopilot (MAV_AUTOPILOT_GENERIC) with
+PX4's custom modes, obeys every output mode and reports rotor speeds. Any other autopilot is
+refused before anything is sent.
 """
 
 from __future__ import annotations
@@ -23,10 +26,14 @@ from dataclasses import dataclass
 from nmpc_offboard.control.output import OutputMode
 from nmpc_offboard.errors import VehicleRefusedError
 from nmpc_offboard.mavlink.modes import (
+    COPTER_GUIDED,
+    COPTER_LAND,
+    COPTER_LOITER,
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_SUB_AUTO_LAND,
     PX4_SUB_AUTO_LOITER,
+    copter_mode_name,
     px4_mode_name,
     px4_mode_parts,
 )
@@ -46,6 +53,20 @@ class ModeRequest:
 
     name: str
     params: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class RequiredBits:
+    """An integer parameter whose ``bits`` must all be set before the vehicle may be flown: what
+    our setpoints mean depends on it (ArduPilot: GUID_OPTIONS bit 3, thrust as throttle rather
+    than a climb rate), and a setpoint read the other way must never be flown.
+
+    ``meaning`` says in the refusal what the bits make the vehicle do.
+    """
+
+    param: str
+    bits: int
+    meaning: str
 
 
 @dataclass(frozen=True)
@@ -71,6 +92,16 @@ class AutopilotProfile:
         than the autopilot's local frame.
     estimator : the estimator ``--estimator auto`` flies on: "ekf" (ours, on the vehicle's
         telemetry) or "telemetry" (the vehicle's own estimate).
+    streams_before_handshake : whether setpoints are streamed before the vehicle is in the
+        ``fly`` mode and armed. PX4 accepts OFFBOARD only while a stream is alive, so it gets
+        idle (ground) or hover (air) setpoints first; ArduPilot obeys SET_ATTITUDE_TARGET in
+        GUIDED at once from anyone and needs no stream, so a setpoint before the controller owns
+        the flight could only move a vehicle someone else flies: nothing is sent until then.
+    required_bits : parameters read in preflight whose bits must be set, else the run is
+        refused before the handshake (:class:`RequiredBits`).
+    retries_arming : whether a refused arming is retried until ``OffboardConfig.arm_timeout_s``
+        (ArduPilot refuses it while its pre-arm checks fail, for tens of seconds after boot),
+        rather than ending the handshake at once.
     setpoint_leads_s : per output mode (its value), how far ahead in the plan each setpoint is
         sampled, (attitude and rates, thrust), s: how long the vehicle's own loops take to follow
         each, so that the vehicle follows the plan instead of lagging it.
@@ -88,6 +119,9 @@ class AutopilotProfile:
     start_frame: bool = False
     setpoint_leads_s: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     estimator: str = "ekf"
+    streams_before_handshake: bool = True
+    required_bits: tuple[RequiredBits, ...] = ()
+    retries_arming: bool = False
 
     def mode_name(self, vehicle: VehicleStatus) -> str:
         """The vehicle's mode as its latest HEARTBEAT says (``UNKNOWN`` before one came)."""
@@ -162,11 +196,46 @@ PX4 = AutopilotProfile(
     estimator="telemetry",
 )
 
+
+def _copter_in_guided(custom_mode: int) -> bool:
+    return int(custom_mode) == COPTER_GUIDED
+
+
+# ArduPilot Copter (4.7-dev SITL, DESIGN.md §6a): GUIDED to fly, LOITER or LAND to hand back, the
+# mode number in custom_mode; SET_ATTITUDE_TARGET only (attitude, or all three rates), obeyed in
+# GUIDED at once from anyone, so nothing is streamed before the handshake; its thrust field is
+# throttle only with GUID_OPTIONS bit 3 (else a climb rate, 0.5 holding altitude), its hover
+# throttle MOT_THST_HOVER (learned in flight). Arming is refused ("PreArm: ...") until its EKF
+# has a position, ~40 s after boot: retried. No ACTUATOR_OUTPUT_STATUS. A stream that stops
+# leaves the vehicle to GUID_TIMEOUT (3 s): it levels and holds altitude.
+ARDUPILOT = AutopilotProfile(
+    name="ArduPilot",
+    fly=ModeRequest("GUIDED", (float(COPTER_GUIDED),)),
+    handback={"loiter": ModeRequest("LOITER", (float(COPTER_LOITER),)),
+              "land": ModeRequest("LAND", (float(COPTER_LAND),))},
+    outputs=frozenset((OutputMode.ATTITUDE, OutputMode.RATES)),
+    describe_mode=copter_mode_name,
+    flies_in=_copter_in_guided,
+    default_output=OutputMode.ATTITUDE,
+    reports_rotor_speeds=False,
+    hover_thrust_param="MOT_THST_HOVER",
+    start_frame=True,
+    # Not measured yet: the setpoints are sampled where they apply (no lead).
+    # Its own estimate (EKF3's LOCAL_POSITION_NED and attitude): our EKF's process model would
+    # have to know ArduPilot's attitude loop, throttle curve (MOT_THST_EXPO) and angle boost,
+    # which it does not, and it has not been measured against this autopilot.
+    estimator="telemetry",
+    streams_before_handshake=False,
+    required_bits=(RequiredBits("GUID_OPTIONS", 8, "SET_ATTITUDE_TARGET's thrust as "
+                                "throttle (without it, a climb rate)"),),
+    retries_arming=True,
+)
+
 MAV_AUTOPILOT_GENERIC = 0
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
-_PROFILES = {MAV_AUTOPILOT_GENERIC: PX4_STUB, MAV_AUTOPILOT_PX4: PX4}
-_KNOWN_UNSUPPORTED = {MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot"}
+_PROFILES = {MAV_AUTOPILOT_GENERIC: PX4_STUB, MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUPILOT,
+             MAV_AUTOPILOT_PX4: PX4}
 
 
 def profile_for(autopilot: int) -> AutopilotProfile:
@@ -174,7 +243,7 @@ def profile_for(autopilot: int) -> AutopilotProfile:
     without one is refused (:class:`~nmpc_offboard.errors.VehicleRefusedError`)."""
     profile = _PROFILES.get(int(autopilot))
     if profile is None:
-        name = _KNOWN_UNSUPPORTED.get(int(autopilot), f"autopilot type {int(autopilot)} (MAV_AUTOPILOT)")
-        raise VehicleRefusedError(f"{name} is not supported: this controller flies PX4 and the "
+        raise VehicleRefusedError(f"autopilot type {int(autopilot)} (MAV_AUTOPILOT) is not "
+                                  "supported: this controller flies PX4, ArduPilot Copter and the "
                                   "bundled sitl-stub")
     return profile

@@ -125,6 +125,10 @@ class OffboardConfig:
     command_timeout_s: float = 0.5
     command_retries: int = 5
     handback: str = "loiter"
+    # Arming refused while the autopilot's pre-arm checks fail (AutopilotProfile.retries_arming):
+    # asked again every arm_retry_s until arm_timeout_s after arming began.
+    arm_timeout_s: float = 90.0
+    arm_retry_s: float = 1.5
     telemetry_rate_hz: float = 50.0
     status_interval_s: float = 0.5
     lockstep_settle_s: float = 0.25
@@ -149,6 +153,10 @@ class OffboardConfig:
             raise ValueError(f"handback must be 'loiter' or 'land', got {self.handback!r}")
         if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be a finite number > 0, got {self.rate_hz!r}")
+        for name in ("arm_timeout_s", "arm_retry_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number of seconds > 0, got {value!r}")
         for fault in self.motor_faults:
             if not isinstance(fault, MotorFault):
                 raise ParamsError("motor_faults", fault, "MotorFault(t_s >= 0, rotor 1..4, fraction 0..1)")

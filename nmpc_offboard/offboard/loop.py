@@ -12,10 +12,14 @@ One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 
 1. wait for the vehicle's HEARTBEAT (timeout → :class:`~nmpc_offboard.errors.LinkError`
    naming the address), ask for the telemetry with MAV_CMD_SET_MESSAGE_INTERVAL;
-2. stream idle setpoints (PX4 accepts OFFBOARD only while a stream is alive) until the
-   estimator has an estimate; with ``arm`` then ask for the profile's flying mode and arm, each
-   with COMMAND_ACK handling and retries, never blocking the stream; without ``arm`` wait until
-   someone else (a GCS) arms and switches to that mode;
+2. read the profile's parameters (hover thrust, required option bits: a vehicle without them
+   is refused here) and stream idle setpoints (PX4 accepts OFFBOARD only while a stream is
+   alive) until the estimator has an estimate; with ``arm`` then ask for the profile's flying
+   mode and arm, each with COMMAND_ACK handling and retries (arming also while the pre-arm
+   checks fail, where the profile says so), never blocking the stream; without ``arm`` wait
+   until someone else (a GCS) arms and switches to that mode. A profile that does not stream
+   before the handshake (ArduPilot obeys any setpoint in GUIDED at once) gets nothing until the
+   controller owns the flight: its first setpoint is the controller's, from the current state;
 3. fly: each period the estimate, the reference window and one controller step give the
    command in the chosen :class:`~nmpc_offboard.control.output.OutputMode`; an overrun (the step
    took longer than the period, real time only) is counted and the previous plan's input is
@@ -72,7 +76,7 @@ from nmpc_offboard.offboard.mission import MissionPlacement
 from nmpc_offboard.offboard.phases import PhaseMachine
 from nmpc_offboard.offboard.report import Reporter, RunSummary, quoted
 from nmpc_offboard.offboard.safety import Handback, SafetyMonitor
-from nmpc_offboard.offboard.setup import ThrustScaleReader
+from nmpc_offboard.offboard.setup import RequiredBitsCheck, ThrustScaleReader
 from nmpc_offboard.offboard.stream import SetpointStream
 from nmpc_offboard.offboard.telemetry import StateEstimator
 from nmpc_offboard.offboard.ticks import TickWait, tick_source
@@ -154,9 +158,11 @@ class OffboardLoop:
         self.stream.resample = self._sample_plan if self.ticks.samples_between_steps(config.output) else None
         frame = config.frame if config.frame is not None else ("start" if profile.start_frame else "local")
         self.placement = MissionPlacement(self.reference, frame == "start")
+        encoding = encoding_for(self.vehicle.autopilot or 0)
         self.thrust = ThrustScaleReader(profile.hover_thrust_param, self.params,
-                                        self.vehicle.system_id or 1, config.target_component,
-                                        encoding_for(self.vehicle.autopilot or 0))
+                                        self.vehicle.system_id or 1, config.target_component, encoding)
+        self.options = RequiredBitsCheck(profile.required_bits, self.vehicle.system_id or 1,
+                                         config.target_component, encoding)
 
     @property
     def phase(self) -> Phase:
@@ -232,6 +238,8 @@ class OffboardLoop:
         elif name == "PARAM_VALUE":
             if self.thrust.feed(msg, self.vclock.t_s):
                 self._thrust_scale_known()
+            elif self.options.feed(msg, self.vclock.t_s):
+                self._options_read()
         elif name in ("EXTENDED_SYS_STATE", "STATUSTEXT"):
             self.vehicle.update(msg)
             if name == "STATUSTEXT":
@@ -281,8 +289,14 @@ class OffboardLoop:
                 self.port.send_message(request)
             elif self.thrust.done:
                 self._thrust_scale_known()
+        if self.phases.awaits_estimate and not self.options.done:
+            request = self.options.poll(t)
+            if request is not None:
+                self.port.send_message(request)
+            elif self.options.done:
+                self._options_read()
         ready = (self.phases.awaits_estimate and self.pilot.estimate_ready(t, self.vehicle.armed)
-                 and self.thrust.done)
+                 and self.thrust.done and self.options.done)
         self._entered(self.phases.advance(t, self.vehicle, ready))
         if self.phases.phase is Phase.DONE:
             return
@@ -294,7 +308,8 @@ class OffboardLoop:
         if out.step is not None:
             s = out.step
             self.log.step(self.ticks.log_ns(), s.estimate, s.reference, s.result, self.config.ts_s, s.command)
-        self.stream.send(out.command, round(t * 1000.0))
+        if self.profile.streams_before_handshake or self.phases.owns_flight:
+            self.stream.send(out.command, round(t * 1000.0))
         t_applied = self.ticks.applied_at_s(t)
         self.estimator.set_input(t_applied, self.pilot.estimator_input(out.command, self.vehicle))
         flying = self.phases.phase is Phase.FLYING and self.vehicle.armed
@@ -335,6 +350,11 @@ class OffboardLoop:
             use(model.full_thrust_n)
         self._note("info", self.thrust.describe())
 
+    def _options_read(self) -> None:
+        """Every option the setpoints' meaning depends on is set: say so once."""
+        if self.options.done and self.options.confirmed:
+            self._note("info", "vehicle options as required: " + ", ".join(self.options.confirmed))
+
     def _place_mission(self) -> None:
         """The flight begins: the mission is placed (start frame and take-off, or local frame)
         from the estimate of this moment, and the flight lasts the take-off longer."""
@@ -358,7 +378,8 @@ class OffboardLoop:
 
     def _status(self, final: bool = False) -> None:
         if self.on_status is not None:
-            text = self.report.status(self.phases.phase, self.phases.flown_s(self.vclock.t_s), final)
+            text = self.report.status(self.phases.phase, self.phases.flown_s(self.vclock.t_s), final,
+                                      self.phases.detail)
             if text is not None:
                 self.on_status(text)
 

@@ -53,11 +53,20 @@ class PhaseMachine:
         self._handback_cmd: Command | None = None
         self._fly_mode_seen = False  # FLYING: a HEARTBEAT showed our mode and armed
         self._other_mode_beats = 0
+        self._arm_retry_at_s: float | None = None  # a refused arming is sent again then
+        self._arm_attempts = 1
+        self.detail = ""  # what the handshake waits for, for the status line ("" none)
 
     @property
     def awaits_estimate(self) -> bool:
         """Preflight ends once the estimator has an estimate."""
         return self.phase is Phase.PREFLIGHT
+
+    @property
+    def owns_flight(self) -> bool:
+        """Whether the controller flies the vehicle now: flying, or handing back after a flight
+        began (a hand-back before it, e.g. a stop while arming, has nothing of ours to fly)."""
+        return self.phase is Phase.FLYING or (self.phase is Phase.HANDBACK and self.flight_t_s is not None)
 
     @property
     def mission_s(self) -> float:
@@ -73,6 +82,7 @@ class PhaseMachine:
         on the vehicle's mode."""
         self.phase = phase
         self.phase_t_s = t_s
+        self.detail = ""
         if phase is Phase.FLYING:
             self.flight_t_s = t_s
             self._fly_mode_seen = self.profile.in_fly_mode(vehicle)
@@ -106,6 +116,8 @@ class PhaseMachine:
                 self._submit("arm", MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
             return entered
         if phase is Phase.ARMING:
+            if self._retry_arming(t_s, vehicle):
+                return None
             return self._await_command(MAV_CMD_COMPONENT_ARM_DISARM, vehicle.armed, Phase.FLYING,
                                        t_s, vehicle)
         if phase is Phase.WAIT_PILOT:
@@ -131,6 +143,31 @@ class PhaseMachine:
                         f"no usable attitude/position telemetry from system {vehicle.system_id} "
                         f"within {self.config.preflight_timeout_s:g} s")
         return None
+
+    def _retry_arming(self, t_s: float, vehicle: VehicleStatus) -> bool:
+        """A refused arming, on an autopilot that refuses it while its pre-arm checks fail:
+        arm again every ``arm_retry_s`` until ``arm_timeout_s`` after arming began, the
+        vehicle's reason in :attr:`detail` meanwhile. True while retrying (the refusal is not
+        final yet); False once armed, accepted, still pending, unanswered or out of time."""
+        cmd = self._submitted[MAV_CMD_COMPONENT_ARM_DISARM]
+        refused = cmd.state is CommandState.REJECTED or (cmd.state is CommandState.TIMED_OUT
+                                                         and cmd.last_result is not None)
+        if not (self.profile.retries_arming and refused and not vehicle.armed):
+            return False
+        waited_s = t_s - self.phase_t_s
+        if waited_s >= self.config.arm_timeout_s:
+            return False
+        if self._arm_retry_at_s is None:
+            self._arm_retry_at_s = t_s + self.config.arm_retry_s
+            said = vehicle.last_statustext
+            self.detail = (f"arming refused ({cmd.result_name}"
+                           + (f": {quoted(said)}" if said else "")
+                           + f"), retrying until {self.config.arm_timeout_s:g} s")
+        if t_s >= self._arm_retry_at_s:
+            self._arm_retry_at_s = None
+            self._arm_attempts += 1
+            self._submit(f"arm (try {self._arm_attempts})", MAV_CMD_COMPONENT_ARM_DISARM, (1.0,))
+        return True
 
     def _await_command(self, command_id: int, confirmed: bool, next_phase: Phase, t_s: float,
                        vehicle: VehicleStatus) -> Phase | None:

@@ -146,12 +146,14 @@ class Reporter:
     def link_counters(self) -> dict[str, int]:
         return link_counters(self.wire, self.record, self.estimator)
 
-    def status(self, phase: Phase, flown_s: float, final: bool) -> str | None:
-        """The status line, when one is due (``final``: at once)."""
+    def status(self, phase: Phase, flown_s: float, final: bool, detail: str = "") -> str | None:
+        """The status line, when one is due (``final``: at once); ``detail`` is what the
+        handshake waits for (a refused arming's reason), shown at its end."""
         if not self.status_line.due(final):
             return None
         flags = ["EST-UNHEALTHY"] if self.safety.unhealthy else []
         flags += (["LOG-ERROR"] if self.log_error else []) + list(self.faults.flags())
+        flags += [detail] if detail else []
         return status_text(phase, flown_s, self.record, self.profile.mode_name(self.vehicle),
                            self.vehicle.armed, self.link_counters(), flags)
 

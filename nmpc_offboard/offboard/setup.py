@@ -1,4 +1,5 @@
-"""The vehicle's own thrust scale, read in preflight: PX4's hover thrust (MPC_THR_HOVER).
+"""What is read from the vehicle in preflight: its thrust scale (PX4's MPC_THR_HOVER, ArduPilot's
+MOT_THST_HOVER) and the option bits without which our setpoints would mean something else.
 
 A normalised collective thrust means what the vehicle makes of it: PX4 scales it so that its
 hover thrust parameter carries the weight (:mod:`nmpc_offboard.thrust`), and a real vehicle's
@@ -6,14 +7,20 @@ hover thrust is not its datasheet's. So before the handshake the loop asks the v
 profile's hover-thrust parameter (PARAM_REQUEST_READ, a few tries) and normalises thrust by
 m·g / u_hover; a vehicle that does not answer, or answers with an unusable value, is flown on the
 vehicle file's scale, and the loop says which scale it uses either way.
+
+Some autopilots read a setpoint's fields by an option (ArduPilot: SET_ATTITUDE_TARGET's thrust is
+a climb rate unless GUID_OPTIONS bit 3 is set). Flying one field as the other is a fall or a
+runaway climb, so those options are read too (:class:`RequiredBitsCheck`) and a vehicle without
+them, or that does not say, is refused before the handshake.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from nmpc_offboard.errors import ParamsError
+from nmpc_offboard.errors import ParamsError, VehicleRefusedError
 from nmpc_offboard.mavlink.parameters import ParamEncoding, ParamReader, ReadStatus
+from nmpc_offboard.offboard.autopilot import RequiredBits
 from nmpc_offboard.params import VehicleParams
 from nmpc_offboard.thrust import ThrustModel
 
@@ -91,3 +98,73 @@ class ThrustScaleReader:
         weight_n = self.params.mass_kg * self.params.gravity_m_s2
         return {"source": self.model.source, "full_thrust_n": self.model.full_thrust_n,
                 "hover_thrust": self.model.hover_thrust(weight_n)}
+
+
+class RequiredBitsCheck:
+    """Reads the profile's required option parameters, one after the other, and refuses a
+    vehicle on which one lacks its bits, or that does not answer (what its setpoints would mean
+    is then unknown).
+
+    Parameters
+    ----------
+    required : the parameters and their bits (none: done at once).
+    target_system, target_component : the autopilot.
+    encoding : the vehicle's parameter encoding (ArduPilot: integers cast to float).
+    """
+
+    def __init__(self, required: tuple[RequiredBits, ...], target_system: int, target_component: int,
+                 encoding: ParamEncoding = ParamEncoding.BYTEWISE):
+        self._pending = list(required)
+        self._target = (target_system, target_component, encoding)
+        self._reader = self._next_reader()
+        self.confirmed: list[str] = []  # "GUID_OPTIONS = 8" of each parameter found set
+
+    def _next_reader(self) -> ParamReader | None:
+        if not self._pending:
+            return None
+        system, component, encoding = self._target
+        return ParamReader(self._pending[0].param, system, component, encoding, timeout_s=0.5, requests=4)
+
+    @property
+    def done(self) -> bool:
+        """Whether every required parameter was read and found set."""
+        return self._reader is None
+
+    def poll(self, now_s: float) -> Any | None:
+        """The PARAM_REQUEST_READ to send now, if any; raises
+        :class:`~nmpc_offboard.errors.VehicleRefusedError` once a parameter went unanswered."""
+        if self._reader is None:
+            return None
+        request = self._reader.poll(now_s)
+        if self._reader.done:
+            self._judge()
+            return self.poll(now_s)
+        return request
+
+    def feed(self, msg: Any, now_s: float) -> bool:
+        """A PARAM_VALUE (or anything else); True when it answered the current read. Raises
+        :class:`~nmpc_offboard.errors.VehicleRefusedError` when the bits are not set."""
+        if self._reader is None or not self._reader.feed(msg, now_s):
+            return False
+        self._judge()
+        return True
+
+    def _judge(self) -> None:
+        assert self._reader is not None
+        need = self._pending.pop(0)
+        read = self._reader.result
+        self._reader = self._next_reader()
+        if read.status is not ReadStatus.OK:
+            raise VehicleRefusedError(
+                f"{need.param} could not be read ({read.status.value} after {read.requests} "
+                f"request(s)): without bit value {need.bits} set the vehicle does not take "
+                f"{need.meaning}; refusing to fly")
+        value = float(read.value or 0.0)
+        bits = int(value) if value.is_integer() else None  # a bit field is an integer
+        if bits is None or bits & need.bits != need.bits:
+            suggested = need.bits if bits is None else bits | need.bits
+            raise VehicleRefusedError(
+                f"{need.param} = {read.value!r} lacks bit value {need.bits}, so the vehicle does "
+                f"not take {need.meaning}; set {need.param}={suggested} on the vehicle and start "
+                "again")
+        self.confirmed.append(f"{need.param} = {bits}")

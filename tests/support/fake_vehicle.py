@@ -102,11 +102,14 @@ class FakeVehicle:
     reject_arm: list[int] = field(default_factory=list)
     ignore_commands: bool = False
     leave_offboard_at_s: float = math.inf
+    pilot_mode_at: tuple[float, int] | None = None  # (vehicle time, custom_mode): a pilot's switch
     heartbeat_at_start: bool = True
     stall_after_s: float = math.inf  # lockstep: ignore setpoints from then on, keep beaconing
     send_telemetry: bool = True
     autopilot: int = 0  # HEARTBEAT.autopilot: MAV_AUTOPILOT_GENERIC, the stub's (12: PX4)
     params: dict[str, float] = field(default_factory=dict)  # answered to PARAM_REQUEST_READ
+    param_types: dict[str, int] = field(default_factory=dict)  # MAV_PARAM_TYPE of each (default REAL32)
+    arm_statustext: str = ""  # sent with each refused arming (ArduPilot: "PreArm: ...")
     landed_state: int | None = None  # EXTENDED_SYS_STATE.landed_state with each HEARTBEAT (2: in air)
     x: np.ndarray = field(default_factory=lambda: hover_state((0.0, 0.0, 0.0)))
     t_s: float = 0.0
@@ -169,8 +172,15 @@ class FakeVehicle:
                 self._telemetry()
                 self._next_tel_s += self.telemetry_period_s
         self.t_s = end
+        self._pilot_moves()
+
+    def _pilot_moves(self) -> None:
         if self.t_s >= self.leave_offboard_at_s and self.custom_mode == px4_custom_mode(6):
             self.custom_mode = px4_custom_mode(4, 3)
+        if self.pilot_mode_at is not None and self.t_s >= self.pilot_mode_at[0]:
+            self.custom_mode = self.pilot_mode_at[1]
+            self.pilot_mode_at = None
+            self._heartbeat()
 
     def on_receive(self, msg: FakeMsg) -> None:
         self.received.append((self.t_s, msg))
@@ -191,7 +201,8 @@ class FakeVehicle:
             name = name.split("\x00", 1)[0]
             if name in self.params:
                 self._emit(FakeMsg("PARAM_VALUE", self.sysid, 1, param_id=name,
-                                   param_value=float(self.params[name]), param_type=9,
+                                   param_value=float(self.params[name]),
+                                   param_type=self.param_types.get(name, 9),
                                    param_index=0, param_count=len(self.params)))
 
     def _ack(self, command: int, result: int) -> None:
@@ -202,6 +213,11 @@ class FakeVehicle:
             if self.reject_mode:
                 self._ack(176, self.reject_mode.pop(0))
                 return
+            if self.autopilot == 3:  # ArduPilot: param2 is the mode number, no stream needed first
+                self.custom_mode = int(msg.params[1])
+                self._ack(176, 0)
+                self._heartbeat()
+                return
             main, sub = int(msg.params[1]), int(msg.params[2])
             if main == 6 and self.t_s - self.last_setpoint_s > 0.5:
                 self._ack(176, 1)
@@ -211,6 +227,8 @@ class FakeVehicle:
             self._heartbeat()
         elif msg.command == 400:
             if self.reject_arm:
+                if self.arm_statustext:
+                    self._emit(FakeMsg("STATUSTEXT", self.sysid, 1, severity=2, text=self.arm_statustext))
                 self._ack(400, self.reject_arm.pop(0))
                 return
             self.armed = bool(msg.params[0])
@@ -233,8 +251,7 @@ class FakeVehicle:
             self.t_s = self._next_tel_s
             self._telemetry()
             self._next_tel_s += self.telemetry_period_s
-        if self.t_s >= self.leave_offboard_at_s and self.custom_mode == px4_custom_mode(6):
-            self.custom_mode = px4_custom_mode(4, 3)
+        self._pilot_moves()
 
     def sync_host(self, host_s: float) -> None:
         """Run every event due by ``host_s`` (the controller's time moved on)."""

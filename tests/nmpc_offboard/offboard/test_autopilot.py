@@ -10,7 +10,14 @@ from nmpc_offboard.errors import VehicleRefusedError
 from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import px4_custom_mode
 from nmpc_offboard.mavlink.vehicle import VehicleStatus
-from nmpc_offboard.offboard.autopilot import PX4, PX4_STUB, AutopilotProfile, ModeRequest, profile_for
+from nmpc_offboard.offboard.autopilot import (
+    ARDUPILOT,
+    PX4,
+    PX4_STUB,
+    AutopilotProfile,
+    ModeRequest,
+    profile_for,
+)
 from nmpc_offboard.offboard.loop import OffboardConfig, OffboardLoop
 from nmpc_offboard.offboard.telemetry import TelemetryEstimator
 from nmpc_offboard.params import VehicleParams
@@ -67,9 +74,10 @@ def test_the_profile_is_chosen_from_heartbeat_autopilot():
     assert profile_for(mavlink2.MAV_AUTOPILOT_GENERIC) is PX4_STUB
     assert not PX4.reports_rotor_speeds and PX4.hover_thrust_param == "MPC_THR_HOVER" and PX4.start_frame
     assert PX4_STUB.reports_rotor_speeds and PX4_STUB.hover_thrust_param is None and not PX4_STUB.start_frame
-    with pytest.raises(VehicleRefusedError, match="ArduPilot is not supported"):
-        profile_for(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA)
-    with pytest.raises(VehicleRefusedError, match="autopilot type 20"):
+    assert profile_for(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA) is ARDUPILOT
+    assert not ARDUPILOT.streams_before_handshake and ARDUPILOT.retries_arming
+    assert ARDUPILOT.hover_thrust_param == "MOT_THST_HOVER" and ARDUPILOT.start_frame
+    with pytest.raises(VehicleRefusedError, match="autopilot type 20 .* not supported"):
         profile_for(20)
 
 

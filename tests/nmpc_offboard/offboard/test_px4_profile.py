@@ -60,11 +60,11 @@ def test_an_output_px4_does_not_obey_is_refused_before_any_setpoint(output):
 
 def test_an_autopilot_without_a_profile_is_refused_before_any_setpoint():
     clock = FakeClock()
-    vehicle = FakeVehicle(clock, autopilot=3)  # ArduPilot
+    vehicle = FakeVehicle(clock, autopilot=4)  # MAV_AUTOPILOT_OPENPILOT: no profile for it
     loop = OffboardLoop(OffboardConfig(arm=True, lockstep=True), FakeLink(vehicle, clock), FakeWire(),
                         TelemetryEstimator(), FakeController(PARAMS, clock), hover_reference(), PARAMS,
                         ListRecorder(), clock)
-    with pytest.raises(VehicleRefusedError, match="ArduPilot is not supported"):
+    with pytest.raises(VehicleRefusedError, match="autopilot type 4 .*is not supported"):
         loop.run()
     assert setpoints(vehicle) == []
 
