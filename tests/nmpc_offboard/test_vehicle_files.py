@@ -29,6 +29,7 @@ REPO_ROOT = Path(nmpc_offboard.__file__).resolve().parent.parent
 VEHICLES = REPO_ROOT / "docs" / "vehicles"
 SIH = VEHICLES / "px4_sih_quadx.toml"
 X500 = VEHICLES / "px4_x500.toml"
+ARDUPILOT_QUAD = VEHICLES / "ardupilot_sitl_quad.toml"
 
 
 def test_sih_file_has_px4_sih_values():
@@ -52,6 +53,16 @@ def test_x500_file_has_the_gz_model_values():
     radius = [math.hypot(x, y) for x, y in p.rotor_positions_flu_m]
     assert radius == pytest.approx([0.174 * math.sqrt(2.0)] * 4)  # 492 mm diagonal ("500")
     assert p.hover_thrust_n / p.max_thrust_n == pytest.approx(0.592, abs=1e-3)
+
+
+def test_ardupilot_quad_file_has_the_sitl_models_values():
+    p = load_params(ARDUPILOT_QUAD)
+    assert (p.mass_kg, p.ixx_kg_m2, p.iyy_kg_m2, p.izz_kg_m2) == (3.0, 0.023, 0.023, 0.046)
+    radius = [math.hypot(x, y) for x, y in p.rotor_positions_flu_m]
+    assert radius == pytest.approx([0.35 / 2] * 4)  # diagonal_size 0.35 m
+    assert p.hover_thrust_n / p.max_thrust_n == pytest.approx(0.39, abs=1e-3)  # MOT_THST_HOVER
+    assert p.rotor_spin == (1, 1, -1, -1)
+    assert intervals.check_hover(p).feasible
 
 
 @pytest.mark.parametrize("path", [SIH, X500], ids=["sih", "x500"])
