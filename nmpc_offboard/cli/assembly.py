@@ -30,6 +30,7 @@ def check_fly_args(args: argparse.Namespace) -> None:
     positive("--rate", args.rate)
     positive("--ts", args.ts)
     positive("--heartbeat-timeout", args.heartbeat_timeout)
+    positive("--arm-timeout", getattr(args, "arm_timeout", None))
     positive("--link-timeout", args.link_timeout)
     positive("--accel-noise", args.accel_noise)
     positive("--angular-noise", args.angular_noise)

@@ -68,6 +68,11 @@ class Phase(enum.Enum):
     HANDBACK = "handing back"
     DONE = "done"
 
+    def label(self, fly_mode: str) -> str:
+        """The value with the autopilot's own name for its offboard mode (ArduPilot: GUIDED), so
+        the status line and the log name the mode actually requested."""
+        return self.value.replace("OFFBOARD", fly_mode)
+
 
 class TickOutcome(enum.Enum):
     """What became of one flying period, as the safety monitor counts it."""

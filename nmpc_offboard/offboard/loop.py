@@ -331,7 +331,7 @@ class OffboardLoop:
             self._flight_start_wall_ns = self.clock.wall_ns()
             self._place_mission()
             self.controller.reset()
-        self._note("info", f"phase: {phase.value}")
+        self._note("info", f"phase: {phase.label(self.profile.fly.name)}")
         self._status(final=True)
 
     def _sample_plan(self, command: VehicleCommand, host_s: float) -> VehicleCommand:

@@ -119,13 +119,14 @@ class StatusLine:
 
 
 def status_text(phase: Phase, mission_s: float, record: FlightRecord, vehicle_mode: str, armed: bool,
-                link: dict[str, int], flags: Sequence[str]) -> str:
-    """The status line: phase, mission time, tracking error, step time, vehicle mode, counters."""
+                link: dict[str, int], flags: Sequence[str], fly_mode: str = "OFFBOARD") -> str:
+    """The status line: phase (its offboard mode named ``fly_mode``, the autopilot's), mission
+    time, tracking error, step time, vehicle mode, counters."""
     r = record
     err = f"{r.last_error_m:6.3f} m" if r.steps else "   -   "
     solve = f"{r.last_solve_ms:5.1f} ms" if r.steps else "   -   "
     shown = "".join(f" {flag}" for flag in flags)
-    return (f"{phase.value}: t={mission_s:6.1f}s  err={err}  solve={solve}  "
+    return (f"{phase.label(fly_mode)}: t={mission_s:6.1f}s  err={err}  solve={solve}  "
             f"{vehicle_mode}{' armed' if armed else ''}  "
             f"overruns={r.overruns} fallbacks={r.fallbacks}  "
             f"rejected={link['rejected_frames']} ignored={link['ignored_messages']}{shown}")
@@ -155,7 +156,7 @@ class Reporter:
         flags += (["LOG-ERROR"] if self.log_error else []) + list(self.faults.flags())
         flags += [detail] if detail else []
         return status_text(phase, flown_s, self.record, self.profile.mode_name(self.vehicle),
-                           self.vehicle.armed, self.link_counters(), flags)
+                           self.vehicle.armed, self.link_counters(), flags, self.profile.fly.name)
 
     def check_log(self) -> str | None:
         """The warning, once, when the flight log has stopped writing (disk full, file deleted):

@@ -43,3 +43,15 @@ def test_options_without_an_inner_loop_choose_by_the_output_mode():
     args = _fly_args("--output", "rates")
     del args.inner_loop, args.rate_time_constant
     assert build_estimator(args, VehicleParams()).ekf.config.inner_loop == "rates"
+
+
+def test_arm_timeout_reaches_the_loop_and_defaults_to_90_s():
+    from nmpc_offboard.arguments import UsageError
+    from nmpc_offboard.cli.assembly import check_fly_args, offboard_config
+    from nmpc_offboard.reference import hover_reference
+
+    reference = hover_reference()
+    assert offboard_config(_fly_args(), reference).arm_timeout_s == 90.0
+    assert offboard_config(_fly_args("--arm-timeout", "30"), reference).arm_timeout_s == 30.0
+    with pytest.raises(UsageError, match="--arm-timeout -1.0: expected a number > 0"):
+        check_fly_args(_fly_args("--arm-timeout", "-1"))

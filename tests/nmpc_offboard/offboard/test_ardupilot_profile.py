@@ -86,13 +86,14 @@ def test_no_setpoint_is_sent_before_guided_and_armed_are_confirmed():
 
 def test_a_vehicle_hovering_in_loiter_gets_nothing_until_a_pilot_switches_to_guided():
     hovering = hover_state((2.0, 1.0, 5.0))
-    loop, vehicle, _ = ardupilot_loop(arm=False, vehicle_kw={
+    loop, vehicle, status = ardupilot_loop(arm=False, vehicle_kw={
         "x": hovering, "armed": True, "custom_mode": COPTER_LOITER, "landed_state": 2,
         "pilot_mode_at": (4.0, COPTER_GUIDED)})
     summary = loop.run()
     assert summary["ok"], summary["message"]
     sent = setpoint_times(vehicle)
     assert sent and min(sent) >= 4.0  # nothing while LOITER flew it
+    assert any(line.startswith("waiting for GUIDED+armed:") and "LOITER armed" in line for line in status)
     assert commands(vehicle, SET_MODE)[0][1].params[1] == COPTER_LOITER  # the hand-back only
     first = vehicle.sent("SETPOINT")[0][1].command
     # it holds where it was: hover thrust, never the idle thrust 0
@@ -152,6 +153,7 @@ def test_arming_is_retried_while_the_pre_arm_checks_fail():
     gaps = [b - a for a, b in itertools.pairwise(arms)]
     assert all(g == pytest.approx(1.5, abs=0.15) for g in gaps)
     assert any("PreArm: Need Position Estimate" in line and "retrying" in line for line in status)
+    assert any(line.startswith("requesting GUIDED:") for line in status)  # the autopilot's name
     assert [t for t in setpoint_times(vehicle) if t <= arms[-1]] == []
 
 
