@@ -1,6 +1,8 @@
 """Against a real ArduPilot Copter SITL (no flight): it is recognised as ArduPilot, its
-GUID_OPTIONS and MOT_THST_HOVER are read as the loop reads them, and ``nmpc-offboard`` refuses
-its default GUID_OPTIONS (thrust as a climb rate) before the handshake, naming the parameter.
+GUID_OPTIONS and MOT_THST_HOVER are read as the loop reads them, ``nmpc-offboard`` refuses its
+default GUID_OPTIONS (thrust as a climb rate) before the handshake, naming the parameter, and
+with the option set and no ``--arm`` it gets its estimate and waits for a pilot without a single
+setpoint on the wire (its own flight log counts them).
 
 Marked ``ardupilot`` (skipped with the reason when ``$NMPC_OFFBOARD_ARDUPILOT_SITL`` is unset).
 Each test boots its own SITL at ``-s 5`` on a free instance; the HEARTBEAT and the parameters
@@ -10,11 +12,15 @@ needs one).
 
 from __future__ import annotations
 
+import json
+import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
+from flight_logs.reader import open_log
 from nmpc_offboard.errors import VehicleRefusedError
 from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import COPTER_STABILIZE
@@ -96,3 +102,45 @@ def test_nmpc_offboard_refuses_a_vehicle_whose_thrust_is_a_climb_rate(sitl):
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "GUID_OPTIONS = 0 lacks bit value 8" in proc.stderr
     assert "set GUID_OPTIONS=8" in proc.stderr
+
+
+def set_guid_options(sitl: ArdupilotSitl, value: int) -> None:
+    sitl.send(mavlink2.MAVLink_param_set_message(sitl.heartbeat.get_srcSystem(), 1, b"GUID_OPTIONS",
+                                                 float(value), mavlink2.MAV_PARAM_TYPE_INT32))
+    answer = sitl.wait_for("PARAM_VALUE", READ_TIMEOUT_S, lambda m: m.param_id == "GUID_OPTIONS")
+    assert answer.param_value == float(value)
+
+
+@pytest.mark.slow
+def test_without_arm_it_waits_for_a_pilot_and_sends_no_setpoint(sitl, tmp_path: Path):
+    set_guid_options(sitl, 8)
+    # LOCAL_POSITION_NED starts once ArduPilot's EKF has an origin (~40 s of vehicle time, ~8 s
+    # at -s 5): wait for it here, the controller's preflight allows 10 s of vehicle time only.
+    sitl.send(mavlink2.MAVLink_command_long_message(sitl.heartbeat.get_srcSystem(), 1,
+                                                    mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                                                    100000, 0, 0, 0, 0, 0))
+    sitl.wait_for("LOCAL_POSITION_NED", 20.0)
+    port = sitl.release_link()
+    args = ["--params", VEHICLE, "--duration", "2", "--log", str(tmp_path)]
+    proc = subprocess.Popen(nmpc_offboard_command(port, args), cwd=REPO_ROOT, env=child_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(8.0)  # vehicle time runs 5x: about 40 s of it waiting for GUIDED+armed
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["exit_reason"] == "interrupted" and summary["vehicle_mode"] == "STABILIZE"
+    assert summary["thrust_scale"]["source"].startswith("MOT_THST_HOVER 0.39")
+    flight_log = open_log(next(tmp_path.glob("*.mcap")))
+    said = [str(p.get("message", "")) for _, p in flight_log.payloads("/log")]
+    assert "phase: waiting for GUIDED+armed" in said, said[-10:]  # it had an estimate
+    assert "vehicle options as required: GUID_OPTIONS = 8" in said
+    sent = {t for t in flight_log.topics() if t.startswith("/mavlink/tx/")}
+    assert "/mavlink/tx/HEARTBEAT" in sent and "/mavlink/tx/PARAM_REQUEST_READ" in sent
+    assert "/mavlink/tx/SET_ATTITUDE_TARGET" not in sent, sent  # zero setpoints on the wire
