@@ -171,3 +171,29 @@ def test_px4_and_the_stub_keep_streaming_first_and_failing_at_a_refused_arming()
     for profile in (PX4, PX4_STUB):
         assert profile.streams_before_handshake and not profile.retries_arming
         assert profile.required_bits == ()
+
+
+def test_a_stop_while_arming_is_retried_hands_back_without_a_setpoint():
+    loop, vehicle, _ = ardupilot_loop(vehicle_kw={"reject_arm": [MAV_RESULT_FAILED] * 100})
+    original = loop.phases.advance
+
+    def advance(t_s, vehicle_status, ready):
+        if len(commands(vehicle, ARM)) >= 2:
+            loop.request_stop()
+        return original(t_s, vehicle_status, ready)
+
+    loop.phases.advance = advance
+    summary = loop.run()
+    assert summary["exit_reason"] == "interrupted"
+    assert [m.params[1] for _, m in commands(vehicle, SET_MODE)] == [COPTER_GUIDED, COPTER_LOITER]
+    assert setpoint_times(vehicle) == []  # the flight never began: nothing of ours to fly
+
+
+def test_a_pilot_leaving_guided_mid_flight_stops_the_setpoints_at_once():
+    loop, vehicle, _ = ardupilot_loop(duration_s=20.0, vehicle_kw={"pilot_mode_at": (6.0, COPTER_LOITER)})
+    summary = loop.run()
+    assert summary["exit_reason"] == "left_offboard"
+    assert "vehicle left GUIDED (mode LOITER); stopped commanding" in summary["message"]
+    sent = setpoint_times(vehicle)
+    assert sent and max(sent) < 6.0 + 0.1 + 1e-9  # nothing after the HEARTBEAT that said LOITER
+    assert commands(vehicle, SET_MODE)[-1][1].params[1] == COPTER_GUIDED  # no hand-back asked for
