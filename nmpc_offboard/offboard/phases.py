@@ -147,19 +147,23 @@ class PhaseMachine:
     def _retry_arming(self, t_s: float, vehicle: VehicleStatus) -> bool:
         """A refused arming, on an autopilot that refuses it while its pre-arm checks fail:
         arm again every ``arm_retry_s`` until ``arm_timeout_s`` after arming began, the
-        vehicle's reason in :attr:`detail` meanwhile. True while retrying (the refusal is not
-        final yet); False once armed, accepted, still pending, unanswered or out of time."""
+        vehicle's reason in :attr:`detail` meanwhile, then the handshake fails quoting it. True
+        when this decided the tick (retrying, or failed for good); False once armed, accepted,
+        still pending or unanswered (:meth:`_await_command` decides)."""
         cmd = self._submitted[MAV_CMD_COMPONENT_ARM_DISARM]
         refused = cmd.state is CommandState.REJECTED or (cmd.state is CommandState.TIMED_OUT
                                                          and cmd.last_result is not None)
         if not (self.profile.retries_arming and refused and not vehicle.armed):
             return False
-        waited_s = t_s - self.phase_t_s
-        if waited_s >= self.config.arm_timeout_s:
-            return False
+        said = vehicle.last_statustext
+        if t_s - self.phase_t_s >= self.config.arm_timeout_s:
+            self.finish(ExitReason.HANDSHAKE_FAILED,
+                        f"vehicle refused arming for {self.config.arm_timeout_s:g} s "
+                        f"({self._arm_attempts} tries, last {cmd.result_name})"
+                        + (f"; vehicle says: {quoted(said)}" if said else ""))
+            return True
         if self._arm_retry_at_s is None:
             self._arm_retry_at_s = t_s + self.config.arm_retry_s
-            said = vehicle.last_statustext
             self.detail = (f"arming refused ({cmd.result_name}"
                            + (f": {quoted(said)}" if said else "")
                            + f"), retrying until {self.config.arm_timeout_s:g} s")

@@ -24,7 +24,7 @@ from flight_logs.reader import open_log
 from nmpc_offboard.errors import VehicleRefusedError
 from nmpc_offboard.mavlink.dialect import mavlink2
 from nmpc_offboard.mavlink.modes import COPTER_STABILIZE
-from nmpc_offboard.mavlink.parameters import ParamRead, ParamReader, encoding_for
+from nmpc_offboard.mavlink.parameters import ParamRead, ParamReader, ReadStatus, encoding_for
 from nmpc_offboard.offboard.autopilot import ARDUPILOT, profile_for
 from nmpc_offboard.offboard.setup import RequiredBitsCheck
 from tests.support.ardupilot_sitl import ArdupilotSitl, skip_reason
@@ -43,6 +43,10 @@ def sitl():
     if reason is not None:
         pytest.skip(reason)
     with ArdupilotSitl(speedup=5.0) as vehicle:
+        # On a loaded machine the first answers of a just-booted SITL can take seconds: wait
+        # (bounded) until it answers a parameter read before the tests time theirs.
+        ready = read(vehicle, "FRAME_CLASS", requests=20)
+        assert ready.status is ReadStatus.OK, f"no PARAM_VALUE in 10 s; console:\n{vehicle.console()[-1500:]}"
         yield vehicle
 
 
@@ -62,10 +66,10 @@ def pump(sitl: ArdupilotSitl, readers: list, timeout_s: float = READ_TIMEOUT_S) 
                     r.feed(msg, time.monotonic())
 
 
-def read(sitl: ArdupilotSitl, name: str) -> ParamRead:
+def read(sitl: ArdupilotSitl, name: str, requests: int = 6) -> ParamRead:
     reader = ParamReader(name, sitl.heartbeat.get_srcSystem(), 1, encoding_for(sitl.heartbeat.autopilot),
-                         timeout_s=0.5, requests=6)
-    pump(sitl, [reader])
+                         timeout_s=0.5, requests=requests)
+    pump(sitl, [reader], timeout_s=0.5 * requests + 1.0)
     return reader.result
 
 

@@ -162,6 +162,7 @@ def test_arming_refused_past_the_timeout_fails_the_handshake_quoting_the_vehicle
         "reject_arm": [MAV_RESULT_FAILED] * 100, "arm_statustext": "PreArm: Gyros inconsistent"})
     summary = loop.run()
     assert summary["exit_reason"] == "handshake_failed"
+    assert summary["message"].startswith("vehicle refused arming for 5 s (")
     assert "PreArm: Gyros inconsistent" in summary["message"]
     assert 3 <= len(commands(vehicle, ARM)) <= 5  # every 1.5 s for 5 s
     assert setpoint_times(vehicle) == []
