@@ -11,15 +11,18 @@ the loop needs: decode, heartbeat, commands, setpoints), the estimator
 One :meth:`OffboardLoop.run` goes through the phases of :class:`Phase`:
 
 1. wait for the vehicle's HEARTBEAT (timeout → :class:`~nmpc_offboard.errors.LinkError`
-   naming the address), ask for the telemetry with MAV_CMD_SET_MESSAGE_INTERVAL;
-2. read the profile's parameters (hover thrust, required option bits: a vehicle without them
-   is refused here) and stream idle setpoints (PX4 accepts OFFBOARD only while a stream is
-   alive) until the estimator has an estimate; with ``arm`` then ask for the profile's flying
-   mode and arm, each with COMMAND_ACK handling and retries (arming also while the pre-arm
-   checks fail, where the profile says so), never blocking the stream; without ``arm`` wait
-   until someone else (a GCS) arms and switches to that mode. A profile that does not stream
-   before the handshake (ArduPilot obeys any setpoint in GUIDED at once) gets nothing until the
-   controller owns the flight: its first setpoint is the controller's, from the current state;
+   naming the address), choose the autopilot's profile from it and with it the output (an
+   output or autopilot it cannot fly is refused here, before any setpoint), ask for the
+   telemetry with MAV_CMD_SET_MESSAGE_INTERVAL;
+2. read the profile's parameters (its thrust scale; option bits the setpoints' meaning depends
+   on: a vehicle without them is refused here) and stream idle setpoints (PX4 accepts OFFBOARD
+   only while a stream is alive; hover thrust to a vehicle already in the air) until the
+   estimator has an estimate; with ``arm`` then ask for the profile's flying mode and arm, each
+   with COMMAND_ACK handling and retries (arming also while the pre-arm checks fail, where the
+   profile says so), never blocking the stream; without ``arm`` wait until someone else (a GCS)
+   arms and switches to that mode. A profile that does not stream before the handshake
+   (ArduPilot obeys any setpoint in GUIDED at once) gets nothing until the controller owns the
+   flight: its first setpoint is the controller's, from the current state;
 3. fly: each period the estimate, the reference window and one controller step give the
    command in the chosen :class:`~nmpc_offboard.control.output.OutputMode`; an overrun (the step
    took longer than the period, real time only) is counted and the previous plan's input is
