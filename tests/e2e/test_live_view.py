@@ -59,7 +59,9 @@ def _logged(path: str, topics: tuple[str, ...]) -> dict[str, dict[int, dict]]:
 
 def test_a_client_of_a_lockstep_demo_decodes_what_the_log_holds_value_for_value(tmp_path: Path) -> None:
     port = free_tcp_port()
-    proc = _demo(tmp_path / "out", 3.0, port)
+    # 10 s of mission: the per-step channels are advertised with their first message, and a
+    # client on a loaded machine may subscribe only after a 3 s lockstep demo's last one
+    proc = _demo(tmp_path / "out", 10.0, port)
     try:
         client = connect_when_up(port, CONNECT_TIMEOUT_S)
         assert client.ws.subprotocol in ("foxglove.websocket.v1", "foxglove.sdk.v1")
