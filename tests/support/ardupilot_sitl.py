@@ -15,21 +15,14 @@ what comes back to that port, so we answer to the address its datagrams come fro
 
 from __future__ import annotations
 
-import contextlib
-import math
 import os
-import shutil
-import signal
 import socket
-import subprocess
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink2
-
-from tests.support.px4_sitl import HOST, MavlinkSocket, _end_with_parent, port_free
+from tests.support.autopilot_process import AutopilotProcess
+from tests.support.px4_sitl import HOST, port_free
 
 ENV_VAR = "NMPC_OFFBOARD_ARDUPILOT_SITL"
 MAX_INSTANCE = 9
@@ -77,7 +70,7 @@ def free_instance() -> int:
     raise RuntimeError("no ArduPilot SITL instance 0..9 has its ports free on 127.0.0.1")
 
 
-class ArdupilotSitl:
+class ArdupilotSitl(AutopilotProcess):
     """One ArduPilot Copter SITL process, as a context manager (see the module docstring).
 
     After ``__enter__``: ``heartbeat`` (the first autopilot HEARTBEAT), ``boot_s`` (start to that
@@ -86,99 +79,22 @@ class ArdupilotSitl:
 
     def __init__(self, folder: Path | None = None, instance: int | None = None,
                  speedup: float = 5.0, boot_timeout_s: float = BOOT_TIMEOUT_S):
+        super().__init__(boot_timeout_s)
         self.folder = folder if folder is not None else sitl_folder()
         if self.folder is None:
             raise RuntimeError(skip_reason() or "no ArduPilot SITL folder")
         self.instance = free_instance() if instance is None else instance
+        self.label = f"ArduPilot instance {self.instance}"
         self.port = mavlink_port(self.instance)
         self.speedup = speedup
-        self.boot_timeout_s = boot_timeout_s
-        self.proc: subprocess.Popen | None = None
-        self.root: Path | None = None
-        self.link: MavlinkSocket | None = None
-        self.heartbeat: Any = None
-        self.boot_s = math.nan
-
-    def __enter__(self) -> ArdupilotSitl:
-        try:
-            self._start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _start(self) -> None:
         assert self.folder is not None
         self.root = Path(tempfile.mkdtemp(prefix=f"ardupilot-sitl-{self.instance}-"))
-        self.link = MavlinkSocket(self.port)  # bound before ArduPilot sends
-        t0 = time.monotonic()
-        with open(self.root / "console.log", "wb") as console:
-            self.proc = subprocess.Popen(
-                [str(self.folder / "run-copter"), "-i", str(self.instance), "-w",
-                 str(self.root / "work"), "-s", f"{self.speedup:g}"],
-                stdin=subprocess.DEVNULL, stdout=console, stderr=subprocess.STDOUT,
-                start_new_session=True,  # its own process group: close() reaches every child
-                preexec_fn=_end_with_parent)
-        self.heartbeat = self.wait_for("HEARTBEAT", self.boot_timeout_s,
-                                       lambda m: m.get_srcComponent() == 1
-                                       and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
-        self.boot_s = time.monotonic() - t0
-
-    def close(self) -> None:
-        """Stop ArduPilot (SIGTERM to its process group, SIGKILL after 10 s), close, clean up."""
-        proc, self.proc = self.proc, None
-        if proc is not None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=10.0)
-        if self.link is not None:
-            self.link.close()
-            self.link = None
-        if self.root is not None:
-            shutil.rmtree(self.root, ignore_errors=True)
-            self.root = None
-
-    def console(self) -> str:
-        """ArduPilot's console output so far (for failure messages)."""
-        if self.root is None or not (self.root / "console.log").exists():
-            return ""
-        return (self.root / "console.log").read_text(errors="replace")
-
-    def release_link(self) -> int:
-        """Close our socket so that another process can bind ArduPilot's MAVLink port; returns
-        it. ArduPilot keeps sending to it meanwhile (UDP: what nobody receives is dropped)."""
-        if self.link is not None:
-            self.link.close()
-            self.link = None
-        return self.port
+        self._launch("", [str(self.folder / "run-copter"), "-i", str(self.instance), "-w",
+                          str(self.root / "work"), "-s", f"{self.speedup:g}"], self.port)
 
     def send(self, msg: Any) -> None:
         """To ArduPilot: the address its datagrams come from (after the first one)."""
         assert self.link is not None and self.link.peer is not None
         self.link.send(msg, self.link.peer)
-
-    def recv(self, timeout_s: float) -> list[Any]:
-        assert self.link is not None
-        return self.link.recv(timeout_s)
-
-    def wait_for(self, name: str, timeout_s: float, predicate: Any = None) -> Any:
-        """The first ``name`` message (matching ``predicate``) within ``timeout_s``, or an
-        AssertionError that quotes the end of ArduPilot's console."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc is not None and self.proc.poll() is not None:
-                break
-            for m in self.recv(min(0.1, max(deadline - time.monotonic(), 0.0))):
-                if m.get_type() == name and (predicate is None or predicate(m)):
-                    return m
-        tail = "\n".join(self.console().splitlines()[-15:])
-        raise AssertionError(f"no {name} from ArduPilot instance {self.instance} within "
-                             f"{timeout_s} s; console ends:\n{tail}")

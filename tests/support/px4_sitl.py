@@ -36,11 +36,8 @@ PATH: the shell tries PX4's own bin folder first, gets EACCES and goes on to the
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
 import os
-import shutil
-import signal
 import socket
 import subprocess
 import tempfile
@@ -51,18 +48,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink2
 
 from nmpc_offboard.frames import NedTelemetry, state_from_ned
+from tests.support.autopilot_process import AutopilotProcess
+from tests.support.mavlink_socket import HOST, MavlinkSocket
 
 ENV_VAR = "NMPC_OFFBOARD_PX4_SITL"
-HOST = "127.0.0.1"
 MAX_INSTANCE = 9
 BOOT_TIMEOUT_S = 20.0  # measured boot to the first HEARTBEAT: 1.7 s on the 2-core VM
 READY_TIMEOUT_S = 20.0
 READY_LINE = "Ready for takeoff!"  # the commander's console line once arming is possible
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH (MapProjection)
-GCS_SYSID, GCS_COMPID = 255, 190
 
 
 def sitl_folder() -> Path | None:
@@ -129,46 +125,7 @@ def free_instance() -> int:
     raise RuntimeError("no PX4 SITL instance 0..9 has all of its UDP ports free on 127.0.0.1")
 
 
-class MavlinkSocket:
-    """A UDP socket bound on loopback with a pymavlink codec (tests only; no retries)."""
-
-    def __init__(self, port: int):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((HOST, port))
-        self.mav = mavlink2.MAVLink(None, srcSystem=GCS_SYSID, srcComponent=GCS_COMPID)
-        self.mav.robust_parsing = True
-        self.peer: tuple[str, int] | None = None
-
-    def recv(self, timeout_s: float) -> list[Any]:
-        """The messages of the datagrams that arrive within ``timeout_s`` (at least one wait)."""
-        self.sock.settimeout(max(timeout_s, 1e-4))
-        out: list[Any] = []
-        try:
-            data, self.peer = self.sock.recvfrom(65535)
-        except TimeoutError:
-            return out
-        while True:
-            out += [m for m in (self.mav.parse_buffer(data) or []) if m.get_type() != "BAD_DATA"]
-            self.sock.settimeout(0.0)
-            try:
-                data, self.peer = self.sock.recvfrom(65535)
-            except (BlockingIOError, TimeoutError):
-                return out
-
-    def send(self, msg: Any, address: tuple[str, int]) -> None:
-        self.sock.sendto(msg.pack(self.mav), address)
-
-    def close(self) -> None:
-        self.sock.close()
-
-    def __enter__(self) -> MavlinkSocket:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class Px4Sitl:
+class Px4Sitl(AutopilotProcess):
     """One PX4 SITL process with SIH, as a context manager (see the module docstring).
 
     After ``__enter__``: ``heartbeat`` (the first autopilot HEARTBEAT), ``boot_s`` (start to that
@@ -178,30 +135,15 @@ class Px4Sitl:
 
     def __init__(self, folder: Path | None = None, instance: int | None = None,
                  boot_timeout_s: float = BOOT_TIMEOUT_S, speed_factor: float | None = None):
+        super().__init__(boot_timeout_s)
         self.folder = folder if folder is not None else sitl_folder()
         if self.folder is None:
             raise RuntimeError(skip_reason() or "no PX4 SITL folder")
         self.ports = Px4Ports(free_instance() if instance is None else instance)
-        self.boot_timeout_s = boot_timeout_s
+        self.label = f"PX4 instance {self.ports.instance}"
         self.speed_factor = speed_factor
-        self.proc: subprocess.Popen | None = None
-        self.root: Path | None = None
-        self.link: MavlinkSocket | None = None
-        self.heartbeat: Any = None
-        self.boot_s = math.nan
 
     # ---- lifetime ----------------------------------------------------------------------------
-    def __enter__(self) -> Px4Sitl:
-        try:
-            self._start()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     def _start(self) -> None:
         assert self.folder is not None
         self.root = Path(tempfile.mkdtemp(prefix=f"px4-sih-{self.ports.instance}-"))
@@ -214,44 +156,16 @@ class Px4Sitl:
         env = dict(os.environ, PATH=f"{links}{os.pathsep}{os.environ.get('PATH', '')}")
         if self.speed_factor is not None:
             env["PX4_SIM_SPEED_FACTOR"] = f"{self.speed_factor:g}"
-        self.link = MavlinkSocket(self.ports.offboard_listen)  # bound before PX4 sends
-        t0 = time.monotonic()
-        with open(self.root / "console.log", "wb") as console:
-            self.proc = subprocess.Popen(
-                [str(self.folder / "run-sih"), "-i", str(self.ports.instance), "-w",
-                 str(self.root / "work")],
-                stdin=subprocess.DEVNULL, stdout=console, stderr=subprocess.STDOUT, env=env,
-                start_new_session=True,  # its own process group: close() reaches every child
-                preexec_fn=_end_with_parent)
-        self.heartbeat = self.wait_for("HEARTBEAT", self.boot_timeout_s,
-                                       lambda m: m.get_srcComponent() == 1
-                                       and m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID)
-        self.boot_s = time.monotonic() - t0
+        self._launch("", [str(self.folder / "run-sih"), "-i", str(self.ports.instance), "-w",
+                          str(self.root / "work")], self.ports.offboard_listen, env)
 
-    def close(self) -> None:
-        """Stop PX4 (SIGTERM to its process group, SIGKILL after 10 s), close, remove the folder."""
-        proc, self.proc = self.proc, None
-        if proc is not None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=10.0)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=10.0)
-        if self.link is not None:
-            self.link.close()
-            self.link = None
+    def _after_stop(self, proc: subprocess.Popen | None) -> None:
         # PX4's command socket (its px4-* clients talk to the server through it) outlives the
         # process; remove it when no other PX4 holds this instance's ports.
         sock = Path(tempfile.gettempdir()) / f"px4-sock-{self.ports.instance}"
         if proc is not None and sock.exists() and all(port_free(p) for p in self.ports.bound_by_px4):
             with contextlib.suppress(OSError):
                 sock.unlink()
-        if self.root is not None:
-            shutil.rmtree(self.root, ignore_errors=True)
-            self.root = None
 
     # ---- talking to it ---------------------------------------------------------------------
     @property
@@ -261,12 +175,6 @@ class Px4Sitl:
     @property
     def vehicle_address(self) -> tuple[str, int]:
         return (HOST, self.ports.offboard_vehicle)
-
-    def console(self) -> str:
-        """PX4's console output so far (for failure messages)."""
-        if self.root is None or not (self.root / "console.log").exists():
-            return ""
-        return (self.root / "console.log").read_text(errors="replace")
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> float:
         """Wait (bounded) for ``Ready for takeoff!`` on PX4's console, the moment its commander
@@ -279,48 +187,13 @@ class Px4Sitl:
             if self.proc is None or self.proc.poll() is not None:
                 break
             time.sleep(0.05)
-        tail = "\n".join(self.console().splitlines()[-15:])
-        raise AssertionError(f"PX4 instance {self.ports.instance} not ready for take-off within "
-                             f"{timeout_s} s; console ends:\n{tail}")
-
-    def release_link(self) -> int:
-        """Close our offboard socket so that another process (the controller under test) can
-        bind PX4's offboard port; returns that port. PX4 keeps sending to it meanwhile (UDP: what
-        nobody receives is dropped). :meth:`send`, :meth:`recv` and :meth:`wait_for` need the
-        socket and fail after this."""
-        if self.link is not None:
-            self.link.close()
-            self.link = None
-        return self.ports.offboard_listen
+        raise AssertionError(f"{self.label} not ready for take-off within {timeout_s} s; console "
+                             f"ends:\n{self.console_tail()}")
 
     def send(self, msg: Any) -> None:
         assert self.link is not None
         self.link.send(msg, self.vehicle_address)
 
-    def recv(self, timeout_s: float) -> list[Any]:
-        assert self.link is not None
-        return self.link.recv(timeout_s)
-
-    def wait_for(self, name: str, timeout_s: float, predicate: Any = None) -> Any:
-        """The first ``name`` message (matching ``predicate``) within ``timeout_s``, or an
-        AssertionError that quotes the end of PX4's console."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc is not None and self.proc.poll() is not None:
-                break
-            for m in self.recv(min(0.1, max(deadline - time.monotonic(), 0.0))):
-                if m.get_type() == name and (predicate is None or predicate(m)):
-                    return m
-        tail = "\n".join(self.console().splitlines()[-15:])
-        raise AssertionError(f"no {name} from PX4 instance {self.ports.instance} within "
-                             f"{timeout_s} s; console ends:\n{tail}")
-
-
-def _end_with_parent() -> None:
-    """In the child before exec: SIGTERM it when the test process dies without cleaning up
-    (Linux PR_SET_PDEATHSIG; kept across run-sih's exec of px4). Elsewhere a no-op."""
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
 
 
 # ---- ground truth ---------------------------------------------------------------------------
