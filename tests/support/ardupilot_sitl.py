@@ -15,13 +15,12 @@ what comes back to that port, so we answer to the address its datagrams come fro
 
 from __future__ import annotations
 
-import os
 import socket
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from tests.support.autopilot_process import AutopilotProcess
+from tests.support.autopilot_process import AutopilotProcess, folder_from_env, missing_sitl
 from tests.support.px4_sitl import HOST, port_free
 
 ENV_VAR = "NMPC_OFFBOARD_ARDUPILOT_SITL"
@@ -30,21 +29,13 @@ BOOT_TIMEOUT_S = 20.0  # measured boot to the first HEARTBEAT: 0.25 s on the 2-c
 
 
 def sitl_folder() -> Path | None:
-    """The ArduPilot SITL folder from ``$NMPC_OFFBOARD_ARDUPILOT_SITL``, or None when unset."""
-    value = os.environ.get(ENV_VAR, "")
-    return Path(value) if value else None
+    """The ArduPilot SITL folder from ``${ENV_VAR}``, or None when unset."""
+    return folder_from_env(ENV_VAR)
 
 
 def skip_reason() -> str | None:
     """Why ArduPilot tests cannot run here (None when they can)."""
-    folder = sitl_folder()
-    if folder is None:
-        return f"${ENV_VAR} is not set (.ci/run sets it to ../shared/ardupilot-sitl)"
-    if not (folder / "run-copter").is_file():
-        return f"${ENV_VAR}={folder}: no run-copter there (missing ArduPilot SITL folder)"
-    if not os.access(folder / "bin" / "arducopter", os.X_OK):
-        return f"${ENV_VAR}={folder}: bin/arducopter is missing or not executable"
-    return None
+    return missing_sitl(ENV_VAR, "run-copter", "arducopter", "ardupilot-sitl")
 
 
 def mavlink_port(instance: int) -> int:

@@ -27,6 +27,25 @@ from tests.support.mavlink_socket import MavlinkSocket
 STOP_TIMEOUT_S = 10.0
 
 
+def folder_from_env(env_var: str) -> Path | None:
+    """The SITL folder ``$env_var`` names, or None when it is unset."""
+    value = os.environ.get(env_var, "")
+    return Path(value) if value else None
+
+
+def missing_sitl(env_var: str, script: str, binary: str, shared: str) -> str | None:
+    """Why the SITL of ``$env_var`` cannot run here (None when it can): unset, no ``script``
+    in the folder, or ``bin/binary`` not executable. ``shared`` is the folder .ci/run names."""
+    folder = folder_from_env(env_var)
+    if folder is None:
+        return f"${env_var} is not set (.ci/run sets it to ../shared/{shared})"
+    if not (folder / script).is_file():
+        return f"${env_var}={folder}: no {script} there (missing SITL folder)"
+    if not os.access(folder / "bin" / binary, os.X_OK):
+        return f"${env_var}={folder}: bin/{binary} is missing or not executable"
+    return None
+
+
 def _end_with_parent() -> None:
     """In the child before exec: SIGTERM it when the test process dies without cleaning up
     (Linux PR_SET_PDEATHSIG; kept across exec). Elsewhere a no-op."""

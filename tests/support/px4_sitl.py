@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from nmpc_offboard.frames import NedTelemetry, state_from_ned
-from tests.support.autopilot_process import AutopilotProcess
+from tests.support.autopilot_process import AutopilotProcess, folder_from_env, missing_sitl
 from tests.support.mavlink_socket import HOST, MavlinkSocket
 
 ENV_VAR = "NMPC_OFFBOARD_PX4_SITL"
@@ -62,21 +62,13 @@ EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH (MapProjection)
 
 
 def sitl_folder() -> Path | None:
-    """The PX4 SITL folder from ``$NMPC_OFFBOARD_PX4_SITL``, or None when unset."""
-    value = os.environ.get(ENV_VAR, "")
-    return Path(value) if value else None
+    """The PX4 SITL folder from ``${ENV_VAR}``, or None when unset."""
+    return folder_from_env(ENV_VAR)
 
 
 def skip_reason() -> str | None:
     """Why PX4 tests cannot run here (None when they can)."""
-    folder = sitl_folder()
-    if folder is None:
-        return f"${ENV_VAR} is not set (.ci/run sets it to ../shared/px4-sitl)"
-    if not (folder / "run-sih").is_file():
-        return f"${ENV_VAR}={folder}: no run-sih there (missing PX4 SITL folder)"
-    if not os.access(folder / "bin" / "px4", os.X_OK):
-        return f"${ENV_VAR}={folder}: bin/px4 is missing or not executable"
-    return None
+    return missing_sitl(ENV_VAR, "run-sih", "px4", "px4-sitl")
 
 
 @dataclass(frozen=True)
